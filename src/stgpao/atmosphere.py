@@ -1,0 +1,257 @@
+"""Von Kármán turbulence statistics and layered frozen-flow atmospheres.
+
+Units: metres, seconds, phase in radians at the wavelength ``r0`` is quoted
+at (500 nm unless stated otherwise).  Wind direction is the direction of the
+velocity vector ``v = speed * (cos θ, sin θ)`` with θ in degrees from the +x
+axis; frozen flow means ``ψ(x, t) = φ(x + v t)`` (the pattern moves toward −v,
+the same convention as HCIPy's ``InfiniteAtmosphericLayer(velocity=v)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import gamma, kv
+
+from .validation import check_finite, check_positive
+
+__all__ = [
+    "VK_COVARIANCE_CONSTANT",
+    "VK_PSD_CONSTANT",
+    "von_karman_covariance",
+    "von_karman_psd",
+    "structure_function",
+    "Layer",
+    "Atmosphere",
+    "paper_atmosphere",
+    "rad_to_nm",
+]
+
+#: Γ(11/6) / (2^(5/6) π^(8/3)) · (24/5 Γ(6/5))^(5/6)  (DESIGN.md; the paper prints √2 for 2^(5/6))
+VK_COVARIANCE_CONSTANT: float = float(
+    gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
+)
+#: (24/5 Γ(6/5))^(5/6) Γ(11/6)² / (2 π^(11/3)) ≈ 0.0229, PSD in cycles per metre
+VK_PSD_CONSTANT: float = float(
+    (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3))
+)
+_XK_AT_ZERO: float = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^(5/6) K_(5/6)(x)
+
+
+def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """Von Kármán phase covariance ``c(r)``.
+
+    Parameters
+    ----------
+    r : array_like
+        Separation(s) in metres (any shape, ``r >= 0``).
+    r0 : float
+        Fried parameter in metres, at the wavelength the phase is expressed at.
+    L0 : float
+        Outer scale in metres.
+
+    Returns
+    -------
+    ndarray
+        Covariance in rad², same shape as ``r``; exact at ``r = 0`` (analytic
+        limit ``x^(5/6) K_(5/6)(x) → 2^(-1/6) Γ(5/6)``).
+    """
+    check_positive("r0", r0)
+    check_positive("L0", L0)
+    r = np.asarray(r, dtype=np.float64)
+    x = 2 * math.pi * np.abs(r) / L0
+    out = np.empty_like(x)
+    small = x < 1e-10
+    xs = x[~small]
+    out[~small] = xs ** (5 / 6) * kv(5 / 6, xs)
+    out[small] = _XK_AT_ZERO
+    return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * out
+
+
+def von_karman_psd(f: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """Von Kármán phase power spectral density.
+
+    Parameters
+    ----------
+    f : array_like
+        Spatial frequency modulus in cycles per metre.
+    r0, L0 : float
+        Fried parameter and outer scale in metres.
+
+    Returns
+    -------
+    ndarray
+        PSD in rad² m², normalised so that its 2-D integral over ``f`` is
+        ``von_karman_covariance(0, r0, L0)`` (Wiener–Khinchin).
+    """
+    check_positive("r0", r0)
+    check_positive("L0", L0)
+    f = np.asarray(f, dtype=np.float64)
+    return VK_PSD_CONSTANT * r0 ** (-5 / 3) * (f**2 + L0**-2) ** (-11 / 6)
+
+
+def structure_function(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """Phase structure function ``D(r) = 2 (c(0) − c(r))`` in rad².
+
+    For ``r ≪ L0`` it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``.
+    """
+    c0 = von_karman_covariance(0.0, r0, L0)
+    return 2.0 * (c0 - von_karman_covariance(r, r0, L0))
+
+
+def rad_to_nm(phase_rad: ArrayLike, wavelength: float) -> NDArray[np.float64]:
+    """Convert phase in radians at ``wavelength`` (m) to optical path in nm."""
+    return np.asarray(phase_rad, dtype=np.float64) * wavelength / (2 * math.pi) * 1e9
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One frozen-flow turbulent layer.
+
+    Parameters
+    ----------
+    cn2 : float
+        Relative strength (fraction of the integrated Cn², ``ρ_l``), > 0.
+    speed : float
+        Wind speed in m/s, >= 0.
+    direction : float
+        Direction of the wind velocity vector in degrees from the +x axis.
+    L0 : float or None
+        Outer scale of this layer in metres; ``None`` takes the atmosphere's.
+    """
+
+    cn2: float
+    speed: float
+    direction: float
+    L0: float | None = None
+
+    def __post_init__(self) -> None:
+        check_positive("layer cn2", self.cn2)
+        check_finite("layer speed", self.speed)
+        check_finite("layer direction", self.direction)
+        if self.speed < 0:
+            raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
+        if self.L0 is not None:
+            check_positive("layer L0", self.L0)
+
+    @property
+    def velocity(self) -> NDArray[np.float64]:
+        """Wind velocity vector (vx, vy) in m/s."""
+        th = math.radians(self.direction)
+        return np.array([self.speed * math.cos(th), self.speed * math.sin(th)])
+
+
+@dataclass(frozen=True)
+class Atmosphere:
+    """A layered von Kármán atmosphere in frozen flow.
+
+    Parameters
+    ----------
+    r0 : float
+        Fried parameter in metres at ``wavelength``.
+    L0 : float
+        Default outer scale in metres.
+    layers : sequence of Layer
+        The layers; their ``cn2`` are normalised to sum to one.
+    wavelength : float
+        Wavelength (m) at which ``r0`` is quoted and the phase is expressed.
+    dt : float
+        Frame period (time between WFS frames) in seconds.
+    """
+
+    r0: float
+    L0: float
+    layers: tuple[Layer, ...] = field(default_factory=tuple)
+    wavelength: float = 500e-9
+    dt: float = 2e-3
+
+    def __post_init__(self) -> None:
+        check_positive("r0", self.r0)
+        check_positive("L0", self.L0)
+        check_positive("wavelength", self.wavelength)
+        check_positive("dt", self.dt)
+        layers = tuple(self.layers)
+        if len(layers) == 0:
+            raise ValueError("layers must hold at least one Layer, got none")
+        for lay in layers:
+            if not isinstance(lay, Layer):
+                raise ValueError(f"layers must be Layer objects, got {type(lay).__name__}")
+        object.__setattr__(self, "layers", layers)
+
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """Normalised Cn² fractions ``ρ_l`` (sum to one)."""
+        w = np.array([lay.cn2 for lay in self.layers], dtype=np.float64)
+        return w / w.sum()
+
+    @property
+    def velocities(self) -> NDArray[np.float64]:
+        """Wind velocities, shape (n_layers, 2), m/s."""
+        return np.array([lay.velocity for lay in self.layers])
+
+    @property
+    def outer_scales(self) -> NDArray[np.float64]:
+        """Outer scale per layer in metres."""
+        return np.array([self.L0 if lay.L0 is None else lay.L0 for lay in self.layers])
+
+    @property
+    def effective_wind_speed(self) -> float:
+        """Cn²-weighted mean wind speed ``|v_avg| = Σ ρ_l |v_l|`` in m/s (DESIGN.md)."""
+        return float(np.sum(self.weights * np.array([lay.speed for lay in self.layers])))
+
+    @property
+    def tau0(self) -> float:
+        """Coherence time ``τ0 = 6.88^(-3/5) r0 / |v_avg|`` in seconds (paper eq. for τ0)."""
+        v = self.effective_wind_speed
+        if v == 0:
+            return math.inf
+        return 6.88 ** (-3 / 5) * self.r0 / v
+
+    def r0_at(self, wavelength: float) -> float:
+        """Fried parameter at another wavelength (``r0 ∝ λ^(6/5)``), metres."""
+        check_positive("wavelength", wavelength)
+        return self.r0 * (wavelength / self.wavelength) ** (6 / 5)
+
+    def to_nm(self, phase_rad: ArrayLike) -> NDArray[np.float64]:
+        """Phase in radians at this atmosphere's wavelength → nm of optical path."""
+        return rad_to_nm(phase_rad, self.wavelength)
+
+    def to_dict(self) -> dict:
+        """Plain-dictionary form (for configuration files and HDF5 attributes)."""
+        return {
+            "r0": self.r0,
+            "L0": self.L0,
+            "wavelength": self.wavelength,
+            "dt": self.dt,
+            "layers": [
+                {"cn2": l.cn2, "speed": l.speed, "direction": l.direction, **({"L0": l.L0} if l.L0 else {})}
+                for l in self.layers
+            ],
+        }
+
+
+#: The paper's table 2: (direction in degrees, speed in m/s, Cn² fraction).
+PAPER_LAYERS: tuple[tuple[float, float, float], ...] = (
+    (80.2, 8.5, 0.672),
+    (90.0, 6.55, 0.051),
+    (95.7, 6.6, 0.028),
+    (101.4, 6.7, 0.106),
+    (177.6, 22.0, 0.08),
+    (183.3, 9.5, 0.052),
+    (189.1, 5.6, 0.01),
+)
+
+
+def paper_atmosphere(dt: float = 2e-3) -> Atmosphere:
+    """The paper's seven-layer atmosphere (tables 1–2).
+
+    ``r0 = 0.15 m at 500 nm`` as table 2 states; this is the paper's
+    "r0 = 16.8 cm" quoted at 550 nm (0.15 · 1.1^(6/5) = 0.168).  ``L0 = 20 m``,
+    Δt = 2 ms.  The Cn² fractions (sum 0.999) are normalised to one.
+    """
+    layers: Sequence[Layer] = [Layer(cn2=c, speed=s, direction=d) for d, s, c in PAPER_LAYERS]
+    return Atmosphere(r0=0.15, L0=20.0, layers=tuple(layers), wavelength=500e-9, dt=dt)

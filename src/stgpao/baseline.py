@@ -1,0 +1,120 @@
+"""The non-predictive S-GP baseline: reconstruct the latest frame, hold it for d frames.
+
+Two error measures (DESIGN.md):
+
+* the paper's **error budget**: spatial posterior variance of the latest
+  frame plus the temporal variance ``Var(φ(t + dΔt) − φ(t))`` under the true
+  atmosphere (``2c(0) − 2k(τ)`` in phase space; its DM-filtered version in
+  DM space), both piston-free;
+* the **exact** error covariance of the reconstruct-and-hold estimator under
+  the true atmosphere, which includes the cross term the budget drops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .dm import DeformableMirror
+from .kernels import Kernel
+from .posterior import Predictor
+from .wfs import ShackHartmann
+
+__all__ = ["HoldBaseline"]
+
+
+@dataclass
+class HoldBaseline:
+    """S-GP reconstruct-and-hold, evaluated under a true spatiotemporal kernel.
+
+    Parameters
+    ----------
+    wfs : ShackHartmann
+    spatial_kernel : Kernel
+        The S-GP prior (static).
+    true_kernel : Kernel
+        The atmosphere's spatiotemporal kernel (e.g. FF-GP of all layers).
+    delay : float
+        Hold time in frames.
+    dt : float
+        Frame period in seconds.
+    noise_variance : float
+        Slope-noise variance in rad²/m².
+    dm : DeformableMirror, optional
+    phase_space : bool, optional
+    """
+
+    wfs: ShackHartmann
+    spatial_kernel: Kernel
+    true_kernel: Kernel
+    delay: float
+    dt: float
+    noise_variance: float
+    dm: DeformableMirror | None = None
+    phase_space: bool | None = None
+
+    def __post_init__(self) -> None:
+        self.dm = self.dm if self.dm is not None else DeformableMirror(self.wfs.telescope)
+        common = dict(dt=self.dt, noise_variance=self.noise_variance, dm=self.dm, phase_space=self.phase_space)
+        self.spatial = Predictor(self.wfs, self.spatial_kernel, lags=[0], delay=0.0, **common)
+        self.truth = Predictor(
+            self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_fit=self.spatial.fit_op, **common
+        )
+
+    @property
+    def tau(self) -> float:
+        """Hold time ``d Δt`` in seconds."""
+        return self.delay * self.dt
+
+    # ---------------------------------------------------------------- DM space
+    @cached_property
+    def temporal_covariance_dm(self) -> NDArray[np.float64]:
+        """DM-coefficient covariance of ``φ(t + τ) − φ(t)`` under the true kernel."""
+        t = self.truth.tables
+        fit = self.truth.fit_op
+        P0 = fit.project_covariance(lambda X: t.node_products(0.0, X))
+        Q = fit.project_covariance(lambda X: t.node_products(self.tau, X), symmetric=False)
+        C = 2 * P0 - Q - Q.T
+        return 0.5 * (C + C.T)
+
+    @cached_property
+    def temporal_variance_dm(self) -> NDArray[np.float64]:
+        """DM-space temporal variance map (rad²)."""
+        return self.truth.fit_op.surface_variance(self.temporal_covariance_dm)
+
+    @cached_property
+    def budget_variance_dm(self) -> NDArray[np.float64]:
+        """The paper's budget in DM space: spatial posterior + temporal variance (rad²)."""
+        return self.spatial.posterior_variance_dm + self.temporal_variance_dm
+
+    @cached_property
+    def exact_covariance_dm(self) -> NDArray[np.float64]:
+        """Exact DM-coefficient error covariance of reconstruct-and-hold (rad²)."""
+        return self.truth.error_covariance_dm(self.spatial.reconstructor_dm())
+
+    @cached_property
+    def exact_variance_dm(self) -> NDArray[np.float64]:
+        """Exact DM-space error variance map of reconstruct-and-hold (rad²)."""
+        return self.truth.fit_op.surface_variance(self.exact_covariance_dm)
+
+    # ------------------------------------------------------------- phase space
+    @cached_property
+    def temporal_variance_phase(self) -> NDArray[np.float64]:
+        """Piston-free ``Var(φ(t + τ) − φ(t))`` at the nodes (rad²)."""
+        t = self.truth.tables
+        k0, r0, c0, g0 = t.node_diagonal_stats(0.0)
+        kt, rt, ct, gt = t.node_diagonal_stats(self.tau)
+        return 2 * (k0 - r0 - c0 + g0) - 2 * (kt - rt - ct + gt)
+
+    @cached_property
+    def budget_variance_phase(self) -> NDArray[np.float64]:
+        """The paper's budget in phase space (rad²)."""
+        return self.spatial.posterior_variance_phase + self.temporal_variance_phase
+
+    @cached_property
+    def exact_variance_phase(self) -> NDArray[np.float64]:
+        """Exact phase-space error variance of reconstruct-and-hold (rad²)."""
+        return self.truth.error_variance_phase(self.spatial.reconstructor_phase())

@@ -1,0 +1,250 @@
+"""Covariance matrices from stationarity tables (DESIGN.md, core idea 2).
+
+Turbulence is stationary, the node grids are regular and every lenslet has
+the same stencil, so
+
+* the kernel is evaluated once per time lag on the node-displacement lattice
+  ``K_τ[v] = k(h v, τ)``;
+* the slope–slope covariance depends only on the lenslet displacement:
+  ``T_αβ(Δ, τ) = Σ_u X_αβ[u] K_τ[stride Δ + u]`` with ``X_αβ`` the
+  cross-correlation of the two stencils, and ``C_WW`` is gathered from it;
+* the node–slope covariance depends only on the node–lenslet offset:
+  ``U_α(v, τ) = Σ_q a_α[q] K_τ[v − q]``;
+* node–node products with the (masked) DM influence functions are FFT
+  convolutions of ``K_τ``.
+
+Nothing is built point by point.  Exposure averaging (see :mod:`stgpao.wfs`)
+averages the tables over sub-step lag differences.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import numpy as np
+import scipy.fft as sfft
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from .kernels import Kernel
+from .wfs import ShackHartmann
+
+__all__ = ["CovarianceTables"]
+
+
+def _key(t: float) -> float:
+    return round(float(t), 12)
+
+
+class CovarianceTables:
+    """Cached kernel and covariance tables for one sensor model and one kernel.
+
+    Parameters
+    ----------
+    wfs : ShackHartmann
+        Sensor model (telescope, discretization, exposure averaging).
+    kernel : Kernel
+        Spatiotemporal prior.
+    """
+
+    def __init__(self, wfs: ShackHartmann, kernel: Kernel) -> None:
+        if not isinstance(kernel, Kernel):
+            raise ValueError(f"kernel must be a stgpao Kernel, got {type(kernel).__name__}")
+        self.wfs = wfs
+        self.kernel = kernel
+        g = wfs.grid
+        self.grid = g
+        self.half = g.n_side + g.footprint  # lattice half extent (nodes)
+        self._k: dict[float, NDArray[np.float64]] = {}
+        self._ss: dict[float, dict[str, NDArray[np.float64]]] = {}
+        self._st: dict[float, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._stencil_xcorr = self._stencil_cross_correlations()
+
+    # ------------------------------------------------------------------ lattices
+    def kernel_table(self, tau: float) -> NDArray[np.float64]:
+        """``K_τ`` on the node lattice, ``(2E+1, 2E+1)`` indexed ``[E + dy, E + dx]``."""
+        if self.kernel.static:
+            tau = 0.0
+        k = _key(tau)
+        if k not in self._k:
+            if k < 0 and _key(-tau) in self._k:
+                self._k[k] = self._k[_key(-tau)][::-1, ::-1]
+            else:
+                self._k[k] = self.kernel.lattice(self.grid.h, self.half, float(tau))
+        return self._k[k]
+
+    def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:
+        F = self.grid.footprint
+        st = {"x": self.wfs.stencil_x, "y": self.wfs.stencil_y}
+        out = {}
+        for a in "xy":
+            for b in "xy":
+                X = np.zeros((2 * F - 1, 2 * F - 1))
+                pa = np.argwhere(st[a] != 0)
+                pb = np.argwhere(st[b] != 0)
+                for p in pa:
+                    for q in pb:
+                        u = p - q + (F - 1)
+                        X[u[0], u[1]] += st[a][p[0], p[1]] * st[b][q[0], q[1]]
+                out[a + b] = X
+        return out
+
+    def _exposure_pairs(self) -> list[tuple[float, float]]:
+        e = self.wfs.exposure_offsets
+        w = 1.0 / len(e)
+        pairs: dict[float, float] = {}
+        for a in e:
+            for b in e:
+                pairs[_key(a - b)] = pairs.get(_key(a - b), 0.0) + w * w
+        return list(pairs.items())
+
+    # ------------------------------------------------------------- slope tables
+    def _raw_slope_slope(self, tau: float) -> dict[str, NDArray[np.float64]]:
+        K = self.kernel_table(tau)
+        N, s, E, F = self.wfs.telescope.n_lenslets, self.grid.stride, self.half, self.grid.footprint
+        out = {}
+        for ab, X in self._stencil_xcorr.items():
+            T = np.zeros((2 * N - 1, 2 * N - 1))
+            for uy, ux in np.argwhere(X != 0):
+                oy, ox = E + uy - (F - 1) - s * (N - 1), E + ux - (F - 1) - s * (N - 1)
+                T += X[uy, ux] * K[oy : oy + s * (2 * N - 2) + 1 : s, ox : ox + s * (2 * N - 2) + 1 : s]
+            out[ab] = T
+        return out
+
+    def slope_slope(self, tau: float) -> dict[str, NDArray[np.float64]]:
+        """Slope–slope tables ``T_αβ`` for frames ``t1 − t2 = tau`` (s), keys ``"xx", "xy", "yx", "yy"``.
+
+        Arrays ``(2N−1, 2N−1)`` indexed ``[N−1 + Δi, N−1 + Δj]``, in rad²/m².
+        """
+        k = _key(tau)
+        if k not in self._ss:
+            acc: dict[str, NDArray[np.float64]] = {}
+            for de, w in self._exposure_pairs():
+                raw = self._raw_slope_slope(tau + de)
+                for ab, T in raw.items():
+                    acc[ab] = acc.get(ab, 0.0) + w * T
+            self._ss[k] = acc
+        return self._ss[k]
+
+    def slope_target(self, tau: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Node–slope tables ``(U_x, U_y)`` for ``t_node − t_frame = tau`` (s).
+
+        Indexed ``[off + vy, off + vx]`` with ``v = node − lenslet origin`` and
+        ``off = stride (N−1)``, in rad²/m.
+        """
+        k = _key(tau)
+        if k not in self._st:
+            N, s, E, F = self.wfs.telescope.n_lenslets, self.grid.stride, self.half, self.grid.footprint
+            n_side, off = self.grid.n_side, s * (N - 1)
+            width = n_side + off
+            e = self.wfs.exposure_offsets
+            res = []
+            for stencil in (self.wfs.stencil_x, self.wfs.stencil_y):
+                U = np.zeros((width, width))
+                for de in e:
+                    K = self.kernel_table(tau - de)
+                    for qy, qx in np.argwhere(stencil != 0):
+                        oy, ox = E - off - qy, E - off - qx
+                        U += stencil[qy, qx] * K[oy : oy + width, ox : ox + width]
+                res.append(U / len(e))
+            self._st[k] = (res[0], res[1])
+        return self._st[k]
+
+    # ----------------------------------------------------------- gather indices
+    @cached_property
+    def _lenslet_pair_index(self) -> NDArray[np.intp]:
+        li = self.wfs.telescope.lenslet_index
+        N = self.wfs.telescope.n_lenslets
+        d = li[:, None, :] - li[None, :, :] + (N - 1)
+        return (d[..., 0] * (2 * N - 1) + d[..., 1]).astype(np.intp)
+
+    @cached_property
+    def _node_lenslet_index(self) -> NDArray[np.int32]:
+        g = self.grid
+        off = g.stride * (self.wfs.telescope.n_lenslets - 1)
+        width = g.n_side + off
+        o = g.lenslet_origins()
+        vy = g.node_index[:, 0:1] - o[None, :, 0] + off
+        vx = g.node_index[:, 1:2] - o[None, :, 1] + off
+        return (vy * width + vx).astype(np.int32)
+
+    # ------------------------------------------------------------- assemblies
+    def data_covariance(self, times: NDArray[np.float64], noise_variance: float, lower_only: bool = True) -> NDArray[np.float64]:
+        """``C_WW + σ² I`` for frames at ``times`` (s), shape ``(2pM, 2pM)``.
+
+        With ``lower_only`` only the diagonal and lower blocks are filled (all
+        a Cholesky factorisation reads); the blocks above stay zero.
+        """
+        times = np.asarray(times, dtype=float)
+        M = self.wfs.n_lenslets
+        n = 2 * M * len(times)
+        C = np.zeros((n, n))
+        idx = self._lenslet_pair_index
+        for a, ta in enumerate(times):
+            for b, tb in enumerate(times):
+                if lower_only and b > a:
+                    continue
+                T = self.slope_slope(ta - tb)
+                for i, al in enumerate("xy"):
+                    for j, be in enumerate("xy"):
+                        r0, c0 = 2 * M * a + i * M, 2 * M * b + j * M
+                        C[r0 : r0 + M, c0 : c0 + M] = T[al + be].ravel()[idx]
+        C[np.diag_indices(n)] += noise_variance
+        return C
+
+    def cross_covariance_frame(self, tau: float) -> NDArray[np.float64]:
+        """``Cov(φ(nodes, t*), w(t_a))`` with ``tau = t* − t_a``: ``(n_nodes, 2M)`` in rad²/m."""
+        Ux, Uy = self.slope_target(tau)
+        idx = self._node_lenslet_index
+        return np.concatenate([Ux.ravel()[idx], Uy.ravel()[idx]], axis=1)
+
+    def slope_variance(self) -> float:
+        """Mean slope variance ``mean(diag(A C Aᵀ))`` at zero lag, rad²/m²."""
+        T = self.slope_slope(0.0)
+        N = self.wfs.telescope.n_lenslets
+        return 0.5 * float(T["xx"][N - 1, N - 1] + T["yy"][N - 1, N - 1])
+
+    # --------------------------------------------------- node–node via FFT
+    def _fft_shape(self) -> tuple[int, int]:
+        n = self.grid.n_side + 2 * self.half
+        m = sfft.next_fast_len(n, real=True)
+        return (m, m)
+
+    def node_products(self, tau: float, columns: NDArray[np.float64] | sp.spmatrix, chunk: int = 64) -> NDArray[np.float64]:
+        """``C_τ @ columns`` with ``C_τ[i, j] = k(y_i − y_j, tau)`` over the grid nodes.
+
+        ``columns`` is ``(n_nodes, k)`` (dense or sparse); returns ``(n_nodes, k)``.
+        Computed as FFT convolutions of the lattice table with the column images.
+        """
+        g = self.grid
+        E = self.half
+        K = self.kernel_table(tau)
+        shape = self._fft_shape()
+        FK = sfft.rfft2(K, s=shape, workers=-1)
+        ncol = columns.shape[1]
+        out = np.empty((g.n_nodes, ncol))
+        iy, ix = g.node_index[:, 0], g.node_index[:, 1]
+        is_sparse = sp.issparse(columns)
+        cols = columns.tocsc() if is_sparse else np.asarray(columns)
+        for c0 in range(0, ncol, chunk):
+            c1 = min(c0 + chunk, ncol)
+            block = cols[:, c0:c1].toarray() if is_sparse else cols[:, c0:c1]
+            img = np.zeros((c1 - c0, g.n_side, g.n_side))
+            img[:, iy, ix] = block.T
+            conv = sfft.irfft2(sfft.rfft2(img, s=shape, axes=(-2, -1), workers=-1) * FK, s=shape, axes=(-2, -1), workers=-1)
+            out[:, c0:c1] = conv[:, E + iy, E + ix].T
+        return out
+
+    def node_diagonal_stats(self, tau: float) -> tuple[float, NDArray[np.float64], NDArray[np.float64], float]:
+        """Statistics for the piston-free diagonal of ``C_τ``.
+
+        Returns ``(k(0, τ), row means, column means, grand mean)`` of the node
+        covariance ``C_τ`` over the grid nodes; the diagonal of ``Π C_τ Π`` is
+        ``k(0,τ) − rows − cols + grand``.
+        """
+        n = self.grid.n_nodes
+        ones = np.ones((n, 1))
+        rows = self.node_products(tau, ones)[:, 0] / n
+        cols = self.node_products(-tau, ones)[:, 0] / n
+        K = self.kernel_table(tau)
+        return float(K[self.half, self.half]), rows, cols, float(rows.mean())

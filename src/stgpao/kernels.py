@@ -1,0 +1,349 @@
+"""Spatiotemporal covariance kernels of turbulence (paper sec. 3).
+
+A kernel is ``k(δ, τ)`` with ``δ = x1 − x2`` (metres, 2-vector) and
+``τ = t1 − t2`` (seconds), in rad².  Kernels compose: ``k1 + k2`` is the
+covariance of the sum of independent processes, ``a * k`` scales it, so an
+FF + WAFF mixture prior is ``FrozenFlowKernel(...) + WindAveragedKernel(...)``.
+
+Besides point evaluation every kernel gives its values on a regular
+displacement lattice (:meth:`Kernel.lattice`), which is how the covariance
+matrices are built (DESIGN.md, core idea 2).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .atmosphere import Atmosphere, von_karman_covariance
+from .validation import check_finite, check_int, check_nonnegative, check_positive
+
+__all__ = [
+    "Kernel",
+    "SpatialKernel",
+    "FrozenFlowKernel",
+    "WindAveragedKernel",
+    "SumKernel",
+    "ScaledKernel",
+]
+
+
+def _lattice_offsets(h: float, half: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    v = np.arange(-half, half + 1) * h
+    return np.meshgrid(v, v, indexing="xy")  # dx varies along columns, dy along rows
+
+
+def _radial_lattice(radial, h: float, half: int) -> NDArray[np.float64]:
+    """Evaluate an isotropic function of |δ| on the lattice, once per distinct radius."""
+    i = np.arange(-half, half + 1)
+    r2 = i[None, :] ** 2 + i[:, None] ** 2
+    uniq, inv = np.unique(r2, return_inverse=True)
+    vals = radial(np.sqrt(uniq.astype(np.float64)) * h)
+    return vals[inv].reshape(r2.shape)
+
+
+class Kernel:
+    """Base class of stationary spatiotemporal kernels."""
+
+    #: True if the kernel does not depend on τ.
+    static: bool = False
+
+    def __call__(self, dx: ArrayLike, dy: ArrayLike, tau: ArrayLike = 0.0) -> NDArray[np.float64]:
+        """Covariance ``k((dx, dy), τ)`` in rad² for broadcastable arrays (m, m, s)."""
+        raise NotImplementedError
+
+    def lattice(self, h: float, half: int, tau: float) -> NDArray[np.float64]:
+        """Kernel on the lattice ``δ = h · (ix, iy)``, ``|ix|, |iy| <= half``, at lag ``tau``.
+
+        Returns an array ``(2 half + 1, 2 half + 1)`` indexed ``[half + iy, half + ix]``.
+        """
+        dx, dy = _lattice_offsets(h, half)
+        return self(dx, dy, tau)
+
+    @property
+    def variance(self) -> float:
+        """Point variance ``k(0, 0)`` in rad²."""
+        return float(self(0.0, 0.0, 0.0))
+
+    def spatial(self) -> "Kernel":
+        """The kernel at zero lag as a static (purely spatial) kernel."""
+        return _FrozenAtZeroLag(self)
+
+    def __add__(self, other: "Kernel") -> "Kernel":
+        if not isinstance(other, Kernel):
+            return NotImplemented
+        return SumKernel([self, other])
+
+    def __mul__(self, scale: float) -> "Kernel":
+        return ScaledKernel(self, scale)
+
+    __rmul__ = __mul__
+
+    def to_dict(self) -> dict:
+        """Description for configuration records."""
+        raise NotImplementedError
+
+
+class _FrozenAtZeroLag(Kernel):
+    static = True
+
+    def __init__(self, base: Kernel) -> None:
+        self.base = base
+
+    def __call__(self, dx, dy, tau=0.0):
+        return self.base(dx, dy, 0.0)
+
+    def lattice(self, h, half, tau):
+        return self.base.lattice(h, half, 0.0)
+
+    def to_dict(self):
+        return {"type": "spatial_part", "of": self.base.to_dict()}
+
+
+class SpatialKernel(Kernel):
+    """Purely spatial von Kármán kernel (the S-GP prior): ``k(δ, τ) = w c(|δ|)``.
+
+    Parameters
+    ----------
+    r0, L0 : float
+        Fried parameter and outer scale in metres.
+    weight : float
+        Scale (Cn² fraction), > 0.
+    """
+
+    static = True
+
+    def __init__(self, r0: float, L0: float, weight: float = 1.0) -> None:
+        self.r0 = check_positive("r0", r0)
+        self.L0 = check_positive("L0", L0)
+        self.weight = check_positive("weight", weight)
+
+    @classmethod
+    def from_atmosphere(cls, atm: Atmosphere) -> "SpatialKernel":
+        """Spatial covariance of the whole atmosphere (one outer scale, ``atm.L0``)."""
+        return cls(atm.r0, atm.L0)
+
+    def __call__(self, dx, dy, tau=0.0):
+        r = np.hypot(np.asarray(dx, float), np.asarray(dy, float))
+        return self.weight * von_karman_covariance(r, self.r0, self.L0)
+
+    def lattice(self, h, half, tau):
+        return _radial_lattice(lambda r: self.weight * von_karman_covariance(r, self.r0, self.L0), h, half)
+
+    def to_dict(self):
+        return {"type": "spatial", "r0": self.r0, "L0": self.L0, "weight": self.weight}
+
+
+class FrozenFlowKernel(Kernel):
+    """Multi-layer frozen-flow kernel (FF-GP): ``k(δ, τ) = Σ_l ρ_l c_l(|δ + τ v_l|)``.
+
+    Parameters
+    ----------
+    r0 : float
+        Fried parameter of the whole atmosphere (m).
+    L0 : sequence of float
+        Outer scale per layer (m).
+    weights : sequence of float
+        ``ρ_l`` per layer (Cn² fractions; not renormalised, so a subset of
+        layers carries its share of the turbulence).
+    velocities : array (n_layers, 2)
+        Wind velocity per layer in m/s.
+    """
+
+    def __init__(self, r0: float, L0: Sequence[float], weights: Sequence[float], velocities: ArrayLike) -> None:
+        self.r0 = check_positive("r0", r0)
+        self.L0s = np.array([check_positive("L0", v) for v in np.atleast_1d(L0)], dtype=float)
+        self.weights = np.array([check_positive("layer weight", w) for w in np.atleast_1d(weights)], dtype=float)
+        vel = np.asarray(velocities, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(vel)):
+            raise ValueError(f"wind velocities must be finite numbers, got {vel.tolist()!r}")
+        n = len(self.weights)
+        if self.L0s.size == 1 and n > 1:
+            self.L0s = np.full(n, self.L0s[0])
+        if not (len(self.L0s) == n == vel.shape[0]):
+            raise ValueError(
+                f"L0, weights and velocities must have one entry per layer, got {len(self.L0s)}, {n}, {vel.shape[0]}"
+            )
+        self.velocities = vel
+
+    @classmethod
+    def from_atmosphere(cls, atm: Atmosphere, layers: Sequence[int] | None = None) -> "FrozenFlowKernel":
+        """FF-GP of an atmosphere, optionally of a subset of its layers (by index)."""
+        idx = list(range(len(atm.layers))) if layers is None else [int(i) for i in layers]
+        if not idx or any(i < 0 or i >= len(atm.layers) for i in idx):
+            raise ValueError(f"layers must be indices in 0..{len(atm.layers) - 1}, got {layers!r}")
+        return cls(atm.r0, atm.outer_scales[idx], atm.weights[idx], atm.velocities[idx])
+
+    def __call__(self, dx, dy, tau=0.0):
+        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
+        out = np.zeros(dx.shape)
+        for w, L0, v in zip(self.weights, self.L0s, self.velocities):
+            out += w * von_karman_covariance(np.hypot(dx + tau * v[0], dy + tau * v[1]), self.r0, L0)
+        return out
+
+    def lattice(self, h, half, tau):
+        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
+            w = float(self.weights.sum())
+            return _radial_lattice(lambda r: w * von_karman_covariance(r, self.r0, self.L0s[0]), h, half)
+        return super().lattice(h, half, tau)
+
+    def to_dict(self):
+        return {
+            "type": "frozen_flow",
+            "r0": self.r0,
+            "L0": self.L0s.tolist(),
+            "weights": self.weights.tolist(),
+            "velocities": self.velocities.tolist(),
+        }
+
+
+class WindAveragedKernel(Kernel):
+    """Wind-averaged frozen-flow kernel (WAFF-GP, paper eq. wind-avg_covariance).
+
+    ``k(δ, τ) = w · mean over θ ∈ S¹ (and speeds s) of c(|δ + τ s θ|)``.  The
+    direction average is the trapezoid rule with ``n_angles`` equally spaced
+    angles (the integrand is periodic, so it converges fast); it only depends
+    on ``|δ|``, which is exploited on lattices.  With ``speed_spread = ε > 0``
+    the speed is also averaged uniformly over ``[s − ε, s + ε]`` by
+    Gauss–Legendre with ``n_speeds`` nodes.
+
+    Parameters
+    ----------
+    r0, L0 : float
+        Fried parameter and outer scale (m).
+    speed : float
+        ``|v_avg|`` in m/s (>= 0).
+    weight : float
+        Scale (Cn² fraction carried by this part), > 0.
+    n_angles : int
+        Direction quadrature points (>= 1).
+    speed_spread : float
+        Half-width ``ε`` (m/s) of the uniform speed distribution (0: fixed speed).
+    n_speeds : int
+        Gauss–Legendre nodes over the speed interval.
+    """
+
+    def __init__(
+        self,
+        r0: float,
+        L0: float,
+        speed: float,
+        weight: float = 1.0,
+        n_angles: int = 32,
+        speed_spread: float = 0.0,
+        n_speeds: int = 5,
+    ) -> None:
+        self.r0 = check_positive("r0", r0)
+        self.L0 = check_positive("L0", L0)
+        self.speed = check_nonnegative("speed", check_finite("wind speed", speed))
+        self.weight = check_positive("weight", weight)
+        self.n_angles = check_int("n_angles", n_angles, 1)
+        self.speed_spread = check_nonnegative("speed_spread", speed_spread)
+        if self.speed_spread > self.speed:
+            raise ValueError(f"speed_spread must be <= speed ({self.speed}), got {speed_spread!r}")
+        self.n_speeds = check_int("n_speeds", n_speeds, 1)
+
+    @classmethod
+    def from_atmosphere(
+        cls, atm: Atmosphere, layers: Sequence[int] | None = None, **kwargs
+    ) -> "WindAveragedKernel":
+        """WAFF-GP at the Cn²-weighted mean speed of the atmosphere (or of a subset of layers)."""
+        idx = list(range(len(atm.layers))) if layers is None else [int(i) for i in layers]
+        if not idx or any(i < 0 or i >= len(atm.layers) for i in idx):
+            raise ValueError(f"layers must be indices in 0..{len(atm.layers) - 1}, got {layers!r}")
+        w = atm.weights[idx]
+        speeds = np.array([atm.layers[i].speed for i in idx])
+        return cls(atm.r0, atm.L0, float(np.sum(w * speeds) / np.sum(w)), weight=float(np.sum(w)), **kwargs)
+
+    def _speed_nodes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if self.speed_spread == 0.0 or self.n_speeds == 1:
+            return np.array([self.speed]), np.array([1.0])
+        x, w = np.polynomial.legendre.leggauss(self.n_speeds)
+        return self.speed + self.speed_spread * x, w / 2
+
+    def radial(self, rho: ArrayLike, tau: float) -> NDArray[np.float64]:
+        """The kernel as a function of ``|δ|`` (m) at lag ``tau`` (s)."""
+        rho = np.asarray(rho, dtype=float)
+        if tau == 0.0:
+            return self.weight * von_karman_covariance(rho, self.r0, self.L0)
+        theta = 2 * math.pi * np.arange(self.n_angles) / self.n_angles
+        cos = np.cos(theta)
+        out = np.zeros(rho.shape)
+        speeds, sw = self._speed_nodes()
+        for s, ws in zip(speeds, sw):
+            u = tau * s
+            for c in cos:
+                r = np.sqrt(np.maximum(rho**2 + u**2 + 2 * rho * u * c, 0.0))
+                out += ws * von_karman_covariance(r, self.r0, self.L0)
+        return self.weight * out / self.n_angles
+
+    def __call__(self, dx, dy, tau=0.0):
+        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
+        rho = np.hypot(dx, dy)
+        out = np.empty(rho.shape)
+        for t in np.unique(tau):
+            sel = tau == t
+            out[sel] = self.radial(rho[sel], float(t))
+        return out
+
+    def lattice(self, h, half, tau):
+        return _radial_lattice(lambda r: self.radial(r, float(tau)), h, half)
+
+    def to_dict(self):
+        return {
+            "type": "wind_averaged",
+            "r0": self.r0,
+            "L0": self.L0,
+            "speed": self.speed,
+            "weight": self.weight,
+            "n_angles": self.n_angles,
+            "speed_spread": self.speed_spread,
+            "n_speeds": self.n_speeds,
+        }
+
+
+class SumKernel(Kernel):
+    """Sum of independent kernels."""
+
+    def __init__(self, parts: Sequence[Kernel]) -> None:
+        flat: list[Kernel] = []
+        for p in parts:
+            if not isinstance(p, Kernel):
+                raise ValueError(f"kernel parts must be Kernel objects, got {type(p).__name__}")
+            flat.extend(p.parts if isinstance(p, SumKernel) else [p])
+        if not flat:
+            raise ValueError("a SumKernel needs at least one part")
+        self.parts = flat
+        self.static = all(p.static for p in flat)
+
+    def __call__(self, dx, dy, tau=0.0):
+        return sum(p(dx, dy, tau) for p in self.parts)
+
+    def lattice(self, h, half, tau):
+        return sum(p.lattice(h, half, tau) for p in self.parts)
+
+    def to_dict(self):
+        return {"type": "sum", "parts": [p.to_dict() for p in self.parts]}
+
+
+class ScaledKernel(Kernel):
+    """A kernel multiplied by a positive constant."""
+
+    def __init__(self, base: Kernel, scale: float) -> None:
+        if not isinstance(base, Kernel):
+            raise ValueError(f"base must be a Kernel, got {type(base).__name__}")
+        self.base = base
+        self.scale = check_positive("scale", scale)
+        self.static = base.static
+
+    def __call__(self, dx, dy, tau=0.0):
+        return self.scale * self.base(dx, dy, tau)
+
+    def lattice(self, h, half, tau):
+        return self.scale * self.base.lattice(h, half, tau)
+
+    def to_dict(self):
+        return {"type": "scaled", "scale": self.scale, "base": self.base.to_dict()}

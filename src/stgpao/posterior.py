@@ -1,0 +1,280 @@
+"""Data-space GP regression for the predicted frame (DESIGN.md, core idea 1).
+
+The paper writes the posterior in state space,
+``C_post = (AᵀC_n⁻¹A + C_prior⁻¹)⁻¹``.  By the Woodbury identity the marginal
+of the predicted frame is
+
+    mean = C_*W (C_WW + C_n)⁻¹ W,     cov = C_** − C_*W (C_WW + C_n)⁻¹ C_W*,
+
+with ``C_WW`` of the size of the data (2pM slopes).  It is factored once by
+Cholesky (:mod:`stgpao.linalg`); the prior is never inverted and no explicit
+inverse is formed.  DM-space quantities are projected first
+(``B = G Π C_*W``, a few hundred rows), then
+
+    Z = L⁻¹ Bᵀ,   C_post,DM = P_DM − ZᵀZ,   R_DM = (L⁻ᵀ Z)ᵀ.
+
+Conventions: frame lags ``ℓ >= 0`` count frames back from the latest, which
+is at ``t = 0``; frame ``ℓ`` is at ``t = −ℓ Δt`` and the predicted frame at
+``t = d Δt`` (``d``, the delay in frames, may be any real >= 0).  The data
+vector stacks the frames in the order of ``lags``, each frame as
+``[s_x (M), s_y (M)]`` in rad/m.  Phase is in rad; covariances in rad².
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .covariance import CovarianceTables
+from .dm import DeformableMirror, DMFit
+from .kernels import Kernel
+from .linalg import CholeskyFactor, factorize
+from .validation import check_finite, check_nonnegative, check_positive
+from .wfs import ShackHartmann
+
+__all__ = ["Predictor", "parse_lags"]
+
+#: Phase-space products are kept by default while n_nodes × n_data stays below this.
+PHASE_SPACE_LIMIT = 40_000_000
+
+
+def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
+    """Normalise a frame design: an int ``p`` means the ``p`` latest frames (lags 0..p−1).
+
+    Lags are integers >= 0 and distinct; an empty design raises ``ValueError``.
+    """
+    if isinstance(lags, (int, np.integer)) and not isinstance(lags, bool):
+        if lags < 1:
+            raise ValueError(f"history (number of past frames) must be >= 1, got {lags!r}")
+        return tuple(range(int(lags)))
+    try:
+        out = tuple(lags)  # type: ignore[arg-type]
+    except TypeError:
+        raise ValueError(f"lags must be an int or a sequence of ints >= 0, got {lags!r}") from None
+    if len(out) == 0:
+        raise ValueError("lags (the past frames to use) must not be empty; e.g. lags=[0] for the latest frame")
+    clean = []
+    for l in out:
+        if isinstance(l, bool) or not float(check_finite("lag", l)).is_integer() or l < 0:
+            raise ValueError(f"lags must be integers >= 0 (frames back from the latest), got {l!r}")
+        clean.append(int(l))
+    if len(set(clean)) != len(clean):
+        raise ValueError(f"lags must be distinct, got {list(out)!r}")
+    return tuple(clean)
+
+
+class Predictor:
+    """Minimum-variance predictor of the frame ``delay`` frames after the latest one.
+
+    Parameters
+    ----------
+    wfs : ShackHartmann
+        Sensor model (telescope and discretization S).
+    kernel : Kernel
+        Spatiotemporal prior (FF-GP, WAFF-GP, S-GP, or a sum of them).
+    lags : int or sequence of int
+        Past frames used (0 = latest); an int ``p`` means lags ``0..p−1``.
+    delay : float
+        Delay ``d`` in frames (real, >= 0); the target is at ``t = d Δt``.
+    dt : float
+        Frame period Δt in seconds.
+    noise_variance : float, optional
+        White slope-noise variance σ² in rad²/m².  Either this or ``snr``.
+    snr : float, optional
+        S/N with ``σ² = mean(diag(A C Aᵀ)) / snr²`` (DESIGN.md).
+    dm : DeformableMirror, optional
+        DM for DM-space outputs; default: the telescope's Fried DM with κ = 0.4.
+    phase_space : bool, optional
+        Keep the phase-space (node) products too; default when small enough.
+    tables : CovarianceTables, optional
+        Shared table cache (must be for the same ``wfs`` and ``kernel``).
+    """
+
+    def __init__(
+        self,
+        wfs: ShackHartmann,
+        kernel: Kernel,
+        lags: Iterable[int] | int = 5,
+        delay: float = 2.0,
+        dt: float = 2e-3,
+        noise_variance: float | None = None,
+        snr: float | None = None,
+        dm: DeformableMirror | None = None,
+        phase_space: bool | None = None,
+        tables: CovarianceTables | None = None,
+        dm_fit: DMFit | None = None,
+    ) -> None:
+        if not isinstance(wfs, ShackHartmann):
+            raise ValueError(f"wfs must be a ShackHartmann, got {type(wfs).__name__}")
+        self.wfs = wfs
+        self.kernel = kernel
+        self.lags = parse_lags(lags)
+        self.delay = check_nonnegative("delay", delay)
+        self.dt = check_positive("dt", dt)
+        if tables is not None and (tables.wfs is not wfs or tables.kernel is not kernel):
+            raise ValueError("tables must have been built for the same wfs and kernel")
+        self.tables = tables if tables is not None else CovarianceTables(wfs, kernel)
+        if noise_variance is None:
+            if snr is None:
+                raise ValueError("give noise_variance (rad²/m²) or snr (> 0)")
+            noise_variance = self.tables.slope_variance() / check_positive("snr", snr) ** 2
+        self.noise_variance = check_positive("noise_variance", noise_variance)
+        self.snr = snr
+        self.dm = dm if dm is not None else DeformableMirror(wfs.telescope)
+        self.fit_op = dm_fit if dm_fit is not None else self.dm.fit(wfs.grid)
+        n_data = 2 * wfs.n_lenslets * len(self.lags)
+        if phase_space is None:
+            phase_space = wfs.grid.n_nodes * n_data <= PHASE_SPACE_LIMIT
+        self.phase_space = bool(phase_space)
+        self._fitted = False
+
+    # --------------------------------------------------------------- geometry
+    @property
+    def times(self) -> NDArray[np.float64]:
+        """Frame times in seconds (latest frame at 0)."""
+        return -np.asarray(self.lags, dtype=float) * self.dt
+
+    @property
+    def target_time(self) -> float:
+        """Time of the predicted frame, ``delay · dt`` (s)."""
+        return self.delay * self.dt
+
+    @property
+    def n_data(self) -> int:
+        """Length of the stacked data vector, ``2 p M``."""
+        return 2 * self.wfs.n_lenslets * len(self.lags)
+
+    # -------------------------------------------------------------- fitting
+    def fit(self) -> "Predictor":
+        """Factor ``C_WW + σ²I`` and project the cross-covariance (idempotent)."""
+        if self._fitted:
+            return self
+        t = self.tables
+        self.factor: CholeskyFactor = factorize(
+            lambda: t.data_covariance(self.times, self.noise_variance), what="data covariance C_WW + C_n"
+        )
+        n_act = self.fit_op.n_actuators
+        M2 = self.wfs.n_slopes
+        B = np.empty((n_act, self.n_data))
+        Xp = np.empty((self.wfs.grid.n_nodes, self.n_data)) if self.phase_space else None
+        for a, ta in enumerate(self.times):
+            X = t.cross_covariance_frame(self.target_time - ta)
+            B[:, a * M2 : (a + 1) * M2] = self.fit_op.project(X)
+            if Xp is not None:
+                Xp[:, a * M2 : (a + 1) * M2] = X - X.mean(axis=0, keepdims=True)
+            del X
+        self.cross_dm = B
+        self._Zdm = self.factor.solve_lower(B.T)
+        if Xp is not None:
+            self._Zph = self.factor.solve_lower(Xp.T)
+            del Xp
+        self._fitted = True
+        return self
+
+    @property
+    def jitter(self) -> float:
+        """Jitter added to the diagonal of ``C_WW + C_n`` (rad²/m²; 0 if none)."""
+        return self.fit().factor.jitter
+
+    # ------------------------------------------------------------- DM space
+    @cached_property
+    def prior_covariance_dm(self) -> NDArray[np.float64]:
+        """Prior covariance of the DM coefficients of the (piston-free) target frame, rad²."""
+        return self.fit_op.project_covariance(lambda X: self.tables.node_products(0.0, X))
+
+    @cached_property
+    def posterior_covariance_dm(self) -> NDArray[np.float64]:
+        """Posterior covariance of the DM coefficients of the predicted frame, rad²."""
+        self.fit()
+        C = self.prior_covariance_dm - self._Zdm.T @ self._Zdm
+        return 0.5 * (C + C.T)
+
+    @cached_property
+    def posterior_variance_dm(self) -> NDArray[np.float64]:
+        """DM-space posterior variance map at the grid nodes (piston-free), rad²."""
+        return self.fit_op.surface_variance(self.posterior_covariance_dm)
+
+    @cached_property
+    def prior_variance_dm(self) -> NDArray[np.float64]:
+        """DM-space prior variance map at the grid nodes, rad²."""
+        return self.fit_op.surface_variance(self.prior_covariance_dm)
+
+    def reconstructor_dm(self, dtype: type = np.float64) -> NDArray:
+        """``R_DM`` (n_act × 2pM): stacked past slopes (rad/m) → DM coefficients (rad)."""
+        self.fit()
+        return np.ascontiguousarray(self.factor.solve_upper(self._Zdm).T, dtype=dtype)
+
+    def a_optimality_dm(self) -> float:
+        """``tr`` of the DM-space posterior covariance over the grid nodes (rad²)."""
+        return float(np.sum(self.posterior_variance_dm))
+
+    def predict(self, slopes: NDArray) -> NDArray[np.float64]:
+        """Posterior-mean DM coefficients from stacked slopes ``(..., 2pM)``."""
+        slopes = np.asarray(slopes, dtype=float)
+        if slopes.shape[-1] != self.n_data:
+            raise ValueError(f"slopes must have {self.n_data} entries on the last axis (2pM), got {slopes.shape}")
+        R = self.reconstructor_dm()
+        return slopes @ R.T
+
+    # ---------------------------------------------------------- phase space
+    def _require_phase(self) -> None:
+        if not self.phase_space:
+            raise ValueError("this Predictor was built with phase_space=False; rebuild with phase_space=True")
+        self.fit()
+
+    @cached_property
+    def prior_variance_phase(self) -> NDArray[np.float64]:
+        """Piston-free prior variance at the grid nodes (rad²)."""
+        k0, rows, cols, grand = self.tables.node_diagonal_stats(0.0)
+        return k0 - rows - cols + grand
+
+    @cached_property
+    def posterior_variance_phase(self) -> NDArray[np.float64]:
+        """Piston-free posterior variance of the predicted phase at the grid nodes (rad²)."""
+        self._require_phase()
+        return self.prior_variance_phase - np.einsum("ij,ij->j", self._Zph, self._Zph)
+
+    def reconstructor_phase(self, dtype: type = np.float64) -> NDArray:
+        """``R`` (n_nodes × 2pM): stacked slopes → piston-free predicted phase (rad)."""
+        self._require_phase()
+        return np.ascontiguousarray(self.factor.solve_upper(self._Zph).T, dtype=dtype)
+
+    # ------------------------------------------------ error of another estimator
+    def error_covariance_dm(self, R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """DM-coefficient error covariance of estimator ``R`` if this predictor's model is true.
+
+        ``Cov(c* − R W) = C_post + (R − R_opt)(C_WW + C_n)(R − R_opt)ᵀ``, where
+        ``R`` maps the same data layout (``lags``) to DM coefficients.
+        """
+        self.fit()
+        R = np.asarray(R, dtype=float)
+        if R.shape != (self.fit_op.n_actuators, self.n_data):
+            raise ValueError(f"R must be {(self.fit_op.n_actuators, self.n_data)}, got {R.shape}")
+        D = self.factor.matmul_lower(R - self.reconstructor_dm())
+        return self.posterior_covariance_dm + D @ D.T
+
+    def error_variance_phase(self, R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Phase-space error variance map of estimator ``R`` (n_nodes × 2pM) under this model."""
+        self._require_phase()
+        R = np.asarray(R, dtype=float)
+        if R.shape != (self.wfs.grid.n_nodes, self.n_data):
+            raise ValueError(f"R must be {(self.wfs.grid.n_nodes, self.n_data)}, got {R.shape}")
+        D = self.factor.matmul_lower(R - self.reconstructor_phase())
+        return self.posterior_variance_phase + np.einsum("ij,ij->i", D, D)
+
+    def summary(self) -> dict:
+        """Small dictionary describing this predictor (for result files)."""
+        return {
+            "kernel": self.kernel.to_dict(),
+            "S": self.wfs.S,
+            "lags": list(self.lags),
+            "delay": self.delay,
+            "dt": self.dt,
+            "noise_variance": self.noise_variance,
+            "snr": self.snr,
+            "n_data": self.n_data,
+            "jitter": self.jitter,
+        }

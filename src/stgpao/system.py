@@ -1,0 +1,192 @@
+"""An AO system: telescope, sensor, DM, atmosphere and noise, and the priors built on it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Iterable, Sequence
+
+from .atmosphere import Atmosphere, paper_atmosphere
+from .baseline import HoldBaseline
+from .covariance import CovarianceTables
+from .dm import DeformableMirror, DMFit
+from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
+from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
+from .posterior import Predictor
+from .validation import check_choice, check_int, check_nonnegative, check_positive
+from .wfs import ShackHartmann
+
+__all__ = ["AOSystem", "PRIORS", "paper_system"]
+
+#: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
+PRIORS = ("ff", "waff", "sgp", "mix")
+
+
+@dataclass
+class AOSystem:
+    """A single-conjugate AO system in open loop, and its noise.
+
+    Parameters
+    ----------
+    telescope : Telescope
+    atmosphere : Atmosphere
+    S : 1, "2+1" or int >= 2
+        Discretization of the reconstruction model.
+    snr : float
+        Slope S/N (σ² = mean slope variance / snr²).
+    noise_S : discretization, optional
+        Discretization whose slope variance defines σ² (default ``S``); the
+        Monte Carlo study sets it to the truth's S = 8 for every model.
+    coupling, dm_cutoff : float
+        DM influence coupling at one pitch and truncation radius (pitches).
+    exposure_time, exposure_substeps :
+        Slope averaging over the exposure (see :mod:`stgpao.wfs`).
+    n_angles, speed_spread, n_speeds :
+        WAFF-GP quadrature and speed spread (m/s).
+    ff_layers : sequence of int
+        Layers modelled as frozen flow in the ``"mix"`` prior (the rest is WAFF).
+    """
+
+    telescope: Telescope = field(default_factory=paper_telescope)
+    atmosphere: Atmosphere = field(default_factory=paper_atmosphere)
+    S: Discretization = 4
+    snr: float = 100.0
+    noise_S: Discretization | None = None
+    coupling: float = 0.4
+    dm_cutoff: float = 4.0
+    exposure_time: float = 0.0
+    exposure_substeps: int = 1
+    n_angles: int = 32
+    speed_spread: float = 0.0
+    n_speeds: int = 5
+    ff_layers: Sequence[int] = (0,)
+
+    def __post_init__(self) -> None:
+        self.S = parse_discretization(self.S)
+        self.noise_S = self.S if self.noise_S is None else parse_discretization(self.noise_S)
+        check_positive("snr", self.snr)
+        check_nonnegative("exposure_time", self.exposure_time)
+        check_int("exposure_substeps", self.exposure_substeps, 1)
+        check_int("n_angles", self.n_angles, 1)
+        self._wfs: dict = {}
+        self._tables: dict = {}
+        self._fits: dict = {}
+
+    # ----------------------------------------------------------------- parts
+    def wfs(self, S: Discretization | None = None) -> ShackHartmann:
+        """The sensor model at discretization ``S`` (default: the system's), cached."""
+        S = self.S if S is None else parse_discretization(S)
+        if S not in self._wfs:
+            self._wfs[S] = ShackHartmann(self.telescope, S, self.exposure_time, self.exposure_substeps)
+        return self._wfs[S]
+
+    @cached_property
+    def dm(self) -> DeformableMirror:
+        return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff)
+
+    def dm_fit(self, S: Discretization | None = None) -> DMFit:
+        """The DM fitting operator over the nodes of discretization ``S`` (cached)."""
+        S = self.S if S is None else parse_discretization(S)
+        if S not in self._fits:
+            self._fits[S] = self.dm.fit(self.wfs(S).grid)
+        return self._fits[S]
+
+    def kernel(self, prior: str) -> Kernel:
+        """The prior kernel by name: ``"ff"``, ``"waff"``, ``"sgp"`` or ``"mix"``; cached."""
+        check_choice("prior", prior, PRIORS)
+        key = ("kernel", prior)
+        if key not in self._tables:
+            atm = self.atmosphere
+            waff = dict(n_angles=self.n_angles, speed_spread=self.speed_spread, n_speeds=self.n_speeds)
+            if prior == "ff":
+                k: Kernel = FrozenFlowKernel.from_atmosphere(atm)
+            elif prior == "waff":
+                k = WindAveragedKernel.from_atmosphere(atm, **waff)
+            elif prior == "sgp":
+                k = SpatialKernel.from_atmosphere(atm)
+            else:
+                ff = [int(i) for i in self.ff_layers]
+                rest = [i for i in range(len(atm.layers)) if i not in ff]
+                k = FrozenFlowKernel.from_atmosphere(atm, ff)
+                if rest:
+                    k = k + WindAveragedKernel.from_atmosphere(atm, rest, **waff)
+            self._tables[key] = k
+        return self._tables[key]
+
+    @property
+    def true_kernel(self) -> Kernel:
+        """The atmosphere's own kernel (FF-GP of all layers)."""
+        return self.kernel("ff")
+
+    def tables(self, prior: str, S: Discretization | None = None) -> CovarianceTables:
+        """Shared covariance-table cache for a prior at ``S``."""
+        S = self.S if S is None else parse_discretization(S)
+        key = (prior, S)
+        if key not in self._tables:
+            self._tables[key] = CovarianceTables(self.wfs(S), self.kernel(prior))
+        return self._tables[key]
+
+    @cached_property
+    def noise_variance(self) -> float:
+        """Slope-noise variance σ² (rad²/m²) from ``snr`` at ``noise_S`` under the true atmosphere."""
+        return self.tables("ff", self.noise_S).slope_variance() / self.snr**2
+
+    # --------------------------------------------------------------- models
+    def predictor(
+        self,
+        prior: str,
+        lags: Iterable[int] | int = 5,
+        delay: float = 2.0,
+        S: Discretization | None = None,
+        phase_space: bool | None = None,
+    ) -> Predictor:
+        """A predictor for ``prior`` with past frames ``lags`` and ``delay`` frames."""
+        S = self.S if S is None else parse_discretization(S)
+        return Predictor(
+            self.wfs(S),
+            self.kernel(prior),
+            lags=lags,
+            delay=delay,
+            dt=self.atmosphere.dt,
+            noise_variance=self.noise_variance,
+            dm=self.dm,
+            dm_fit=self.dm_fit(S),
+            tables=self.tables(prior, S),
+            phase_space=phase_space,
+        )
+
+    def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None) -> HoldBaseline:
+        """The S-GP reconstruct-and-hold baseline under the true (FF) atmosphere."""
+        S = self.S if S is None else parse_discretization(S)
+        return HoldBaseline(
+            self.wfs(S),
+            self.kernel("sgp"),
+            self.true_kernel,
+            delay=delay,
+            dt=self.atmosphere.dt,
+            noise_variance=self.noise_variance,
+            dm=self.dm,
+            phase_space=phase_space,
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "telescope": self.telescope.to_dict(),
+            "atmosphere": self.atmosphere.to_dict(),
+            "S": self.S,
+            "snr": self.snr,
+            "noise_S": self.noise_S,
+            "coupling": self.coupling,
+            "dm_cutoff": self.dm_cutoff,
+            "exposure_time": self.exposure_time,
+            "exposure_substeps": self.exposure_substeps,
+            "n_angles": self.n_angles,
+            "speed_spread": self.speed_spread,
+            "n_speeds": self.n_speeds,
+            "ff_layers": list(self.ff_layers),
+        }
+
+
+def paper_system(S: Discretization = 4, snr: float = 100.0, **kwargs) -> AOSystem:
+    """The paper's system (tables 1–2): 3.2 m, 16×16 SH, 17×17 DM at κ = 0.4, seven layers."""
+    return AOSystem(telescope=paper_telescope(), atmosphere=paper_atmosphere(), S=S, snr=snr, **kwargs)
