@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import gamma, kv
 
-from .validation import check_finite, check_positive
+from .checks import check_finite, check_positive
 
 __all__ = [
     "VK_COVARIANCE_CONSTANT",

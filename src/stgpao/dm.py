@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from .geometry import PhaseGrid, Telescope
-from .validation import check_positive
+from .checks import check_positive
 
 __all__ = ["DeformableMirror", "DMFit"]
 

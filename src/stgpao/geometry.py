@@ -28,7 +28,7 @@ from typing import Union
 import numpy as np
 from numpy.typing import NDArray
 
-from .validation import check_int, check_positive
+from .checks import check_int, check_positive
 
 __all__ = ["Discretization", "parse_discretization", "Telescope", "PhaseGrid", "paper_telescope"]
 

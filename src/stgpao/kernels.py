@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .atmosphere import Atmosphere, von_karman_covariance
-from .validation import check_finite, check_int, check_nonnegative, check_positive
+from .checks import check_finite, check_int, check_nonnegative, check_positive
 
 __all__ = [
     "Kernel",

@@ -32,7 +32,7 @@ from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
 from .kernels import Kernel
 from .linalg import CholeskyFactor, factorize
-from .validation import check_finite, check_nonnegative, check_positive
+from .checks import check_finite, check_nonnegative, check_positive
 from .wfs import ShackHartmann
 
 __all__ = ["Predictor", "parse_lags"]

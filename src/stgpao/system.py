@@ -13,7 +13,7 @@ from .dm import DeformableMirror, DMFit
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
 from .posterior import Predictor
-from .validation import check_choice, check_int, check_nonnegative, check_positive
+from .checks import check_choice, check_int, check_nonnegative, check_positive
 from .wfs import ShackHartmann
 
 __all__ = ["AOSystem", "PRIORS", "paper_system"]

@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .geometry import Discretization, PhaseGrid, Telescope
-from .validation import check_int, check_nonnegative
+from .checks import check_int, check_nonnegative
 
 __all__ = ["ShackHartmann", "slope_stencils"]
 
