@@ -94,13 +94,45 @@ def von_karman_psd(f: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
     return VK_PSD_CONSTANT * r0 ** (-5 / 3) * (f**2 + L0**-2) ** (-11 / 6)
 
 
+def _xk_deficit(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``2^(-1/6) Γ(5/6) − x^(5/6) K_(5/6)(x)`` without cancellation at small ``x``.
+
+    Uses ``K_ν = π (I_−ν − I_ν) / (2 sin νπ)`` and the power series of
+    ``I_±ν`` for ``x < 2``; the direct difference above.
+    """
+    nu = 5 / 6
+    out = np.empty_like(x)
+    big = x >= 2.0
+    out[big] = _XK_AT_ZERO - x[big] ** nu * kv(nu, x[big])
+    xs = x[~big]
+    q = (xs / 2) ** 2
+    s_plus = np.zeros_like(xs)
+    s_minus = np.zeros_like(xs)
+    term_p = 1.0 / gamma(nu + 1) * np.ones_like(xs)  # k = 0 term of Σ q^k / (k! Γ(k+ν+1))
+    term_m = np.ones_like(xs)
+    for k in range(0, 30):
+        s_plus += term_p
+        if k >= 1:
+            s_minus += term_m
+        term_p = term_p * q / ((k + 1) * (k + 1 + nu))
+        term_m = (q ** (k + 1)) / (math.factorial(k + 1) * gamma(k + 2 - nu))
+    out[~big] = math.pi / (2 * math.sin(nu * math.pi)) * (
+        xs ** (2 * nu) * 2 ** (-nu) * s_plus - 2**nu * s_minus
+    )
+    return out
+
+
 def structure_function(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
     """Phase structure function ``D(r) = 2 (c(0) − c(r))`` in rad².
 
-    For ``r ≪ L0`` it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``.
+    Evaluated without cancellation (series of the Bessel functions at small
+    ``r/L0``), so it is accurate even for ``L0 / r`` of 10⁹.  For ``r ≪ L0``
+    it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``.
     """
-    c0 = von_karman_covariance(0.0, r0, L0)
-    return 2.0 * (c0 - von_karman_covariance(r, r0, L0))
+    check_positive("r0", r0)
+    check_positive("L0", L0)
+    x = 2 * math.pi * np.abs(np.asarray(r, dtype=np.float64)) / L0
+    return 2.0 * VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _xk_deficit(np.atleast_1d(x)).reshape(x.shape)
 
 
 def rad_to_nm(phase_rad: ArrayLike, wavelength: float) -> NDArray[np.float64]:

@@ -206,9 +206,16 @@ class CovarianceTables:
 
     # --------------------------------------------------- node–node via FFT
     def _fft_shape(self) -> tuple[int, int]:
-        n = self.grid.n_side + 2 * self.half
-        m = sfft.next_fast_len(n, real=True)
+        # Node displacements span ±(n_side − 1), so a circular convolution of
+        # length >= 2 n_side − 1 equals the linear one on the grid.
+        m = sfft.next_fast_len(2 * self.grid.n_side - 1, real=True)
         return (m, m)
+
+    def _kernel_spectrum(self, tau: float) -> NDArray[np.complex128]:
+        """FFT of ``K_τ`` cropped to displacements ``±(n_side − 1)`` (zero-padded)."""
+        K = self.kernel_table(tau)
+        E, w = self.half, self.grid.n_side - 1
+        return sfft.rfft2(K[E - w : E + w + 1, E - w : E + w + 1], s=self._fft_shape(), workers=-1)
 
     def node_products(self, tau: float, columns: NDArray[np.float64] | sp.spmatrix, chunk: int = 64) -> NDArray[np.float64]:
         """``C_τ @ columns`` with ``C_τ[i, j] = k(y_i − y_j, tau)`` over the grid nodes.
@@ -216,24 +223,62 @@ class CovarianceTables:
         ``columns`` is ``(n_nodes, k)`` (dense or sparse); returns ``(n_nodes, k)``.
         Computed as FFT convolutions of the lattice table with the column images.
         """
+        return self.node_products_many([tau], columns, chunk=chunk)[0]
+
+    def node_products_many(
+        self,
+        taus: "list[float] | NDArray[np.float64]",
+        columns: NDArray[np.float64] | sp.spmatrix,
+        reduce=None,
+        chunk: int = 64,
+    ) -> list[NDArray[np.float64]]:
+        """``reduce(C_τ @ columns)`` for several lags, sharing the FFTs of the columns.
+
+        Parameters
+        ----------
+        taus : sequence of float
+            Lags (s) of the node covariances ``C_τ``.
+        columns : ndarray or sparse matrix, ``(n_nodes, k)``
+        reduce : callable, optional
+            Linear map applied to each ``(n_nodes, c)`` column block of
+            ``C_τ @ columns`` (e.g. a sparse sensor operator ``Y ↦ A Y``);
+            must return ``(r, c)``.  Default: identity.
+        chunk : int
+            Columns transformed at once (bounds the FFT work memory).
+
+        Returns
+        -------
+        list of ndarray
+            One ``(r, k)`` array per lag.
+        """
         g = self.grid
-        E = self.half
-        K = self.kernel_table(tau)
+        w = g.n_side - 1
         shape = self._fft_shape()
-        FK = sfft.rfft2(K, s=shape, workers=-1)
+        spectra = [self._kernel_spectrum(float(t)) for t in taus]
         ncol = columns.shape[1]
-        out = np.empty((g.n_nodes, ncol))
         iy, ix = g.node_index[:, 0], g.node_index[:, 1]
         is_sparse = sp.issparse(columns)
         cols = columns.tocsc() if is_sparse else np.asarray(columns)
+        outs: list[NDArray[np.float64] | None] = [None] * len(spectra)
+        img = np.zeros((min(chunk, max(ncol, 1)), g.n_side, g.n_side))
         for c0 in range(0, ncol, chunk):
             c1 = min(c0 + chunk, ncol)
             block = cols[:, c0:c1].toarray() if is_sparse else cols[:, c0:c1]
-            img = np.zeros((c1 - c0, g.n_side, g.n_side))
-            img[:, iy, ix] = block.T
-            conv = sfft.irfft2(sfft.rfft2(img, s=shape, axes=(-2, -1), workers=-1) * FK, s=shape, axes=(-2, -1), workers=-1)
-            out[:, c0:c1] = conv[:, E + iy, E + ix].T
-        return out
+            im = img[: c1 - c0]
+            im[:, iy, ix] = block.T
+            F = sfft.rfft2(im, s=shape, axes=(-2, -1), workers=-1)
+            for k, FK in enumerate(spectra):
+                conv = sfft.irfft2(F * FK, s=shape, axes=(-2, -1), workers=-1)
+                Y = conv[:, w + iy, w + ix].T
+                if reduce is not None:
+                    Y = reduce(Y)
+                if outs[k] is None:
+                    outs[k] = np.empty((Y.shape[0], ncol))
+                outs[k][:, c0:c1] = Y  # type: ignore[index]
+                del conv
+        if ncol == 0:
+            return [np.empty((g.n_nodes if reduce is None else 0, 0)) for _ in spectra]
+        return outs  # type: ignore[return-value]
 
     def node_diagonal_stats(self, tau: float) -> tuple[float, NDArray[np.float64], NDArray[np.float64], float]:
         """Statistics for the piston-free diagonal of ``C_τ``.

@@ -26,7 +26,9 @@ from functools import cached_property
 from typing import Iterable
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.linalg import cho_solve
 
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
@@ -156,23 +158,45 @@ class Predictor:
         self.factor: CholeskyFactor = factorize(
             lambda: t.data_covariance(self.times, self.noise_variance), what="data covariance C_WW + C_n"
         )
-        n_act = self.fit_op.n_actuators
-        M2 = self.wfs.n_slopes
-        B = np.empty((n_act, self.n_data))
-        Xp = np.empty((self.wfs.grid.n_nodes, self.n_data)) if self.phase_space else None
-        for a, ta in enumerate(self.times):
-            X = t.cross_covariance_frame(self.target_time - ta)
-            B[:, a * M2 : (a + 1) * M2] = self.fit_op.project(X)
-            if Xp is not None:
+        self.cross_dm = self._project_cross_covariance()
+        if self.phase_space:
+            M2 = self.wfs.n_slopes
+            Xp = np.empty((self.wfs.grid.n_nodes, self.n_data))
+            for a, ta in enumerate(self.times):
+                X = t.cross_covariance_frame(self.target_time - ta)
                 Xp[:, a * M2 : (a + 1) * M2] = X - X.mean(axis=0, keepdims=True)
-            del X
-        self.cross_dm = B
+                del X
+        else:
+            Xp = None
+        B = self.cross_dm
         self._Zdm = self.factor.solve_lower(B.T)
         if Xp is not None:
             self._Zph = self.factor.solve_lower(Xp.T)
             del Xp
         self._fitted = True
         return self
+
+    def _project_cross_covariance(self) -> NDArray[np.float64]:
+        """``B = G Π C_*W`` (n_act × 2pM) without forming the node-size ``C_*W``.
+
+        ``Hᵀ C_*W(τ) = (A C_τᵀ H)ᵀ = (A C_{−τ} H)ᵀ``: the node products of the
+        influence functions (and of the ones vector, for the piston term) are
+        FFT convolutions whose column transforms are shared by all frames, and
+        the sparse ``A`` reduces them to slopes at once.
+        """
+        fit, t = self.fit_op, self.tables
+        A = self.wfs.operator
+        e = self.wfs.exposure_offsets
+        n, n_act, M2 = fit.n, fit.n_actuators, self.wfs.n_slopes
+        cols = sp.hstack([fit.H, sp.csc_matrix(np.ones((n, 1)))], format="csc")
+        taus = [-(self.target_time - ta) + de for ta in self.times for de in e]
+        prods = t.node_products_many(taus, cols, reduce=lambda Y: A @ Y)
+        B = np.empty((n_act, self.n_data))
+        for a in range(len(self.times)):
+            AY = sum(prods[a * len(e) + j] for j in range(len(e))) / len(e)  # (2M, n_act + 1)
+            rhs = AY[:, :n_act].T - np.outer(fit.col_sums, AY[:, n_act] / n)
+            B[:, a * M2 : (a + 1) * M2] = cho_solve(fit._cho, rhs)
+        return B
 
     @property
     def jitter(self) -> float:

@@ -1,0 +1,119 @@
+"""The prediction study behind ``stgpao demo`` and ``stgpao run``.
+
+For one system it builds each requested prior's predictor (FF-GP, WAFF-GP,
+mixture) and the S-GP reconstruct-and-hold baseline, and writes the DM-space
+variance maps, the gain maps S-GP / model, the DM reconstructors, a JSON
+summary and PNG figures.
+
+Gain convention: ``gain = S-GP error budget / model posterior variance``,
+node by node in DM space (the paper's fig. 4); ``gain_dm_exact`` uses the
+exact reconstruct-and-hold error instead of the budget.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..config import build_system, model_settings
+from ..files import save_figure, software_version, write_hdf5, write_json
+from ..plotting import map_panels
+
+__all__ = ["run_prediction"]
+
+
+def _stats(v: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v))}
+
+
+def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Run the prediction study for a validated configuration and write its files into ``out``.
+
+    Returns the summary dictionary (also written as ``out/summary.json``).
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sysm = build_system(cfg)
+    ms = model_settings(cfg)
+    priors, lags, delay = ms["priors"], ms["lags"], ms["delay"]
+    grid = sysm.wfs().grid
+    to_nm2 = lambda v: sysm.atmosphere.to_nm(1.0) ** 2 * np.asarray(v)  # noqa: E731
+
+    var_dm: dict[str, np.ndarray] = {}
+    recon: dict[str, np.ndarray] = {}
+    extra: dict[str, Any] = {}
+    jitter: dict[str, float] = {}
+    bar = tqdm(priors, desc="stgpao", disable=not progress, unit="prior")
+    for prior in bar:
+        bar.set_postfix_str(prior)
+        if prior == "sgp":
+            hb = sysm.hold_baseline(delay=delay)
+            var_dm["sgp"] = hb.budget_variance_dm
+            var_dm["sgp_exact"] = hb.exact_variance_dm
+            extra["sgp_temporal_dm"] = hb.temporal_variance_dm
+            extra["sgp_spatial_dm"] = hb.spatial.posterior_variance_dm
+            recon["sgp"] = hb.spatial.reconstructor_dm(np.float32)
+            jitter["sgp"] = hb.spatial.jitter
+        else:
+            pred = sysm.predictor(prior, lags=lags, delay=delay)
+            var_dm[prior] = pred.posterior_variance_dm
+            recon[prior] = pred.reconstructor_dm(np.float32)
+            jitter[prior] = pred.jitter
+    bar.close()
+
+    summary: dict[str, Any] = {}
+    gains: dict[str, np.ndarray] = {}
+    if "sgp" in var_dm:
+        for p in priors:
+            if p == "sgp":
+                continue
+            gains[p] = var_dm["sgp"] / var_dm[p]
+            gains[p + "_exact"] = var_dm["sgp_exact"] / var_dm[p]
+        summary["gain_dm"] = {p: _stats(g) for p, g in gains.items() if not p.endswith("_exact")}
+        summary["gain_dm_exact"] = {p[:-6]: _stats(g) for p, g in gains.items() if p.endswith("_exact")}
+    summary["rms_dm_nm"] = {p: float(sysm.atmosphere.to_nm(np.sqrt(np.mean(v)))) for p, v in var_dm.items()}
+    summary["jitter"] = jitter
+    summary["system"] = {
+        "n_valid_lenslets": sysm.telescope.n_valid,
+        "n_actuators": sysm.dm.n_actuators,
+        "n_nodes": grid.n_nodes,
+        "noise_variance_rad2_per_m2": sysm.noise_variance,
+        "tau0_s": sysm.atmosphere.tau0,
+        "effective_wind_speed_m_s": sysm.atmosphere.effective_wind_speed,
+    }
+
+    # ---- figures
+    figs = []
+    main_maps = {p: to_nm2(var_dm[p]) for p in priors if p in var_dm}
+    fig = map_panels(grid, main_maps, f"DM-space variance of the predicted frame (delay {delay:g}, lags {list(lags)})", "nm²")
+    figs.append(save_figure(fig, out / "variance_dm.png").name)
+    gmaps = {f"S-GP / {p.upper()}": gains[p] for p in priors if p in gains}
+    if gmaps:
+        from ..plotting import LABELS
+
+        gmaps = {f"S-GP / {LABELS[p]}": gains[p] for p in priors if p in gains}
+        fig = map_panels(grid, gmaps, "DM-space variance gain over S-GP (error budget)", "gain", shared_scale=False, cmap="magma")
+        figs.append(save_figure(fig, out / "gain_dm.png").name)
+
+    elapsed = time.perf_counter() - t0
+    summary.update({"config": cfg, "version": software_version(), "elapsed_s": elapsed, "figures": figs})
+
+    data = {
+        "variance_dm_rad2": var_dm,
+        "gain_dm": gains,
+        "reconstructor_dm": recon,
+        "sgp_terms_dm_rad2": extra,
+        "grid": {"node_index": grid.node_index, "node_xy_m": grid.xy, "n_side": grid.n_side, "h_m": grid.h},
+        "dm": {"actuator_xy_m": sysm.dm.actuator_xy},
+        "lags": np.asarray(lags),
+        "delay_frames": delay,
+        "elapsed_s": elapsed,
+    }
+    write_hdf5(out / "results.h5", data, cfg)
+    write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,71 @@
+"""Figures: variance and gain maps over the pupil, curves of design targets."""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+from .geometry import PhaseGrid  # noqa: E402
+
+__all__ = ["map_panels", "LABELS"]
+
+#: Display names of the priors.
+LABELS = {"ff": "FF-GP", "waff": "WAFF-GP", "sgp": "S-GP", "mix": "FF+WAFF mix", "sgp_exact": "S-GP (exact hold)"}
+
+
+def map_panels(
+    grid: PhaseGrid,
+    maps: Mapping[str, NDArray[np.float64]],
+    title: str,
+    unit: str,
+    shared_scale: bool = True,
+    cmap: str = "viridis",
+    annotate: Sequence[str] | None = None,
+):
+    """One row of pupil maps (vectors over ``grid`` nodes), one panel per entry.
+
+    Parameters
+    ----------
+    grid : PhaseGrid
+    maps : mapping name → vector (n_nodes,)
+    title : str
+    unit : str
+        Colour-bar label.
+    shared_scale : bool
+        One colour scale for all panels.
+    annotate : names of panels to annotate with min/median/max.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    names = list(maps)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names) + 0.8, 3.6), squeeze=False, layout="constrained")
+    vals = np.concatenate([np.asarray(maps[n]).ravel() for n in names])
+    vmin, vmax = (float(np.nanmin(vals)), float(np.nanmax(vals))) if shared_scale else (None, None)
+    ext = grid.extent()
+    for ax, n in zip(axes[0], names):
+        img = grid.to_image(np.asarray(maps[n]))
+        im = ax.imshow(img, origin="lower", extent=ext, vmin=vmin, vmax=vmax, cmap=cmap, interpolation="nearest")
+        ax.set_title(LABELS.get(n, n))
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        if annotate is None or n in annotate:
+            v = np.asarray(maps[n])
+            ax.text(
+                0.02, 0.02, f"min {np.min(v):.3g}\nmed {np.median(v):.3g}\nmax {np.max(v):.3g}",
+                transform=ax.transAxes, fontsize=7, color="w", va="bottom",
+                bbox=dict(facecolor="k", alpha=0.4, lw=0),
+            )
+        if not shared_scale:
+            fig.colorbar(im, ax=ax, shrink=0.8, label=unit)
+    if shared_scale:
+        fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=unit)
+    fig.suptitle(title)
+    return fig
