@@ -124,3 +124,13 @@ def test_interrupted_write_leaves_no_file(tmp_path):
     with pytest.raises(TypeError):
         write_json(target, {"a": Boom()})
     assert not target.exists() and not list(tmp_path.iterdir())
+
+
+def test_fits_export_of_reconstructors(tmp_path):
+    fits = pytest.importorskip("astropy.io.fits")
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--no-progress", "--fits", "--out", str(out)]) == 0
+    h = read_hdf5(out / "results.h5")
+    with fits.open(out / "reconstructor_dm_ff.fits") as f:
+        np.testing.assert_array_equal(f[0].data, h["reconstructor_dm"]["ff"])
+        assert f[0].header["STGPAOV"] == h["stgpao_version"]

@@ -52,6 +52,7 @@ def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
     assert np.linalg.cond(C) < 1e10  # the oracle itself is trustworthy
     np.testing.assert_allclose(pred.posterior_variance_phase, np.diag(C_post), rtol=1e-8, atol=1e-8 * np.max(np.diag(C_post)))
     assert np.max(np.abs(pred.reconstructor_phase() - R)) <= 1e-8 * np.max(np.abs(R))
+    np.testing.assert_allclose(pred.posterior_covariance_phase(), C_post, atol=1e-8 * np.max(np.diag(C_post)))
     # DM space: the fit of the phase-space quantities
     G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
     np.testing.assert_allclose(pred.reconstructor_dm(), G @ R, rtol=1e-8, atol=1e-8 * np.abs(G @ R).max())

@@ -30,7 +30,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .experiments.prediction import run_prediction
 
     cfg = validate_config(QUICK_OVERRIDES if args.quick else {})
-    summary = run_prediction(cfg, args.out, progress=not args.no_progress)
+    summary = run_prediction(cfg, args.out, progress=not args.no_progress, fits=args.fits)
     print(f"stgpao demo: the paper's system at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
     print(_headline(summary))
     return 0
@@ -41,7 +41,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .experiments.prediction import run_prediction
 
     cfg = load_config(args.config)
-    summary = run_prediction(cfg, args.out, progress=not args.no_progress)
+    summary = run_prediction(cfg, args.out, progress=not args.no_progress, fits=args.fits)
     print(f"stgpao run {args.config} -> {args.out}")
     print(_headline(summary))
     return 0
@@ -89,12 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="stgpao-demo", help="output folder (default ./stgpao-demo)")
     d.add_argument("--quick", action="store_true", help="a reduced 8x8-lenslet system (seconds)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="run the prediction study for a system described in a TOML file")
     r.add_argument("config", help="TOML configuration (see `stgpao config`)")
     r.add_argument("--out", default="stgpao-run", help="output folder (default ./stgpao-run)")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("config", help="print the default configuration as TOML (a template for `stgpao run`)")

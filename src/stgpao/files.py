@@ -17,7 +17,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_path", "write_json", "write_hdf5", "read_hdf5", "save_figure", "jsonable", "software_version"]
+__all__ = ["atomic_path", "write_json", "write_hdf5", "read_hdf5", "save_figure", "write_fits", "jsonable", "software_version"]
 
 
 def software_version() -> str:
@@ -134,4 +134,27 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
     plt.close(fig)
+    return Path(path)
+
+
+def write_fits(path: str | os.PathLike, array: np.ndarray, header: Mapping[str, Any] | None = None) -> Path:
+    """Atomically write ``array`` as a FITS primary image (e.g. a reconstructor for a real-time controller).
+
+    Requires the optional extra ``stgpao[fits]`` (astropy).  ``header`` keys
+    longer than 8 characters are written as HIERARCH cards.
+    """
+    try:
+        from astropy.io import fits
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise ValueError('FITS export needs astropy: pip install "stgpao[fits]"') from None
+    hdu = fits.PrimaryHDU(np.asarray(array))
+    hdu.header["STGPAOV"] = (software_version(), "stgpao version")
+    for k, v in (header or {}).items():
+        v = jsonable(v)
+        if isinstance(v, (list, dict)):
+            v = json.dumps(v)
+        key = k.upper() if len(k) <= 8 else f"HIERARCH {k}"
+        hdu.header[key] = v
+    with atomic_path(path, suffix=".fits") as tmp:
+        hdu.writeto(tmp, overwrite=True)
     return Path(path)

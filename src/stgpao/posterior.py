@@ -261,6 +261,22 @@ class Predictor:
         self._require_phase()
         return self.prior_variance_phase - np.einsum("ij,ij->j", self._Zph, self._Zph)
 
+    def posterior_covariance_phase(self) -> NDArray[np.float64]:
+        """Full piston-free posterior covariance of the predicted phase at the nodes (rad²).
+
+        Dense ``n_nodes × n_nodes``: meant for small grids (refused above 8000 nodes).
+        """
+        self._require_phase()
+        n = self.wfs.grid.n_nodes
+        if n > 8000:
+            raise ValueError(f"posterior_covariance_phase is dense; the grid has {n} nodes (> 8000): use the diagonal")
+        C = self.tables.node_products(0.0, np.eye(n))
+        C = 0.5 * (C + C.T)
+        C -= C.mean(axis=0, keepdims=True)
+        C -= C.mean(axis=1, keepdims=True)
+        C -= self._Zph.T @ self._Zph
+        return 0.5 * (C + C.T)
+
     def reconstructor_phase(self, dtype: type = np.float64) -> NDArray:
         """``R`` (n_nodes × 2pM): stacked slopes → piston-free predicted phase (rad)."""
         self._require_phase()

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..config import build_system, model_settings
-from ..files import save_figure, software_version, write_hdf5, write_json
+from ..files import save_figure, software_version, write_fits, write_hdf5, write_json
 from ..plotting import map_panels
 
 __all__ = ["run_prediction"]
@@ -30,8 +30,11 @@ def _stats(v: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v))}
 
 
-def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True) -> dict[str, Any]:
+def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True, fits: bool = False) -> dict[str, Any]:
     """Run the prediction study for a validated configuration and write its files into ``out``.
+
+    With ``fits`` the float32 DM reconstructors are also written as
+    ``reconstructor_dm_<prior>.fits`` (needs astropy, ``stgpao[fits]``).
 
     Returns the summary dictionary (also written as ``out/summary.json``).
     """
@@ -114,6 +117,11 @@ def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True) 
         "delay_frames": delay,
         "elapsed_s": elapsed,
     }
+    if fits:
+        for p, R in recon.items():
+            hdr = {"prior": p, "lags": list(lags if p != "sgp" else [0]), "delay": delay if p != "sgp" else 0.0,
+                   "units": "rad per (rad/m)", "layout": "rows actuators, columns [frame][x(M), y(M)]"}
+            write_fits(out / f"reconstructor_dm_{p}.fits", R, hdr)
     write_hdf5(out / "results.h5", data, cfg)
     write_json(out / "summary.json", summary)
     return summary
