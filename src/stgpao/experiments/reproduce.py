@@ -1,0 +1,127 @@
+"""``stgpao reproduce EXPERIMENT --out DIR [--quick]``: the paper's sections 5.2–5.4.
+
+Experiments: ``variance`` (sec. 5.2, figs. 3–4), ``discretization``
+(sec. 5.3, fig. 5), ``history`` (sec. 5.4, fig. 6), ``greedy`` (sec. 5.4.1,
+fig. 7) and ``all``.  Each writes ``DIR/results.json`` (one block per
+experiment, the paper's values beside ours, plus a ``headline`` table and
+``meta``), ``DIR/results.h5`` (the arrays, with the configuration and the
+stgpao version) and PNG figures in the paper's layout.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+from pathlib import Path
+from typing import Any
+
+from threadpoolctl import threadpool_limits
+
+from ..files import software_version, write_hdf5, write_json
+from . import discretization, greedy, history, variance
+from .paper_setup import PAPER, QUICK_TELESCOPE, Timer
+
+__all__ = ["run", "EXPERIMENTS"]
+
+EXPERIMENTS = {
+    "variance": variance.compute,
+    "discretization": discretization.compute,
+    "history": history.compute,
+    "greedy": greedy.compute,
+}
+
+
+def _peak_rss_mb() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024 / 1024 if sys.platform == "darwin" else r / 1024
+
+
+def headline(results: dict[str, Any]) -> dict[str, Any]:
+    """Compact paper-vs-ours table from the experiment blocks present in ``results``."""
+    h: dict[str, Any] = {}
+    if "variance" in results:
+        v = results["variance"]
+        for name in ("gain_dm", "gain_dm_scalar_temporal", "gain_dm_exact"):
+            for m in ("ff", "waff"):
+                for k in ("snr100", "snr4"):
+                    s = v[name][m][k]
+                    h[f"variance.{name}.{m}.{k}"] = {
+                        "ours_median": round(s["median"], 3),
+                        "ours_p05_p95": [round(s["p05"], 3), round(s["p95"], 3)],
+                        "paper": PAPER["variance"]["gain_dm"][m][k],
+                    }
+    if "discretization" in results:
+        d = results["discretization"]
+        for m in ("ff", "waff"):
+            h[f"discretization.rms_nm.{m}"] = {k: round(x, 2) for k, x in d["rms_nm"][m].items()}
+    if "history" in results:
+        r = results["history"]["relative"]
+        for m in ("ff", "waff"):
+            for k in ("snr100", "snr4"):
+                h[f"history.relative.{m}.{k}"] = {"p5": round(r[m][k][4], 3), "p16": round(r[m][k][-1], 3)}
+    if "greedy" in results:
+        g = results["greedy"]
+        for m in ("ff", "waff"):
+            b = g[m]
+            h[f"greedy.{m}"] = {
+                "ours": {"chosen": b["chosen"], "relative_error": round(b["relative_error"], 3),
+                         "equivalent_latest_frames": round(b["equivalent_latest_frames"], 1),
+                         "improvement_vs_latest_pct": round(b["improvement_vs_latest_pct"], 1),
+                         "exchange": b["exchange"]["design"]},
+                "paper": PAPER["greedy"][m],
+            }
+    return h
+
+
+def run(experiment: str, out: Path, quick: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Run one experiment (or ``"all"``) and write ``out/results.json``, ``out/results.h5`` and figures.
+
+    Parameters
+    ----------
+    experiment : str
+        ``"variance"``, ``"discretization"``, ``"history"``, ``"greedy"`` or ``"all"``.
+    out : pathlib.Path
+        Output folder (created if missing).
+    quick : bool
+        Reduced size (8×8 lenslets at the paper's 0.2 m pitch, coarser model
+        grid in ``variance``, fewer draws; seconds) for the tests.
+    progress : bool
+        Show tqdm progress bars.
+
+    Returns
+    -------
+    dict
+        The content of ``results.json``: one block per experiment, ``headline``, ``meta``.
+    """
+    accepted = list(EXPERIMENTS) + ["all"]
+    if not isinstance(experiment, str) or experiment not in accepted:
+        raise ValueError(f"experiment must be one of {accepted!r}, got {experiment!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(EXPERIMENTS) if experiment == "all" else [experiment]
+    timer = Timer()
+    results: dict[str, Any] = {}
+    arrays: dict[str, Any] = {}
+    elapsed: dict[str, float] = {}
+    # quick mode: small matrices, for which BLAS threading costs more than it gives
+    with threadpool_limits(1 if quick else None):
+        for name in names:
+            t = Timer()
+            results[name], arrays[name] = EXPERIMENTS[name](out, quick=quick, progress=progress)
+            elapsed[name] = t.elapsed
+    config = {
+        "experiment": experiment,
+        "quick": quick,
+        "system": "paper (tables 1-2)" if not quick else {"telescope": QUICK_TELESCOPE, "atmosphere": "paper"},
+        "setups": {n: results[n].get("setup", {}) for n in names},
+    }
+    results["headline"] = headline(results)
+    results["meta"] = {
+        "version": software_version(),
+        "config": config,
+        "elapsed_s": elapsed | {"total": timer.elapsed},
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+    write_json(out / "results.json", results)
+    write_hdf5(out / "results.h5", arrays, config)
+    return results
