@@ -1,0 +1,149 @@
+"""Open-loop prediction on telemetry: the measured DM-space residual of a predictor.
+
+For each evaluated frame ``k`` (the latest), the predictor's data vector
+stacks the slopes of frames ``k − ℓ`` for its lags ``ℓ`` (stgpao's layout),
+the DM coefficients ``ĉ = R w`` predict frame ``k + d``, and the truth is the
+least-squares DM fit ``c* = G Π φ(k + d)`` of the HCIPy phase at the S-grid
+nodes.  The measured DM-space residual variance map is the frame average of
+``(Π H (c* − ĉ))²`` at the nodes, the same quantity as stgpao's
+``posterior_variance_dm`` (and ``exact_variance_dm`` for S-GP + hold).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..atmosphere import Atmosphere, Layer
+from ..baseline import HoldBaseline
+from ..dm import DMFit
+from ..kernels import FrozenFlowKernel
+from ..posterior import Predictor
+from ..system import AOSystem
+
+__all__ = [
+    "PredictorSpec",
+    "stack_history",
+    "dm_residual_variance",
+    "paper_predictors",
+    "mismatched_ff",
+    "perturbed_atmosphere",
+    "truth_predictor",
+]
+
+
+@dataclass
+class PredictorSpec:
+    """A reconstructor and what stgpao predicts its error to be.
+
+    Attributes
+    ----------
+    name : str
+    R : (n_act, 2pM)
+        DM reconstructor (stacked slopes in ``lags`` order → coefficients).
+    lags : tuple of int
+    predicted_map : (n_nodes,)
+        The model's own DM-space error variance map (rad²): posterior variance,
+        or the exact hold error for S-GP.
+    truth_map : (n_nodes,)
+        Its error variance under the true (FF, all layers) atmosphere (rad²).
+    """
+
+    name: str
+    R: NDArray[np.float64]
+    lags: tuple[int, ...]
+    predicted_map: NDArray[np.float64]
+    truth_map: NDArray[np.float64]
+
+
+def stack_history(slopes: NDArray[np.float64], lags: tuple[int, ...], frames: NDArray[np.int64]) -> NDArray:
+    """Data vectors ``[w(k − ℓ) for ℓ in lags]`` for each latest frame ``k`` in ``frames`` → (n, 2pM)."""
+    return np.concatenate([slopes[frames - l] for l in lags], axis=1)
+
+
+def dm_residual_variance(
+    spec: PredictorSpec,
+    slopes: NDArray[np.float64],
+    truth_coefs: NDArray[np.float64],
+    fit: DMFit,
+    frames: NDArray[np.int64],
+    delay: int,
+    chunk: int = 500,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Measured DM-space residual of ``spec`` on telemetry.
+
+    Returns
+    -------
+    variance_map : (n_nodes,)
+        Frame-averaged squared residual surface (rad²).
+    per_frame : (n_frames,)
+        Node-averaged squared residual per frame (rad²).
+    """
+    acc = np.zeros(fit.n)
+    per = np.empty(len(frames))
+    for a in range(0, len(frames), chunk):
+        f = frames[a : a + chunk]
+        est = stack_history(slopes, spec.lags, f) @ spec.R.T
+        surf = fit.surface(truth_coefs[f + delay] - est)
+        acc += np.sum(surf**2, axis=0)
+        per[a : a + chunk] = np.mean(surf**2, axis=1)
+    return acc / len(frames), per
+
+
+def truth_predictor(system: AOSystem, noise_variance: float, lags=5, delay: float = 2.0) -> Predictor:
+    """FF-GP of the true atmosphere: its ``error_covariance_dm(R)`` is the true error of any ``R``."""
+    return Predictor(
+        system.wfs(), system.true_kernel, lags=lags, delay=delay, dt=system.atmosphere.dt,
+        noise_variance=noise_variance, dm=system.dm, dm_fit=system.dm_fit(), tables=system.tables("ff"),
+    )
+
+
+def paper_predictors(system: AOSystem, noise_variance: float, p: int = 5, delay: float = 2.0) -> dict[str, PredictorSpec]:
+    """S-GP + hold, WAFF-GP and FF-GP (``p`` latest frames, ``delay`` frames) at noise ``σ²`` (rad²/m²)."""
+    wfs, fit, dt = system.wfs(), system.dm_fit(), system.atmosphere.dt
+    hold = HoldBaseline(wfs, system.kernel("sgp"), system.true_kernel, delay=delay, dt=dt,
+                        noise_variance=noise_variance, dm=system.dm)
+    out = {
+        "sgp": PredictorSpec("sgp", hold.spatial.reconstructor_dm(), (0,), hold.exact_variance_dm, hold.exact_variance_dm)
+    }
+    truth = truth_predictor(system, noise_variance, p, delay)
+    for prior in ("waff", "ff"):
+        pr = Predictor(wfs, system.kernel(prior), lags=p, delay=delay, dt=dt, noise_variance=noise_variance,
+                       dm=system.dm, dm_fit=fit, tables=system.tables(prior))
+        R = pr.reconstructor_dm()
+        tmap = fit.surface_variance(truth.error_covariance_dm(R)) if prior != "ff" else pr.posterior_variance_dm
+        out[prior] = PredictorSpec(prior, R, pr.lags, pr.posterior_variance_dm, tmap)
+    return out
+
+
+def perturbed_atmosphere(atmosphere: Atmosphere, rotate_deg: float = 0.0, speed_factor: float = 1.0) -> Atmosphere:
+    """The same atmosphere with every wind direction rotated by ``rotate_deg`` and speeds scaled."""
+    layers = tuple(
+        Layer(cn2=l.cn2, speed=l.speed * speed_factor, direction=l.direction + rotate_deg, L0=l.L0)
+        for l in atmosphere.layers
+    )
+    return Atmosphere(atmosphere.r0, atmosphere.L0, layers, atmosphere.wavelength, atmosphere.dt)
+
+
+def mismatched_ff(
+    system: AOSystem,
+    wrong: Atmosphere,
+    noise_variance: float,
+    p: int = 5,
+    delay: float = 2.0,
+    name: str = "ff_wrong",
+    truth: Predictor | None = None,
+) -> PredictorSpec:
+    """FF-GP built on a wrong atmosphere; ``truth_map`` is its error under the true one.
+
+    ``truth`` (from :func:`truth_predictor` at the same noise, lags and delay) is reused if given.
+    """
+    wfs, fit = system.wfs(), system.dm_fit()
+    pr = Predictor(wfs, FrozenFlowKernel.from_atmosphere(wrong), lags=p, delay=delay, dt=system.atmosphere.dt,
+                   noise_variance=noise_variance, dm=system.dm, dm_fit=fit)
+    R = pr.reconstructor_dm()
+    if truth is None:
+        truth = truth_predictor(system, noise_variance, p, delay)
+    return PredictorSpec(name, R, pr.lags, pr.posterior_variance_dm, fit.surface_variance(truth.error_covariance_dm(R)))

@@ -1,0 +1,112 @@
+"""End-to-end validation against HCIPy (optional extra ``stgpao[hcipy]``).
+
+The quick run (~200 open-loop frames, short loops) takes about a minute on
+two cores; it runs once per session (module fixture).  Every HCIPy test
+skips cleanly when HCIPy is not installed; the install-hint test always runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+
+def test_missing_hcipy_says_how_to_install(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "hcipy", None)  # makes `import hcipy` raise ImportError
+    from stgpao.experiments.hcipy_validation import run
+
+    with pytest.raises(ImportError, match=r"stgpao\[hcipy\]"):
+        run(tmp_path, quick=True, progress=False)
+
+
+def test_hcipy_layer_follows_stgpao_frozen_flow_convention():
+    """HCIPy's InfiniteAtmosphericLayer(velocity=v) gives φ(x, t) = φ0(x + v t), as stgpao assumes."""
+    hp = pytest.importorskip("hcipy")
+    grid = hp.make_pupil_grid(32, 1.0)
+    delta = 1.0 / 32
+    v = np.array([3 * delta / 0.01, 0.0])  # three pixels per 10 ms along +x
+    layer = hp.InfiniteAtmosphericLayer(grid, 1e-13, L0=20.0, velocity=v, seed=1)
+    phi0 = np.asarray(layer.phase_for(500e-9)).reshape(32, 32)
+    layer.evolve_until(0.01)
+    phi1 = np.asarray(layer.phase_for(500e-9)).reshape(32, 32)
+    # φ(x, t) = φ0(x + 3δ): column j at t equals column j + 3 at 0
+    np.testing.assert_allclose(phi1[:, :-3], phi0[:, 3:], atol=1e-9 * np.abs(phi0).max())
+    assert not np.allclose(phi1[:, 3:], phi0[:, :-3])
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    pytest.importorskip("hcipy")
+    from stgpao.experiments.hcipy_validation import run
+
+    out = tmp_path_factory.mktemp("hcipy_quick")
+    return out, run(out, quick=True, progress=False, seed=0)
+
+
+def test_quick_run_writes_the_contracted_files_and_keys(quick_run):
+    out, res = quick_run
+    on_disk = json.loads((out / "results.json").read_text())
+    assert (out / "results.h5").stat().st_size > 0
+    for name in on_disk["figures"]:
+        assert (out / name).stat().st_size > 0
+    for m in ("sgp", "waff", "ff"):
+        for k in ("measured_nm", "predicted_nm", "ratio"):
+            assert math.isfinite(on_disk["open_loop"][m][k])
+    for m in ("integrator", "sgp", "waff", "ff"):
+        for k in ("rms_nm", "strehl_h"):
+            assert math.isfinite(on_disk["closed_loop"][m][k])
+    assert on_disk["model_error"]
+
+
+def test_calibration_gain_sign_and_axes(quick_run):
+    cal = quick_run[1]["calibration"]
+    # Nyquist-sampled spots in a 4 λ/d field: the small-signal centroid gain is just below 1
+    assert 0.8 < cal["gain"] < 1.0
+    assert abs(cal["gain_x"] - cal["gain_y"]) < 0.02
+    assert abs(cal["cross_xy"]) < 0.02 and abs(cal["cross_yx"]) < 0.02  # no axis swap, no sign flip
+    assert cal["interaction_misfit"] < 0.2
+    assert 0.8 < cal["turbulence_gain"] < 1.1
+
+
+def test_telemetry_noise_matches_the_requested_snr(quick_run):
+    tel = quick_run[1]["telemetry"]
+    for snr in ("100", "4"):
+        assert abs(tel["by_snr"][snr]["achieved_snr"] / float(snr) - 1) < 0.1
+    # the measured slope variance agrees with the stgpao model of the same atmosphere
+    assert 0.7 < tel["slope_variance_measured"] / tel["slope_variance_model"] < 1.4
+
+
+def test_open_loop_prediction_beats_hold_and_matches_prediction_loosely(quick_run):
+    res = quick_run[1]["open_loop_by_snr"]
+    for snr in ("100", "4"):
+        r = res[snr]
+        # a frozen-flow sign slip would make FF-GP worse than holding the last frame
+        assert r["ff"]["measured_nm"] < r["waff"]["measured_nm"] < r["sgp"]["measured_nm"]
+        for m in ("sgp", "waff", "ff"):
+            assert 0.4 < r[m]["ratio"] < 3.0
+            assert 0.5 < r[m]["linear_sensor_ratio"] < 1.6
+            # the excess over 1 comes from the sensor model: edge lenslets and the gain in turbulence
+            assert 0.6 < r[m]["edge_linear_and_gain_corrected_ratio"] < 1.4
+            assert r[m]["edge_linear_and_gain_corrected_ratio"] < r[m]["ratio"]
+
+
+def test_closed_loop_ff_beats_best_integrator(quick_run):
+    cl = quick_run[1]["closed_loop"]
+    assert cl["ff"]["rms_nm"] < cl["integrator"]["rms_nm"]
+    assert cl["ff"]["strehl_h"] > cl["integrator"]["strehl_h"]
+    for m in ("integrator", "sgp", "waff", "ff"):
+        assert 0.0 < cl[m]["strehl_h"] <= 1.0
+        # long-exposure Strehl close to Maréchal's estimate from the residual RMS
+        assert abs(cl[m]["strehl_h"] - cl[m]["strehl_marechal_h"]) < 0.1
+
+
+def test_wrong_wind_direction_costs_ff_gp(quick_run):
+    me = quick_run[1]["model_error"]["100"]
+    wrong = [v for v in me["variants"] if v["kind"] == "direction" and abs(v["direction_error_deg"]) == 30]
+    assert wrong and all(v["measured_nm"] > me["ff_nm"] for v in wrong)
+    # stgpao's error of the mismatched reconstructor under the true atmosphere also grows
+    assert all(v["expected_nm"] > v["own_posterior_nm"] for v in wrong)
