@@ -25,8 +25,10 @@ import numpy as np
 import scipy.fft as sfft
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.special import gamma, kv
 
-from .kernels import Kernel
+from .atmosphere import VK_COVARIANCE_CONSTANT
+from .kernels import FrozenFlowKernel, Kernel, ScaledKernel, SumKernel
 from .wfs import ShackHartmann
 
 __all__ = ["CovarianceTables"]
@@ -34,6 +36,79 @@ __all__ = ["CovarianceTables"]
 
 def _key(t: float) -> float:
     return round(float(t), 12)
+
+
+_NU = 5.0 / 6.0
+_XK_AT_ZERO = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^ν K_ν(x)
+
+
+class _VonKarmanShape:
+    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, s_max³]`` as piecewise polynomials in ``s = x^(1/3)``.
+
+    ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire, so ``f`` is an entire
+    function of ``s`` (``x² = s⁶``, ``x^(5/3) = s⁵``) and a degree-8
+    interpolant at Chebyshev points on ``s``-intervals of width 0.02
+    reproduces ``scipy.special.kv`` to ~1e-14 relative (tested), about ten
+    times faster than calling it on every lattice point.
+    """
+
+    def __init__(self, s_max: float, width: float = 0.02, degree: int = 8) -> None:
+        m = max(1, int(np.ceil(s_max / width)))
+        self.w = s_max / m
+        self.x_max = s_max**3
+        k = np.arange(degree + 1)
+        t = np.cos(np.pi * (k + 0.5) / (degree + 1))
+        sn = (np.arange(m)[:, None] + 0.5 + 0.5 * t[None, :]) * self.w
+        x = sn**3
+        vals = x**_NU * kv(_NU, x)
+        V = np.vander(t, degree + 1, increasing=True)
+        self.coef = np.ascontiguousarray(np.linalg.solve(V, vals.T).T)  # (m, degree + 1), monomials in t ∈ [−1, 1]
+
+    def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        s = np.cbrt(x) / self.w
+        i = np.minimum(s.astype(np.intp), self.coef.shape[0] - 1)
+        t = 2.0 * (s - i) - 1.0
+        d = self.coef.shape[1] - 1
+        flat, base = self.coef.ravel(), i * (d + 1)
+        y = flat[base + d]
+        for k in range(d - 1, -1, -1):
+            y = y * t + flat[base + k]
+        y[x < 1e-10] = _XK_AT_ZERO
+        return y
+
+
+_SHAPES: dict[float, _VonKarmanShape] = {}
+
+
+def _von_karman_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
+    """:func:`stgpao.atmosphere.von_karman_covariance` through :class:`_VonKarmanShape`."""
+    x = (2 * np.pi / L0) * np.abs(r)
+    s_need = float(np.cbrt(x.max())) if x.size else 0.0
+    s_max = max(1.0, np.ceil(s_need * 4.0 + 1e-9) / 4.0)  # quarter steps: few cached shapes
+    if s_max not in _SHAPES:
+        _SHAPES[s_max] = _VonKarmanShape(s_max)
+    return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _SHAPES[s_max](x)
+
+
+def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np.float64]:
+    """``kernel.lattice(h, half, tau)``, with frozen-flow layers through the tabulated von Kármán shape.
+
+    Other kernels (and the radially symmetric zero lag) use their own
+    ``lattice``.  Same sums in the same order as
+    :meth:`FrozenFlowKernel.__call__`; differences are at the 1e-14 level.
+    """
+    if type(kernel) is SumKernel:
+        return sum(_fast_lattice(p, h, half, tau) for p in kernel.parts)  # type: ignore[return-value]
+    if type(kernel) is ScaledKernel:
+        return kernel.scale * _fast_lattice(kernel.base, h, half, tau)
+    if type(kernel) is FrozenFlowKernel and not (tau == 0.0 and np.all(kernel.L0s == kernel.L0s[0])):
+        v = np.arange(-half, half + 1) * h
+        dx, dy = np.meshgrid(v, v, indexing="xy")
+        out = np.zeros(dx.shape)
+        for w, L0, vel in zip(kernel.weights, kernel.L0s, kernel.velocities):
+            out += w * _von_karman_fast(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
+        return out
+    return kernel.lattice(h, half, tau)
 
 
 class CovarianceTables:
@@ -70,7 +145,7 @@ class CovarianceTables:
             if k < 0 and _key(-tau) in self._k:
                 self._k[k] = self._k[_key(-tau)][::-1, ::-1]
             else:
-                self._k[k] = self.kernel.lattice(self.grid.h, self.half, float(tau))
+                self._k[k] = _fast_lattice(self.kernel, self.grid.h, self.half, float(tau))
         return self._k[k]
 
     def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:
@@ -197,6 +272,70 @@ class CovarianceTables:
         Ux, Uy = self.slope_target(tau)
         idx = self._node_lenslet_index
         return np.concatenate([Ux.ravel()[idx], Uy.ravel()[idx]], axis=1)
+
+    def cross_covariance_products(
+        self, taus: "list[float] | NDArray[np.float64]", columns: NDArray[np.float64] | sp.spmatrix, chunk: int = 128
+    ) -> list[NDArray[np.float64]]:
+        """``columnsᵀ @ cross_covariance_frame(τ)`` for several ``τ``, shape ``(k, 2M)`` each.
+
+        The node-size ``C_*W`` is never formed.  Writing a node as
+        ``stride · z + r`` (coarse cell ``z``, phase ``r``) and a lenslet
+        origin as ``stride · j``, ``Σ_i V[i, c] U_α(y_i − o_j)`` is a sum over
+        the ``stride²`` phases of coarse-lattice cross-correlations, done by
+        FFTs of size about ``2N``; the column transforms are shared by all
+        lags and both slope directions.
+        """
+        g = self.grid
+        s, N = g.stride, self.wfs.telescope.n_lenslets
+        off = s * (N - 1)
+        nz = -(-g.n_side // s)
+        L = sfft.next_fast_len(nz + N - 1, real=True)
+        shape = (L, L)
+        # node → (phase, coarse cell)
+        ny, nx = g.node_index[:, 0], g.node_index[:, 1]
+        phase = (ny % s) * s + (nx % s)
+        zy, zx = ny // s, nx // s
+        # coarse tables W_r(m) = U(s m + r), m + (N−1) ∈ [0, nz + N − 1), zero outside U
+        m = np.arange(nz + N - 1) - (N - 1)
+        spectra = []
+        for tau in taus:
+            for U in self.slope_target(float(tau)):
+                width = U.shape[0]
+                W = np.zeros((s * s, L, L))
+                for ry in range(s):
+                    vy = off + s * m + ry
+                    oky = (vy >= 0) & (vy < width)
+                    for rx in range(s):
+                        vx = off + s * m + rx
+                        okx = (vx >= 0) & (vx < width)
+                        W[ry * s + rx][np.ix_(np.nonzero(oky)[0], np.nonzero(okx)[0])] = U[np.ix_(vy[oky], vx[okx])]
+                spectra.append(sfft.rfft2(W, axes=(-2, -1), workers=-1))
+        FW = np.stack(spectra, axis=0)  # (k2, s², L, L/2+1)
+        k2 = FW.shape[0]
+        FWt = np.ascontiguousarray(FW.reshape(k2, s * s, -1).transpose(2, 1, 0))  # (f, s², k2)
+        del FW, spectra
+        li = self.wfs.telescope.lenslet_index
+        sel = (N - 1 - li[:, 0]) * L + (N - 1 - li[:, 1])
+        M = li.shape[0]
+        ncol = columns.shape[1]
+        is_sparse = sp.issparse(columns)
+        cols = columns.tocsc() if is_sparse else np.asarray(columns)
+        out = np.empty((k2, ncol, M))
+        for c0 in range(0, ncol, chunk):
+            c1 = min(c0 + chunk, ncol)
+            block = cols[:, c0:c1].toarray() if is_sparse else cols[:, c0:c1]
+            img = np.zeros((c1 - c0, s * s, L, L))
+            img[:, phase, zy, zx] = block.T
+            FV = sfft.rfft2(img, axes=(-2, -1), workers=-1).reshape(c1 - c0, s * s, -1)
+            del img
+            FVt = np.ascontiguousarray(np.conj(FV).transpose(2, 0, 1))  # (f, c, s²)
+            del FV
+            G = np.matmul(FVt, FWt)  # (f, c, k2)
+            del FVt
+            G = np.ascontiguousarray(G.transpose(2, 1, 0)).reshape(k2, c1 - c0, L, L // 2 + 1)
+            corr = sfft.irfft2(G, s=shape, axes=(-2, -1), workers=-1).reshape(k2, c1 - c0, L * L)
+            out[:, c0:c1, :] = corr[:, :, sel]
+        return [np.concatenate([out[2 * i], out[2 * i + 1]], axis=1) for i in range(len(taus))]
 
     def slope_variance(self) -> float:
         """Mean slope variance ``mean(diag(A C Aᵀ))`` at zero lag, rad²/m²."""

@@ -2,8 +2,9 @@
 
 The factor overwrites the lower triangle of the matrix (no second copy of the
 data covariance is ever held).  Above ``tile`` rows the factorisation is
-blocked: LAPACK ``potrf`` on diagonal tiles, ``trsm`` on panels and ``gemm``
-trailing updates, so no single BLAS call sees a matrix larger than the tile.
+blocked: LAPACK ``potrf`` on diagonal blocks, in-place ``trsm`` on panels and
+``gemm`` trailing updates, so no single BLAS call sees a square matrix larger
+than the tile (no ``syrk`` of the full size).
 This sidesteps the OpenBLAS 0.3.31 SkylakeX ``dsyrk`` crash from n ≈ 16,000
 noted in DESIGN.md, whatever kernel set OpenBLAS picked.
 """
@@ -17,12 +18,14 @@ from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack, solve_triangular
+from scipy.linalg import blas, lapack, solve_triangular
 
 __all__ = ["CholeskyError", "CholeskyFactor", "cholesky_inplace", "factorize"]
 
 #: Largest matrix factorised by a single LAPACK call (env ``STGPAO_CHOLESKY_TILE`` overrides).
 DEFAULT_TILE = int(os.environ.get("STGPAO_CHOLESKY_TILE", "8192"))
+#: Panel width of the blocked factorisation above ``DEFAULT_TILE`` (env ``STGPAO_CHOLESKY_BLOCK``).
+DEFAULT_BLOCK = int(os.environ.get("STGPAO_CHOLESKY_BLOCK", "2048"))
 
 
 class CholeskyError(ValueError):
@@ -39,11 +42,19 @@ def _potrf_lower(block: NDArray[np.float64]) -> int:
     return int(info)
 
 
-def cholesky_inplace(a: NDArray[np.float64], tile: int | None = None) -> int:
+def cholesky_inplace(a: NDArray[np.float64], tile: int | None = None, block: int | None = None) -> int:
     """Overwrite the lower triangle of symmetric ``a`` (C-ordered) by its Cholesky factor.
 
     Only the lower triangle of ``a`` is read.  Returns 0 on success, otherwise
     the (1-based) order of the leading minor that is not positive definite.
+
+    Up to ``tile`` rows this is one LAPACK ``potrf``.  Above, a right-looking
+    blocked factorisation with ``block``-wide panels (default
+    ``min(tile, DEFAULT_BLOCK)``): ``potrf`` of the diagonal block, an
+    in-place ``trsm`` of the panel below it, and ``gemm`` updates of the
+    trailing lower block columns.  Work memory is one panel and one
+    block-column product, ``2 n · block`` doubles; no BLAS call sees more
+    than ``n × block`` operands.
     """
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise ValueError(f"a must be a square matrix, got shape {a.shape}")
@@ -53,8 +64,9 @@ def cholesky_inplace(a: NDArray[np.float64], tile: int | None = None) -> int:
     tile = DEFAULT_TILE if tile is None else int(tile)
     if n <= tile:
         return _potrf_lower(a)
-    for k0 in range(0, n, tile):
-        k1 = min(k0 + tile, n)
+    b = max(1, min(tile, DEFAULT_BLOCK if block is None else int(block)))
+    for k0 in range(0, n, b):
+        k1 = min(k0 + b, n)
         diag = np.ascontiguousarray(a[k0:k1, k0:k1])
         info = _potrf_lower(diag)
         if info:
@@ -62,13 +74,16 @@ def cholesky_inplace(a: NDArray[np.float64], tile: int | None = None) -> int:
         a[k0:k1, k0:k1] = diag
         if k1 == n:
             break
-        lkk = np.tril(diag)
-        # panel: A[k1:, k0:k1] ← A[k1:, k0:k1] L_kk^{-T}
-        panel = solve_triangular(lkk, a[k1:, k0:k1].T, lower=True, check_finite=False).T
+        # panel: A[k1:, k0:k1] ← A[k1:, k0:k1] L_kk^{-T}, i.e. (its transpose, Fortran-ordered) ← L_kk⁻¹ ·
+        panel = np.ascontiguousarray(a[k1:, k0:k1])
+        pt = blas.dtrsm(1.0, diag.T, panel.T, side=0, lower=0, trans_a=1, diag=0, overwrite_b=1)
+        if not np.shares_memory(pt, panel):  # pragma: no cover - f2py copied after all
+            panel[...] = pt.T
         a[k1:, k0:k1] = panel
-        for j0 in range(k1, n, tile):
-            j1 = min(j0 + tile, n)
+        for j0 in range(k1, n, b):
+            j1 = min(j0 + b, n)
             a[j0:, j0:j1] -= panel[j0 - k1 :] @ panel[j0 - k1 : j1 - k1].T
+        del panel, pt
     return 0
 
 

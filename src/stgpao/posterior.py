@@ -179,22 +179,18 @@ class Predictor:
     def _project_cross_covariance(self) -> NDArray[np.float64]:
         """``B = G Π C_*W`` (n_act × 2pM) without forming the node-size ``C_*W``.
 
-        ``Hᵀ C_*W(τ) = (A C_τᵀ H)ᵀ = (A C_{−τ} H)ᵀ``: the node products of the
-        influence functions (and of the ones vector, for the piston term) are
-        FFT convolutions whose column transforms are shared by all frames, and
-        the sparse ``A`` reduces them to slopes at once.
+        ``Hᵀ C_*W`` and ``1ᵀ C_*W`` (the piston term) come from
+        :meth:`CovarianceTables.cross_covariance_products`, which works on the
+        coarse lenslet lattice by FFT; then one small Cholesky solve with
+        ``HᵀH`` per frame.
         """
         fit, t = self.fit_op, self.tables
-        A = self.wfs.operator
-        e = self.wfs.exposure_offsets
         n, n_act, M2 = fit.n, fit.n_actuators, self.wfs.n_slopes
         cols = sp.hstack([fit.H, sp.csc_matrix(np.ones((n, 1)))], format="csc")
-        taus = [-(self.target_time - ta) + de for ta in self.times for de in e]
-        prods = t.node_products_many(taus, cols, reduce=lambda Y: A @ Y)
+        prods = t.cross_covariance_products([self.target_time - ta for ta in self.times], cols)
         B = np.empty((n_act, self.n_data))
-        for a in range(len(self.times)):
-            AY = sum(prods[a * len(e) + j] for j in range(len(e))) / len(e)  # (2M, n_act + 1)
-            rhs = AY[:, :n_act].T - np.outer(fit.col_sums, AY[:, n_act] / n)
+        for a, P in enumerate(prods):  # P = [H, 1]ᵀ C_*W(τ_a), (n_act + 1, 2M)
+            rhs = P[:n_act] - np.outer(fit.col_sums, P[n_act] / n)
             B[:, a * M2 : (a + 1) * M2] = cho_solve(fit._cho, rhs)
         return B
 
