@@ -209,7 +209,7 @@ class CovarianceTables:
         """
         k = _key(tau)
         if k not in self._st:
-            N, s, E, F = self.wfs.telescope.n_lenslets, self.grid.stride, self.half, self.grid.footprint
+            N, s, E = self.wfs.telescope.n_lenslets, self.grid.stride, self.half
             n_side, off = self.grid.n_side, s * (N - 1)
             width = n_side + off
             e = self.wfs.exposure_offsets

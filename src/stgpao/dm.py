@@ -129,6 +129,10 @@ class DMFit:
         out = cho_solve(self._cho, rhs)
         return out[:, 0] if one_d else out
 
+    def solve_normal(self, rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(HᵀH)⁻¹ rhs`` for actuator-space right-hand sides ``(n_act, k)``."""
+        return cho_solve(self._cho, rhs)
+
     def fit_phase(self, phase: NDArray[np.float64]) -> NDArray[np.float64]:
         """DM coefficients of phase vector(s) ``(..., n_nodes)`` → ``(..., n_act)``."""
         phase = np.asarray(phase, dtype=float)

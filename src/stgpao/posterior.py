@@ -28,7 +28,6 @@ from typing import Iterable
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.linalg import cho_solve
 
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
@@ -191,8 +190,19 @@ class Predictor:
         B = np.empty((n_act, self.n_data))
         for a, P in enumerate(prods):  # P = [H, 1]ᵀ C_*W(τ_a), (n_act + 1, 2M)
             rhs = P[:n_act] - np.outer(fit.col_sums, P[n_act] / n)
-            B[:, a * M2 : (a + 1) * M2] = cho_solve(fit._cho, rhs)
+            B[:, a * M2 : (a + 1) * M2] = fit.solve_normal(rhs)
         return B
+
+    @property
+    def whitened_cross_dm(self) -> NDArray[np.float64]:
+        """``Z = L⁻¹ Bᵀ`` (2pM × n_act): DM-space cross-covariance whitened by the data factor."""
+        return self.fit()._Zdm
+
+    @property
+    def whitened_cross_phase(self) -> NDArray[np.float64]:
+        """``L⁻¹ (Π C_*W)ᵀ`` (2pM × n_nodes): phase-space cross-covariance whitened by the data factor."""
+        self._require_phase()
+        return self._Zph
 
     @property
     def jitter(self) -> float:
