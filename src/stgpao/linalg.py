@@ -22,8 +22,8 @@ from scipy.linalg import blas, lapack, solve_triangular
 
 __all__ = ["CholeskyError", "CholeskyFactor", "cholesky_inplace", "factorize"]
 
-#: Largest matrix factorised by a single LAPACK call (env ``STGPAO_CHOLESKY_TILE`` overrides).
-DEFAULT_TILE = int(os.environ.get("STGPAO_CHOLESKY_TILE", "8192"))
+#: Largest matrix factorised by one LAPACK call (below the 15,000 rows DESIGN.md found safe; env ``STGPAO_CHOLESKY_TILE`` overrides).
+DEFAULT_TILE = int(os.environ.get("STGPAO_CHOLESKY_TILE", "14000"))
 #: Panel width of the blocked factorisation above ``DEFAULT_TILE`` (env ``STGPAO_CHOLESKY_BLOCK``).
 DEFAULT_BLOCK = int(os.environ.get("STGPAO_CHOLESKY_BLOCK", "2048"))
 
