@@ -131,9 +131,13 @@ def machine_info() -> dict[str, Any]:
         "memory_gb": mem,
         "os": platform.platform(),
         "python": sys.version.split()[0],
-        "loadavg_at_start": list(os.getloadavg()),
+        "loadavg_at_start": list(_LOAD_AT_IMPORT),
         "env": {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")},
     }
+
+
+#: Load average when the benchmark script started (this module is imported first).
+_LOAD_AT_IMPORT = os.getloadavg()
 
 
 def versions() -> dict[str, Any]:
