@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from ..config import build_system, model_settings
 from ..files import save_figure, software_version, write_fits, write_hdf5, write_json
-from ..plotting import map_panels
+from ..plotting import LABELS, map_panels
 
 __all__ = ["run_prediction"]
 
@@ -95,11 +95,8 @@ def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True, 
     main_maps = {p: to_nm2(var_dm[p]) for p in priors if p in var_dm}
     fig = map_panels(grid, main_maps, f"DM-space variance of the predicted frame (delay {delay:g}, lags {list(lags)})", "nm²")
     figs.append(save_figure(fig, out / "variance_dm.png").name)
-    gmaps = {f"S-GP / {p.upper()}": gains[p] for p in priors if p in gains}
+    gmaps = {f"S-GP / {LABELS[p]}": gains[p] for p in priors if p in gains}
     if gmaps:
-        from ..plotting import LABELS
-
-        gmaps = {f"S-GP / {LABELS[p]}": gains[p] for p in priors if p in gains}
         fig = map_panels(grid, gmaps, "DM-space variance gain over S-GP (error budget)", "gain", shared_scale=False, cmap="magma")
         figs.append(save_figure(fig, out / "gain_dm.png").name)
 
