@@ -73,10 +73,9 @@ class HoldBaseline:
     @cached_property
     def temporal_covariance_dm(self) -> NDArray[np.float64]:
         """DM-coefficient covariance of ``φ(t + τ) − φ(t)`` under the true kernel."""
-        t = self.truth.tables
-        fit = self.truth.fit_op
-        P0 = fit.project_covariance(lambda X: t.node_products(0.0, X))
-        Q = fit.project_covariance(lambda X: t.node_products(self.tau, X), symmetric=False)
+        proj = self.truth.projection
+        P0 = self.truth.prior_covariance_dm
+        Q = proj.covariance(self.tau, symmetric=False)
         C = 2 * P0 - Q - Q.T
         return 0.5 * (C + C.T)
 

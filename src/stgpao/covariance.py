@@ -310,10 +310,10 @@ class CovarianceTables:
                         okx = (vx >= 0) & (vx < width)
                         W[ry * s + rx][np.ix_(np.nonzero(oky)[0], np.nonzero(okx)[0])] = U[np.ix_(vy[oky], vx[okx])]
                 spectra.append(sfft.rfft2(W, axes=(-2, -1), workers=-1))
-        FW = np.stack(spectra, axis=0)  # (k2, s², L, L/2+1)
-        k2 = FW.shape[0]
-        FWt = np.ascontiguousarray(FW.reshape(k2, s * s, -1).transpose(2, 1, 0))  # (f, s², k2)
-        del FW, spectra
+        k2 = len(spectra)
+        # conj(F W) as (f, s², k2): the product below is conj(Σ_r conj(F V) F W), the correlation's spectrum
+        FWc = np.ascontiguousarray(np.conj(np.stack(spectra, axis=0).reshape(k2, s * s, -1).transpose(2, 1, 0)))
+        del spectra
         li = self.wfs.telescope.lenslet_index
         sel = (N - 1 - li[:, 0]) * L + (N - 1 - li[:, 1])
         M = li.shape[0]
@@ -321,20 +321,24 @@ class CovarianceTables:
         is_sparse = sp.issparse(columns)
         cols = columns.tocsc() if is_sparse else np.asarray(columns)
         out = np.empty((k2, ncol, M))
+        nf = L * (L // 2 + 1)
         for c0 in range(0, ncol, chunk):
             c1 = min(c0 + chunk, ncol)
+            c = c1 - c0
             block = cols[:, c0:c1].toarray() if is_sparse else cols[:, c0:c1]
-            img = np.zeros((c1 - c0, s * s, L, L))
-            img[:, phase, zy, zx] = block.T
-            FV = sfft.rfft2(img, axes=(-2, -1), workers=-1).reshape(c1 - c0, s * s, -1)
+            # images laid out (y, x, column, phase): the FFT runs over the leading axes, so the
+            # per-frequency products below read and write contiguous (column, phase) blocks
+            img = np.zeros((L, L, c, s * s))
+            img[zy, zx, :, phase] = block
+            FV = sfft.rfft2(img, axes=(0, 1), workers=-1).reshape(nf, c, s * s)
             del img
-            FVt = np.ascontiguousarray(np.conj(FV).transpose(2, 0, 1))  # (f, c, s²)
+            G = np.matmul(FV, FWc)  # (f, c, k2)
             del FV
-            G = np.matmul(FVt, FWt)  # (f, c, k2)
-            del FVt
-            G = np.ascontiguousarray(G.transpose(2, 1, 0)).reshape(k2, c1 - c0, L, L // 2 + 1)
-            corr = sfft.irfft2(G, s=shape, axes=(-2, -1), workers=-1).reshape(k2, c1 - c0, L * L)
-            out[:, c0:c1, :] = corr[:, :, sel]
+            np.conj(G, out=G)
+            corr = sfft.irfft2(G.reshape(L, L // 2 + 1, c, k2), s=shape, axes=(0, 1), workers=-1)
+            del G
+            out[:, c0:c1, :] = corr.reshape(L * L, c, k2)[sel].transpose(2, 1, 0)
+            del corr
         return [np.concatenate([out[2 * i], out[2 * i + 1]], axis=1) for i in range(len(taus))]
 
     def slope_variance(self) -> float:
@@ -399,16 +403,21 @@ class CovarianceTables:
         is_sparse = sp.issparse(columns)
         cols = columns.tocsc() if is_sparse else np.asarray(columns)
         outs: list[NDArray[np.float64] | None] = [None] * len(spectra)
-        img = np.zeros((min(chunk, max(ncol, 1)), g.n_side, g.n_side))
+        n_side, m = g.n_side, shape[0]
+        img = np.zeros((min(chunk, max(ncol, 1)), n_side, n_side))
         for c0 in range(0, ncol, chunk):
             c1 = min(c0 + chunk, ncol)
             block = cols[:, c0:c1].toarray() if is_sparse else cols[:, c0:c1]
             im = img[: c1 - c0]
             im[:, iy, ix] = block.T
-            F = sfft.rfft2(im, s=shape, axes=(-2, -1), workers=-1)
+            # 2-D FFT of the zero-padded image, skipping the all-zero rows in the first pass
+            F = sfft.fft(sfft.rfft(im, n=m, axis=-1, workers=-1), n=m, axis=-2, workers=-1)
             for k, FK in enumerate(spectra):
-                conv = sfft.irfft2(F * FK, s=shape, axes=(-2, -1), workers=-1)
-                Y = conv[:, w + iy, w + ix].T
+                # inverse, keeping only the rows and columns that hold grid nodes
+                rows = sfft.ifft(F * FK, axis=-2, workers=-1)[:, w : w + n_side]
+                conv = sfft.irfft(rows, n=m, axis=-1, workers=-1)
+                del rows
+                Y = conv[:, iy, w + ix].T
                 if reduce is not None:
                     Y = reduce(Y)
                 if outs[k] is None:

@@ -42,6 +42,7 @@ from .checks import check_int, check_nonnegative
 from .geometry import Discretization, parse_discretization
 from .linalg import factorize
 from .posterior import parse_lags
+from .projection import DMProjection
 
 if TYPE_CHECKING:  # pragma: no cover
     from .system import AOSystem
@@ -116,7 +117,8 @@ class DesignEvaluator:
             self.Q = (self.fit_op.Ht @ H).toarray() - np.outer(cs, cs) / self.fit_op.n  # HᵀΠH
         else:
             self.Q = np.eye(self.fit_op.n_actuators)
-        self.prior_covariance_dm = self.fit_op.project_covariance(lambda X: self.tables.node_products(0.0, X))
+        self.projection = DMProjection(self.tables, self.fit_op)
+        self.prior_covariance_dm = self.projection.covariance(0.0)
         self.prior_trace = float(np.sum(self.prior_covariance_dm * self.Q))
         self._cross: dict[int, NDArray[np.float64]] = {}
         self._cache: dict[tuple[int, ...], float] = {}
@@ -126,10 +128,15 @@ class DesignEvaluator:
     def cross_dm(self, lag: int) -> NDArray[np.float64]:
         """``G Π Cov(φ*, w(−lag Δt))``: (n_act × 2M) DM projection of one frame's cross-covariance."""
         lag = int(lag)
-        if lag not in self._cross:
-            X = self.tables.cross_covariance_frame((self.delay + lag) * self.dt)
-            self._cross[lag] = self.fit_op.project(X)
+        self._project([lag])
         return self._cross[lag]
+
+    def _project(self, lags: Iterable[int]) -> None:
+        """Project the frames of ``lags`` not cached yet, in one pass (the column FFTs are shared)."""
+        todo = sorted({int(l) for l in lags} - set(self._cross))
+        if todo:
+            Bs = self.projection.cross_covariance([(self.delay + l) * self.dt for l in todo])
+            self._cross.update(zip(todo, Bs))
 
     def row_reductions(self, lags: Iterable[int] | int) -> NDArray[np.float64]:
         """Per data row, the reduction of the trace (rad²) in the order of ``lags``.
@@ -139,6 +146,7 @@ class DesignEvaluator:
         """
         lags = parse_lags(lags)
         fac = self._factor(lags)
+        self._project(lags)
         B = np.concatenate([self.cross_dm(l) for l in lags], axis=1)
         Z = fac.solve_lower(B.T)
         self.n_evaluations += 1
@@ -169,6 +177,7 @@ class DesignEvaluator:
                 todo.append(i)
         if not todo:
             return out
+        self._project(base + tuple(cands[i] for i in todo))
         # many small BLAS calls: one thread avoids the thread hand-off cost, which
         # dominates at these sizes (and is severe on a loaded machine)
         with threadpool_limits(1 if self.n_slopes * (len(base) + 1) <= SMALL_BLAS else None):

@@ -77,23 +77,49 @@ class DeformableMirror:
         d, D = self.telescope.pitch, self.telescope.diameter
         return np.stack([-D / 2 + self.actuator_index[:, 1] * d, -D / 2 + self.actuator_index[:, 0] * d], axis=1)
 
+    def actuator_nodes(self, grid: PhaseGrid) -> NDArray[np.int64]:
+        """(n_act, 2) node index (iy, ix) of each actuator's base node on ``grid``.
+
+        Actuator ``(i, j)`` lies at lattice coordinate ``stride · (i, j) − offset``
+        (``offset`` 0 on the Fried grids, 1/2 on the pixel grids), so every
+        actuator sits at the same sub-node position relative to its base node
+        ``stride · (i, j)`` and all influence functions are shifts of one
+        :meth:`influence_template`.
+        """
+        return grid.stride * self.actuator_index
+
+    def influence_template(self, grid: PhaseGrid) -> NDArray[np.float64]:
+        """Influence function at the node offsets ``u`` from an actuator's base node.
+
+        Returns ``(2R+1, 2R+1)`` values indexed ``[R + uy, R + ux]``, with
+        ``R = ceil(cutoff · stride)``: ``κ^(r²)`` at ``r = |u + offset| / stride``
+        pitches, zero beyond ``cutoff`` pitches (the cutoff circle included).
+        """
+        s, off = grid.stride, grid.node_offset
+        R = int(np.ceil(self.cutoff * s))
+        u = np.arange(-R, R + 1) + off
+        r2 = (u[:, None] ** 2 + u[None, :] ** 2) / s**2  # pitches²
+        return np.where(r2 <= self.cutoff**2 * (1 + 1e-12), self.coupling**r2, 0.0)
+
     def influence_matrix(self, grid: PhaseGrid) -> sp.csc_matrix:
-        """Sparse ``H`` (n_nodes × n_act): influence of each actuator at the grid nodes."""
-        xy = grid.xy
-        act = self.actuator_xy
-        d = self.telescope.pitch
-        rows, cols, vals = [], [], []
-        r_cut = self.cutoff * d
-        for a, (ax, ay) in enumerate(act):
-            sel = np.nonzero((np.abs(xy[:, 0] - ax) <= r_cut) & (np.abs(xy[:, 1] - ay) <= r_cut))[0]
-            r2 = ((xy[sel, 0] - ax) ** 2 + (xy[sel, 1] - ay) ** 2) / d**2
-            keep = r2 <= self.cutoff**2
-            rows.append(sel[keep])
-            cols.append(np.full(int(keep.sum()), a))
-            vals.append(self.coupling ** r2[keep])
-        return sp.csc_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(grid.n_nodes, len(act))
-        )
+        """Sparse ``H`` (n_nodes × n_act): influence of each actuator at the grid nodes.
+
+        Column ``a`` is :meth:`influence_template` placed at the actuator's base
+        node and cut to the nodes in use.
+        """
+        T = self.influence_template(grid)
+        R = T.shape[0] // 2
+        ty, tx = np.nonzero(T)
+        pad = R + grid.stride  # base nodes reach stride · N >= n_side − 1
+        ids = np.full((grid.n_side + 2 * pad, grid.n_side + 2 * pad), -1, dtype=np.int64)
+        ids[pad + grid.node_index[:, 0], pad + grid.node_index[:, 1]] = np.arange(grid.n_nodes)
+        base = self.actuator_nodes(grid)
+        lo = pad - R
+        rows = ids[lo + base[:, 0:1] + ty[None, :], lo + base[:, 1:2] + tx[None, :]]  # (n_act, taps)
+        cols = np.broadcast_to(np.arange(len(base))[:, None], rows.shape)
+        vals = np.broadcast_to(T[ty, tx][None, :], rows.shape)
+        keep = rows >= 0
+        return sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(grid.n_nodes, len(base)))
 
     def fit(self, grid: PhaseGrid) -> "DMFit":
         """The least-squares fitting operator onto this DM over ``grid``'s nodes."""
@@ -104,13 +130,32 @@ class DeformableMirror:
 
 
 class DMFit:
-    """Least-squares fit of piston-free phase on a grid onto the DM (``G Π``)."""
+    """Least-squares fit of piston-free phase on a grid onto the DM (``G Π``).
+
+    Attributes
+    ----------
+    H : scipy.sparse.csc_matrix
+        Influence matrix (n_nodes × n_act).
+    template : ndarray
+        The influence function on node offsets (:meth:`DeformableMirror.influence_template`).
+    base_nodes : ndarray (n_act, 2)
+        Base node of each actuator; column ``a`` of ``H`` is ``template``
+        centred there, cut to the nodes in use.
+    interior : ndarray of bool (n_act,)
+        Actuators whose whole template lies on nodes in use (their columns of
+        ``H`` are exact shifts of one another: :mod:`stgpao.projection`).
+    """
 
     def __init__(self, dm: DeformableMirror, grid: PhaseGrid) -> None:
         self.dm = dm
         self.grid = grid
         self.H = dm.influence_matrix(grid)
+        self.template = dm.influence_template(grid)
+        self.base_nodes = dm.actuator_nodes(grid)
+        full = np.count_nonzero(self.template)
+        self.interior = np.diff(self.H.indptr) == full  # the whole template lies on nodes in use
         self.Ht = self.H.T.tocsr()
+        self._Hr = self.H.tocsr()
         HtH = (self.Ht @ self.H).toarray()
         self._cho = cho_factor(HtH, lower=True)
         self.col_sums = np.asarray(self.H.sum(axis=0)).ravel()  # Hᵀ1
@@ -147,30 +192,24 @@ class DMFit:
         s -= s.mean(axis=1, keepdims=True)
         return s.reshape(coefs.shape[:-1] + (self.n,))
 
-    def surface_variance(self, coef_cov: NDArray[np.float64], chunk: int = 4096) -> NDArray[np.float64]:
-        """Diagonal of ``Π H C Hᵀ Π`` at the nodes for a coefficient covariance ``C`` (rad²)."""
+    def surface_variance(self, coef_cov: NDArray[np.float64], chunk: int = 1024) -> NDArray[np.float64]:
+        """Diagonal of ``Π H C Hᵀ Π`` at the nodes for a coefficient covariance ``C`` (rad²).
+
+        Nodes are taken ``chunk`` at a time (row-major, so spatially compact);
+        each chunk only meets the actuators whose influence reaches it.
+        """
+        coef_cov = np.asarray(coef_cov, dtype=float)
+        if coef_cov.shape != (self.n_actuators, self.n_actuators):
+            raise ValueError(f"coef_cov must be {(self.n_actuators, self.n_actuators)}, got {coef_cov.shape}")
         hbar = self.col_sums / self.n
         g = hbar @ coef_cov  # (n_act,)
         const = float(hbar @ g)
         out = np.empty(self.n)
-        Hr = self.H.tocsr()
         for r0 in range(0, self.n, chunk):
             r1 = min(r0 + chunk, self.n)
-            Hc = Hr[r0:r1].toarray()
-            HC = Hc @ coef_cov
-            out[r0:r1] = np.einsum("ij,ij->i", HC, Hc) - 2 * Hc @ g + const
+            sub = self._Hr[r0:r1]
+            used = np.unique(sub.indices)
+            Hc = sub[:, used].toarray()
+            HC = Hc @ coef_cov[np.ix_(used, used)]
+            out[r0:r1] = np.einsum("ij,ij->i", HC, Hc) - 2 * Hc @ g[used] + const
         return out
-
-    def project_covariance(self, node_products, symmetric: bool = True) -> NDArray[np.float64]:
-        """``G Π C Π Gᵀ`` for a node covariance given by ``node_products(X) = C X``.
-
-        ``node_products`` must accept a sparse or dense ``(n_nodes, k)`` matrix.
-        Returns the ``(n_act, n_act)`` coefficient (cross-)covariance; with
-        ``symmetric`` the result is symmetrised against round-off.
-        """
-        Y = node_products(self.H)  # C H
-        m = node_products(np.ones((self.n, 1)))[:, 0]  # C 1
-        Z = Y - np.outer(m, self.col_sums / self.n)  # C Π H
-        raw = self.Ht @ Z - np.outer(self.col_sums, Z.sum(axis=0) / self.n)  # Hᵀ Π C Π H
-        out = cho_solve(self._cho, cho_solve(self._cho, raw).T).T
-        return 0.5 * (out + out.T) if symmetric else out

@@ -153,6 +153,9 @@ class PhaseGrid:
         Nodes per lenslet side ``F``.
     n_side : int
         Nodes across the full square grid.
+    node_offset : float
+        Node ``k`` lies at ``−D/2 + (k + node_offset) h`` (0 on the Fried grids,
+        1/2 on the pixel grids, whose nodes are pixel centres).
     node_index : ndarray (n_nodes, 2)
         (iy, ix) of the nodes in use (those of valid lenslets), row-major.
     """
@@ -162,12 +165,12 @@ class PhaseGrid:
         self.S = parse_discretization(S)
         N, d = telescope.n_lenslets, telescope.pitch
         if self.S == 1:
-            self.kind, self.stride, self.footprint, self.h, self._offset = "fried", 1, 2, d, 0.0
+            self.kind, self.stride, self.footprint, self.h, self.node_offset = "fried", 1, 2, d, 0.0
         elif self.S == "2+1":
-            self.kind, self.stride, self.footprint, self.h, self._offset = "extended_fried", 2, 3, d / 2, 0.0
+            self.kind, self.stride, self.footprint, self.h, self.node_offset = "extended_fried", 2, 3, d / 2, 0.0
         else:
             S_ = int(self.S)
-            self.kind, self.stride, self.footprint, self.h, self._offset = "pixel", S_, S_, d / S_, 0.5
+            self.kind, self.stride, self.footprint, self.h, self.node_offset = "pixel", S_, S_, d / S_, 0.5
         self.n_side = self.stride * (N - 1) + self.footprint
         mask = np.zeros((self.n_side, self.n_side), dtype=bool)
         F, s = self.footprint, self.stride
@@ -185,7 +188,7 @@ class PhaseGrid:
     @property
     def coordinates_1d(self) -> NDArray[np.float64]:
         """Node coordinate along one axis (metres), length ``n_side``."""
-        return -self.telescope.diameter / 2 + (np.arange(self.n_side) + self._offset) * self.h
+        return -self.telescope.diameter / 2 + (np.arange(self.n_side) + self.node_offset) * self.h
 
     @property
     def xy(self) -> NDArray[np.float64]:

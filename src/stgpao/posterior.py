@@ -26,13 +26,13 @@ from functools import cached_property
 from typing import Iterable
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
 from .kernels import Kernel
 from .linalg import CholeskyFactor, factorize
+from .projection import DMProjection
 from .checks import check_finite, check_nonnegative, check_positive
 from .wfs import ShackHartmann
 
@@ -175,23 +175,15 @@ class Predictor:
         self._fitted = True
         return self
 
-    def _project_cross_covariance(self) -> NDArray[np.float64]:
-        """``B = G Π C_*W`` (n_act × 2pM) without forming the node-size ``C_*W``.
+    @cached_property
+    def projection(self) -> DMProjection:
+        """DM-space projections of this predictor's covariances (:mod:`stgpao.projection`)."""
+        return DMProjection(self.tables, self.fit_op)
 
-        ``Hᵀ C_*W`` and ``1ᵀ C_*W`` (the piston term) come from
-        :meth:`CovarianceTables.cross_covariance_products`, which works on the
-        coarse lenslet lattice by FFT; then one small Cholesky solve with
-        ``HᵀH`` per frame.
-        """
-        fit, t = self.fit_op, self.tables
-        n, n_act, M2 = fit.n, fit.n_actuators, self.wfs.n_slopes
-        cols = sp.hstack([fit.H, sp.csc_matrix(np.ones((n, 1)))], format="csc")
-        prods = t.cross_covariance_products([self.target_time - ta for ta in self.times], cols)
-        B = np.empty((n_act, self.n_data))
-        for a, P in enumerate(prods):  # P = [H, 1]ᵀ C_*W(τ_a), (n_act + 1, 2M)
-            rhs = P[:n_act] - np.outer(fit.col_sums, P[n_act] / n)
-            B[:, a * M2 : (a + 1) * M2] = fit.solve_normal(rhs)
-        return B
+    def _project_cross_covariance(self) -> NDArray[np.float64]:
+        """``B = G Π C_*W`` (n_act × 2pM) without forming the node-size ``C_*W``."""
+        taus = [self.target_time - ta for ta in self.times]
+        return np.concatenate(self.projection.cross_covariance(taus), axis=1)
 
     @property
     def whitened_cross_dm(self) -> NDArray[np.float64]:
@@ -213,7 +205,7 @@ class Predictor:
     @cached_property
     def prior_covariance_dm(self) -> NDArray[np.float64]:
         """Prior covariance of the DM coefficients of the (piston-free) target frame, rad²."""
-        return self.fit_op.project_covariance(lambda X: self.tables.node_products(0.0, X))
+        return self.projection.covariance(0.0)
 
     @cached_property
     def posterior_covariance_dm(self) -> NDArray[np.float64]:

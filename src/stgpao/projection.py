@@ -1,0 +1,146 @@
+"""Node covariances projected onto the DM, from stationarity tables (DESIGN.md, core ideas 2 and 3).
+
+The DM-space quantities are ``G Π C_τ Π Gᵀ`` (prior covariance of the DM
+coefficients, ``n_act × n_act``) and ``G Π C_*W(τ)`` (their cross-covariance
+with a frame of slopes, ``n_act × 2M``), with ``G = (HᵀH)⁻¹Hᵀ`` and the piston
+projector ``Π = I − 11ᵀ/n``.  Both need the node-size products ``Hᵀ C_τ H`` and
+``Hᵀ C_*W``.
+
+Every column of ``H`` is one influence template placed at the actuator's base
+node and cut to the nodes in use (:class:`stgpao.dm.DMFit`).  For an
+*interior* actuator, whose template lies wholly on nodes in use, the cut does
+nothing, so the products depend only on displacements:
+
+* ``(Hᵀ C_*W(τ))[a, (α, j)] = S_α,τ(b_a − o_j)``, with
+  ``S_α,τ(D) = Σ_u T[u] U_α,τ(D + u)`` the correlation of the node–slope table
+  ``U`` (:meth:`CovarianceTables.slope_target`) with the template ``T``;
+* ``(Hᵀ C_τ H)[a, b] = Q_τ(b_a − b_b)`` for two interior actuators, with
+  ``Q_τ(D) = Σ_w A(w) K_τ(D + w)`` and ``A`` the template's autocorrelation.
+
+Each table is one FFT correlation per lag.  Only the edge actuators (and the
+piston column ``1``) go through the per-column FFT products of
+:class:`stgpao.covariance.CovarianceTables`; at 40×40 about half of the
+actuators are interior, at 16×16 almost none.  For an interior pair every
+kernel argument is a displacement between two nodes in use, so the tables
+need no kernel values beyond the grid's own lattice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.signal import fftconvolve
+
+from .covariance import CovarianceTables
+from .dm import DMFit
+
+__all__ = ["DMProjection"]
+
+
+def _correlate_valid(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``c[k] = Σ_m x[k + m] y[m]`` for ``0 <= k <= len(x) − len(y)`` (2-D, by FFT)."""
+    return fftconvolve(x, y[::-1, ::-1], mode="valid")
+
+
+class DMProjection:
+    """DM-space prior and cross-covariances of a sensor model, kernel and DM fit.
+
+    Parameters
+    ----------
+    tables : CovarianceTables
+        Tables of the sensor model and kernel.
+    fit : DMFit
+        Least-squares DM fit on the same phase grid.
+    """
+
+    def __init__(self, tables: CovarianceTables, fit: DMFit) -> None:
+        if fit.grid is not tables.grid:
+            raise ValueError("tables and fit must be built on the same PhaseGrid")
+        self.tables = tables
+        self.fit = fit
+        self.interior = np.nonzero(fit.interior)[0]
+        self.edge = np.nonzero(~fit.interior)[0]
+        self._R = fit.template.shape[0] // 2
+
+    # ------------------------------------------------------------- raw products
+    def _edge_columns(self) -> sp.csc_matrix:
+        """``[H_E, 1]``: the edge actuators' columns and the piston column (sparse)."""
+        fit = self.fit
+        return sp.hstack([fit.H[:, self.edge], sp.csc_matrix(np.ones((fit.n, 1)))], format="csc")
+
+    def raw_cross(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
+        """``[H, 1]ᵀ C_*W(τ)`` for each ``τ = t* − t_frame`` (s): ``(n_act + 1, 2M)`` in rad²/m."""
+        t, fit = self.tables, self.fit
+        M = t.wfs.n_lenslets
+        taus = [float(x) for x in taus]
+        edge_prods = t.cross_covariance_products(taus, self._edge_columns())
+        out = []
+        if self.interior.size:
+            off = t.grid.stride * (t.wfs.telescope.n_lenslets - 1)
+            o = t.grid.lenslet_origins()
+            b = fit.base_nodes[self.interior]
+            iy = off + b[:, 0:1] - o[None, :, 0]
+            ix = off + b[:, 1:2] - o[None, :, 1]
+            R = self._R
+        for tau, P in zip(taus, edge_prods):
+            raw = np.empty((fit.n_actuators + 1, 2 * M))
+            raw[self.edge] = P[:-1]
+            raw[-1] = P[-1]
+            if self.interior.size:
+                for k, U in enumerate(t.slope_target(tau)):
+                    S = _correlate_valid(np.pad(U, R), fit.template)  # S[off + D] = S_α,τ(D)
+                    raw[self.interior, k * M : (k + 1) * M] = S[iy, ix]
+            out.append(raw)
+        return out
+
+    def cross_covariance(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
+        """``G Π C_*W(τ)`` for each ``τ`` (s): ``(n_act, 2M)`` in rad²/m."""
+        fit = self.fit
+        n_act = fit.n_actuators
+        return [fit.solve_normal(P[:n_act] - np.outer(fit.col_sums, P[n_act] / fit.n)) for P in self.raw_cross(taus)]
+
+    def raw_covariance(self, tau: float = 0.0) -> NDArray[np.float64]:
+        """``Hᵀ Π C_τ Π H`` (n_act × n_act, rad²) with ``C_τ[i, j] = k(y_i − y_j, τ)``."""
+        t, fit = self.tables, self.fit
+        tau = float(tau)
+        n_act, n = fit.n_actuators, fit.n
+        symmetric = tau == 0.0 or t.kernel.static
+        lags = [tau] if symmetric else [tau, -tau]
+        Ys = t.node_products_many(lags, self._edge_columns())
+        Yp, Ym = Ys[0], Ys[-1]  # C_τ [H_E, 1] and C_−τ [H_E, 1]
+        E = self.edge
+        raw = np.empty((n_act, n_act))
+        raw[:, E] = fit.Ht @ Yp[:, :-1]  # (Hᵀ C_τ H)[:, e]
+        # (Hᵀ C_τ H)[e, :] = (H_aᵀ C_−τ H_e)ᵀ
+        raw[E, :] = raw[:, E].T if symmetric else (fit.Ht @ Ym[:, :-1]).T
+        if self.interior.size:
+            K = t.kernel_table(tau)
+            Eh, R = t.half, self._R
+            A = _correlate_valid(np.pad(fit.template, 2 * R), fit.template)  # A[2R + w]
+            Q = _correlate_valid(np.pad(K, 2 * R), A)  # Q[Eh + D] = Σ_w A(w) K(D + w)
+            b = fit.base_nodes[self.interior]
+            I = self.interior
+            raw[np.ix_(I, I)] = Q[Eh + b[:, 0:1] - b[None, :, 0], Eh + b[:, 1:2] - b[None, :, 1]]
+        c = fit.col_sums
+        m_p, m_m = Yp[:, -1], Ym[:, -1]  # C_τ 1, C_−τ 1
+        raw -= np.outer(c, fit.Ht @ m_m) / n  # c (1ᵀ C_τ H) / n
+        raw -= np.outer(fit.Ht @ m_p, c) / n  # (Hᵀ C_τ 1) cᵀ / n
+        raw += np.outer(c, c) * (m_p.sum() / n**2)
+        return raw
+
+    def covariance(self, tau: float = 0.0, symmetric: bool | None = None) -> NDArray[np.float64]:
+        """``G Π C_τ Π Gᵀ`` (n_act × n_act, rad²): the DM-coefficient (cross-)covariance at lag ``τ`` (s).
+
+        At ``τ = 0`` it is the prior covariance of the DM coefficients of the
+        piston-free phase; it is symmetrised against round-off unless
+        ``symmetric=False`` (default: symmetrise when ``τ = 0``).
+        """
+        fit = self.fit
+        raw = self.raw_covariance(tau)
+        out = fit.solve_normal(fit.solve_normal(raw).T).T
+        if symmetric is None:
+            symmetric = float(tau) == 0.0 or self.tables.kernel.static
+        return 0.5 * (out + out.T) if symmetric else out
