@@ -103,3 +103,15 @@ def test_projection_refuses_a_fit_on_another_grid(medium_telescope, two_layer_at
     fit = DeformableMirror(medium_telescope).fit(ShackHartmann(medium_telescope, 2).grid)
     with pytest.raises(ValueError, match="same PhaseGrid"):
         DMProjection(tables, fit)
+
+
+def test_mirror_symmetries_are_found_only_where_they_hold(medium_telescope, two_layer_atm):
+    wfs = ShackHartmann(medium_telescope, 3)
+    k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
+    proj = DMProjection(CovarianceTables(wfs, k), DeformableMirror(medium_telescope, cutoff=2.0).fit(wfs.grid))
+    gens = proj._mirror_symmetries(0.0)  # isotropic at equal times, centred pupil: both flips and the transpose
+    assert len(gens) == 3
+    for p in gens:
+        assert sorted(p) == list(range(proj.fit.n_actuators)) and np.any(p != np.arange(p.size))
+    # with the wind the lag-τ kernel has none of them (layers at 31° and 200°)
+    assert proj._mirror_symmetries(3e-3) == []

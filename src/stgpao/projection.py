@@ -20,7 +20,9 @@ nothing, so the products depend only on displacements:
 Each table is one FFT correlation per lag.  Only the edge actuators (and the
 piston column ``1``) go through the per-column FFT products of
 :class:`stgpao.covariance.CovarianceTables`; at 40×40 about half of the
-actuators are interior, at 16×16 almost none.  For an interior pair every
+actuators are interior, at 16×16 almost none.  For the symmetric ``C_τ``
+(``τ = 0``), the mirror symmetries of the centred pupil (checked on ``H``
+and on the kernel table) leave one edge actuator in eight to compute.  For an interior pair every
 kernel argument is a displacement between two nodes in use, so the tables
 need no kernel values beyond the grid's own lattice.
 """
@@ -45,6 +47,41 @@ def _correlate_valid(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[
     return fftconvolve(x, y[::-1, ::-1], mode="valid")
 
 
+def _orbit_representatives(members: NDArray[np.intp], gens: list[NDArray[np.intp]], n: int) -> NDArray[np.intp]:
+    """The smallest index of each orbit of ``members`` under the permutations ``gens`` (of ``range(n)``)."""
+    if not gens:
+        return members
+    parent = np.arange(n)
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for p in gens:
+        for a in members:
+            ra, rb = root(a), root(int(p[a]))
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    return np.unique([root(a) for a in members])
+
+
+def _fill_orbits(raw: NDArray[np.float64], reps: NDArray[np.intp], gens: list[NDArray[np.intp]]) -> None:
+    """Complete the columns of each orbit from its representative: ``raw[p, p[a]] = raw[:, a]``."""
+    known = np.zeros(raw.shape[1], dtype=bool)
+    known[reps] = True
+    todo = list(reps)
+    while todo:
+        a = todo.pop()
+        for p in gens:
+            b = int(p[a])
+            if not known[b]:
+                raw[p, b] = raw[:, a]
+                known[b] = True
+                todo.append(b)
+
+
 class DMProjection:
     """DM-space prior and cross-covariances of a sensor model, kernel and DM fit.
 
@@ -66,17 +103,17 @@ class DMProjection:
         self._R = fit.template.shape[0] // 2
 
     # ------------------------------------------------------------- raw products
-    def _edge_columns(self) -> sp.csc_matrix:
-        """``[H_E, 1]``: the edge actuators' columns and the piston column (sparse)."""
+    def _columns(self, actuators: NDArray[np.intp]) -> sp.csc_matrix:
+        """``[H_a, 1]``: some actuators' columns of ``H`` and the piston column (sparse)."""
         fit = self.fit
-        return sp.hstack([fit.H[:, self.edge], sp.csc_matrix(np.ones((fit.n, 1)))], format="csc")
+        return sp.hstack([fit.H[:, actuators], sp.csc_matrix(np.ones((fit.n, 1)))], format="csc")
 
     def raw_cross(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
         """``[H, 1]ᵀ C_*W(τ)`` for each ``τ = t* − t_frame`` (s): ``(n_act + 1, 2M)`` in rad²/m."""
         t, fit = self.tables, self.fit
         M = t.wfs.n_lenslets
         taus = [float(x) for x in taus]
-        edge_prods = t.cross_covariance_products(taus, self._edge_columns())
+        edge_prods = t.cross_covariance_products(taus, self._columns(self.edge))
         out = []
         if self.interior.size:
             off = t.grid.stride * (t.wfs.telescope.n_lenslets - 1)
@@ -102,18 +139,64 @@ class DMProjection:
         n_act = fit.n_actuators
         return [fit.solve_normal(P[:n_act] - np.outer(fit.col_sums, P[n_act] / fit.n)) for P in self.raw_cross(taus)]
 
+    def _mirror_symmetries(self, tau: float) -> list[NDArray[np.intp]]:
+        """Actuator permutations of the pupil's mirror symmetries that leave ``H`` and ``C_τ`` unchanged.
+
+        Candidates are the reflections ``y → −y``, ``x → −x`` and ``x ↔ y`` of
+        the centred grid.  One is kept if it maps the nodes in use and the
+        actuators onto themselves, ``H`` onto itself (to 1e-12) and the kernel
+        table ``K_τ`` onto itself (to 1e-12 of its maximum): then
+        ``(Hᵀ C_τ H)[g b, g a] = (Hᵀ C_τ H)[b, a]``.
+        """
+        fit, g = self.fit, self.tables.grid
+        K = self.tables.kernel_table(tau)
+        node_id = np.full((g.n_side, g.n_side), -1, dtype=np.intp)
+        node_id[g.node_index[:, 0], g.node_index[:, 1]] = np.arange(g.n_nodes)
+        ai = fit.dm.actuator_index
+        na = fit.dm.n_across
+        act_id = np.full((na, na), -1, dtype=np.intp)
+        act_id[ai[:, 0], ai[:, 1]] = np.arange(len(ai))
+        candidates = {
+            "flip_y": (lambda y, x, n: (n - 1 - y, x), K[::-1, :]),
+            "flip_x": (lambda y, x, n: (y, n - 1 - x), K[:, ::-1]),
+            "transpose": (lambda y, x, n: (x, y), K.T),
+        }
+        H = fit.H.tocsr()
+        out = []
+        for f, Kg in candidates.values():
+            if np.max(np.abs(Kg - K)) > 1e-12 * np.max(np.abs(K)):
+                continue
+            pn = node_id[f(g.node_index[:, 0], g.node_index[:, 1], g.n_side)]
+            pa = act_id[f(ai[:, 0], ai[:, 1], na)]
+            if (pn < 0).any() or (pa < 0).any():
+                continue
+            diff = H[pn][:, pa] - H
+            if diff.nnz and np.max(np.abs(diff.data)) > 1e-12 * np.max(np.abs(H.data)):
+                continue
+            out.append(pa)
+        return out
+
     def raw_covariance(self, tau: float = 0.0) -> NDArray[np.float64]:
-        """``Hᵀ Π C_τ Π H`` (n_act × n_act, rad²) with ``C_τ[i, j] = k(y_i − y_j, τ)``."""
+        """``Hᵀ Π C_τ Π H`` (n_act × n_act, rad²) with ``C_τ[i, j] = k(y_i − y_j, τ)``.
+
+        Where ``C_τ`` is symmetric (``τ = 0`` or a static kernel) only one edge
+        actuator per orbit of the pupil's mirror symmetries is computed (up to
+        8-fold fewer FFT products); the other columns are its permutations.
+        """
         t, fit = self.tables, self.fit
         tau = float(tau)
         n_act, n = fit.n_actuators, fit.n
         symmetric = tau == 0.0 or t.kernel.static
-        lags = [tau] if symmetric else [tau, -tau]
-        Ys = t.node_products_many(lags, self._edge_columns())
-        Yp, Ym = Ys[0], Ys[-1]  # C_τ [H_E, 1] and C_−τ [H_E, 1]
         E = self.edge
+        gens = self._mirror_symmetries(tau) if symmetric else []
+        reps = _orbit_representatives(E, gens, n_act)
+        lags = [tau] if symmetric else [tau, -tau]
+        Ys = t.node_products_many(lags, self._columns(reps))
+        Yp, Ym = Ys[0], Ys[-1]  # C_τ [H_reps, 1] and C_−τ [H_reps, 1]
         raw = np.empty((n_act, n_act))
-        raw[:, E] = fit.Ht @ Yp[:, :-1]  # (Hᵀ C_τ H)[:, e]
+        raw[:, reps] = fit.Ht @ Yp[:, :-1]  # (Hᵀ C_τ H)[:, e]
+        if gens:
+            _fill_orbits(raw, reps, gens)
         # (Hᵀ C_τ H)[e, :] = (H_aᵀ C_−τ H_e)ᵀ
         raw[E, :] = raw[:, E].T if symmetric else (fit.Ht @ Ym[:, :-1]).T
         if self.interior.size:
