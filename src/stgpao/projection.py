@@ -64,7 +64,7 @@ def _orbit_representatives(members: NDArray[np.intp], gens: list[NDArray[np.intp
             ra, rb = root(a), root(int(p[a]))
             if ra != rb:
                 parent[max(ra, rb)] = min(ra, rb)
-    return np.unique([root(a) for a in members])
+    return np.unique(np.array([root(a) for a in members], dtype=np.intp))
 
 
 def _fill_orbits(raw: NDArray[np.float64], reps: NDArray[np.intp], gens: list[NDArray[np.intp]]) -> None:
@@ -94,8 +94,12 @@ class DMProjection:
     """
 
     def __init__(self, tables: CovarianceTables, fit: DMFit) -> None:
-        if fit.grid is not tables.grid:
-            raise ValueError("tables and fit must be built on the same PhaseGrid")
+        a, b = fit.grid, tables.grid
+        same = a is b or (
+            a.S == b.S and a.h == b.h and a.n_side == b.n_side and np.array_equal(a.node_index, b.node_index)
+        )
+        if not same:
+            raise ValueError("tables and fit must be built on the same PhaseGrid (same telescope and discretization S)")
         self.tables = tables
         self.fit = fit
         self.interior = np.nonzero(fit.interior)[0]
