@@ -91,7 +91,11 @@ class Phase:
 
 
 def git_commit() -> dict[str, Any]:
-    """``git rev-parse HEAD`` of the checkout and whether the tree has local changes."""
+    """``git rev-parse HEAD`` of the checkout and whether the tree has local changes.
+
+    Changes under ``benchmarks/results/`` (where the committed results are
+    written) do not count: they are the output, not the code that ran.
+    """
     def run(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=20).stdout.strip()
@@ -99,7 +103,7 @@ def git_commit() -> dict[str, Any]:
             return ""
 
     head = run("rev-parse", "HEAD")
-    dirty = bool(run("status", "--porcelain", "--untracked-files=no"))
+    dirty = bool(run("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results"))
     return {"sha": head or None, "dirty": dirty}
 
 
