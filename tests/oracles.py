@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stgpao.kernels import FrozenFlowKernel, Kernel, WindAveragedKernel
 from stgpao.posterior import Predictor
 from stgpao.wfs import ShackHartmann
 
@@ -31,3 +32,10 @@ def state_space(pred: Predictor):
     R = (C_post @ Ab.T @ Cn_inv)[p * n :]
     Pi = np.eye(n) - 1.0 / n
     return Pi @ C_post[p * n :, p * n :] @ Pi, Pi @ R, C
+
+
+def prior_kernel(prior: str, atmosphere, n_angles: int = 16) -> Kernel:
+    """FF-GP (``"ff"``) or WAFF-GP (``"waff"``, ``n_angles`` directions) of an atmosphere."""
+    if prior == "ff":
+        return FrozenFlowKernel.from_atmosphere(atmosphere)
+    return WindAveragedKernel.from_atmosphere(atmosphere, n_angles=n_angles)

@@ -12,18 +12,14 @@ from stgpao.kernels import FrozenFlowKernel, SpatialKernel, WindAveragedKernel
 from stgpao.posterior import Predictor, parse_lags
 from stgpao.wfs import ShackHartmann
 
-from oracles import dense_prior, state_space
+from oracles import dense_prior, prior_kernel, state_space
 
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])
 @pytest.mark.parametrize("prior", ["ff", "waff"])
 def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, S)
-    k = (
-        FrozenFlowKernel.from_atmosphere(two_layer_atm)
-        if prior == "ff"
-        else WindAveragedKernel.from_atmosphere(two_layer_atm, n_angles=16)
-    )
+    k = prior_kernel(prior, two_layer_atm, n_angles=16)
     pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20).fit()
     C_post, R, C = state_space(pred)
     assert np.linalg.cond(C) < 1e10  # the oracle itself is trustworthy

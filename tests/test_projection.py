@@ -8,12 +8,12 @@ import pytest
 from stgpao.covariance import CovarianceTables
 from stgpao.dm import DeformableMirror
 from stgpao.geometry import Telescope
-from stgpao.kernels import FrozenFlowKernel, WindAveragedKernel
+from stgpao.kernels import FrozenFlowKernel
 from stgpao.posterior import Predictor
 from stgpao.projection import DMProjection
 from stgpao.wfs import ShackHartmann
 
-from oracles import state_space
+from oracles import prior_kernel, state_space
 
 
 @pytest.fixture
@@ -78,11 +78,7 @@ def test_table_projection_equals_dense_projection(S, exposure, medium_telescope,
 @pytest.mark.parametrize("S, prior", [(1, "ff"), ("2+1", "waff")])
 def test_dm_space_with_interior_actuators_equals_state_space(S, prior, medium_telescope, two_layer_atm):
     wfs = ShackHartmann(medium_telescope, S)
-    k = (
-        FrozenFlowKernel.from_atmosphere(two_layer_atm)
-        if prior == "ff"
-        else WindAveragedKernel.from_atmosphere(two_layer_atm, n_angles=12)
-    )
+    k = prior_kernel(prior, two_layer_atm, n_angles=12)
     dm = DeformableMirror(medium_telescope, cutoff=2.0)
     pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20, dm=dm).fit()
     assert pred.projection.interior.size >= 4
