@@ -1,0 +1,330 @@
+"""Telemetry files: recorded (or simulated) Shack–Hartmann slopes, DM commands and, optionally, the truth.
+
+One HDF5 layout (documented in ``docs/telemetry.md``)::
+
+    /slopes                    float64 (T, 2M) rad/m, frame = [s_x of the M valid lenslets, s_y]
+    attrs dt_s                 frame period, s
+    attrs config               JSON of the system sections [telescope], [wfs], [dm] (TOML schema)
+    attrs loop                 "open" or "closed"
+    attrs stgpao_version
+    /dm_commands               float64 (T, n_actuators) rad, the command in force at each frame (closed loop)
+    attrs delay_frames         loop delay in frames (closed loop)
+    /truth                     optional group (simulated telemetry only; a fit never reads it)
+        attrs atmosphere       JSON of the [atmosphere] section that made the data (explicit layers)
+        attrs wfs              JSON {"snr": ...}
+        attrs noise_variance   slope-noise variance σ², rad²/m²
+        /truth/dm_coefficients float64 (T, n_actuators) rad, DM fit G Π φ_t of each frame's true phase
+
+A frame (row of ``slopes``) holding any NaN is a dropout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..atmosphere import Atmosphere
+from ..files import atomic_path, jsonable, software_version
+from ..system import AOSystem
+
+__all__ = ["Telemetry", "write_telemetry", "read_telemetry", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
+
+#: The configuration sections a telemetry file carries (the system, not the atmosphere).
+SYSTEM_SECTIONS: tuple[str, ...] = ("telescope", "wfs", "dm")
+#: Accepted values of the ``loop`` attribute.
+LOOPS: tuple[str, ...] = ("open", "closed")
+
+
+def _system_config(config: Any) -> dict[str, dict[str, Any]]:
+    """Validate the system sections of ``config`` and return them (defaults filled in)."""
+    from ..config import validate_config
+
+    if not isinstance(config, dict):
+        raise ValueError(f"config must be a table of the sections {list(SYSTEM_SECTIONS)}, got {type(config).__name__}")
+    extra = sorted(set(config) - set(SYSTEM_SECTIONS))
+    if extra:
+        raise ValueError(f"config holds sections {extra}; a telemetry config holds only {list(SYSTEM_SECTIONS)}")
+    cfg = validate_config({k: dict(v) if isinstance(v, dict) else v for k, v in config.items()})
+    return {k: cfg[k] for k in SYSTEM_SECTIONS}
+
+
+def _counts(config: dict[str, dict[str, Any]]) -> tuple[int, int]:
+    """(slopes per frame 2M, DM actuators) of the system a config describes."""
+    from ..dm import DeformableMirror
+    from ..geometry import Telescope
+
+    tel = Telescope(**config["telescope"])
+    dm = DeformableMirror(tel, config["dm"]["coupling"], config["dm"]["cutoff"])
+    return 2 * tel.n_valid, dm.n_actuators
+
+
+def _frames_array(name: str, value: Any, n_frames: int | None, width: int, unit: str) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a numeric array, got {type(value).__name__}") from None
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be 2-D (frames, {unit}), got shape {arr.shape}")
+    if arr.shape[1] != width:
+        raise ValueError(f"{name} has {arr.shape[1]} {unit} per frame but the config's system has {width}")
+    if n_frames is not None and arr.shape[0] != n_frames:
+        raise ValueError(f"{name} has {arr.shape[0]} frames but slopes has {n_frames}")
+    return arr
+
+
+@dataclass
+class Telemetry:
+    """Wavefront-sensor telemetry of one AO system.
+
+    Parameters
+    ----------
+    slopes : ndarray (T, 2M)
+        Slopes in rad/m; each frame ``[s_x of the M valid lenslets, s_y]`` in
+        :class:`~stgpao.wfs.ShackHartmann` valid-lenslet order.  A row holding
+        any NaN is a dropout.
+    dt : float
+        Frame period in seconds.
+    config : dict
+        The system sections ``telescope``, ``wfs``, ``dm`` in the TOML schema
+        (:mod:`stgpao.config`); missing keys take the defaults.
+    loop : "open" or "closed"
+        Open-loop slopes see the whole turbulent phase; closed-loop slopes see
+        the residual after the DM (``dm_commands``).
+    dm_commands : ndarray (T, n_actuators) or None
+        Closed loop: the DM command in force at each frame, rad (the DM
+        surface is ``H c``, :class:`~stgpao.dm.DMFit`).
+    delay_frames : float or None
+        Closed loop: the loop delay in frames.
+    truth : dict or None
+        Simulated telemetry: ``{"atmosphere": <[atmosphere] section with
+        explicit layers>, "wfs": {"snr": ...}, "noise_variance": σ²}``
+        (σ² in rad²/m²).  A fit never reads it.
+    truth_dm : ndarray (T, n_actuators) or None
+        Simulated telemetry: DM-space coefficients ``G Π φ_t`` of each frame's
+        true (open-loop) phase, rad, for evaluation only.
+    """
+
+    slopes: NDArray[np.float64]
+    dt: float
+    config: dict[str, dict[str, Any]]
+    loop: str = "open"
+    dm_commands: NDArray[np.float64] | None = None
+    delay_frames: float | None = None
+    truth: dict[str, Any] | None = None
+    truth_dm: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        self.config = _system_config(self.config)
+        n_slopes, n_act = _counts(self.config)
+        self.slopes = _frames_array("slopes", self.slopes, None, n_slopes, "slopes")
+        if self.slopes.shape[0] < 1:
+            raise ValueError("slopes must hold at least one frame, got 0")
+        T = self.slopes.shape[0]
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float, np.floating, np.integer)):
+            raise ValueError(f"dt must be a frame period > 0 in seconds, got {self.dt!r}")
+        self.dt = float(self.dt)
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a frame period > 0 in seconds, got {self.dt!r}")
+        if self.loop not in LOOPS:
+            raise ValueError(f"loop must be one of {list(LOOPS)}, got {self.loop!r}")
+        if self.loop == "closed":
+            if self.dm_commands is None:
+                raise ValueError("closed-loop telemetry needs dm_commands (the DM command in force at each frame)")
+            if self.delay_frames is None:
+                raise ValueError("closed-loop telemetry needs delay_frames (the loop delay in frames)")
+        if self.dm_commands is not None:
+            self.dm_commands = _frames_array("dm_commands", self.dm_commands, T, n_act, "actuators")
+            if not np.all(np.isfinite(self.dm_commands)):
+                raise ValueError("dm_commands must be finite (a dropout is marked in slopes only)")
+        if self.delay_frames is not None:
+            d = float(self.delay_frames)
+            if not (math.isfinite(d) and d >= 0):
+                raise ValueError(f"delay_frames must be a number of frames >= 0, got {self.delay_frames!r}")
+            self.delay_frames = d
+        if self.truth is not None:
+            if not isinstance(self.truth, dict) or not {"atmosphere", "wfs", "noise_variance"} <= set(self.truth):
+                raise ValueError("truth must be a dict with keys 'atmosphere', 'wfs' and 'noise_variance'")
+            nv = float(self.truth["noise_variance"])
+            if not (math.isfinite(nv) and nv >= 0):
+                raise ValueError(f"truth noise_variance must be >= 0 rad²/m², got {self.truth['noise_variance']!r}")
+        if self.truth_dm is not None:
+            self.truth_dm = _frames_array("truth_dm", self.truth_dm, T, n_act, "actuators")
+
+    @property
+    def n_frames(self) -> int:
+        """Frames ``T``."""
+        return int(self.slopes.shape[0])
+
+    @property
+    def n_slopes(self) -> int:
+        """Slopes per frame ``2M``."""
+        return int(self.slopes.shape[1])
+
+    @property
+    def dropouts(self) -> NDArray[np.bool_]:
+        """(T,) True for frames holding any NaN slope."""
+        return np.isnan(self.slopes).any(axis=1)
+
+
+def write_telemetry(path: str | os.PathLike, tel: Telemetry) -> Path:
+    """Atomically write ``tel`` to an HDF5 file in the layout of this module; return the path."""
+    import h5py
+
+    if not isinstance(tel, Telemetry):
+        raise ValueError(f"tel must be a Telemetry, got {type(tel).__name__}")
+    big = {"compression": "gzip", "shuffle": True} if tel.slopes.size > 65536 else {}
+    with atomic_path(path, suffix=".h5") as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("slopes", data=tel.slopes, **big)
+            f.attrs["dt_s"] = tel.dt
+            f.attrs["config"] = json.dumps(jsonable(tel.config))
+            f.attrs["loop"] = tel.loop
+            f.attrs["stgpao_version"] = software_version()
+            if tel.dm_commands is not None:
+                f.create_dataset("dm_commands", data=tel.dm_commands, **big)
+            if tel.delay_frames is not None:
+                f.attrs["delay_frames"] = tel.delay_frames
+            if tel.truth is not None:
+                g = f.create_group("truth")
+                g.attrs["atmosphere"] = json.dumps(jsonable(tel.truth["atmosphere"]))
+                g.attrs["wfs"] = json.dumps(jsonable(tel.truth["wfs"]))
+                g.attrs["noise_variance"] = float(tel.truth["noise_variance"])
+                if tel.truth_dm is not None:
+                    g.create_dataset("dm_coefficients", data=tel.truth_dm, **big)
+    return Path(path)
+
+
+def _attr_json(name: str, raw: Any) -> Any:
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    try:
+        return json.loads(raw)
+    except (TypeError, json.JSONDecodeError):
+        raise ValueError(f"attribute '{name}' is not valid JSON") from None
+
+
+def read_telemetry(path: str | os.PathLike) -> Telemetry:
+    """Read and validate a telemetry file written by :func:`write_telemetry` (or by hand in its layout).
+
+    Raises
+    ------
+    ValueError
+        Naming the file and the problem: missing or not HDF5, a missing
+        dataset or attribute, a bad ``loop``, a closed-loop file without
+        ``dm_commands``/``delay_frames``, shapes that do not match the
+        config's system (slope or actuator count, frame count).
+    """
+    import h5py
+
+    p = Path(path)
+    where = f"telemetry file {str(p)!r}"
+    if not p.is_file():
+        raise ValueError(f"{where} does not exist")
+    if not h5py.is_hdf5(p):
+        raise ValueError(f"{where} is not an HDF5 file")
+    try:
+        with h5py.File(p, "r") as f:
+            for name in ("dt_s", "config", "loop"):
+                if name not in f.attrs:
+                    raise ValueError(f"missing root attribute '{name}'")
+            if "slopes" not in f or not isinstance(f["slopes"], h5py.Dataset):
+                raise ValueError("missing dataset 'slopes'")
+            loop = f.attrs["loop"]
+            loop = loop.decode() if isinstance(loop, bytes) else str(loop)
+            if loop not in LOOPS:
+                raise ValueError(f"attribute 'loop' must be one of {list(LOOPS)}, got {loop!r}")
+            kw: dict[str, Any] = {
+                "slopes": f["slopes"][()],
+                "dt": f.attrs["dt_s"].item() if hasattr(f.attrs["dt_s"], "item") else f.attrs["dt_s"],
+                "config": _attr_json("config", f.attrs["config"]),
+                "loop": loop,
+            }
+            if loop == "closed":
+                if "dm_commands" not in f:
+                    raise ValueError("closed-loop file without dataset 'dm_commands' (the DM command at each frame)")
+                if "delay_frames" not in f.attrs:
+                    raise ValueError("closed-loop file without attribute 'delay_frames'")
+            if "dm_commands" in f:
+                kw["dm_commands"] = f["dm_commands"][()]
+            if "delay_frames" in f.attrs:
+                kw["delay_frames"] = float(f.attrs["delay_frames"])
+            if "truth" in f:
+                g = f["truth"]
+                for name in ("atmosphere", "wfs", "noise_variance"):
+                    if name not in g.attrs:
+                        raise ValueError(f"group 'truth' lacks attribute '{name}'")
+                kw["truth"] = {
+                    "atmosphere": _attr_json("truth/atmosphere", g.attrs["atmosphere"]),
+                    "wfs": _attr_json("truth/wfs", g.attrs["wfs"]),
+                    "noise_variance": float(g.attrs["noise_variance"]),
+                }
+                if "dm_coefficients" in g:
+                    kw["truth_dm"] = g["dm_coefficients"][()]
+        return Telemetry(**kw)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"{where} cannot be read as HDF5: {exc}") from None
+
+
+def system_from_telemetry(
+    tel: Telemetry, atmosphere: Atmosphere | dict[str, Any] | None = None, **overrides: Any
+) -> AOSystem:
+    """The :class:`~stgpao.system.AOSystem` of a telemetry file's config.
+
+    Parameters
+    ----------
+    tel : Telemetry
+    atmosphere : Atmosphere, dict or None
+        The atmosphere to put in the system: an :class:`~stgpao.atmosphere.Atmosphere`,
+        or an ``[atmosphere]`` config section (e.g. ``tel.truth["atmosphere"]``
+        or a fit's).  Its ``dt`` must be the file's frame period (a dict
+        without ``dt`` takes it).  ``None`` uses the default (paper) atmosphere
+        at the file's ``dt``: a placeholder for the geometry, sensor and DM,
+        not an estimate of the turbulence.
+    **overrides :
+        :class:`~stgpao.system.AOSystem` fields to replace (e.g. ``snr``, ``S``).
+    """
+    from ..config import build_system, validate_config
+
+    if not isinstance(tel, Telemetry):
+        raise ValueError(f"tel must be a Telemetry, got {type(tel).__name__}")
+    cfg_in: dict[str, Any] = {k: dict(v) for k, v in tel.config.items()}
+    atm_obj: Atmosphere | None = None
+    if atmosphere is None:
+        cfg_in["atmosphere"] = {"dt": tel.dt}
+    elif isinstance(atmosphere, Atmosphere):
+        atm_obj = atmosphere
+        cfg_in["atmosphere"] = {"dt": tel.dt}
+    elif isinstance(atmosphere, dict):
+        sec = dict(atmosphere)
+        sec["layers"] = [dict(lay) for lay in sec.get("layers", [])]
+        sec.setdefault("dt", tel.dt)
+        cfg_in["atmosphere"] = sec
+    else:
+        raise ValueError(f"atmosphere must be an Atmosphere, an [atmosphere] config table or None, got {type(atmosphere).__name__}")
+    cfg = validate_config(cfg_in)
+    if not math.isclose(float(cfg["atmosphere"]["dt"]), tel.dt, rel_tol=1e-9):
+        raise ValueError(f"atmosphere dt {cfg['atmosphere']['dt']!r} s differs from the telemetry frame period {tel.dt!r} s")
+    system = build_system(cfg)
+    if atm_obj is not None:
+        if not math.isclose(atm_obj.dt, tel.dt, rel_tol=1e-9):
+            raise ValueError(f"atmosphere dt {atm_obj.dt!r} s differs from the telemetry frame period {tel.dt!r} s")
+        overrides = {"atmosphere": atm_obj, **overrides}
+    if overrides:
+        fields = {f.name for f in dataclasses.fields(AOSystem)}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise ValueError(f"unknown AOSystem override(s) {bad}; accepted: {sorted(fields)}")
+        if "S" in overrides and "noise_S" not in overrides:
+            overrides["noise_S"] = None  # σ² follows the new discretization, as in the constructor
+        system = dataclasses.replace(system, **overrides)
+    return system
