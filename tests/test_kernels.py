@@ -50,7 +50,7 @@ def test_lattice_equals_point_evaluation(kind, two_layer_atm):
     atm = two_layer_atm
     k = {
         "ff": FrozenFlowKernel.from_atmosphere(atm),
-        "waff": WindAveragedKernel.from_atmosphere(atm, n_angles=12, speed_spread=2.0, n_speeds=3),
+        "waff": WindAveragedKernel.from_atmosphere(atm, speed="mean_speed", n_angles=12, speed_spread=2.0, n_speeds=3),
         "sgp": SpatialKernel.from_atmosphere(atm),
         "sum": FrozenFlowKernel.from_atmosphere(atm, [0]) + WindAveragedKernel.from_atmosphere(atm, [1]),
     }[kind]

@@ -116,3 +116,20 @@ def test_greedy_beats_latest_frames(quick):
             assert s["chosen"] == s["candidates"][int(np.argmin(s["relative_target"]))]
         # consistent with the history sweep of the same system
         assert b["relative_error_latest"] == pytest.approx(b["history_relative"][4], rel=1e-9)
+
+
+@pytest.mark.parametrize("key", ["snr100", "snr4"])
+def test_full_size_waff_gain_lies_in_the_papers_range(key):
+    """Sec. 5.2 at the paper's size (S = 8, 16x16 lenslets, p = 5, delay 2): the WAFF-GP DM-space gain.
+
+    WAFF-GP at the paper's |v_avg|, the magnitude of the Cn²-weighted mean wind velocity.
+    """
+    from stgpao.experiments.paper_setup import PAPER
+    from stgpao.experiments.variance import SNRS
+    from stgpao.system import paper_system
+
+    system = paper_system(S=8, snr=SNRS[key])
+    hold = system.hold_baseline(delay=2.0, phase_space=False)
+    waff = system.predictor("waff", lags=5, delay=2.0, phase_space=False)
+    lo, hi = PAPER["variance"]["gain_dm"]["waff"][key]
+    assert lo <= np.median(hold.budget_variance_dm / waff.posterior_variance_dm) <= hi

@@ -57,7 +57,12 @@ def _cmd_config(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from .experiments.reproduce import run
 
-    results = run(args.experiment, Path(args.out), quick=args.quick, progress=not args.no_progress)
+    speed = args.waff_speed
+    try:
+        speed = float(speed)
+    except ValueError:
+        pass  # a named reading; run() checks it
+    results = run(args.experiment, Path(args.out), quick=args.quick, progress=not args.no_progress, waff_speed=speed)
     print(f"stgpao reproduce {args.experiment} -> {args.out}")
     print(json.dumps(results.get("headline", {}), indent=2))
     return 0
@@ -106,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("experiment", choices=["variance", "discretization", "history", "greedy", "all"])
     rep.add_argument("--out", required=True, help="output folder")
     rep.add_argument("--quick", action="store_true", help="reduced size for tests (under a minute)")
+    rep.add_argument(
+        "--waff-speed",
+        default="vector_mean",
+        help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind velocity|, default), mean_speed, or m/s",
+    )
     rep.add_argument("--no-progress", action="store_true")
     rep.set_defaults(func=_cmd_reproduce)
 

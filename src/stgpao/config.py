@@ -9,7 +9,8 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional)
     [model]       priors (list of "ff", "waff", "sgp", "mix"), history (int) or lags (list),
-                  delay (frames), n_angles, speed_spread (m/s), n_speeds, ff_layers (list)
+                  delay (frames), speed ("vector_mean", "mean_speed" or m/s: the WAFF-GP speed),
+                  n_angles, speed_spread (m/s), n_speeds, ff_layers (list)
 
 Unknown sections or keys, and bad values, raise ``ValueError`` naming them.
 """
@@ -25,6 +26,7 @@ from typing import Any
 
 from .atmosphere import PAPER_LAYERS, Atmosphere, Layer
 from .geometry import Telescope, parse_discretization
+from .kernels import check_waff_speed
 from .posterior import parse_lags
 from .system import PRIORS, AOSystem
 
@@ -118,6 +120,10 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         parse_lags(lags if lags else cfg["model"]["history"])
     except ValueError as exc:
         raise ValueError(f"config key 'model.{'lags' if lags else 'history'}': {exc}") from None
+    try:
+        cfg["model"]["speed"] = check_waff_speed(cfg["model"]["speed"])
+    except ValueError as exc:
+        raise ValueError(f"config key 'model.speed': {exc}") from None
     if cfg["model"]["delay"] < 0:
         raise ValueError(f"config key 'model.delay' must be >= 0 frames, got {cfg['model']['delay']!r}")
     return cfg
@@ -179,6 +185,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         speed_spread=m["speed_spread"],
         n_speeds=m["n_speeds"],
         ff_layers=tuple(ff_layers),
+        waff_speed=m["speed"],
     )
 
 

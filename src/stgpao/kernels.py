@@ -13,6 +13,7 @@ matrices are built (DESIGN.md, core idea 2).
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Sequence
 
 import numpy as np
@@ -26,6 +27,9 @@ __all__ = [
     "SpatialKernel",
     "FrozenFlowKernel",
     "WindAveragedKernel",
+    "WAFF_SPEED_READINGS",
+    "waff_speed",
+    "check_waff_speed",
     "SumKernel",
     "ScaledKernel",
 ]
@@ -43,6 +47,87 @@ def _radial_lattice(radial, h: float, half: int) -> NDArray[np.float64]:
     uniq, inv = np.unique(r2, return_inverse=True)
     vals = radial(np.sqrt(uniq.astype(np.float64)) * h)
     return vals[inv].reshape(r2.shape)
+
+
+def _layer_indices(atm: Atmosphere, layers: Sequence[int] | None) -> list[int]:
+    idx = list(range(len(atm.layers))) if layers is None else [int(i) for i in layers]
+    if not idx or any(i < 0 or i >= len(atm.layers) for i in idx):
+        raise ValueError(f"layers must be indices in 0..{len(atm.layers) - 1}, got {layers!r}")
+    return idx
+
+
+#: Named readings of the WAFF-GP speed ``|v_avg|`` (besides a number in m/s).
+WAFF_SPEED_READINGS: tuple[str, ...] = ("vector_mean", "mean_speed")
+
+#: Below this fraction of the mean speed the vector-mean speed draws a warning.
+_LOW_VECTOR_MEAN = 0.05
+
+
+def check_waff_speed(speed: str | float) -> str | float:
+    """Return ``speed`` if it is a WAFF-GP speed reading or a finite number >= 0 (m/s)."""
+    if isinstance(speed, str):
+        if speed in WAFF_SPEED_READINGS:
+            return speed
+    elif not isinstance(speed, bool) and isinstance(speed, (int, float, np.floating, np.integer)):
+        v = float(speed)
+        if math.isfinite(v) and v >= 0:
+            return v
+    raise ValueError(
+        f"speed must be one of {list(WAFF_SPEED_READINGS)!r} or a finite number >= 0 (m/s), got {speed!r}"
+    )
+
+
+def waff_speed(
+    atm: Atmosphere, layers: Sequence[int] | None = None, speed: str | float = "vector_mean"
+) -> tuple[float, str]:
+    """The WAFF-GP speed ``|v_avg|`` (m/s) of an atmosphere's layers, and its reading.
+
+    Parameters
+    ----------
+    atm : Atmosphere
+    layers : sequence of int, optional
+        Layer indices (default: all), weighted by their Cn² fractions ``w_l``.
+    speed : "vector_mean", "mean_speed" or float
+        * ``"vector_mean"`` (default): ``|Σ w_l v_l| / Σ w_l``, the magnitude of
+          the Cn²-weighted mean wind velocity vector.  The paper randomizes
+          the direction ``θ = v_avg / |v_avg|`` of this vector, so this is its
+          ``|v_avg|`` (7.05 m/s for the paper's seven layers).
+        * ``"mean_speed"``: ``Σ w_l |v_l| / Σ w_l``, the Cn²-weighted mean of the
+          speeds (9.26 m/s for the paper's layers).
+        * a finite number >= 0: that speed in m/s, reading ``"given"``.
+
+    Returns
+    -------
+    (float, str)
+        The speed in m/s and the reading (``"vector_mean"``, ``"mean_speed"``
+        or ``"given"``).
+
+    Notes
+    -----
+    Opposite winds of equal weight give a vector mean of 0: WAFF-GP then
+    reduces to a static prior, without temporal decorrelation from the wind.
+    When the vector mean is below 5 % of the mean speed a ``UserWarning``
+    says so; ``"mean_speed"`` or a number with a ``speed_spread`` then
+    describe such an atmosphere better.
+    """
+    speed = check_waff_speed(speed)
+    idx = _layer_indices(atm, layers)
+    if not isinstance(speed, str):
+        return float(speed), "given"
+    w = atm.weights[idx]
+    mean_speed = float(np.sum(w * np.array([atm.layers[i].speed for i in idx])) / np.sum(w))
+    if speed == "mean_speed":
+        return mean_speed, "mean_speed"
+    vector_mean = float(np.hypot(*(w @ atm.velocities[idx])) / np.sum(w))
+    if vector_mean < _LOW_VECTOR_MEAN * mean_speed:
+        warnings.warn(
+            f"the Cn²-weighted mean wind velocity is {vector_mean:.3g} m/s, below 5 % of the mean speed "
+            f"({mean_speed:.3g} m/s): WAFF-GP at this speed is nearly static; consider "
+            "speed='mean_speed' or a given speed with a speed_spread",
+            UserWarning,
+            stacklevel=3,
+        )
+    return vector_mean, "vector_mean"
 
 
 class Kernel:
@@ -172,9 +257,7 @@ class FrozenFlowKernel(Kernel):
     @classmethod
     def from_atmosphere(cls, atm: Atmosphere, layers: Sequence[int] | None = None) -> "FrozenFlowKernel":
         """FF-GP of an atmosphere, optionally of a subset of its layers (by index)."""
-        idx = list(range(len(atm.layers))) if layers is None else [int(i) for i in layers]
-        if not idx or any(i < 0 or i >= len(atm.layers) for i in idx):
-            raise ValueError(f"layers must be indices in 0..{len(atm.layers) - 1}, got {layers!r}")
+        idx = _layer_indices(atm, layers)
         return cls(atm.r0, atm.outer_scales[idx], atm.weights[idx], atm.velocities[idx])
 
     def __call__(self, dx, dy, tau=0.0):
@@ -245,18 +328,49 @@ class WindAveragedKernel(Kernel):
         if self.speed_spread > self.speed:
             raise ValueError(f"speed_spread must be <= speed ({self.speed}), got {speed_spread!r}")
         self.n_speeds = check_int("n_speeds", n_speeds, 1)
+        #: How ``speed`` was obtained: "given", or a reading of :func:`waff_speed`.
+        self.speed_reading: str = "given"
 
     @classmethod
     def from_atmosphere(
-        cls, atm: Atmosphere, layers: Sequence[int] | None = None, **kwargs
+        cls,
+        atm: Atmosphere,
+        layers: Sequence[int] | None = None,
+        speed: str | float = "vector_mean",
+        **kwargs,
     ) -> "WindAveragedKernel":
-        """WAFF-GP at the Cn²-weighted mean speed of the atmosphere (or of a subset of layers)."""
-        idx = list(range(len(atm.layers))) if layers is None else [int(i) for i in layers]
-        if not idx or any(i < 0 or i >= len(atm.layers) for i in idx):
-            raise ValueError(f"layers must be indices in 0..{len(atm.layers) - 1}, got {layers!r}")
-        w = atm.weights[idx]
-        speeds = np.array([atm.layers[i].speed for i in idx])
-        return cls(atm.r0, atm.L0, float(np.sum(w * speeds) / np.sum(w)), weight=float(np.sum(w)), **kwargs)
+        """WAFF-GP of an atmosphere (or of a subset of its layers) at the speed ``|v_avg|``.
+
+        Parameters
+        ----------
+        atm : Atmosphere
+        layers : sequence of int, optional
+            Layer indices averaged into this kernel (default: all); its
+            weight is their summed Cn² fraction.
+        speed : "vector_mean", "mean_speed" or float
+            How ``|v_avg|`` is read (see :func:`waff_speed`): the magnitude
+            of the Cn²-weighted mean wind velocity (default, the paper's
+            reading), the Cn²-weighted mean of the speeds, or a number in
+            m/s (>= 0) used as is.  The reading is kept as
+            ``speed_reading`` and recorded by :meth:`to_dict`.
+        **kwargs
+            ``n_angles``, ``speed_spread``, ``n_speeds`` of the constructor.
+
+        Notes
+        -----
+        The mean velocity vector can be much shorter than the typical speed:
+        two layers of equal weight with opposite winds give ``|v_avg| = 0``,
+        where WAFF-GP is a static prior with no temporal decorrelation from
+        the wind (every past frame counts as the present one).  A
+        ``UserWarning`` is issued when the vector mean is below 5 % of the
+        mean speed; use ``speed="mean_speed"``, or a number with a
+        ``speed_spread``, for such atmospheres.
+        """
+        v, reading = waff_speed(atm, layers, speed)
+        idx = _layer_indices(atm, layers)
+        k = cls(atm.r0, atm.L0, v, weight=float(np.sum(atm.weights[idx])), **kwargs)
+        k.speed_reading = reading
+        return k
 
     def _speed_nodes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if self.speed_spread == 0.0 or self.n_speeds == 1:
@@ -298,6 +412,7 @@ class WindAveragedKernel(Kernel):
             "r0": self.r0,
             "L0": self.L0,
             "speed": self.speed,
+            "speed_reading": self.speed_reading,
             "weight": self.weight,
             "n_angles": self.n_angles,
             "speed_spread": self.speed_spread,

@@ -11,7 +11,7 @@ from .baseline import HoldBaseline
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
-from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
+from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
 from .posterior import Predictor
 from .checks import check_choice, check_int, check_nonnegative, check_positive
 from .wfs import ShackHartmann
@@ -43,6 +43,11 @@ class AOSystem:
         Slope averaging over the exposure (see :mod:`stgpao.wfs`).
     n_angles, speed_spread, n_speeds :
         WAFF-GP quadrature and speed spread (m/s).
+    waff_speed : "vector_mean", "mean_speed" or float
+        WAFF-GP speed ``|v_avg|`` (of the ``"waff"`` prior and of the WAFF
+        part of ``"mix"``): the magnitude of the Cn²-weighted mean wind
+        velocity (default), the Cn²-weighted mean speed, or a number in m/s
+        (see :func:`stgpao.kernels.waff_speed`).
     ff_layers : sequence of int
         Layers modelled as frozen flow in the ``"mix"`` prior (the rest is WAFF).
     """
@@ -60,6 +65,7 @@ class AOSystem:
     speed_spread: float = 0.0
     n_speeds: int = 5
     ff_layers: Sequence[int] = (0,)
+    waff_speed: str | float = "vector_mean"
 
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
@@ -68,6 +74,10 @@ class AOSystem:
         check_nonnegative("exposure_time", self.exposure_time)
         check_int("exposure_substeps", self.exposure_substeps, 1)
         check_int("n_angles", self.n_angles, 1)
+        try:
+            self.waff_speed = check_waff_speed(self.waff_speed)
+        except ValueError as exc:
+            raise ValueError(f"waff_speed: {exc}") from None
         self._wfs: dict = {}
         self._tables: dict = {}
         self._fits: dict = {}
@@ -97,7 +107,9 @@ class AOSystem:
         key = ("kernel", prior)
         if key not in self._tables:
             atm = self.atmosphere
-            waff = dict(n_angles=self.n_angles, speed_spread=self.speed_spread, n_speeds=self.n_speeds)
+            waff = dict(
+                speed=self.waff_speed, n_angles=self.n_angles, speed_spread=self.speed_spread, n_speeds=self.n_speeds
+            )
             if prior == "ff":
                 k: Kernel = FrozenFlowKernel.from_atmosphere(atm)
             elif prior == "waff":
@@ -184,7 +196,14 @@ class AOSystem:
             "speed_spread": self.speed_spread,
             "n_speeds": self.n_speeds,
             "ff_layers": list(self.ff_layers),
+            "waff_speed": self.waff_speed,
+            "waff_speed_m_s": self.waff_speed_m_s,
         }
+
+    @property
+    def waff_speed_m_s(self) -> float:
+        """The speed (m/s) the ``"waff"`` prior uses, from ``waff_speed``."""
+        return float(self.kernel("waff").speed)
 
 
 def paper_system(S: Discretization = 4, snr: float = 100.0, **kwargs) -> AOSystem:

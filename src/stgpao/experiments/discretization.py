@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from ..files import save_figure
 from ..simulate import sample_data_and_target
-from .paper_setup import PAPER, make_system, nm2, s_key
+from .paper_setup import PAPER, make_system, nm2, s_key, waff_record
 
 __all__ = ["compute", "DISCRETIZATIONS"]
 
@@ -34,11 +34,16 @@ DISCRETIZATIONS = (1, "2+1", 4, 6, 8)
 MODELS = ("ff", "waff")
 
 
-def compute(out: Path, quick: bool = False, progress: bool = True, seed: int = 20240607) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays)."""
+def compute(
+    out: Path, quick: bool = False, progress: bool = True, seed: int = 20240607, waff_speed: str | float = "vector_mean"
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays).
+
+    ``waff_speed`` is the WAFF-GP speed reading (:func:`stgpao.kernels.waff_speed`).
+    """
     n_draws = 200 if quick else 2000
     snr, delay, lags = 100.0, 2.0, 5
-    system = make_system(quick, 8, snr, noise_S=8)
+    system = make_system(quick, 8, snr, noise_S=8, waff_speed=waff_speed)
     fit8 = system.dm_fit(8)
     Q = (fit8.Ht @ fit8.H).toarray() - np.outer(fit8.col_sums, fit8.col_sums) / fit8.n
     n_nodes = fit8.n
@@ -51,7 +56,7 @@ def compute(out: Path, quick: bool = False, progress: bool = True, seed: int = 2
     bar.update()
     res: dict[str, Any] = {
         "setup": {"truth": "FF-GP (the atmosphere) at S = 8", "snr": snr, "noise_defined_at_S": 8, "delay_frames": delay,
-                  "p": lags, "n_draws": n_draws, "seed": seed, "quick": quick,
+                  "p": lags, "n_draws": n_draws, "seed": seed, "quick": quick, **waff_record(system),
                   "rms": "RMS over the S=8 nodes of the piston-free DM surface of c* - R_S W, per draw (nm)"},
         "rms_nm": {m: {} for m in MODELS},
         "rms_nm_std": {m: {} for m in MODELS},

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from ..design import DesignEvaluator, greedy_selection, history_sweep, latest_frames_equivalent
 from ..files import save_figure
-from .paper_setup import PAPER, make_system
+from .paper_setup import PAPER, make_system, waff_record
 
 __all__ = ["compute", "MODELS"]
 
@@ -100,8 +100,13 @@ def _phase_space_check(system, prior: str, designs: dict[str, list[int]], K: int
     return out
 
 
-def compute(out: Path, quick: bool = False, progress: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays)."""
+def compute(
+    out: Path, quick: bool = False, progress: bool = True, waff_speed: str | float = "vector_mean"
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays).
+
+    ``waff_speed`` is the WAFF-GP speed reading (:func:`stgpao.kernels.waff_speed`).
+    """
     S, delay, n_frames, K = 4, 2.0, 5, 18
     cases = [("main", 100.0, 2e-3)] + ([] if quick else [("snr4", 4.0, 2e-3), ("dt1ms", 100.0, 1e-3)])
     per_case = 1 + sum(K - k for k in range(1, n_frames)) + 2 * (n_frames - 1) * (K - n_frames)
@@ -113,7 +118,8 @@ def compute(out: Path, quick: bool = False, progress: bool = True) -> tuple[dict
     }
     arrays: dict[str, Any] = {}
     for case, snr, dt in cases:
-        system = make_system(quick, S, snr, dt=dt)
+        system = make_system(quick, S, snr, dt=dt, waff_speed=waff_speed)
+        res["setup"].update(waff_record(system))
         for prior in MODELS:
             bar.set_postfix_str(f"{case} {prior}")
             block, arr = _one(system, prior, n_frames, K, delay, bar)

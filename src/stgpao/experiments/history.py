@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from ..design import DesignEvaluator, history_sweep
 from ..files import save_figure
-from .paper_setup import PAPER, make_system
+from .paper_setup import PAPER, make_system, waff_record
 
 __all__ = ["compute", "SNRS", "MODELS"]
 
@@ -27,8 +27,13 @@ SNRS = {"snr100": 100.0, "snr4": 4.0}
 MODELS = ("ff", "waff")
 
 
-def compute(out: Path, quick: bool = False, progress: bool = True, max_frames: int = 16) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays)."""
+def compute(
+    out: Path, quick: bool = False, progress: bool = True, max_frames: int = 16, waff_speed: str | float = "vector_mean"
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment; write its figure into ``out``; return (JSON block, HDF5 arrays).
+
+    ``waff_speed`` is the WAFF-GP speed reading (:func:`stgpao.kernels.waff_speed`).
+    """
     S, delay = 4, 2.0
     res: dict[str, Any] = {
         "setup": {"S": S, "delay_frames": delay, "max_frames": max_frames, "quick": quick,
@@ -42,7 +47,8 @@ def compute(out: Path, quick: bool = False, progress: bool = True, max_frames: i
     bar = tqdm(jobs, desc="history", unit="sweep", disable=not progress)
     for prior, key in bar:
         bar.set_postfix_str(f"{prior} {key}")
-        system = make_system(quick, S, SNRS[key])
+        system = make_system(quick, S, SNRS[key], waff_speed=waff_speed)
+        res["setup"].update(waff_record(system))
         ev = DesignEvaluator(system, prior, delay=delay)
         sw = history_sweep(ev, max_frames)
         res["relative"][prior][key] = sw.relative.tolist()

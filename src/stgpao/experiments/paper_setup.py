@@ -20,7 +20,7 @@ from ..atmosphere import paper_atmosphere
 from ..geometry import Discretization, Telescope, paper_telescope
 from ..system import AOSystem
 
-__all__ = ["PAPER", "QUICK_TELESCOPE", "make_system", "nm2", "stats", "s_key", "Timer"]
+__all__ = ["PAPER", "QUICK_TELESCOPE", "make_system", "waff_record", "nm2", "stats", "s_key", "Timer"]
 
 #: The paper's reported values (sec. 5.2–5.4 and DESIGN.md), stored beside ours.
 PAPER: dict[str, Any] = {
@@ -56,6 +56,11 @@ def make_system(quick: bool, S: Discretization, snr: float, dt: float = 2e-3, **
     """The paper's AO system (or the reduced quick one) at discretization ``S``, slope S/N ``snr``, frame period ``dt`` (s)."""
     tel = Telescope(**QUICK_TELESCOPE) if quick else paper_telescope()
     return AOSystem(telescope=tel, atmosphere=paper_atmosphere(dt=dt), S=S, snr=snr, **kwargs)
+
+
+def waff_record(system: AOSystem) -> dict[str, Any]:
+    """The WAFF-GP speed a system uses, for result records: ``waff_speed_m_s`` and ``waff_speed_reading``."""
+    return {"waff_speed_m_s": system.waff_speed_m_s, "waff_speed_reading": system.kernel("waff").speed_reading}
 
 
 def nm2(system: AOSystem, var_rad2: NDArray[np.float64] | float) -> NDArray[np.float64]:

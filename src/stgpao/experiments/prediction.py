@@ -88,7 +88,10 @@ def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True, 
         "noise_variance_rad2_per_m2": sysm.noise_variance,
         "tau0_s": sysm.atmosphere.tau0,
         "effective_wind_speed_m_s": sysm.atmosphere.effective_wind_speed,
+        "waff_speed_m_s": sysm.waff_speed_m_s,
+        "waff_speed_reading": sysm.kernel("waff").speed_reading,
     }
+    summary["kernels"] = {p: sysm.kernel(p).to_dict() for p in priors}
 
     # ---- figures
     figs = []
@@ -112,6 +115,8 @@ def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True, 
         "dm": {"actuator_xy_m": sysm.dm.actuator_xy},
         "lags": np.asarray(lags),
         "delay_frames": delay,
+        "waff_speed_m_s": sysm.waff_speed_m_s,
+        "waff_speed_reading": sysm.kernel("waff").speed_reading,
         "elapsed_s": elapsed,
     }
     if fits:

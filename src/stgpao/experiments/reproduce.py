@@ -18,6 +18,7 @@ from typing import Any
 from threadpoolctl import threadpool_limits
 
 from ..files import software_version, write_hdf5, write_json
+from ..kernels import check_waff_speed
 from . import discretization, greedy, history, variance
 from .paper_setup import PAPER, QUICK_TELESCOPE, Timer
 
@@ -73,7 +74,9 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
     return h
 
 
-def run(experiment: str, out: Path, quick: bool = False, progress: bool = True) -> dict[str, Any]:
+def run(
+    experiment: str, out: Path, quick: bool = False, progress: bool = True, waff_speed: str | float = "vector_mean"
+) -> dict[str, Any]:
     """Run one experiment (or ``"all"``) and write ``out/results.json``, ``out/results.h5`` and figures.
 
     Parameters
@@ -87,6 +90,10 @@ def run(experiment: str, out: Path, quick: bool = False, progress: bool = True) 
         grid in ``variance``, fewer draws; seconds) for the tests.
     progress : bool
         Show tqdm progress bars.
+    waff_speed : "vector_mean", "mean_speed" or float
+        The WAFF-GP speed ``|v_avg|`` (see :func:`stgpao.kernels.waff_speed`):
+        the magnitude of the Cn²-weighted mean wind velocity (default, the
+        paper's), the Cn²-weighted mean speed, or a number in m/s.
 
     Returns
     -------
@@ -96,6 +103,10 @@ def run(experiment: str, out: Path, quick: bool = False, progress: bool = True) 
     accepted = list(EXPERIMENTS) + ["all"]
     if not isinstance(experiment, str) or experiment not in accepted:
         raise ValueError(f"experiment must be one of {accepted!r}, got {experiment!r}")
+    try:
+        waff_speed = check_waff_speed(waff_speed)
+    except ValueError as exc:
+        raise ValueError(f"waff_speed: {exc}") from None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(EXPERIMENTS) if experiment == "all" else [experiment]
@@ -107,12 +118,13 @@ def run(experiment: str, out: Path, quick: bool = False, progress: bool = True) 
     with threadpool_limits(1 if quick else None):
         for name in names:
             t = Timer()
-            results[name], arrays[name] = EXPERIMENTS[name](out, quick=quick, progress=progress)
+            results[name], arrays[name] = EXPERIMENTS[name](out, quick=quick, progress=progress, waff_speed=waff_speed)
             elapsed[name] = t.elapsed
     config = {
         "experiment": experiment,
         "quick": quick,
         "system": "paper (tables 1-2)" if not quick else {"telescope": QUICK_TELESCOPE, "atmosphere": "paper"},
+        "waff_speed": waff_speed,
         "setups": {n: results[n].get("setup", {}) for n in names},
     }
     results["headline"] = headline(results)

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..files import save_figure
-from .paper_setup import PAPER, make_system, nm2, stats
+from .paper_setup import PAPER, make_system, nm2, stats, waff_record
 
 __all__ = ["compute", "SNRS"]
 
@@ -71,8 +71,13 @@ def _maps_for(system, delay: float, lags: int) -> dict[str, Any]:
     return out
 
 
-def compute(out: Path, quick: bool = False, progress: bool = True) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Run the experiment; write its figures into ``out``; return (JSON block, HDF5 arrays)."""
+def compute(
+    out: Path, quick: bool = False, progress: bool = True, waff_speed: str | float = "vector_mean"
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Run the experiment; write its figures into ``out``; return (JSON block, HDF5 arrays).
+
+    ``waff_speed`` is the WAFF-GP speed reading (:func:`stgpao.kernels.waff_speed`).
+    """
     S = 4 if quick else 8
     delay, lags = 2.0, 5
     S_study = [] if quick else [4, 6]
@@ -95,7 +100,8 @@ def compute(out: Path, quick: bool = False, progress: bool = True) -> tuple[dict
     grid = None
     for S_, key in bar:
         bar.set_postfix_str(f"S={S_} {key}")
-        system = make_system(quick, S_, SNRS[key])
+        system = make_system(quick, S_, SNRS[key], waff_speed=waff_speed)
+        res["setup"].update(waff_record(system))
         m = _maps_for(system, delay, lags)
         if S_ != S:
             res.setdefault("gain_dm_vs_S", {}).setdefault(f"S{S_}", {})[key] = {
