@@ -9,6 +9,8 @@ from stgpao.atmosphere import Atmosphere, Layer, structure_function
 from stgpao.geometry import Telescope
 from stgpao.system import AOSystem
 
+from oracles import dense_joint
+
 
 @pytest.fixture(scope="module")
 def small_system():
@@ -36,14 +38,31 @@ def test_budget_and_exact_hold_error(small_system):
     # reconstruct-and-hold is never better than the optimal predictor from the same frame
     assert np.all(hb.exact_variance_dm >= ff.posterior_variance_dm * (1 - 1e-9))
     assert np.all(hb.exact_variance_phase >= ff.posterior_variance_phase * (1 - 1e-9))
-    # the budget drops a cross term: it differs from the exact error, but by a modest amount
-    rel = np.sum(hb.budget_variance_dm) / np.sum(hb.exact_variance_dm)
-    assert rel != pytest.approx(1.0, abs=1e-6)
-    assert 0.8 < rel < 1.25
     # holding for zero frames leaves only the spatial posterior
     hb0 = sysm.hold_baseline(delay=0.0)
     np.testing.assert_allclose(hb0.exact_variance_dm, hb0.spatial.posterior_variance_dm, rtol=1e-8)
-    np.testing.assert_allclose(hb0.temporal_variance_dm, 0.0, atol=1e-9)
+
+
+def test_budget_terms_and_the_dropped_cross_term_equal_the_dense_ones(small_system):
+    # error of hold: Π φ(τ) − R w(0) = Δ + e0 with Δ = Π (φ(τ) − φ(0)), e0 = Π φ(0) − R w(0).
+    # The budget is Var Δ + Var e0; the exact error adds X + Xᵀ, X = Cov(Δ, e0) =
+    # Π (C_τ0 − C_00) (Π − Aᵀ Rᵀ), here from the hand-written kernel and stencil.
+    hb = small_system.hold_baseline(delay=2.0)
+    C, Ab, _ = dense_joint(hb.truth)  # nodes at t = 0 (the frame), then at t = τ (the target)
+    n = hb.wfs.grid.n_nodes
+    A = Ab[:, :n]
+    Pi = np.eye(n) - 1.0 / n
+    C00, Ct0 = C[:n, :n], C[n:, :n]
+    fit = hb.truth.fit_op
+    G = fit.project(np.eye(n))
+    temporal = G @ Pi @ (2 * C00 - Ct0 - Ct0.T) @ Pi @ G.T
+    scale = np.abs(G @ Pi @ C00 @ Pi @ G.T).max()  # the terms cancel from this size; FFT round-off ~1e-9 of it
+    np.testing.assert_allclose(hb.temporal_covariance_dm, temporal, rtol=0, atol=1e-8 * scale)
+    X = Pi @ (Ct0 - C00) @ (Pi - A.T @ hb.spatial.reconstructor_phase().T)
+    cross = fit.surface_variance(G @ (X + X.T) @ G.T)
+    np.testing.assert_allclose(hb.exact_variance_dm - hb.budget_variance_dm, cross, rtol=0, atol=1e-8 * scale)
+    # the cross term is not negligible: a few per cent of the total here
+    assert abs(cross.sum()) > 0.01 * hb.exact_variance_dm.sum()
 
 
 def test_prediction_gain_ordering(small_system):

@@ -135,3 +135,10 @@ def test_coefficient_space_target(system):
     assert ev.target([0, 2]) == pytest.approx(float(np.sqrt(np.trace(p.posterior_covariance_dm))), rel=1e-9)
     with pytest.raises(ValueError, match="space"):
         DesignEvaluator(system, "ff", space="pupil")
+
+
+def test_an_older_single_frame_predicts_worse(system):
+    # lag ℓ is the frame at t = −ℓ Δt, so predicting 2 frames ahead from lag ℓ spans (2 + ℓ) Δt:
+    # the expected error grows with ℓ (were lags counted forward it would shrink up to ℓ = 2)
+    traces = [system.predictor("ff", lags=[lag], delay=2.0).a_optimality_dm() for lag in range(4)]
+    assert np.all(np.diff(traces) > 0), traces

@@ -62,3 +62,14 @@ def test_factor_solves(rng):
     x = rng.normal(size=(3, 25))
     np.testing.assert_allclose(f.matmul_lower(x), x @ np.linalg.cholesky(A), rtol=1e-10)
     assert f.logdet() == pytest.approx(np.linalg.slogdet(A)[1])
+
+
+def test_blocked_cholesky_block_widths() -> None:
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((300, 300))
+    A = X @ X.T + 300 * np.eye(300)
+    L = np.linalg.cholesky(A)
+    for block in (1, 37, 128, 300):
+        a = np.tril(A).copy()
+        assert cholesky_inplace(a, tile=100, block=block) == 0
+        assert np.allclose(np.tril(a), L, rtol=0, atol=1e-12 * np.abs(L).max())

@@ -12,7 +12,7 @@ from stgpao.kernels import FrozenFlowKernel, SpatialKernel, WindAveragedKernel
 from stgpao.posterior import Predictor, parse_lags
 from stgpao.wfs import ShackHartmann
 
-from oracles import dense_prior, prior_kernel, state_space
+from oracles import dense_error_covariance, dense_prior, prior_kernel, state_space
 
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])
@@ -100,24 +100,35 @@ def test_adding_a_past_frame_never_increases_the_trace(lags, extra, delay):
     assert np.sum(b.posterior_variance_phase) <= np.sum(a.posterior_variance_phase) * (1 + 1e-10)
 
 
-def test_predict_applies_the_reconstructor(tiny_telescope, atm, rng):
+def test_predict_is_the_state_space_posterior_mean(tiny_telescope, two_layer_atm, rng):
     wfs = ShackHartmann(tiny_telescope, 4)
-    pred = Predictor(wfs, FrozenFlowKernel.from_atmosphere(atm), lags=2, dt=atm.dt, snr=50)
+    pred = Predictor(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, snr=50)
     W = rng.normal(size=(3, pred.n_data))
-    np.testing.assert_allclose(pred.predict(W), W @ pred.reconstructor_dm().T)
+    _, R, _ = state_space(pred)  # the paper's reconstructor, from the hand-written kernel and stencil
+    G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
+    ref = W @ (G @ R).T
+    np.testing.assert_allclose(pred.predict(W), ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
     R32 = pred.reconstructor_dm(np.float32)
     assert R32.dtype == np.float32 and np.allclose(R32, pred.reconstructor_dm(), rtol=1e-6, atol=1e-6 * abs(R32).max())
     with pytest.raises(ValueError, match="slopes"):
         pred.predict(W[:, :-1])
 
 
-def test_error_of_the_optimal_estimator_is_the_posterior(tiny_telescope, atm):
+def test_error_of_another_estimator_equals_the_dense_error(tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, 4)
-    ff = Predictor(wfs, FrozenFlowKernel.from_atmosphere(atm), lags=2, dt=atm.dt, snr=50)
-    np.testing.assert_allclose(ff.error_covariance_dm(ff.reconstructor_dm()), ff.posterior_covariance_dm, atol=1e-12)
-    waff = Predictor(wfs, WindAveragedKernel.from_atmosphere(atm), lags=2, dt=atm.dt, noise_variance=ff.noise_variance)
+    ff = Predictor(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, snr=50)
+    waff = Predictor(
+        wfs, WindAveragedKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, noise_variance=ff.noise_variance
+    )
+    # Cov(G Π φ* − R W) for the WAFF-GP reconstructor under the FF-GP truth, from the dense joint prior
+    G = ff.fit_op.project(np.eye(wfs.grid.n_nodes))
+    E = dense_error_covariance(ff, waff.reconstructor_phase())
+    ref = G @ E @ G.T
+    got = ff.error_covariance_dm(waff.reconstructor_dm())
+    np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
+    np.testing.assert_allclose(ff.error_variance_phase(waff.reconstructor_phase()), np.diag(E), rtol=1e-8)
     # a mis-specified prior is worse under the true model
-    assert np.trace(ff.error_covariance_dm(waff.reconstructor_dm())) > np.trace(ff.posterior_covariance_dm)
+    assert np.trace(got) > np.trace(ff.posterior_covariance_dm)
 
 
 @pytest.mark.parametrize(
