@@ -8,6 +8,8 @@ import pytest
 from stgpao.atmosphere import Atmosphere, Layer, paper_atmosphere, structure_function, von_karman_covariance
 from stgpao.kernels import FrozenFlowKernel, SpatialKernel, WindAveragedKernel
 
+from oracles import atmosphere_layers, frozen_flow_covariance
+
 
 def test_one_layer_integer_pixel_shift_equals_shifted_spatial_kernel():
     h, half = 0.05, 12
@@ -57,7 +59,9 @@ def test_lattice_equals_point_evaluation(kind, two_layer_atm):
     h, half, tau = 0.1, 7, 4e-3
     v = np.arange(-half, half + 1) * h
     DX, DY = np.meshgrid(v, v, indexing="xy")
-    np.testing.assert_allclose(k.lattice(h, half, tau), k(DX, DY, tau), rtol=1e-12)
+    # FF-GP against the hand-written frozen-flow kernel (its lattice is its own point evaluation)
+    ref = frozen_flow_covariance(DX, DY, tau, atm.r0, atmosphere_layers(atm)) if kind == "ff" else k(DX, DY, tau)
+    np.testing.assert_allclose(k.lattice(h, half, tau), ref, rtol=1e-12)
 
 
 def test_waff_quadrature_converges_in_n_angles():
