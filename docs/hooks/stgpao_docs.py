@@ -1,0 +1,190 @@
+"""MkDocs hook: pages generated at build time from the repository, so nothing is copied by hand.
+
+* the home page from ``README.md``, ``REPRODUCTION.md`` and the benchmarks'
+  ``benchmarks/README.md`` as pages, their links mapped onto the site;
+* the CLI reference rendered from ``stgpao.cli.build_parser()`` and the help
+  of every subcommand;
+* one API page per module (mkdocstrings), including the optional subpackages
+  (``stgpao.telemetry``, ``stgpao.estimation``) when they exist;
+* each tutorial script in ``docs/tutorials/`` as a page: its docstring as
+  text, then the code.
+
+Optional pages (telemetry docs, tutorials) join the navigation only when
+their files exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import posixpath
+import re
+from pathlib import Path
+
+from mkdocs.structure.files import File
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: Site page → repository file it is made from (pages outside ``docs/``).
+COPIED = {"index.md": "README.md", "REPRODUCTION.md": "REPRODUCTION.md", "benchmarks.md": "benchmarks/README.md"}
+
+#: API reference: (module, title), in navigation order; missing modules are skipped.
+API_MODULES = [
+    ("stgpao", "stgpao (top level)"),
+    ("stgpao.system", "system"),
+    ("stgpao.config", "config"),
+    ("stgpao.atmosphere", "atmosphere"),
+    ("stgpao.kernels", "kernels"),
+    ("stgpao.geometry", "geometry"),
+    ("stgpao.wfs", "wfs"),
+    ("stgpao.dm", "dm"),
+    ("stgpao.covariance", "covariance"),
+    ("stgpao.projection", "projection"),
+    ("stgpao.posterior", "posterior"),
+    ("stgpao.baseline", "baseline"),
+    ("stgpao.design", "design"),
+    ("stgpao.simulate", "simulate"),
+    ("stgpao.linalg", "linalg"),
+    ("stgpao.files", "files"),
+    ("stgpao.telemetry", "telemetry"),
+    ("stgpao.estimation", "estimation"),
+]
+
+#: Optional hand-written pages: (title, file under docs/).
+OPTIONAL_PAGES = [("Telemetry files", "telemetry.md"), ("Fitting telemetry", "telemetry-fit.md")]
+
+
+def _module_exists(name: str) -> bool:
+    rel = Path("src", *name.split("."))
+    return (ROOT / rel.with_suffix(".py")).is_file() or (ROOT / rel / "__init__.py").is_file()
+
+
+def _tutorials() -> list[Path]:
+    return sorted(p for p in (ROOT / "docs" / "tutorials").glob("*.py") if not p.name.startswith("_"))
+
+
+def _tutorial_title(path: Path) -> str:
+    doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or path.stem
+    return doc.strip().splitlines()[0].rstrip(".")
+
+
+# ------------------------------------------------------------------ navigation
+def on_config(config, **kwargs):
+    nav = config["nav"]
+    extra = [{title: name} for title, name in OPTIONAL_PAGES if (ROOT / "docs" / name).is_file()]
+    tutorials = [{_tutorial_title(p): f"tutorials/{p.stem}.md"} for p in _tutorials()]
+    api = [{title: f"api/{mod}.md"} for mod, title in API_MODULES if _module_exists(mod)]
+    for i, entry in enumerate(nav):
+        key = next(iter(entry)) if isinstance(entry, dict) else None
+        if key == "Tutorials":
+            nav[i] = {"Tutorials": tutorials}
+        elif key == "API reference":
+            nav[i] = {"API reference": api}
+        elif key == "Telemetry":
+            nav[i] = {"Telemetry": extra} if extra else None
+    config["nav"] = [e for e in nav if e is not None and not (isinstance(e, dict) and not next(iter(e.values())))]
+    return config
+
+
+# ------------------------------------------------------------------- generated
+def _cli_reference() -> str:
+    os.environ["COLUMNS"] = "100"  # argparse wraps to the terminal width: make the page reproducible
+    from stgpao.cli import build_parser
+
+    parser = build_parser()
+    parts = [
+        "# Command line",
+        "",
+        "Generated from the `stgpao` argument parser at build time (`stgpao --help`, `stgpao COMMAND --help`).",
+        "Errors in the input are reported on one line and the command exits with status 2.",
+        "",
+        "```text",
+        parser.format_help().rstrip(),
+        "```",
+    ]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                parts += ["", f"## stgpao {name}", "", "```text", sub.format_help().rstrip(), "```"]
+    return "\n".join(parts) + "\n"
+
+
+def _api_page(module: str, title: str) -> str:
+    return f"# {title}\n\n::: {module}\n"
+
+
+def _tutorial_page(path: Path) -> str:
+    text = path.read_text(encoding="utf-8")
+    tree = ast.parse(text)
+    doc = ast.get_docstring(tree) or ""
+    code = text
+    if doc and tree.body and isinstance(tree.body[0], ast.Expr):
+        code = "\n".join(text.splitlines()[tree.body[0].end_lineno :]).lstrip("\n")
+    lines = doc.strip().splitlines()
+    head = f"# {lines[0].rstrip('.')}" if lines else f"# {path.stem}"
+    body = "\n".join(lines[1:]).strip()
+    src = f"docs/tutorials/{path.name}"
+    return f"{head}\n\n{body}\n\nThe script is `{src}` in the repository:\n\n```python\n{code.rstrip()}\n```\n"
+
+
+def on_files(files, config, **kwargs):
+    def add(uri: str, content: str) -> None:
+        if files.get_file_from_path(uri) is not None:
+            files.remove(files.get_file_from_path(uri))
+        files.append(File.generated(config, uri, content=content))
+
+    for page, source in COPIED.items():
+        add(page, (ROOT / source).read_text(encoding="utf-8"))
+    add("cli.md", _cli_reference())
+    for mod, title in API_MODULES:
+        if _module_exists(mod):
+            add(f"api/{mod}.md", _api_page(mod, title))
+    for path in _tutorials():
+        add(f"tutorials/{path.stem}.md", _tutorial_page(path))
+    return files
+
+
+# ----------------------------------------------------------------------- links
+_LINK = re.compile(r"(\]\()([^)\s]+)(\))")
+
+
+def _repository_path(page_uri: str) -> str:
+    """Where the page's markdown lives in the repository."""
+    if page_uri in COPIED:
+        return COPIED[page_uri]
+    if page_uri.startswith("tutorials/"):
+        return "docs/" + page_uri[:-3] + ".py"
+    return "docs/" + page_uri
+
+
+def _site_page(repo_path: str) -> str | None:
+    for page, source in COPIED.items():
+        if source == repo_path:
+            return page
+    if repo_path.startswith("docs/"):
+        rest = repo_path[len("docs/") :]
+        if rest.startswith("tutorials/") and rest.endswith(".py"):
+            return rest[:-3] + ".md"
+        return rest
+    return None
+
+
+def on_page_markdown(markdown, page, config, files, **kwargs):
+    """Rewrite repository-relative links (as GitHub shows them) into links between site pages."""
+    here_repo = posixpath.dirname(_repository_path(page.file.src_uri))
+    here_site = posixpath.dirname(page.file.src_uri)
+
+    def fix(m: re.Match) -> str:
+        target = m.group(2)
+        if re.match(r"^[a-z]+:", target) or target.startswith(("#", "/")):
+            return m.group(0)
+        path, _, anchor = target.partition("#")
+        repo = posixpath.normpath(posixpath.join(here_repo, path))
+        site = _site_page(repo)
+        if site is None:
+            return m.group(0)
+        rel = posixpath.relpath(site, here_site or ".")
+        return f"{m.group(1)}{rel}{'#' + anchor if anchor else ''}{m.group(3)}"
+
+    return _LINK.sub(fix, markdown)

@@ -1,0 +1,41 @@
+"""The tutorials run on quick sizes and tell the physics they claim; the docs hook renders the CLI."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def _load(path: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paper_system_tutorial_quick(tmp_path: Path, capsys) -> None:
+    tut = _load(DOCS / "tutorials" / "paper_system.py", "tutorial_paper_system")
+    res = tut.main(["--quick", "--out", str(tmp_path)])
+    # FF-GP knows every layer's wind, WAFF-GP only a speed: both beat reconstruct-and-hold, FF-GP most
+    assert res["gains"]["ff"] > res["gains"]["waff"] > 1.0
+    assert Path(res["figure"]).is_file() and Path(res["figure"]).stat().st_size > 1000
+    assert res["greedy"][0] == 0 and len(set(res["greedy"])) == 3
+    assert "median gain over S-GP" in capsys.readouterr().out
+
+
+def test_cli_reference_lists_every_subcommand() -> None:
+    pytest.importorskip("mkdocs")
+    from stgpao.cli import build_parser
+
+    hook = _load(DOCS / "hooks" / "stgpao_docs.py", "stgpao_docs_hook")
+    page = hook._cli_reference()
+    parser = build_parser()
+    subs = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name in subs.choices:
+        assert f"## stgpao {name}" in page
