@@ -133,7 +133,7 @@ def cholesky_floor(pred, repeats: int = 3) -> dict:
         cholesky_inplace(a)
         best_st = min(best_st, time.perf_counter() - t0)
         del a
-        if pred.n_data <= 15000:  # one LAPACK call only below the OpenBLAS dsyrk hazard (DESIGN.md)
+        if pred.n_data <= 15000:  # one LAPACK call only below the OpenBLAS dsyrk hazard (docs/method.md)
             a = t.data_covariance(pred.times, pred.noise_variance)
             t0 = time.perf_counter()
             lapack.dpotrf(a.T, lower=0, overwrite_a=1, clean=0)
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.tiny:
         args.N, args.p, args.sizes, args.full = 4, 2, [3, 4], True
     if args.full and not args.tiny and not os.environ.get("OPENBLAS_CORETYPE"):
-        # numpy.linalg.inv of > 15,000 rows meets the OpenBLAS SkylakeX dsyrk hazard (DESIGN.md): restart safely.
+        # numpy.linalg.inv of > 15,000 rows meets the OpenBLAS SkylakeX dsyrk hazard (docs/method.md): restart safely.
         os.environ["OPENBLAS_CORETYPE"] = "Haswell"
         os.execv(sys.executable, [sys.executable, *sys.argv])
     C.header("bench_vs_paper")

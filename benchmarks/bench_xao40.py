@@ -9,7 +9,7 @@ For each requested history ``p`` (``--p 5``, ``--p 16`` or ``--p 5 16``):
 2. The floor: one Cholesky of the same ``C_WW + σ²I`` timed in the same run,
    after stgpao's objects are freed (stgpao's in-place routine, and one
    LAPACK ``dpotrf`` call where the size is below the OpenBLAS hazard of
-   DESIGN.md).  ``ratio_to_floor = total_s / cholesky_floor_s`` with the
+   docs/method.md).  ``ratio_to_floor = total_s / cholesky_floor_s`` with the
    faster of the two.
 
 Goals (issue 4): p = 5 under 60 s, within 3× of the floor, under 6 GB;
@@ -39,7 +39,7 @@ from stgpao.geometry import Telescope  # noqa: E402
 from stgpao.linalg import cholesky_inplace  # noqa: E402
 from stgpao.system import AOSystem  # noqa: E402
 
-LAPACK_SAFE_N = 15000  # DESIGN.md: one-call dpotrf/dsyrk crashed from n ≈ 16,000 on SkylakeX kernels
+LAPACK_SAFE_N = 15000  # docs/method.md: one-call dpotrf/dsyrk crashed from n ≈ 16,000 on SkylakeX kernels
 
 
 def xao_system(N: int = 40, diameter: float = 8.0, S: int = 4, snr: float = 100.0) -> AOSystem:

@@ -2,7 +2,7 @@
 
 numpy 2.4 wheels bundle OpenBLAS 0.3.31; on AMD EPYC CPUs with AVX-512 it
 picks its SkylakeX kernels, whose ``dsyrk`` crashes from n ≈ 16,000
-(DESIGN.md).  :func:`configure_openblas` sets ``OPENBLAS_CORETYPE=Zen`` on
+(docs/method.md, "Numerical safeguards").  :func:`configure_openblas` sets ``OPENBLAS_CORETYPE=Zen`` on
 such CPUs when nothing has set it and numpy is not yet imported; the
 blocked Cholesky in :mod:`stgpao.linalg` keeps every BLAS call below the
 threshold whatever happens here.

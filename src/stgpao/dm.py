@@ -8,7 +8,7 @@ truncated beyond ``cutoff`` pitches and stored sparse.
 The DM-space quantity is the least-squares fit of the piston-free phase onto
 the influence functions over the grid nodes, ``c = G Π φ`` with
 ``G = (HᵀH)⁻¹ Hᵀ`` and ``Π = I − 11ᵀ/n``; its surface is ``Π H c``.  Neither
-``G`` nor ``Π`` is formed as a dense node-size matrix (DESIGN.md, core idea 3):
+``G`` nor ``Π`` is formed as a dense node-size matrix (docs/method.md, DM space):
 products go through sparse ``H``, a rank-one piston correction and a small
 Cholesky of ``HᵀH``.
 """

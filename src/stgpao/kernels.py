@@ -7,7 +7,7 @@ FF + WAFF mixture prior is ``FrozenFlowKernel(...) + WindAveragedKernel(...)``.
 
 Besides point evaluation every kernel gives its values on a regular
 displacement lattice (:meth:`Kernel.lattice`), which is how the covariance
-matrices are built (DESIGN.md, core idea 2).
+matrices are built (docs/method.md, "Stationarity").
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ blocked: LAPACK ``potrf`` on diagonal blocks, in-place ``trsm`` on panels and
 ``gemm`` trailing updates, so no single BLAS call sees a square matrix larger
 than the tile (no ``syrk`` of the full size).
 This sidesteps the OpenBLAS 0.3.31 SkylakeX ``dsyrk`` crash from n ≈ 16,000
-noted in DESIGN.md, whatever kernel set OpenBLAS picked.
+noted in docs/method.md ("Numerical safeguards"), whatever kernel set OpenBLAS picked.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from scipy.linalg import blas, lapack, solve_triangular
 
 __all__ = ["CholeskyError", "CholeskyFactor", "cholesky_inplace", "factorize"]
 
-#: Largest matrix factorised by one LAPACK call (below the 15,000 rows DESIGN.md found safe; env ``STGPAO_CHOLESKY_TILE`` overrides).
+#: Largest matrix factorised by one LAPACK call (below the 15,000 rows found safe, docs/method.md; env ``STGPAO_CHOLESKY_TILE`` overrides).
 DEFAULT_TILE = int(os.environ.get("STGPAO_CHOLESKY_TILE", "14000"))
 #: Panel width of the blocked factorisation above ``DEFAULT_TILE`` (env ``STGPAO_CHOLESKY_BLOCK``).
 DEFAULT_BLOCK = int(os.environ.get("STGPAO_CHOLESKY_BLOCK", "2048"))

@@ -22,7 +22,7 @@ from ..system import AOSystem
 
 __all__ = ["PAPER", "QUICK_TELESCOPE", "make_system", "waff_record", "nm2", "stats", "s_key", "Timer"]
 
-#: The paper's reported values (sec. 5.2–5.4 and DESIGN.md), stored beside ours.
+#: The paper's reported values (sec. 5.2–5.4), stored beside ours.
 PAPER: dict[str, Any] = {
     "variance": {
         "S": 8,

@@ -1,6 +1,6 @@
 """Open-loop telemetry of the physical SH sensor with photon noise at a chosen S/N.
 
-Noise follows the paper's definition (DESIGN.md): white slope noise with
+Noise follows the paper's definition (docs/method.md, "Noise"): white slope noise with
 ``σ² = mean slope variance / S/N²``, where the slope variance is measured on
 the noise-free, gain-calibrated telemetry itself.  The noise is physical:
 Poisson photon noise on the HCIPy SH image, drawn with a seeded

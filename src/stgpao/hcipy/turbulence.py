@@ -4,7 +4,7 @@ Each stgpao layer becomes an ``InfiniteAtmosphericLayer`` on the pupil grid
 with ``Cn² = ρ_l · Cn²_total`` (``Cn_squared_from_fried_parameter(r0, λ0)``),
 the layer's outer scale and velocity vector ``v_l``.  HCIPy's layer gives
 ``φ(x, t) = φ0(x + v t)`` (the pattern moves toward −v), stgpao's frozen-flow
-convention (DESIGN.md), so the velocities are passed unchanged.
+convention (docs/method.md), so the velocities are passed unchanged.
 
 What HCIPy does that the stgpao prior does not model, and which the
 validation therefore measures: the initial screen is an FFT screen on a grid
