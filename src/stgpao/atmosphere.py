@@ -31,7 +31,7 @@ __all__ = [
     "rad_to_nm",
 ]
 
-#: Γ(11/6) / (2^(5/6) π^(8/3)) · (24/5 Γ(6/5))^(5/6)  (DESIGN.md; the paper prints √2 for 2^(5/6))
+#: Γ(11/6) / (2^(5/6) π^(8/3)) · (24/5 Γ(6/5))^(5/6)  (docs/method.md; the paper prints √2 for 2^(5/6))
 VK_COVARIANCE_CONSTANT: float = float(
     gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
 )
@@ -232,7 +232,7 @@ class Atmosphere:
 
     @property
     def effective_wind_speed(self) -> float:
-        """Cn²-weighted mean wind speed ``|v_avg| = Σ ρ_l |v_l|`` in m/s (DESIGN.md)."""
+        """Cn²-weighted mean of the wind speeds ``Σ ρ_l |v_l|`` in m/s (the WAFF-GP speed is another reading: docs/method.md)."""
         return float(np.sum(self.weights * np.array([lay.speed for lay in self.layers])))
 
     @property

@@ -1,6 +1,6 @@
 """The non-predictive S-GP baseline: reconstruct the latest frame, hold it for d frames.
 
-Two error measures (DESIGN.md):
+Two error measures (docs/method.md, "The S-GP baseline"):
 
 * the paper's **error budget**: spatial posterior variance of the latest
   frame plus the temporal variance ``Var(φ(t + dΔt) − φ(t))`` under the true

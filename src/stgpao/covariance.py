@@ -1,4 +1,4 @@
-"""Covariance matrices from stationarity tables (DESIGN.md, core idea 2).
+"""Covariance matrices from stationarity tables (docs/method.md, "Stationarity").
 
 Turbulence is stationary, the node grids are regular and every lenslet has
 the same stencil, so

@@ -5,7 +5,7 @@ are indexed ``[iy, ix]`` with ``y`` growing with the row index.  Lenslet
 ``(i, j)`` covers ``x ∈ [−D/2 + j d, −D/2 + (j+1) d]``, ``y`` likewise with
 ``i``, where ``d = D / N`` is the lenslet pitch.
 
-Discretizations ``S`` (paper sec. 5.3, DESIGN.md):
+Discretizations ``S`` (paper sec. 5.3, docs/method.md):
 
 * ``1`` – Fried geometry: phase at the ``(N+1)²`` lenslet corners (node
   spacing ``h = d``).
@@ -16,7 +16,7 @@ Discretizations ``S`` (paper sec. 5.3, DESIGN.md):
 
 Every lenslet then touches an ``F × F`` block of nodes starting at node
 ``stride · (i, j)`` (``F = 2, 3, S`` and ``stride = 1, 2, S``), which is what
-makes the covariances stationary tables (DESIGN.md, core idea 2).
+makes the covariances stationary tables (docs/method.md, "Stationarity").
 """
 
 from __future__ import annotations

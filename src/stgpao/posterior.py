@@ -1,4 +1,4 @@
-"""Data-space GP regression for the predicted frame (DESIGN.md, core idea 1).
+"""Data-space GP regression for the predicted frame (docs/method.md, "The posterior in data space").
 
 The paper writes the posterior in state space,
 ``C_post = (AᵀC_n⁻¹A + C_prior⁻¹)⁻¹``.  By the Woodbury identity the marginal
@@ -85,7 +85,7 @@ class Predictor:
     noise_variance : float, optional
         White slope-noise variance σ² in rad²/m².  Either this or ``snr``.
     snr : float, optional
-        S/N with ``σ² = mean(diag(A C Aᵀ)) / snr²`` (DESIGN.md).
+        S/N with ``σ² = mean(diag(A C Aᵀ)) / snr²`` (docs/method.md, "Noise").
     dm : DeformableMirror, optional
         DM for DM-space outputs; default: the telescope's Fried DM with κ = 0.4.
     phase_space : bool, optional

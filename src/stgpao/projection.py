@@ -1,4 +1,4 @@
-"""Node covariances projected onto the DM, from stationarity tables (DESIGN.md, core ideas 2 and 3).
+"""Node covariances projected onto the DM, from stationarity tables (docs/method.md, "Stationarity").
 
 The DM-space quantities are ``G Π C_τ Π Gᵀ`` (prior covariance of the DM
 coefficients, ``n_act × n_act``) and ``G Π C_*W(τ)`` (their cross-covariance
