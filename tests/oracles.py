@@ -17,6 +17,7 @@ the code under test:
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -73,6 +74,15 @@ def prior_function(kernel: Kernel):
 
 
 # ----------------------------------------------------------------------- lenslet stencils
+def stencil_sensor(telescope, S, **kwargs) -> ShackHartmann:
+    """A ShackHartmann with the plain stencil slope model, uniform noise and unit gain, whatever the defaults."""
+    params = inspect.signature(ShackHartmann).parameters
+    for key, value in (("model", "stencil"), ("noise", "uniform"), ("gain", 1.0)):
+        if key in params:
+            kwargs.setdefault(key, value)
+    return ShackHartmann(telescope, S, **kwargs)
+
+
 def _node_lookup(wfs: ShackHartmann):
     h = wfs.grid.h
     return {(int(round(x / h * 2)), int(round(y / h * 2))): k for k, (x, y) in enumerate(wfs.grid.xy)}, h

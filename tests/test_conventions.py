@@ -17,7 +17,7 @@ from stgpao.kernels import FrozenFlowKernel, SpatialKernel
 from stgpao.posterior import Predictor
 from stgpao.wfs import ShackHartmann
 
-from oracles import atmosphere_layers, frozen_flow_covariance, sensor_matrix, von_karman
+from oracles import atmosphere_layers, frozen_flow_covariance, sensor_matrix, stencil_sensor, von_karman
 
 
 def test_oracle_von_karman_has_the_kolmogorov_limit():
@@ -91,7 +91,7 @@ def test_an_older_frame_is_a_longer_prediction():
 def test_data_vector_stacks_frames_in_lags_order(two_layer_atm):
     # the data covariance block (a, b) is the slope covariance of frames lags[a], lags[b]
     tel = Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4)
-    wfs = ShackHartmann(tel, 4)
+    wfs = stencil_sensor(tel, 4)
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
     pred = Predictor(wfs, k, lags=[2, 0], delay=1.0, dt=two_layer_atm.dt, noise_variance=1e-3)
     C = pred.tables.data_covariance(pred.times, 0.0, lower_only=False)
@@ -107,7 +107,7 @@ def test_data_vector_stacks_frames_in_lags_order(two_layer_atm):
 @pytest.mark.parametrize("S", [1, 4])
 def test_sensor_operator_equals_the_hand_written_stencil(S):
     tel = Telescope(diameter=1.6, obstruction=0.3, n_lenslets=8)
-    wfs = ShackHartmann(tel, S)
+    wfs = stencil_sensor(tel, S)
     np.testing.assert_allclose(wfs.operator.toarray(), sensor_matrix(wfs), rtol=1e-13, atol=1e-13)
 
 

@@ -17,7 +17,7 @@ from stgpao.kernels import FrozenFlowKernel
 from stgpao.system import AOSystem
 from stgpao.wfs import ShackHartmann
 
-from oracles import atmosphere_layers, dense_prior, frozen_flow_covariance, sensor_matrix
+from oracles import atmosphere_layers, dense_prior, frozen_flow_covariance, sensor_matrix, stencil_sensor
 
 
 def _hand_kernel(atm):
@@ -28,7 +28,7 @@ def _hand_kernel(atm):
 @pytest.mark.parametrize("S", [1, 4])
 def test_data_covariance_equals_the_dense_oracle(S, two_layer_atm):
     tel = Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4)
-    wfs = ShackHartmann(tel, S)
+    wfs = stencil_sensor(tel, S)
     t = CovarianceTables(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm))
     times = np.array([0.0, -2e-3, -6e-3])  # lags 0, 1, 3 at Δt = 2 ms
     C = t.data_covariance(times, noise_variance=0.0, lower_only=False)
@@ -44,7 +44,7 @@ def test_data_covariance_equals_the_dense_oracle(S, two_layer_atm):
 @pytest.mark.parametrize("S", [1, 4])
 def test_node_slope_cross_covariance_equals_the_dense_oracle(S, two_layer_atm):
     tel = Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4)
-    wfs = ShackHartmann(tel, S)
+    wfs = stencil_sensor(tel, S)
     t = CovarianceTables(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm))
     tau = 7e-3  # target 7 ms after the frame
     xy = wfs.grid.xy
@@ -55,7 +55,7 @@ def test_node_slope_cross_covariance_equals_the_dense_oracle(S, two_layer_atm):
 
 def test_slope_variance_is_the_mean_diagonal(two_layer_atm):
     tel = Telescope(diameter=1.2, obstruction=0.2, n_lenslets=6)
-    wfs = ShackHartmann(tel, 4)
+    wfs = stencil_sensor(tel, 4)
     t = CovarianceTables(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm))
     A = sensor_matrix(wfs)
     xy = wfs.grid.xy
