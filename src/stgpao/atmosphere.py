@@ -154,17 +154,24 @@ class Layer:
         Direction of the wind velocity vector in degrees from the +x axis.
     L0 : float or None
         Outer scale of this layer in metres; ``None`` takes the atmosphere's.
+    direction_rate : float
+        Rate of change of the wind direction in degrees per second (default 0).
+        Only simulated telemetry turns the screen (:mod:`stgpao.telemetry`); a
+        turning layer is no longer exact frozen flow, and the kernels use the
+        initial ``direction``.
     """
 
     cn2: float
     speed: float
     direction: float
     L0: float | None = None
+    direction_rate: float = 0.0
 
     def __post_init__(self) -> None:
         check_positive("layer cn2", self.cn2)
         check_finite("layer speed", self.speed)
         check_finite("layer direction", self.direction)
+        check_finite("layer direction_rate", self.direction_rate)
         if self.speed < 0:
             raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
         if self.L0 is not None:
@@ -260,7 +267,13 @@ class Atmosphere:
             "wavelength": self.wavelength,
             "dt": self.dt,
             "layers": [
-                {"cn2": l.cn2, "speed": l.speed, "direction": l.direction, **({"L0": l.L0} if l.L0 else {})}
+                {
+                    "cn2": l.cn2,
+                    "speed": l.speed,
+                    "direction": l.direction,
+                    **({"L0": l.L0} if l.L0 else {}),
+                    **({"direction_rate": l.direction_rate} if l.direction_rate else {}),
+                }
                 for l in self.layers
             ],
         }

@@ -7,7 +7,8 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
     [wfs]         S (1, "2+1", 4, 6, 8, ...), snr, exposure_time (s), exposure_substeps, wavelength (m)
     [dm]          coupling, cutoff (pitches)
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
-                  [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional)
+                  [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
+                  direction_rate (deg/s, optional: a turning wind, simulated telemetry only)
     [model]       priors (list of "ff", "waff", "sgp", "mix"), history (int) or lags (list),
                   delay (frames), speed ("vector_mean", "mean_speed" or m/s: the WAFF-GP speed),
                   n_angles, speed_spread (m/s), n_speeds, ff_layers (list)
@@ -36,7 +37,7 @@ __all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "v
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
 DEFAULT_CONFIG: dict[str, dict[str, Any]] = tomllib.loads(DEFAULT_TOML)
 
-_LAYER_KEYS = {"cn2", "speed", "direction", "L0"}
+_LAYER_KEYS = {"cn2", "speed", "direction", "L0", "direction_rate"}
 _NUMBER_KEYS = {
     "telescope": {"diameter", "obstruction", "illumination_threshold"},
     "wfs": {"snr", "exposure_time", "wavelength"},
@@ -105,6 +106,8 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
             if k not in lay:
                 raise ValueError(f"config key 'atmosphere.layers[{i}].{k}' is required")
             lay[k] = _number(f"atmosphere.layers[{i}].{k}", lay[k])
+        if "direction_rate" in lay:
+            lay["direction_rate"] = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
     if preset == "none" and not layers:
         raise ValueError("config key 'atmosphere.layers' must list at least one layer when atmosphere.preset = 'none'")
     priors = cfg["model"]["priors"]

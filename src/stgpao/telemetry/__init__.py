@@ -2,6 +2,7 @@
 
 from .files import Telemetry, read_telemetry, system_from_telemetry, write_telemetry
 from .pseudo_open_loop import interaction_matrix, pseudo_open_loop_slopes
+from .simulate import simulate_telemetry
 
 __all__ = [
     "Telemetry",
@@ -13,8 +14,3 @@ __all__ = [
     "simulate_telemetry",
 ]
 
-
-def simulate_telemetry(*args, **kwargs):  # replaced below once the simulator module exists
-    from .screens import simulate_telemetry as _sim
-
-    return _sim(*args, **kwargs)

@@ -1,0 +1,238 @@
+"""Simulated WFS telemetry: translating von Kármán layers through a sensor, in open or closed loop.
+
+Engines:
+
+* ``"stgpao"``: the package's linear sensor :meth:`~stgpao.wfs.ShackHartmann.slopes`
+  on the phase of exact translating screens (:mod:`stgpao.telemetry.screens`)
+  at the nodes of the configured discretization, plus white noise of variance
+  :attr:`~stgpao.system.AOSystem.noise_variance`;
+* ``"hcipy"``: the physical Shack–Hartmann of ``stgpao validate hcipy``
+  (:mod:`stgpao.telemetry.physical`).
+
+Closed loop (``"stgpao"`` engine): an integrator with gain ``g`` and a delay
+of ``d`` whole frames drives the DM,
+
+    s_t = A (φ_t − H c_t) + n_t,      c_t = c_{t−1} + g R s_{t−d}   (c_t = 0 for t < d),
+
+``c_t`` the command in force at frame ``t`` (rad; DM phase ``H c``), ``A`` the
+sensor, ``H`` the influence matrix and ``R = (DᵀD + α I)⁻¹ Dᵀ`` a Tikhonov
+least-squares reconstructor of the interaction matrix ``D = A H``
+(:func:`integrator_reconstructor`).  The atmosphere and the noise are drawn
+before the loop runs, so open and closed loop with one seed see the same
+turbulence and noise: closed-loop pseudo-open-loop slopes ``s_t + D c_t`` are
+then the open-loop slopes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..checks import check_choice, check_int, check_positive
+from ..system import AOSystem
+from .files import SYSTEM_SECTIONS, Telemetry
+from .pseudo_open_loop import interaction_matrix
+from .screens import PeriodicScreen, layer_translation, screen_memory_bytes, screen_size
+
+__all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "ENGINES"]
+
+#: Telemetry engines.
+ENGINES = ("stgpao", "hcipy")
+_POINTS_PER_CALL = 4_000_000  # non-uniform FFT targets per call (memory ~ 100 B per point)
+
+
+def truth_section(system: AOSystem) -> dict[str, Any]:
+    """The ``[atmosphere]`` config section (explicit layers, preset ``"none"``) of a system's atmosphere."""
+    atm = system.atmosphere.to_dict()
+    return {"preset": "none", **atm}
+
+
+def integrator_reconstructor(D: NDArray[np.float64], regularization: float = 1e-3) -> NDArray[np.float64]:
+    """Tikhonov least-squares reconstructor ``R = (DᵀD + α I)⁻¹ Dᵀ`` (n_act × 2M).
+
+    ``α = regularization × mean eigenvalue of DᵀD``: modes the sensor sees
+    well are inverted, poorly seen ones (waffle, edge actuators) get a gain
+    ``λ/(λ + α) < 1``, so ``R D`` has eigenvalues in ``[0, 1)`` and the
+    integrator is stable for every gain below the delay's limit.
+    """
+    check_positive("regularization", regularization)
+    DtD = D.T @ D
+    alpha = regularization * float(np.trace(DtD)) / DtD.shape[0]
+    return np.linalg.solve(DtD + alpha * np.eye(DtD.shape[0]), D.T)
+
+
+def simulate_phase(
+    system: AOSystem,
+    times: NDArray[np.float64],
+    rngs: list[np.random.Generator],
+    oversample: float = 2.0,
+    margin: float = 2.0,
+    eps: float = 1e-9,
+    max_memory_gb: float = 4.0,
+    progress: bool = True,
+) -> NDArray[np.float64]:
+    """Phase (rad) at the system's nodes at ``times`` (s), shape ``(len(times), n_nodes)``.
+
+    One independent :class:`~stgpao.telemetry.screens.PeriodicScreen` per
+    layer (``rngs[l]`` draws it), translated by
+    :func:`~stgpao.telemetry.screens.layer_translation` and evaluated exactly.
+    Screen pixel ``h / oversample`` (``h`` the node spacing); torus margin
+    ``margin · L0``.  Refuses (``ValueError``) when a screen would need more
+    than ``max_memory_gb``.
+    """
+    from tqdm.auto import tqdm
+
+    check_positive("oversample", oversample)
+    check_positive("margin", margin)
+    grid = system.wfs().grid
+    xy = grid.xy
+    atm = system.atmosphere
+    pixel = grid.h / oversample
+    times = np.asarray(times, dtype=np.float64)
+    plan = []
+    for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
+        s = layer_translation(layer, times)
+        size = screen_size(xy.min(0) + s.min(0), xy.max(0) + s.max(0), L0, margin)
+        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0]
+        if need > max_memory_gb * 2**30:
+            raise ValueError(
+                f"layer {l}'s screen needs about {need / 2**30:.1f} GB ({size[0]:.0f} m x {size[1]:.0f} m at "
+                f"{pixel * 1e3:.1f} mm pixels: pupil travel {float(np.ptp(s, axis=0).max()):.0f} m plus {margin:g} L0 margins), "
+                f"more than max_memory_gb = {max_memory_gb:g}; use fewer frames, a smaller oversample, or raise max_memory_gb"
+            )
+        plan.append((s, size, L0, w))
+    phase = np.zeros((times.size, xy.shape[0]))
+    chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
+    n_calls = sum(math.ceil(times.size / chunk) for _ in plan)
+    with tqdm(total=n_calls, desc="screens", unit="call", disable=not progress, leave=False) as bar:
+        for (s, size, L0, w), rng in zip(plan, rngs):
+            screen = PeriodicScreen(atm.r0, float(L0), float(w), (float(size[0]), float(size[1])), pixel, rng, eps)
+            for a in range(0, times.size, chunk):
+                b = min(a + chunk, times.size)
+                phase[a:b] += screen(xy[None, :, :] + s[a:b, None, :])
+                bar.update(1)
+            del screen
+    return phase
+
+
+def _config_system(cfg: dict) -> AOSystem:
+    from ..config import build_system
+
+    if not isinstance(cfg, dict) or not all(k in cfg for k in SYSTEM_SECTIONS + ("atmosphere",)):
+        raise ValueError("cfg must be a validated configuration (stgpao.config.validate_config or load_config)")
+    return build_system(cfg)
+
+
+def simulate_telemetry(
+    cfg: dict,
+    frames: int,
+    engine: str = "stgpao",
+    seed: int = 0,
+    loop: str = "open",
+    gain: float = 0.5,
+    delay: int = 2,
+    progress: bool = True,
+    oversample: float = 2.0,
+    max_memory_gb: float = 4.0,
+) -> Telemetry:
+    """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
+
+    Parameters
+    ----------
+    cfg : dict
+        A validated configuration (:func:`stgpao.config.validate_config` or
+        :func:`~stgpao.config.load_config`): the system sections go into the
+        file, ``[atmosphere]`` (layers, r0, L0, dt, ``direction_rate``) and
+        ``wfs.snr`` make the data and are stored as its ``truth``.
+    frames : int
+        Number of frames ``T`` (frame period ``atmosphere.dt``).
+    engine : "stgpao" or "hcipy"
+        The linear sensor on exact translating screens, or HCIPy's physical
+        Shack–Hartmann (open loop only).
+    seed : int
+        Seed of every random draw (screens, noise).
+    loop : "open" or "closed"
+    gain, delay :
+        Closed loop: integrator gain and delay in whole frames (>= 1).
+    progress : bool
+        Show progress bars.
+    oversample, max_memory_gb :
+        Screen pixel ``h / oversample``; refuse screens above this memory
+        (:func:`simulate_phase`).
+
+    Returns
+    -------
+    Telemetry
+        With ``truth`` and ``truth_dm`` (DM fit of each frame's true phase).
+    """
+    frames = check_int("frames", frames, 1)
+    check_choice("engine", engine, ENGINES)
+    check_choice("loop", loop, ("open", "closed"))
+    seed = check_int("seed", seed, 0)
+    if engine == "hcipy":
+        if loop != "open":
+            raise ValueError("engine 'hcipy' simulates open-loop telemetry only; use loop='open' or engine='stgpao'")
+        from .physical import simulate_physical_telemetry
+
+        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress)
+    if loop == "closed":
+        gain = check_positive("gain", gain)
+        delay = check_int("delay", delay, 1)
+    system = _config_system(cfg)
+    wfs = system.wfs()
+    dt = system.atmosphere.dt
+    seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 1)
+    rngs = [np.random.default_rng(s) for s in seeds]
+    t = np.arange(frames) * dt
+    offsets = wfs.exposure_offsets
+    if wfs.exposure_time > 0:  # the sensor integrates the moving phase over the exposure
+        times = (t[:, None] + offsets[None, :]).ravel()
+        times = np.concatenate([t, times])
+    else:
+        times = t
+    phase_all = simulate_phase(system, times, rngs[:-1], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress)
+    phase = phase_all[:frames]
+    sensed = phase if wfs.exposure_time == 0 else phase_all[frames:].reshape(frames, offsets.size, -1).mean(axis=1)
+    sigma2 = float(system.noise_variance)
+    noise = math.sqrt(sigma2) * rngs[-1].standard_normal((frames, wfs.n_slopes))
+    dm_fit = system.dm_fit()
+    kw: dict[str, Any] = {}
+    if loop == "open":
+        slopes = wfs.slopes(sensed) + noise
+    else:
+        slopes, commands = _closed_loop(system, sensed, noise, gain, delay, progress)
+        kw = {"dm_commands": commands, "delay_frames": float(delay)}
+    truth = {"atmosphere": truth_section(system), "wfs": {"snr": system.snr}, "noise_variance": sigma2}
+    return Telemetry(
+        slopes=slopes,
+        dt=dt,
+        config={k: cfg[k] for k in SYSTEM_SECTIONS},
+        loop=loop,
+        truth=truth,
+        truth_dm=dm_fit.fit_phase(phase),
+        **kw,
+    )
+
+
+def _closed_loop(
+    system: AOSystem, phase: NDArray[np.float64], noise: NDArray[np.float64], gain: float, delay: int, progress: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Residual slopes and commands in force of the delayed integrator (module docstring)."""
+    from tqdm.auto import tqdm
+
+    A = system.wfs().operator
+    H = system.dm_fit().H
+    R = integrator_reconstructor(interaction_matrix(system))
+    T = phase.shape[0]
+    commands = np.zeros((T, H.shape[1]))
+    slopes = np.empty((T, A.shape[0]))
+    c = np.zeros(H.shape[1])
+    for t in tqdm(range(T), desc="closed loop", unit="frame", disable=not progress, leave=False):
+        if t >= delay:
+            c = c + gain * (R @ slopes[t - delay])
+        commands[t] = c
+        slopes[t] = A @ (phase[t] - H @ c) + noise[t]
+    return slopes, commands

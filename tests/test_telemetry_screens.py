@@ -1,0 +1,187 @@
+"""Exact translating screens and simulated telemetry (open and closed loop)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stgpao.atmosphere import Atmosphere, Layer, structure_function, von_karman_covariance
+from stgpao.config import validate_config
+from stgpao.kernels import FrozenFlowKernel
+from stgpao.telemetry import pseudo_open_loop_slopes, simulate_telemetry, system_from_telemetry
+from stgpao.telemetry.screens import PeriodicScreen, layer_translation
+from stgpao.telemetry.simulate import simulate_phase
+from stgpao.wfs import slope_stencils
+from stgpao.geometry import PhaseGrid, Telescope
+
+H = 0.05  # node spacing of the paper's S = 4 grid (0.2 m lenslets), m
+R0 = 0.15
+
+
+def test_translation_is_the_integral_of_the_velocity():
+    lay = Layer(cn2=1.0, speed=12.0, direction=30.0)
+    t = np.linspace(0, 0.5, 11)
+    np.testing.assert_allclose(layer_translation(lay, t), t[:, None] * lay.velocity[None, :], atol=1e-14)
+    turning = Layer(cn2=1.0, speed=12.0, direction=30.0, direction_rate=90.0)  # a quarter turn per second
+    tt = np.linspace(0, 2.0, 2001)
+    s = layer_translation(turning, tt)
+    v = np.gradient(s, tt, axis=0)[1:-1]
+    th = np.radians(30.0 + 90.0 * tt[1:-1])
+    np.testing.assert_allclose(v, 12.0 * np.stack([np.cos(th), np.sin(th)], 1), atol=1e-4)
+    np.testing.assert_allclose(s[0], 0.0, atol=1e-15)
+
+
+def test_screen_covariance_is_von_karman():
+    """The construction's exact covariance (periodised, band-limited) against the continuous model.
+
+    Structure function at 1..10 node separations in three directions, and the
+    S = 4 slope covariance: the power lost beyond the band 1/(2p) = 1/h costs
+    2.5 % of D(h), < 1 % from 2 nodes on, and 0.15 % of the slope variance.
+    """
+    L0 = 20.0  # the paper's outer scale, a 3.2 m pupil plus the default 2 L0 margin
+    scr = PeriodicScreen(R0, L0, 1.0, (3.2 + 2 * L0, 3.2 + 2 * L0), H / 2, np.random.default_rng(1))
+    r = np.arange(0, 11) * H
+    angles = np.radians([0.0, 30.0, 45.0])
+    radial = np.stack([r[None, :] * np.cos(angles)[:, None], r[None, :] * np.sin(angles)[:, None]], -1)  # (3, 11, 2)
+    grid = PhaseGrid(Telescope(), 4)
+    ax, _ = slope_stencils(grid)
+    iy, ix = np.nonzero(ax != 0)
+    w = ax[iy, ix]
+    lenslet_shifts = [(0, 0), (1, 0), (0, 2)]
+    pairs = np.stack([
+        np.stack([(ix[:, None] - ix[None, :]) * H + lx * 0.2, (iy[:, None] - iy[None, :]) * H + ly * 0.2], -1)
+        for lx, ly in lenslet_shifts
+    ])  # (3, n, n, 2)
+    c = scr.covariance(np.concatenate([radial.reshape(-1, 2), pairs.reshape(-1, 2)]))  # one evaluation
+    c_radial, c_pairs = c[: radial.size // 2].reshape(3, 11), c[radial.size // 2 :].reshape(pairs.shape[:-1])
+    for cr in c_radial:
+        assert cr[0] == pytest.approx(von_karman_covariance(0.0, R0, L0), rel=1e-3)
+        rel = 2 * (cr[0] - cr[1:]) / structure_function(r[1:], R0, L0) - 1
+        assert abs(rel[0]) < 0.03 and np.all(np.abs(rel[1:]) < 0.01), rel
+    for cp, pr in zip(c_pairs, pairs):
+        model = w @ von_karman_covariance(np.hypot(pr[..., 0], pr[..., 1]), R0, L0) @ w
+        assert w @ cp @ w == pytest.approx(model, rel=5e-3), (w @ cp @ w, model)
+
+
+def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposite_shift():
+    """Empirical space-time structure function of simulated node phase vs FF-GP.
+
+    ``D(δ, τ) = E[(φ(x + δ, t + τ) − φ(x, t))²] = 2 (k(0, 0) − k(δ, τ))`` with
+    ``k(δ, τ) = c(|δ + τ v|)``, at separations 1..10 nodes and lags 0..3
+    frames (0.4 node per frame, at 30°), over 80 seeded runs of a 0.8 m
+    pupil with L0 = 1 m (statistical precision ~10 %).  The opposite convention,
+    ``k(δ, −τ)``, is refused.
+    """
+    from stgpao.config import build_system
+
+    dt, L0 = 2e-3, 1.0
+    system = build_system(_small_system_cfg(dt=dt, L0=L0, layers=[{"cn2": 1.0, "speed": 10.0, "direction": 30.0}]))
+    grid = system.wfs().grid
+    kern = system.true_kernel
+    offsets = [(0, 1), (1, 0), (-1, -1), (2, 3), (0, -4), (5, 5), (-3, 7), (10, 0), (0, 10)]  # (dy, dx) nodes
+    lags = np.arange(4)
+    n = grid.n_side
+    est = np.zeros((len(offsets), len(lags)))
+    runs = 80
+    for seed in range(runs):
+        img = grid.to_image(simulate_phase(system, lags * dt, [np.random.default_rng(seed)], progress=False))
+        for i, (dy, dx) in enumerate(offsets):
+            ys, xs = slice(max(0, -dy), n - max(0, dy)), slice(max(0, -dx), n - max(0, dx))
+            ys2, xs2 = slice(max(0, dy), n + min(0, dy)), slice(max(0, dx), n + min(0, dx))
+            for k in lags:
+                est[i, k] += np.nanmean((img[k][ys2, xs2] - img[0][ys, xs]) ** 2) / runs
+    c0 = kern(0.0, 0.0, 0.0)
+    for i, (dy, dx) in enumerate(offsets):
+        for k in lags:
+            model = 2 * (c0 - kern(dx * grid.h, dy * grid.h, k * dt))
+            opposite = 2 * (c0 - kern(dx * grid.h, dy * grid.h, -k * dt))
+            # 80 small pupils give ~10 % statistical precision (the construction's accuracy,
+            # 1-2.5 %, is checked exactly in test_screen_covariance_is_von_karman)
+            assert est[i, k] == pytest.approx(model, rel=0.25), (offsets[i], k, est[i, k], model)
+            if abs(opposite - model) > 0.5 * model:
+                assert abs(est[i, k] - model) < 0.5 * abs(opposite - model)
+    # the lagged frame is the reference moved toward −v: at δ ≈ −τ v the increment nearly vanishes
+    assert est[offsets.index((-1, -1)), 3] < 0.25 * est[offsets.index((-1, -1)), 0]
+
+
+def _small_system_cfg(**atm):
+    user = {
+        "telescope": {"n_lenslets": 4, "diameter": 0.8, "obstruction": 0.0},
+        "wfs": {"S": 4, "snr": 50.0},
+        "atmosphere": {"preset": "none", "L0": 2.0, "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 0.0}], **atm},
+    }
+    return validate_config(user)
+
+
+def test_exact_transport_and_no_smoothing_at_sub_pixel_shifts():
+    """A whole-node shift per frame reproduces the previous frame moved toward −v, to rounding;
+    fractional shifts keep the small-scale power (interpolation would lose ~25 % at half a node)."""
+    from stgpao.config import build_system
+
+    dt = 2e-3
+    cfg = _small_system_cfg(dt=dt, layers=[{"cn2": 1.0, "speed": H / dt, "direction": 0.0}])
+    system = build_system(cfg)
+    grid = system.wfs().grid
+    rng = [np.random.default_rng(3)]
+    img = grid.to_image(simulate_phase(system, np.arange(3) * dt, rng, progress=False))
+    # φ(x, t + dt) = φ(x + h e_x, t): frame 1 at column j is frame 0 at column j + 1
+    a, b = img[1][:, :-1], img[0][:, 1:]
+    ok = np.isfinite(a) & np.isfinite(b)
+    np.testing.assert_allclose(a[ok], b[ok], atol=1e-7 * np.nanstd(img))
+    # the same screen seen at fractional node shifts: mean-square node increments unchanged
+    times = np.array([0.0, 0.25, 0.5, 0.75]) * dt
+    cfg2 = _small_system_cfg(dt=dt, L0=1.0, layers=[{"cn2": 1.0, "speed": H / dt, "direction": 37.0}])
+    sys2 = build_system(cfg2)
+    im = sys2.wfs().grid.to_image(simulate_phase(sys2, times, [np.random.default_rng(4)], progress=False))
+    ms = np.array([np.nanmean(np.diff(f, axis=1) ** 2) + np.nanmean(np.diff(f, axis=0) ** 2) for f in im])
+    np.testing.assert_allclose(ms / ms[0], 1.0, atol=0.1)
+
+
+def test_open_loop_telemetry_records_the_truth():
+    cfg = _small_system_cfg(layers=[{"cn2": 0.6, "speed": 10.0, "direction": 30.0},
+                                    {"cn2": 0.4, "speed": 3.0, "direction": 200.0, "direction_rate": 5.0}])
+    tel = simulate_telemetry(cfg, 40, seed=2, progress=False)
+    system = system_from_telemetry(tel, tel.truth["atmosphere"])
+    assert tel.slopes.shape == (40, system.wfs().n_slopes) and tel.loop == "open"
+    assert tel.truth["noise_variance"] == pytest.approx(system.noise_variance)
+    assert tel.truth["atmosphere"]["layers"][1]["direction_rate"] == 5.0
+    assert tel.truth_dm.shape == (40, system.dm.n_actuators) and not tel.dropouts.any()
+    again = simulate_telemetry(cfg, 40, seed=2, progress=False)
+    np.testing.assert_array_equal(again.slopes, tel.slopes)  # seeded
+    other = simulate_telemetry(cfg, 40, seed=3, progress=False)
+    assert not np.allclose(other.slopes, tel.slopes)
+
+
+def test_closed_loop_pseudo_open_loop_identity_and_stability():
+    """Closed-loop POL slopes equal the open-loop slopes of the same atmosphere and noise draw;
+    the integrator (gain 0.5, delay 2) is stable and reduces the residual."""
+    cfg = _small_system_cfg(layers=[{"cn2": 1.0, "speed": 5.0, "direction": 30.0}])
+    T = 300
+    ol = simulate_telemetry(cfg, T, seed=5, progress=False)
+    cl = simulate_telemetry(cfg, T, seed=5, loop="closed", gain=0.5, delay=2, progress=False)
+    assert cl.loop == "closed" and cl.delay_frames == 2.0 and cl.dm_commands.shape == (T, ol.truth_dm.shape[1])
+    np.testing.assert_allclose(cl.dm_commands[:2], 0.0)  # nothing in force before the first delayed update
+    pol = pseudo_open_loop_slopes(cl, system_from_telemetry(cl))
+    np.testing.assert_allclose(pol, ol.slopes, rtol=0, atol=1e-10 * np.abs(ol.slopes).max())
+    np.testing.assert_array_equal(cl.truth_dm, ol.truth_dm)
+    late = slice(T // 3, None)
+    assert np.var(cl.slopes[late]) < 0.3 * np.var(ol.slopes[late])
+    assert np.abs(cl.dm_commands).max() < 3 * np.abs(ol.truth_dm).max()  # bounded: follows the turbulence
+
+
+def test_bad_simulation_input():
+    cfg = _small_system_cfg()
+    with pytest.raises(ValueError, match="frames"):
+        simulate_telemetry(cfg, 0, progress=False)
+    with pytest.raises(ValueError, match="engine"):
+        simulate_telemetry(cfg, 5, engine="lab", progress=False)
+    with pytest.raises(ValueError, match="loop"):
+        simulate_telemetry(cfg, 5, loop="half", progress=False)
+    with pytest.raises(ValueError, match="delay"):
+        simulate_telemetry(cfg, 5, loop="closed", delay=0, progress=False)
+    with pytest.raises(ValueError, match="max_memory_gb"):
+        simulate_telemetry(cfg, 10**6, progress=False)
+    with pytest.raises(ValueError, match="validated configuration"):
+        simulate_telemetry({"telescope": {}}, 5, progress=False)
