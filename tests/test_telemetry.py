@@ -196,3 +196,48 @@ def test_pseudo_open_loop_adds_the_command_slopes():
     np.testing.assert_allclose(pol, tel.slopes + tel.dm_commands @ D.T)
     open_tel = small_tel("open")
     np.testing.assert_array_equal(pseudo_open_loop_slopes(open_tel, sysm), open_tel.slopes)
+
+
+SMALL_TOML = """
+[telescope]
+n_lenslets = 4
+diameter = 0.8
+obstruction = 0.0
+[atmosphere]
+preset = "none"
+L0 = 2.0
+[[atmosphere.layers]]
+cn2 = 0.7
+speed = 9.0
+direction = 40.0
+[[atmosphere.layers]]
+cn2 = 0.3
+speed = 1.5
+direction = 250.0
+direction_rate = 10.0
+"""
+
+
+def test_cli_simulate(tmp_path, capsys):
+    from stgpao.cli import main
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL_TOML)
+    out = tmp_path / "tel.h5"
+    assert main(["simulate", str(cfg), "--frames", "30", "--out", str(out), "--seed", "4", "--no-progress"]) == 0
+    assert "30 frames" in capsys.readouterr().out
+    tel = read_telemetry(out)
+    assert tel.n_frames == 30 and tel.loop == "open" and tel.truth["atmosphere"]["layers"][1]["direction_rate"] == 10.0
+    closed = tmp_path / "closed.h5"
+    args = ["simulate", str(cfg), "--frames", "30", "--out", str(closed), "--loop", "closed", "--gain", "0.3", "--seed", "4",
+            "--no-progress"]
+    assert main(args) == 0
+    cl = read_telemetry(closed)
+    assert cl.loop == "closed" and cl.delay_frames == 2.0
+    # same seed: the pseudo-open-loop slopes are the open-loop file's slopes
+    np.testing.assert_allclose(pseudo_open_loop_slopes(cl, system_from_telemetry(cl)), tel.slopes, atol=1e-9)
+    bad = tmp_path / "bad.h5"
+    assert main(["simulate", str(cfg), "--frames", "0", "--out", str(bad), "--no-progress"]) == 2
+    assert "frames" in capsys.readouterr().err and not bad.exists()
+    assert main(["simulate", str(tmp_path / "none.toml"), "--frames", "5", "--out", str(bad)]) == 2
+    assert "does not exist" in capsys.readouterr().err and not list(tmp_path.glob(".bad*"))

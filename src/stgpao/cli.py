@@ -1,4 +1,4 @@
-"""Command-line interface: ``stgpao demo | run | config | reproduce | validate``."""
+"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate``."""
 
 from __future__ import annotations
 
@@ -79,6 +79,27 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import time
+
+    from .config import load_config
+    from .telemetry import simulate_telemetry, write_telemetry
+
+    cfg = load_config(args.config)
+    t0 = time.perf_counter()
+    tel = simulate_telemetry(
+        cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
+        progress=not args.no_progress,
+    )
+    path = write_telemetry(args.out, tel)
+    print(
+        f"stgpao simulate {args.config}: {tel.n_frames} frames x {tel.n_slopes} slopes, {args.engine} engine, "
+        f"{tel.loop} loop, noise variance {tel.truth['noise_variance']:.4g} rad^2/m^2 -> {path} "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``stgpao`` argument parser."""
     from . import __version__
@@ -126,6 +147,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=int, default=0, help="random seed")
     v.add_argument("--no-progress", action="store_true")
     v.set_defaults(func=_cmd_validate)
+
+    sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
+    sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
+    sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
+    sm.add_argument("--out", required=True, help="telemetry file to write (HDF5)")
+    sm.add_argument("--engine", choices=["stgpao", "hcipy"], default="stgpao",
+                    help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open loop)")
+    sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sm.add_argument("--loop", choices=["open", "closed"], default="open", help="open loop, or an integrator driving the DM")
+    sm.add_argument("--gain", type=float, default=0.5, help="closed-loop integrator gain (default 0.5)")
+    sm.add_argument("--delay", type=int, default=2, help="closed-loop delay in frames (default 2)")
+    sm.add_argument("--no-progress", action="store_true")
+    sm.set_defaults(func=_cmd_simulate)
     return p
 
 
