@@ -88,6 +88,10 @@ def on_config(config, **kwargs):
 
 
 # ------------------------------------------------------------------- generated
+def _sentence(text: str) -> str:
+    return text[:1].upper() + text[1:] + ("." if text and not text.endswith(".") else "")
+
+
 def _cli_reference() -> str:
     os.environ["COLUMNS"] = "100"  # argparse wraps to the terminal width: make the page reproducible
     from stgpao.cli import build_parser
@@ -105,8 +109,10 @@ def _cli_reference() -> str:
     ]
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
+            helps = {a.dest: a.help for a in action._choices_actions}
             for name, sub in action.choices.items():
-                parts += ["", f"## stgpao {name}", "", "```text", sub.format_help().rstrip(), "```"]
+                parts += ["", f"## stgpao {name}", "", _sentence(helps.get(name) or ""), ""]
+                parts += ["```text", sub.format_help().rstrip(), "```"]
     return "\n".join(parts) + "\n"
 
 
