@@ -54,10 +54,11 @@ def _upwind_system():
     return tel, atm
 
 
-def test_the_predictable_side_of_the_pupil_is_where_the_wind_blows_from():
-    # ψ(x, t + τ) = ψ(x + vτ, t): the future at x is the present a shift v τ downstream
-    # (toward +x here).  Nodes whose source x + vτ lies inside the pupil (the −x side)
-    # are predictable from the latest frame, those near the +x edge are not.
+def test_the_predictable_side_of_the_pupil_is_the_minus_v_side():
+    # ψ(x, t + τ) = ψ(x + vτ, t): the future at x is the present at x + vτ (the pattern
+    # moves toward −v).  With v along +x, nodes whose source x + vτ lies inside the pupil
+    # (the −x side) are predictable from the latest frame; near the +x edge, where new
+    # turbulence enters, they are not.
     tel, atm = _upwind_system()
     wfs = ShackHartmann(tel, 4)
     pred = Predictor(wfs, FrozenFlowKernel.from_atmosphere(atm), lags=[0], delay=2.0, dt=atm.dt, snr=100)
