@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import gamma, kv
 
-from .checks import check_finite, check_positive
+from .checks import check_finite, check_positive, check_range
 
 __all__ = [
     "VK_COVARIANCE_CONSTANT",
@@ -40,6 +40,13 @@ VK_PSD_CONSTANT: float = float(
     (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3))
 )
 _XK_AT_ZERO: float = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^(5/6) K_(5/6)(x)
+
+#: Accepted ranges (bounds of physical sense that keep every covariance finite):
+#: r0 in metres, the wavelength in metres, the frame period in seconds, wind speeds in m/s.
+R0_RANGE: tuple[float, float] = (1e-4, 1e3)
+WAVELENGTH_RANGE: tuple[float, float] = (1e-9, 1e-3)
+DT_RANGE: tuple[float, float] = (1e-7, 100.0)
+MAX_WIND_SPEED: float = 1000.0
 
 
 def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
@@ -168,14 +175,17 @@ class Layer:
     direction_rate: float = 0.0
 
     def __post_init__(self) -> None:
-        check_positive("layer cn2", self.cn2)
-        check_finite("layer speed", self.speed)
-        check_finite("layer direction", self.direction)
+        # store plain floats: numeric strings are refused here, numpy scalars converted
+        object.__setattr__(self, "cn2", check_positive("layer cn2", self.cn2))
+        object.__setattr__(
+            self, "speed", check_range("layer speed", self.speed, 0.0, MAX_WIND_SPEED, "m/s", "no atmospheric wind is faster")
+        )
+        object.__setattr__(self, "direction", check_finite("layer direction", self.direction))
         check_finite("layer direction_rate", self.direction_rate)
         if self.speed < 0:
             raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
         if self.L0 is not None:
-            check_positive("layer L0", self.L0)
+            object.__setattr__(self, "L0", check_positive("layer L0", self.L0))
 
     @property
     def velocity(self) -> NDArray[np.float64]:
@@ -209,10 +219,11 @@ class Atmosphere:
     dt: float = 2e-3
 
     def __post_init__(self) -> None:
-        check_positive("r0", self.r0)
-        check_positive("L0", self.L0)
-        check_positive("wavelength", self.wavelength)
-        check_positive("dt", self.dt)
+        # store plain floats; bound the extremes that would overflow (r0^(-5/3)) or exhaust memory
+        object.__setattr__(self, "r0", check_range("r0", self.r0, *R0_RANGE, "m", "the Fried parameter"))
+        object.__setattr__(self, "L0", check_positive("L0", self.L0))
+        object.__setattr__(self, "wavelength", check_range("wavelength", self.wavelength, *WAVELENGTH_RANGE, "m"))
+        object.__setattr__(self, "dt", check_range("dt", self.dt, *DT_RANGE, "s", "the frame period"))
         layers = tuple(self.layers)
         if len(layers) == 0:
             raise ValueError("layers must hold at least one Layer, got none")
@@ -225,6 +236,7 @@ class Atmosphere:
     def weights(self) -> NDArray[np.float64]:
         """Normalised Cn² fractions ``ρ_l`` (sum to one)."""
         w = np.array([lay.cn2 for lay in self.layers], dtype=np.float64)
+        w = w / w.max()  # first relative to the strongest: no overflow in the sum for cn2 near 1e308
         return w / w.sum()
 
     @property

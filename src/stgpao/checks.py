@@ -5,15 +5,40 @@ from __future__ import annotations
 import math
 from typing import Any, Iterable
 
+import numpy as np
+
 
 def check_finite(name: str, value: Any) -> float:
-    """Return ``value`` as float; refuse NaN, infinities and non-numbers."""
+    """Return ``value`` as float; refuse NaN, infinities and non-numbers.
+
+    Strings (even numeric ones such as ``"3.2"``), bytes and booleans are
+    refused: a number given as text is a mistake upstream, and keeping it
+    would fail later, far from its origin.  Callers store the returned float,
+    so what an object holds is always a plain number.
+    """
+    if isinstance(value, (str, bytes, bool, np.bool_)):
+        raise ValueError(f"{name} must be a finite number, got {value!r} ({type(value).__name__}; give a number)")
     try:
         v = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"{name} must be a finite number, got {value!r}") from None
     if not math.isfinite(v):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return v
+
+
+def check_range(name: str, value: Any, low: float, high: float, unit: str = "", why: str = "") -> float:
+    """Return ``value`` as float; refuse values outside ``[low, high]``.
+
+    For finite but extreme values that would overflow or exhaust memory deep
+    inside a computation: the message names the parameter, the range and,
+    with ``why``, the reason for the bound.
+    """
+    v = check_finite(name, value)
+    if not (low <= v <= high):
+        u = f" {unit}" if unit else ""
+        reason = f" ({why})" if why else ""
+        raise ValueError(f"{name} must be between {low:g} and {high:g}{u}, got {value!r}{reason}")
     return v
 
 
@@ -35,8 +60,8 @@ def check_nonnegative(name: str, value: Any) -> float:
 
 def check_int(name: str, value: Any, minimum: int = 1) -> int:
     """Return ``value`` as int; refuse non-integers and values below ``minimum``."""
-    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
-        isinstance(value, float) and value.is_integer()
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) and not (
+        isinstance(value, (float, np.floating)) and float(value).is_integer()
     ):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     v = int(value)

@@ -25,13 +25,40 @@ def _headline(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _dry_run(cfg: dict, what: str) -> int:
+    """Print the sizes, the estimated peak memory and time of a prediction run; write nothing."""
+    from .resources import available_memory, estimate_prediction
+
+    est = estimate_prediction(cfg)
+    avail = available_memory()
+    print(f"stgpao {what} --dry-run: nothing is computed or written")
+    print(est.describe())
+    verdict = "fits" if est.peak_bytes <= avail else "does NOT fit (refused unless --force)"
+    print(f"  {'memory available':38s} {avail / 1e9:10.3f} GB: {verdict}")
+    return 0
+
+
+def _system_words(cfg: dict) -> str:
+    """What the demo runs: the paper's system, or the reduced ``--quick`` one, with its size."""
+    from .config import default_config
+
+    t = cfg["telescope"]
+    name = "the paper's system" if t == default_config()["telescope"] else "a reduced system"
+    return f"{name} ({t['n_lenslets']}x{t['n_lenslets']} lenslets, {t['diameter']:g} m)"
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .config import validate_config
     from .experiments.prediction import run_prediction
 
     cfg = validate_config(QUICK_OVERRIDES if args.quick else {})
-    summary = run_prediction(cfg, args.out, progress=not args.no_progress, fits=args.fits)
-    print(f"stgpao demo: the paper's system at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
+    if args.dry_run:
+        return _dry_run(cfg, "demo")
+    summary = run_prediction(
+        cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
+        command=" ".join(["stgpao", *args.argv]),
+    )
+    print(f"stgpao demo: {_system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
     print(_headline(summary))
     return 0
 
@@ -41,7 +68,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .experiments.prediction import run_prediction
 
     cfg = load_config(args.config)
-    summary = run_prediction(cfg, args.out, progress=not args.no_progress, fits=args.fits)
+    if args.dry_run:
+        return _dry_run(cfg, f"run {args.config}")
+    summary = run_prediction(
+        cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
+        command=" ".join(["stgpao", *args.argv]),
+    )
     print(f"stgpao run {args.config} -> {args.out}")
     print(_headline(summary))
     return 0
@@ -62,7 +94,10 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         speed = float(speed)
     except ValueError:
         pass  # a named reading; run() checks it
-    results = run(args.experiment, Path(args.out), quick=args.quick, progress=not args.no_progress, waff_speed=speed)
+    results = run(
+        args.experiment, Path(args.out), quick=args.quick, progress=not args.no_progress, waff_speed=speed,
+        overwrite=args.overwrite,
+    )
     print(f"stgpao reproduce {args.experiment} -> {args.out}")
     print(json.dumps(results.get("headline", {}), indent=2))
     return 0
@@ -70,8 +105,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_validate(args: argparse.Namespace) -> int:
     from .experiments.hcipy_validation import run
+    from .files import run_folder
 
-    results = run(Path(args.out), quick=args.quick, progress=not args.no_progress, seed=args.seed)
+    record = {"simulator": args.simulator, "quick": args.quick, "seed": args.seed}
+    with run_folder(args.out, record, overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv])):
+        results = run(Path(args.out), quick=args.quick, progress=not args.no_progress, seed=args.seed)
     print(f"stgpao validate hcipy -> {args.out}")
     for key in ("open_loop", "closed_loop"):
         if key in results:
@@ -100,6 +138,54 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .estimation.report import parse_fix, parse_frames, run_fit
+
+    layers = args.layers if args.layers == "auto" else _layers_arg(args.layers)
+    res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
+                  progress=not args.no_progress, per_slope_noise=args.per_slope_noise)
+    print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
+    print(f"  r0 {res.r0_m:.4f} ± {res.r0_sigma_m:.4f} m, L0 {res.L0_m:g} m, noise {res.noise_variance:.4g} rad^2/m^2")
+    for l in res.layers:
+        print(f"  layer cn2 {l.cn2_fraction:.3f} ± {l.cn2_fraction_sigma:.3f}  speed {l.speed_ms:6.2f} ± {l.speed_sigma_ms:.2f} m/s"
+              f"  direction {l.direction_deg:6.1f} ± {l.direction_sigma_deg:.1f} deg")
+    return 0
+
+
+def _layers_arg(text: str) -> int:
+    try:
+        k = int(text)
+    except ValueError:
+        raise ValueError(f"--layers must be 'auto' or a number of layers >= 1, got {text!r}") from None
+    return k
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .estimation.report import parse_frames
+    from .experiments.evaluate import run_evaluate
+
+    res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress)
+    print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
+    for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
+        for prior, v in table.items():
+            print(f"  {group:6s} {prior:5s} measured {v['measured_rad2']:.5g} rad^2 ({v['measured_nm']:.1f} nm)"
+                  f"  predicted {v['predicted_rad2']:.5g} rad^2")
+    return 0
+
+
+_OVERWRITE_HELP = "replace an earlier run in --out (its files are removed first); without it such a folder is refused"
+
+
+def _run_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    parser.add_argument(
+        "--force", action="store_true", help="run even if the estimated peak memory exceeds the memory available"
+    )
+    parser.add_argument(
+        "--dry-run", action="store_true", help="print the sizes, the estimated peak memory and time; compute nothing"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``stgpao`` argument parser."""
     from . import __version__
@@ -109,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Predictive wavefront control with spatiotemporal Gaussian processes (FF-GP, WAFF-GP, S-GP).",
     )
     p.add_argument("--version", action="version", version=f"stgpao {__version__}")
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error (default: one line)")
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="run the built-in default: the paper's system at S=4, S/N=100, p=5, delay 2")
@@ -116,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quick", action="store_true", help="a reduced 8x8-lenslet system (seconds)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
+    _run_options(d)
     d.set_defaults(func=_cmd_demo)
 
     r = sub.add_parser("run", help="run the prediction study for a system described in a TOML file")
@@ -123,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="stgpao-run", help="output folder (default ./stgpao-run)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
+    _run_options(r)
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("config", help="print the default configuration as TOML (a template for `stgpao run`)")
@@ -138,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind velocity|, default), mean_speed, or m/s",
     )
     rep.add_argument("--no-progress", action="store_true")
+    rep.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     rep.set_defaults(func=_cmd_reproduce)
 
     v = sub.add_parser("validate", help="validate against an independent simulator")
@@ -146,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quick", action="store_true", help="reduced size for tests")
     v.add_argument("--seed", type=int, default=0, help="random seed")
     v.add_argument("--no-progress", action="store_true")
+    v.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     v.set_defaults(func=_cmd_validate)
 
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
@@ -160,17 +251,80 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--delay", type=int, default=2, help="closed-loop delay in frames (default 2)")
     sm.add_argument("--no-progress", action="store_true")
     sm.set_defaults(func=_cmd_simulate)
+
+    ft = sub.add_parser("fit", help="estimate the turbulence layers, r0, L0 and slope noise from WFS telemetry (HDF5)")
+    ft.add_argument("telemetry", help="telemetry file (HDF5, `stgpao simulate` layout)")
+    ft.add_argument("--out", required=True, help="output folder: fit.json, fitted.toml, fit.h5, figures")
+    ft.add_argument("--layers", default="auto", help="number of layers K, or 'auto' (held-out prediction error; default)")
+    ft.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                    help="hold a parameter fixed (default L0=20; 'none' fits L0 too)")
+    ft.add_argument("--frames", metavar="A:B", help="use frames A..B-1 only (either side may be empty)")
+    ft.add_argument("--per-slope-noise", action="store_true", help="also estimate a noise variance per slope")
+    ft.add_argument("--no-progress", action="store_true")
+    ft.set_defaults(func=_cmd_fit)
+
+    ev = sub.add_parser("evaluate", help="apply the predictors of a config to telemetry: measured vs predicted DM-space residual")
+    ev.add_argument("telemetry", help="telemetry file (HDF5)")
+    ev.add_argument("--config", required=True, help="TOML configuration whose predictors to apply (e.g. a fitted.toml)")
+    ev.add_argument("--out", required=True, help="output folder: evaluate.json")
+    ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=_cmd_evaluate)
     return p
 
 
+def _error_line(exc: BaseException) -> str:
+    """One line describing an error a bad input caused."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f" {str(exc.filename)!r}" if exc.filename is not None else ""
+        text = f"{exc.strerror}:{where}"
+    elif isinstance(exc, MemoryError):
+        text = (
+            f"out of memory ({exc or 'an allocation failed'}); use fewer past frames, fewer lenslets or a lower "
+            "wfs.S (`stgpao run CONFIG --dry-run` prints the estimate)"
+        )
+    elif isinstance(exc, (OverflowError, ZeroDivisionError, FloatingPointError)):
+        text = f"a value is too extreme for the computation ({type(exc).__name__}: {exc}); check the configuration"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
+#: Errors that bad input (configuration, paths, sizes) can cause: one line and exit code 2.
+_INPUT_ERRORS = (ValueError, OSError, ArithmeticError, MemoryError)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``stgpao`` command."""
+    """Entry point of the ``stgpao`` command.
+
+    An error caused by the input (a bad value, a path, a system too large)
+    is reported as one line ``stgpao: error: ...`` with exit code 2; any other
+    error as ``stgpao: internal error: ...`` with exit code 1.  ``--debug``
+    shows the traceback instead.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         return int(args.func(args))
-    except ValueError as exc:
-        print(f"stgpao: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("stgpao: interrupted", file=sys.stderr)
+        return 130
+    except _INPUT_ERRORS as exc:
+        if args.debug:
+            raise
+        print(f"stgpao: error: {_error_line(exc)}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a bug, not the input: say so, without a traceback unless --debug
+        if args.debug:
+            raise
+        print(
+            f"stgpao: internal error: {type(exc).__name__}: {_error_line(exc)} (run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

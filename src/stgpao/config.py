@@ -25,11 +25,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .atmosphere import PAPER_LAYERS, Atmosphere, Layer
+from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
 from .geometry import Telescope, parse_discretization
 from .kernels import check_waff_speed
 from .posterior import parse_lags
-from .system import PRIORS, AOSystem
+from .system import PRIORS, SNR_RANGE, AOSystem
 
 __all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "model_settings"]
 
@@ -44,6 +44,25 @@ _NUMBER_KEYS = {
     "dm": {"coupling", "cutoff"},
     "atmosphere": {"r0", "wavelength", "L0", "dt"},
     "model": {"delay", "speed_spread"},
+}
+#: Bounds of the numbers that would otherwise overflow, underflow or exhaust memory far from
+#: their origin: path -> (low, high, unit, why).
+_RANGES: dict[str, tuple[float, float, str, str]] = {
+    "telescope.diameter": (1e-3, 100.0, "m", "from a lab bench to the largest telescopes"),
+    "telescope.n_lenslets": (1, 1000, "lenslets", "the memory estimate refuses large systems before this"),
+    "wfs.snr": (*SNR_RANGE, "", "noise variance = mean slope variance / snr²"),
+    "wfs.exposure_time": (0.0, 100.0, "s", "the slope averaging time"),
+    "wfs.exposure_substeps": (1, 1000, "", "sub-steps of the exposure average"),
+    "wfs.wavelength": (*WAVELENGTH_RANGE, "m", "the sensing wavelength"),
+    "dm.cutoff": (1.0, 100.0, "pitches", "an influence function must reach its neighbours"),
+    "atmosphere.r0": (*R0_RANGE, "m", "the Fried parameter"),
+    "atmosphere.wavelength": (*WAVELENGTH_RANGE, "m", "the wavelength of r0"),
+    "atmosphere.dt": (*DT_RANGE, "s", "the frame period"),
+    "model.delay": (0.0, 1000.0, "frames", "the prediction horizon"),
+    "model.history": (1, 1000, "frames", "past frames used"),
+    "model.n_angles": (1, 4096, "", "WAFF-GP quadrature points"),
+    "model.n_speeds": (1, 1024, "", "WAFF-GP speed nodes"),
+    "model.speed_spread": (0.0, MAX_WIND_SPEED, "m/s", "WAFF-GP speed spread"),
 }
 _INT_KEYS = {
     "telescope": {"n_lenslets"},
@@ -69,10 +88,23 @@ def _integer(path: str, v: Any) -> int:
     return int(v)
 
 
+def _check_range(path: str, v: float) -> None:
+    low, high, unit, why = _RANGES[path]
+    if not (low <= v <= high):
+        raise ValueError(f"config key '{path}' must be between {low:g} and {high:g} {unit}, got {v!r} ({why})")
+
+
 def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Merge ``user`` over the defaults, refusing unknown keys and ill-typed values."""
+    """Merge ``user`` over the defaults, refusing unknown keys and ill-typed values.
+
+    ``user`` is not modified.  ``model.lags`` and ``model.history`` are two
+    ways of choosing the past frames: giving both is refused, and when
+    ``lags`` is used, ``history`` is left out of the result so that what is
+    recorded is what was used.
+    """
     if not isinstance(user, dict):
         raise ValueError(f"a configuration must be a table of sections, got {type(user).__name__}")
+    user = copy.deepcopy(user)  # the checks below normalise values in place: never the caller's
     cfg = default_config()
     for section, values in user.items():
         if section not in cfg:
@@ -87,6 +119,8 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
                 v = _number(path, v)
             elif key in _INT_KEYS.get(section, ()):
                 v = _integer(path, v)
+            if path in _RANGES:
+                _check_range(path, v)
             cfg[section][key] = v
     # section-specific checks
     cfg["wfs"]["S"] = _parse_S(cfg["wfs"]["S"])
@@ -106,6 +140,15 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
             if k not in lay:
                 raise ValueError(f"config key 'atmosphere.layers[{i}].{k}' is required")
             lay[k] = _number(f"atmosphere.layers[{i}].{k}", lay[k])
+        if not lay["cn2"] > 0:
+            raise ValueError(f"config key 'atmosphere.layers[{i}].cn2' must be > 0, got {lay['cn2']!r}")
+        if not 0 <= lay["speed"] <= MAX_WIND_SPEED:
+            raise ValueError(
+                f"config key 'atmosphere.layers[{i}].speed' must be between 0 and {MAX_WIND_SPEED:g} m/s, "
+                f"got {lay['speed']!r} (no atmospheric wind is faster)"
+            )
+        if "L0" in lay:
+            lay["L0"] = _number(f"atmosphere.layers[{i}].L0", lay["L0"])
         if "direction_rate" in lay:
             lay["direction_rate"] = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
     if preset == "none" and not layers:
@@ -119,6 +162,15 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     lags = cfg["model"]["lags"]
     if not isinstance(lags, list):
         raise ValueError(f"config key 'model.lags' must be a list of integers >= 0, got {lags!r}")
+    for lag in lags:
+        if isinstance(lag, bool) or not isinstance(lag, int):
+            raise ValueError(f"config key 'model.lags' must be a list of integers >= 0 (frames back), got {lags!r}")
+    user_model = user.get("model", {})
+    if lags and "history" in user_model:
+        raise ValueError(
+            f"config keys 'model.lags' ({lags!r}) and 'model.history' ({user_model['history']!r}) are both given: "
+            "they are two ways to choose the past frames; keep one of them"
+        )
     try:
         parse_lags(lags if lags else cfg["model"]["history"])
     except ValueError as exc:
@@ -129,6 +181,8 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         raise ValueError(f"config key 'model.speed': {exc}") from None
     if cfg["model"]["delay"] < 0:
         raise ValueError(f"config key 'model.delay' must be >= 0 frames, got {cfg['model']['delay']!r}")
+    if lags:
+        del cfg["model"]["history"]  # record only the design that is used
     return cfg
 
 
@@ -142,10 +196,20 @@ def _parse_S(S: Any) -> Any:
 def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
     """Read and validate a TOML configuration file."""
     path = Path(path)
-    if not path.is_file():
+    if path.is_dir():
+        raise ValueError(f"config file {str(path)!r} is a directory; give a TOML file (see `stgpao config`)")
+    if not path.exists():
         raise ValueError(f"config file {str(path)!r} does not exist")
     try:
-        user = tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"config file {str(path)!r} is not UTF-8 text (byte {exc.start}: {exc.reason}); give a TOML file"
+        ) from None
+    except OSError as exc:
+        raise ValueError(f"config file {str(path)!r} cannot be read: {exc.strerror or exc}") from None
+    try:
+        user = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
     return validate_config(user)
@@ -163,7 +227,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
     t, w, d, a, m = cfg["telescope"], cfg["wfs"], cfg["dm"], cfg["atmosphere"], cfg["model"]
     tel = _wrap("telescope", Telescope, **t)
     if a["layers"]:
-        layers = tuple(_wrap("atmosphere.layers", Layer, **lay) for lay in a["layers"])
+        layers = tuple(_wrap(f"atmosphere.layers[{i}]", Layer, **lay) for i, lay in enumerate(a["layers"]))
     else:
         layers = tuple(Layer(cn2=c, speed=s, direction=dd) for dd, s, c in PAPER_LAYERS)
     atm = _wrap(

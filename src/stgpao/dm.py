@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from .geometry import PhaseGrid, Telescope
-from .checks import check_positive
+from .checks import check_positive, check_range
 
 __all__ = ["DeformableMirror", "DMFit"]
 
@@ -47,7 +47,10 @@ class DeformableMirror:
         if c >= 1:
             raise ValueError(f"coupling must be in (0, 1), got {coupling!r}")
         self.coupling = c
-        self.cutoff = check_positive("cutoff", cutoff)
+        self.cutoff = check_range(
+            "cutoff", cutoff, 1.0, 100.0, "pitches", "an influence function must reach its neighbours, "
+            "at the coupling's one pitch"
+        )
 
     @property
     def n_across(self) -> int:

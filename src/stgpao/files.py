@@ -2,14 +2,28 @@
 
 Every writer is atomic: it writes a temporary file in the target folder and
 renames it into place only when complete, so an interrupted run never leaves
-a half-written file that looks complete.
+a half-written file that looks complete.  The temporaries are named
+``.<name>.<8 random characters><suffix>`` (:func:`atomic_path`), which is how
+:func:`stale_temporaries` recognises those an interrupted process (a kill -9)
+left behind.
+
+A run owns its output folder (:func:`run_folder`): it writes ``manifest.json``
+when it starts (status ``"running"``) and again last (``"complete"`` or
+``"failed"``, the end time, and every file it wrote with its size and
+SHA-256), so a complete-looking folder is one whose manifest says so and whose
+checksums match.  A folder that holds another run's manifest is refused unless
+``overwrite``, which first removes that run's files.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import hashlib
 import json
 import math
 import os
+import re
+import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,7 +31,28 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["atomic_path", "write_json", "write_hdf5", "read_hdf5", "save_figure", "write_fits", "jsonable", "software_version"]
+__all__ = [
+    "atomic_path",
+    "write_json",
+    "write_hdf5",
+    "read_hdf5",
+    "save_figure",
+    "write_fits",
+    "jsonable",
+    "software_version",
+    "MANIFEST",
+    "run_folder",
+    "read_manifest",
+    "verify_manifest",
+    "stale_temporaries",
+    "config_hash",
+    "sha256_file",
+]
+
+#: Name of the run manifest inside an output folder.
+MANIFEST = "manifest.json"
+_TMP_PREFIX = "."  # atomic_path: prefix f".{name}." + 8 characters from tempfile + suffix
+_TMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<rand>[a-z0-9_]{8})(?P<suffix>\.[^.]*)?$")
 
 
 def software_version() -> str:
@@ -32,7 +67,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f"{_TMP_PREFIX}{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     umask = os.umask(0)
@@ -158,3 +193,205 @@ def write_fits(path: str | os.PathLike, array: np.ndarray, header: Mapping[str, 
     with atomic_path(path, suffix=".fits") as tmp:
         hdu.writeto(tmp, overwrite=True)
     return Path(path)
+
+
+# ---------------------------------------------------------------- run folders
+def _is_temporary(name: str) -> bool:
+    """True for a name :func:`atomic_path` gives its temporaries: ``.<name>.<8 chars><suffix>``."""
+    m = _TMP_RE.match(name)
+    if not m:
+        return False
+    suffix = m.group("suffix") or ""
+    target = m.group("name")
+    return suffix == (Path(target).suffix or suffix) or suffix in (".png", ".fits")
+
+
+def stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Temporary files of :func:`atomic_path` under ``folder`` (left by an interrupted writer)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob(".*") if p.is_file() and _is_temporary(p.name))
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def config_hash(config: Any) -> str:
+    """Hex SHA-256 of a configuration's canonical JSON (sorted keys)."""
+    return hashlib.sha256(json.dumps(jsonable(config), sort_keys=True).encode()).hexdigest()
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def read_manifest(folder: str | os.PathLike) -> dict[str, Any] | None:
+    """The manifest of a run folder, or ``None`` where there is none (or it is unreadable)."""
+    p = Path(folder) / MANIFEST
+    try:
+        m = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    return m if isinstance(m, dict) else None
+
+
+def verify_manifest(folder: str | os.PathLike) -> list[str]:
+    """Problems with a run folder against its manifest (empty: complete, every checksum matches)."""
+    folder = Path(folder)
+    m = read_manifest(folder)
+    if m is None:
+        return [f"no readable {MANIFEST}"]
+    problems = [] if m.get("status") == "complete" else [f"status is {m.get('status')!r}, not 'complete'"]
+    for entry in m.get("files", []):
+        p = folder / entry["path"]
+        if not p.is_file():
+            problems.append(f"{entry['path']}: missing")
+        elif sha256_file(p) != entry["sha256"]:
+            problems.append(f"{entry['path']}: checksum differs")
+    return problems
+
+
+def _pid_alive(pid: Any, host: Any) -> bool:
+    if host != socket.gethostname() or not isinstance(pid, int) or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists, owned by someone else
+    return True
+
+
+def _run_files(folder: Path) -> list[Path]:
+    """Regular, non-hidden files under ``folder`` other than the manifest."""
+    out = []
+    for p in sorted(folder.rglob("*")):
+        rel = p.relative_to(folder)
+        if p.is_file() and not any(part.startswith(".") for part in rel.parts) and rel.as_posix() != MANIFEST:
+            out.append(p)
+    return out
+
+
+def _remove_previous_run(folder: Path, manifest: dict[str, Any]) -> list[str]:
+    """Remove the files an earlier run's manifest lists (an unfinished one: the files it may have written)."""
+    removed = []
+    listed = [folder / e["path"] for e in manifest.get("files", []) if isinstance(e, dict) and "path" in e]
+    if manifest.get("status") != "complete":
+        # a killed run wrote no file list: every file at least as new as its start is its own
+        try:
+            start = _dt.datetime.fromisoformat(manifest["start_utc"]).timestamp()
+        except (KeyError, TypeError, ValueError):
+            start = -math.inf
+        listed += [p for p in _run_files(folder) if p.stat().st_mtime >= start - 1.0]
+    for p in listed:
+        try:
+            p = p.resolve()
+            p.relative_to(folder.resolve())  # never outside the folder
+        except (OSError, ValueError):
+            continue
+        if p.is_file():
+            p.unlink()
+            removed.append(p.relative_to(folder.resolve()).as_posix())
+    (folder / MANIFEST).unlink(missing_ok=True)
+    return removed
+
+
+def _prepare_folder(out: Path) -> None:
+    for parent in [out, *out.parents]:
+        if parent.exists() and not parent.is_dir():
+            what = "is an existing file" if parent == out else f"lies under {str(parent)!r}, which is a file"
+            raise ValueError(f"output folder (--out) {str(out)!r} {what}; give a folder path")
+        if parent.exists():
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"output folder (--out) {str(out)!r} cannot be created: {exc.strerror or exc}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder (--out) {str(out)!r} is not writable")
+
+
+@contextmanager
+def run_folder(
+    out: str | os.PathLike, config: Mapping[str, Any], overwrite: bool = False, command: str = ""
+) -> Iterator[dict[str, Any]]:
+    """Own the output folder ``out`` for one run; write its manifest first and last.
+
+    On entry: refuses a path that is (or lies under) a file; removes stale
+    :func:`atomic_path` temporaries; refuses a folder that holds another run's
+    manifest, or files without one, unless ``overwrite`` (which first removes
+    the files of the run that manifest describes; files no manifest describes
+    are never removed, so such a folder is refused even then); refuses a folder
+    in which a run is still in progress.  Then writes ``manifest.json`` with
+    status ``"running"``, the run id, the configuration's SHA-256, the version
+    and the start time.
+
+    On exit writes the manifest again with status ``"complete"`` (or
+    ``"failed"`` and the error), the end time and every file of the folder
+    with its size and SHA-256, and removes this run's temporaries.
+
+    Yields the manifest dictionary; a run may add entries (e.g. ``"summary"``).
+    """
+    out = Path(out)
+    _prepare_folder(out)
+    for tmp in stale_temporaries(out):
+        tmp.unlink(missing_ok=True)
+    previous = read_manifest(out)
+    if previous is None and (out / MANIFEST).exists():
+        previous = {"run_id": "unreadable manifest", "status": "unknown"}
+    if previous is not None:
+        if previous.get("status") == "running" and _pid_alive(previous.get("pid"), previous.get("host")):
+            raise ValueError(
+                f"output folder (--out) {str(out)!r} is in use by a run in progress (run {previous.get('run_id')}, "
+                f"pid {previous.get('pid')}); choose another folder"
+            )
+        if not overwrite:
+            raise ValueError(
+                f"output folder (--out) {str(out)!r} holds another run ({previous.get('run_id')}, "
+                f"status {previous.get('status')!r}, started {previous.get('start_utc')}); "
+                "give --overwrite (overwrite=True) to remove its files first, or choose another folder"
+            )
+        _remove_previous_run(out, previous)
+    leftovers = _run_files(out)
+    if leftovers:
+        raise ValueError(
+            f"output folder (--out) {str(out)!r} holds files that no stgpao run manifest describes "
+            f"(e.g. {leftovers[0].relative_to(out).as_posix()!r}, {len(leftovers)} in all); "
+            "choose an empty or new folder (they are not removed, even with --overwrite)"
+        )
+    start = _now()
+    manifest: dict[str, Any] = {
+        "run_id": f"{start.replace(':', '').replace('-', '').replace('+0000', 'Z')}-{os.getpid()}",
+        "status": "running",
+        "command": command,
+        "config_sha256": config_hash(config),
+        "version": software_version(),
+        "start_utc": start,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+    }
+    write_json(out / MANIFEST, manifest)
+    try:
+        yield manifest
+    except BaseException as exc:
+        manifest.update(status="failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    else:
+        manifest["status"] = "complete"
+    finally:
+        for tmp in stale_temporaries(out):
+            tmp.unlink(missing_ok=True)
+        manifest["end_utc"] = _now()
+        manifest["files"] = [
+            {"path": p.relative_to(out).as_posix(), "bytes": p.stat().st_size, "sha256": sha256_file(p)}
+            for p in _run_files(out)
+        ]
+        write_json(out / MANIFEST, manifest)

@@ -28,7 +28,7 @@ from typing import Union
 import numpy as np
 from numpy.typing import NDArray
 
-from .checks import check_int, check_positive
+from .checks import check_finite, check_int, check_positive
 
 __all__ = ["Discretization", "parse_discretization", "Telescope", "PhaseGrid", "paper_telescope"]
 
@@ -79,13 +79,17 @@ class Telescope:
     illumination_threshold: float = 0.5
 
     def __post_init__(self) -> None:
-        check_positive("diameter", self.diameter)
-        if not (0 <= float(self.obstruction) < 1):
+        # store plain numbers: a numeric string or a numpy scalar is converted or refused here, not later
+        object.__setattr__(self, "diameter", check_positive("diameter", self.diameter))
+        obstruction = check_finite("obstruction", self.obstruction)
+        if not (0 <= obstruction < 1):
             raise ValueError(f"obstruction must be in [0, 1), got {self.obstruction!r}")
+        object.__setattr__(self, "obstruction", obstruction)
         object.__setattr__(self, "n_lenslets", check_int("n_lenslets", self.n_lenslets, 1))
-        t = float(self.illumination_threshold)
+        t = check_finite("illumination_threshold", self.illumination_threshold)
         if not (0 < t <= 1):
             raise ValueError(f"illumination_threshold must be in (0, 1], got {self.illumination_threshold!r}")
+        object.__setattr__(self, "illumination_threshold", t)
 
     @property
     def pitch(self) -> float:
@@ -104,10 +108,12 @@ class Telescope:
         N, d, n = self.n_lenslets, self.pitch, 32
         sub = (np.arange(n) + 0.5) / n * d
         corner = -self.diameter / 2 + np.arange(N) * d
-        cy = corner[:, None, None, None] + sub[None, None, :, None]
-        cx = corner[None, :, None, None] + sub[None, None, None, :]
-        inside = self.in_pupil(cx, cy)
-        return inside.mean(axis=(2, 3))
+        cx = corner[:, None, None] + sub[None, None, :]  # (N, 1, n): x of the sub-samples, lenslet column j
+        out = np.empty((N, N))
+        for i in range(N):  # one lenslet row at a time: memory O(N n²), not O(N² n²)
+            cy = corner[i] + sub[:, None]  # (n, 1)
+            out[i] = self.in_pupil(cx, cy[None]).mean(axis=(1, 2))
+        return out
 
     @cached_property
     def valid_lenslets(self) -> NDArray[np.bool_]:
@@ -116,8 +122,19 @@ class Telescope:
 
     @cached_property
     def lenslet_index(self) -> NDArray[np.int64]:
-        """(M, 2) array of (i, j) = (row, column) of valid lenslets, row-major order."""
+        """(M, 2) array of (i, j) = (row, column) of valid lenslets, row-major order.
+
+        Raises ``ValueError`` when no lenslet is valid (e.g. an obstruction
+        near 1, or a threshold no lenslet reaches).
+        """
         iy, ix = np.nonzero(self.valid_lenslets)
+        if iy.size == 0:
+            raise ValueError(
+                f"no valid lenslet: with obstruction={self.obstruction:g}, n_lenslets={self.n_lenslets} and "
+                f"illumination_threshold={self.illumination_threshold:g} no lenslet is lit enough "
+                f"(largest lit fraction {float(self.illuminated_fraction.max()):.3g}); "
+                "lower the obstruction or the illumination_threshold"
+            )
         return np.stack([iy, ix], axis=1)
 
     @property

@@ -13,13 +13,17 @@ from .dm import DeformableMirror, DMFit
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
 from .posterior import Predictor
-from .checks import check_choice, check_int, check_nonnegative, check_positive
+from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import ShackHartmann
 
 __all__ = ["AOSystem", "PRIORS", "paper_system"]
 
 #: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
 PRIORS = ("ff", "waff", "sgp", "mix")
+
+#: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
+#: (or the data covariance is singular to working precision).
+SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
 
 
 @dataclass
@@ -70,10 +74,19 @@ class AOSystem:
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
         self.noise_S = self.S if self.noise_S is None else parse_discretization(self.noise_S)
-        check_positive("snr", self.snr)
-        check_nonnegative("exposure_time", self.exposure_time)
-        check_int("exposure_substeps", self.exposure_substeps, 1)
-        check_int("n_angles", self.n_angles, 1)
+        if not isinstance(self.telescope, Telescope):
+            raise ValueError(f"telescope must be a stgpao Telescope, got {type(self.telescope).__name__}")
+        if not isinstance(self.atmosphere, Atmosphere):
+            raise ValueError(f"atmosphere must be a stgpao Atmosphere, got {type(self.atmosphere).__name__}")
+        # store plain numbers: numeric strings are refused here, not deep inside a computation
+        self.snr = check_range("snr", self.snr, *SNR_RANGE, why="noise variance = mean slope variance / snr²")
+        self.exposure_time = check_nonnegative("exposure_time", self.exposure_time)
+        self.exposure_substeps = check_int("exposure_substeps", self.exposure_substeps, 1)
+        self.n_angles = check_int("n_angles", self.n_angles, 1)
+        self.n_speeds = check_int("n_speeds", self.n_speeds, 1)
+        self.speed_spread = check_nonnegative("speed_spread", self.speed_spread)
+        self.coupling = check_positive("coupling", self.coupling)
+        self.dm_cutoff = check_positive("dm_cutoff", self.dm_cutoff)
         try:
             self.waff_speed = check_waff_speed(self.waff_speed)
         except ValueError as exc:

@@ -20,7 +20,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..config import build_system, model_settings
-from ..files import save_figure, software_version, write_fits, write_hdf5, write_json
+from ..files import run_folder, save_figure, software_version, write_fits, write_hdf5, write_json
+from ..resources import check_memory, estimate_prediction
 from ..plotting import LABELS, map_panels
 
 __all__ = ["run_prediction"]
@@ -30,17 +31,39 @@ def _stats(v: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v))}
 
 
-def run_prediction(cfg: dict[str, Any], out: str | Path, progress: bool = True, fits: bool = False) -> dict[str, Any]:
+def run_prediction(
+    cfg: dict[str, Any],
+    out: str | Path,
+    progress: bool = True,
+    fits: bool = False,
+    overwrite: bool = False,
+    force: bool = False,
+    command: str = "run_prediction",
+) -> dict[str, Any]:
     """Run the prediction study for a validated configuration and write its files into ``out``.
 
     With ``fits`` the float32 DM reconstructors are also written as
     ``reconstructor_dm_<prior>.fits`` (needs astropy, ``stgpao[fits]``).
 
+    ``out`` is owned by this run (:func:`stgpao.files.run_folder`): a folder
+    holding another run is refused unless ``overwrite``, which removes that
+    run's files first; ``out/manifest.json`` is written last.  Before anything
+    large is allocated the peak memory is estimated
+    (:func:`stgpao.resources.estimate_prediction`); a run that would not fit
+    in the memory available is refused unless ``force``.
+
     Returns the summary dictionary (also written as ``out/summary.json``).
     """
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_memory(estimate_prediction(cfg), force=force)
+    with run_folder(out, cfg, overwrite=overwrite, command=command) as manifest:
+        summary = _run(cfg, Path(out), progress, fits, t0)
+        manifest["summary"] = {k: summary[k] for k in ("gain_dm", "rms_dm_nm") if k in summary}
+        summary["run_id"] = manifest["run_id"]
+    return summary
+
+
+def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float) -> dict[str, Any]:
     sysm = build_system(cfg)
     ms = model_settings(cfg)
     priors, lags, delay = ms["priors"], ms["lags"], ms["delay"]

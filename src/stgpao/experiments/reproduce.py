@@ -5,7 +5,8 @@ Experiments: ``variance`` (sec. 5.2, figs. 3–4), ``discretization``
 fig. 7) and ``all``.  Each writes ``DIR/results.json`` (one block per
 experiment, the paper's values beside ours, plus a ``headline`` table and
 ``meta``), ``DIR/results.h5`` (the arrays, with the configuration and the
-stgpao version) and PNG figures in the paper's layout.
+stgpao version; written before the JSON), PNG figures in the paper's layout,
+and last ``DIR/manifest.json`` (run id, times, every file with its SHA-256).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 
 from threadpoolctl import threadpool_limits
 
-from ..files import software_version, write_hdf5, write_json
+from ..files import run_folder, software_version, write_hdf5, write_json
 from ..kernels import check_waff_speed
 from . import discretization, greedy, history, variance
 from .paper_setup import PAPER, QUICK_TELESCOPE, Timer
@@ -75,7 +76,12 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(
-    experiment: str, out: Path, quick: bool = False, progress: bool = True, waff_speed: str | float = "vector_mean"
+    experiment: str,
+    out: Path,
+    quick: bool = False,
+    progress: bool = True,
+    waff_speed: str | float = "vector_mean",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run one experiment (or ``"all"``) and write ``out/results.json``, ``out/results.h5`` and figures.
 
@@ -94,6 +100,9 @@ def run(
         The WAFF-GP speed ``|v_avg|`` (see :func:`stgpao.kernels.waff_speed`):
         the magnitude of the Cn²-weighted mean wind velocity (default, the
         paper's), the Cn²-weighted mean speed, or a number in m/s.
+    overwrite : bool
+        Replace an earlier run in ``out`` (its files are removed first); without
+        it a folder holding another run is refused (:func:`stgpao.files.run_folder`).
 
     Returns
     -------
@@ -108,8 +117,15 @@ def run(
     except ValueError as exc:
         raise ValueError(f"waff_speed: {exc}") from None
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     names = list(EXPERIMENTS) if experiment == "all" else [experiment]
+    record = {"experiment": experiment, "quick": quick, "waff_speed": waff_speed}
+    with run_folder(out, record, overwrite=overwrite, command=f"reproduce {experiment}") as manifest:
+        results = _run(names, experiment, out, quick, progress, waff_speed)
+        manifest["headline"] = results["headline"]
+    return results
+
+
+def _run(names: list[str], experiment: str, out: Path, quick: bool, progress: bool, waff_speed: str | float) -> dict[str, Any]:
     timer = Timer()
     results: dict[str, Any] = {}
     arrays: dict[str, Any] = {}
@@ -134,6 +150,7 @@ def run(
         "elapsed_s": elapsed | {"total": timer.elapsed},
         "peak_rss_mb": _peak_rss_mb(),
     }
-    write_json(out / "results.json", results)
+    # the arrays first: a complete-looking results.json never stands without its results.h5
     write_hdf5(out / "results.h5", arrays, config)
+    write_json(out / "results.json", results)
     return results

@@ -1,0 +1,186 @@
+"""Peak memory and time of a run, estimated from its sizes before anything large is allocated.
+
+The dominant arrays of one predictor (:class:`stgpao.posterior.Predictor`) in
+float64 (8 bytes) are, with ``n = 2pM`` stacked slopes (``p`` frames, ``M``
+valid lenslets), ``a`` actuators and ``m`` phase nodes:
+
+* the data covariance ``C_WW + C_n``, ``n × n``, factored in place;
+* the DM-space cross-covariance ``B`` (``a × n``), its whitened copy
+  ``Z = L⁻¹ Bᵀ`` and the reconstructor solve ``L⁻ᵀ Z`` (``n × a``), plus the
+  float32 reconstructor (half of one): 3.5 arrays of ``n a``;
+* one node × actuator DM projection, ``m × a``;
+* and the interpreter with numpy, scipy and h5py loaded
+  (:data:`BASE_BYTES`).
+
+A prediction study keeps every prior's float32 reconstructor
+(``4 n a`` bytes each) while the next prior is built.  The counted
+coefficients (1, 3.5 and 1 arrays) match the measured peaks of
+``benchmarks/results`` (8×8 to 40×40 lenslets, 1 to 16 frames) within 20 %.
+
+The time is the Cholesky factorization and the two triangular solves
+(``n³/3 + 2 n² a`` flops) at :data:`FLOP_RATE`, plus the DM projections
+(``m a`` at :data:`PROJECTION_RATE`), as measured on the benchmarks' 2-core
+machine: a rough guide, not a promise.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from typing import Any
+
+__all__ = [
+    "BASE_BYTES",
+    "FLOP_RATE",
+    "PROJECTION_RATE",
+    "RunEstimate",
+    "estimate_sizes",
+    "estimate_prediction",
+    "available_memory",
+    "check_memory",
+]
+
+#: Resident memory of the interpreter with stgpao's dependencies imported (bytes).
+BASE_BYTES: int = 130_000_000
+#: Dense factorization and triangular-solve speed of the benchmarks' 2-core machine (flop/s).
+FLOP_RATE: float = 8.6e10
+#: Node × actuator projection entries per second (FFT products) on the same machine.
+PROJECTION_RATE: float = 3.2e6
+
+_GB = 1e9
+
+
+@dataclass(frozen=True)
+class RunEstimate:
+    """Sizes of a run and its estimated peak memory (bytes) and time (seconds).
+
+    Attributes
+    ----------
+    n_lenslets : int
+        Valid lenslets ``M``.
+    n_frames : int
+        Past frames ``p`` of the largest predictor.
+    n_data : int
+        Stacked slopes ``2pM``.
+    n_actuators : int
+        DM actuators ``a``.
+    n_nodes : int
+        Phase nodes ``m`` of the discretization.
+    n_priors : int
+        Predictors built one after the other (their float32 reconstructors are kept).
+    parts : dict of str to int
+        Bytes of each dominant array group at the peak.
+    peak_bytes : int
+        Estimated peak resident memory, bytes.
+    seconds : float
+        Estimated run time on a 2-core machine like the benchmarks', seconds.
+    """
+
+    n_lenslets: int
+    n_frames: int
+    n_data: int
+    n_actuators: int
+    n_nodes: int
+    n_priors: int
+    parts: dict[str, int]
+    peak_bytes: int
+    seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def describe(self) -> str:
+        """A few lines: the sizes, the estimated peak by part, and the time."""
+        lines = [
+            f"  valid lenslets M {self.n_lenslets}, past frames p {self.n_frames}, slopes 2pM {self.n_data}",
+            f"  actuators {self.n_actuators}, phase nodes {self.n_nodes}, predictors {self.n_priors}",
+        ]
+        for name, b in self.parts.items():
+            lines.append(f"  {name:38s} {b / _GB:10.3f} GB")
+        lines.append(f"  {'estimated peak memory':38s} {self.peak_bytes / _GB:10.3f} GB")
+        lines.append(f"  {'estimated time (2-core machine)':38s} {self.seconds:10.1f} s")
+        return "\n".join(lines)
+
+
+def estimate_sizes(n_lenslets: int, n_frames: int, n_actuators: int, n_nodes: int, n_priors: int = 1) -> RunEstimate:
+    """Peak memory and time of ``n_priors`` predictors built in turn, from the sizes alone.
+
+    Parameters
+    ----------
+    n_lenslets : int
+        Valid lenslets ``M``.
+    n_frames : int
+        Past frames ``p`` (the number of lags).
+    n_actuators, n_nodes : int
+        DM actuators and phase nodes of the discretization.
+    n_priors : int
+        Predictors built one after the other.
+    """
+    for name, v in (("n_lenslets", n_lenslets), ("n_frames", n_frames), ("n_actuators", n_actuators),
+                    ("n_nodes", n_nodes), ("n_priors", n_priors)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    n = 2 * n_lenslets * n_frames
+    a, m = n_actuators, n_nodes
+    parts = {
+        "data covariance C_WW (2pM)^2 float64": 8 * n * n,
+        "cross-covariances, reconstructor": int(3.5 * 8 * n * a),
+        "DM projection (nodes x actuators)": 8 * m * a,
+        "kept float32 reconstructors": 4 * n * a * (n_priors - 1),
+        "interpreter and libraries": BASE_BYTES,
+    }
+    seconds = n_priors * ((n**3 / 3 + 2 * n**2 * a) / FLOP_RATE + m * a / PROJECTION_RATE)
+    return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
+
+
+def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
+    """Estimate of the prediction study (``stgpao run``/``demo``) of a validated configuration.
+
+    Builds only the geometry (telescope, node grid, DM): nothing of the size
+    of a covariance.
+    """
+    from .config import model_settings
+    from .dm import DeformableMirror
+    from .geometry import PhaseGrid, Telescope
+
+    tel = Telescope(**cfg["telescope"])
+    grid = PhaseGrid(tel, cfg["wfs"]["S"])
+    dm = DeformableMirror(tel, cfg["dm"]["coupling"], cfg["dm"]["cutoff"])
+    ms = model_settings(cfg)
+    gp = [p for p in ms["priors"] if p != "sgp"]
+    frames = len(ms["lags"]) if gp else 1
+    return estimate_sizes(tel.n_valid, frames, dm.n_actuators, grid.n_nodes, max(1, len(ms["priors"])))
+
+
+def available_memory() -> int:
+    """Memory available to a new allocation, bytes (``MemAvailable`` of /proc/meminfo, else sysconf)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62  # unknown: do not refuse
+
+
+def check_memory(estimate: RunEstimate, force: bool = False, available: int | None = None) -> None:
+    """Refuse a run whose estimated peak exceeds the memory available, unless ``force``.
+
+    The ``ValueError`` gives the estimate, the memory available and what to
+    change.
+    """
+    avail = available_memory() if available is None else int(available)
+    if force or estimate.peak_bytes <= avail:
+        return
+    big = max(estimate.parts, key=estimate.parts.get)  # type: ignore[arg-type]
+    raise ValueError(
+        f"this run needs an estimated {estimate.peak_bytes / _GB:.3g} GB of memory at its peak "
+        f"(largest part: {big}, {estimate.parts[big] / _GB:.3g} GB, with 2pM = {estimate.n_data} slopes), "
+        f"but {avail / _GB:.3g} GB is available: use fewer past frames (model.history or model.lags), "
+        f"fewer lenslets (telescope.n_lenslets) or a lower wfs.S, or give --force (force=True) to try anyway; "
+        "`stgpao run CONFIG --dry-run` prints the estimate"
+    )
