@@ -6,7 +6,7 @@ layers), the FF-GP, WAFF-GP and S-GP predictors of the frame two frames
 ahead, their gains over S-GP reconstruct-and-hold, a figure of the DM-space
 variance maps, and a greedy choice of past frames on a small system.
 
-Run it with `python docs/tutorials/paper_system.py --out DIR` (about a
+Run it with `python docs/tutorials/paper_system.py --out DIR` (under half a
 minute on two cores), or with `--quick` for a reduced 8 × 8-lenslet system
 (seconds). Phases are in radians at 500 nm, the wavelength of r0; see the
 method page for the conventions.
