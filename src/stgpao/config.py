@@ -31,7 +31,7 @@ from .kernels import check_waff_speed
 from .posterior import parse_lags
 from .system import PRIORS, SNR_RANGE, AOSystem
 
-__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "model_settings"]
+__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "model_settings", "dumps_toml"]
 
 #: The built-in default (the paper's system), read from the packaged ``default.toml``.
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
@@ -260,3 +260,44 @@ def model_settings(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """``{"priors", "lags", "delay"}`` of a validated configuration."""
     m = cfg["model"]
     return {"priors": list(m["priors"]), "lags": parse_lags(m["lags"] if m["lags"] else m["history"]), "delay": m["delay"]}
+
+
+def _toml_value(path: str, v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"config key '{path}' must be finite to be written as TOML, got {v!r}")
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)) and not any(isinstance(x, dict) for x in v):
+        return "[" + ", ".join(_toml_value(path, x) for x in v) + "]"
+    raise ValueError(f"config key '{path}' has a value TOML cannot hold here: {v!r}")
+
+
+def dumps_toml(cfg: dict[str, dict[str, Any]], header: str = "") -> str:
+    """A configuration as TOML text that :func:`load_config` reads back to the same values.
+
+    Handles the configuration schema: sections of scalars and lists of
+    scalars, and arrays of tables (``[[atmosphere.layers]]``).  ``header``
+    lines are written first as comments.
+    """
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    for section, values in cfg.items():
+        if not isinstance(values, dict):
+            raise ValueError(f"config section '{section}' must be a table, got {values!r}")
+        lines.append(f"\n[{section}]")
+        tables = {}
+        for key, v in values.items():
+            if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+                tables[key] = v
+            else:
+                lines.append(f"{key} = {_toml_value(f'{section}.{key}', v)}")
+        for key, rows in tables.items():
+            for i, row in enumerate(rows):
+                lines.append(f"\n[[{section}.{key}]]")
+                lines.extend(f"{k} = {_toml_value(f'{section}.{key}[{i}].{k}', x)}" for k, x in row.items())
+    return "\n".join(lines).lstrip("\n") + "\n"

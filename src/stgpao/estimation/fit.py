@@ -1,0 +1,726 @@
+"""Fit turbulence layers, r0, L0 and the slope noise to WFS telemetry.
+
+Method (see ``docs/telemetry-fit.md``):
+
+1. Empirical slope cross-covariance tables ``E_αβ(Δ, τ)`` at a set of frame
+   lags (:mod:`stgpao.estimation.empirical`), kept per time block.
+2. The model ``M = r0^(-5/3) Σ_l w_l T(·; v_l) + b_αβ(τ)``: single-layer
+   tables :class:`~stgpao.estimation.model.LayerTables` of the system's own
+   sensor model, plus one constant per lag and slope pair ``b_αβ(τ)``.  The
+   constants absorb the sampling error of the few large-scale (tip/tilt-like)
+   modes that a few seconds of telemetry hold, so ``r0`` and the winds come
+   from the shape of the tables.  The zero-lag, zero-displacement entries of
+   ``xx`` and ``yy`` (the only ones the white noise reaches) are left out.
+3. Variable projection: for given velocities the layer amplitudes
+   ``a_l = w_l r0^(-5/3) >= 0`` and the constants are a non-negative linear
+   least-squares problem; :func:`scipy.optimize.least_squares` adjusts the
+   velocities (and ``L0`` unless fixed) on the residual weighted by
+   ``sqrt(pairs)``.
+4. Layers are added one at a time (matching pursuit): the starting velocity
+   of a new layer is read off the peak of the ``xx + yy`` residual map at
+   one of the lags (``v = −Δ_peak d / τ``, the pattern moving toward ``−v``),
+   the candidate that lowers the residual most is kept, then all layers are
+   refitted.
+5. ``layers="auto"``: the greedy sequence is fitted on the first half of the
+   time blocks; for each ``K`` the FF-GP built from that fit predicts, in
+   slope space, frame ``t + 2`` from frames ``t, t − 1`` of the second half,
+   and ``K`` is the one with the smallest mean squared prediction error
+   (held-out prediction error: it measures what the fit is for, a predictor,
+   and needs no count of effective samples as BIC would — the table entries
+   are strongly correlated).  The sequence stops two steps past the best;
+   ``K`` is then refitted on all frames.
+6. Noise: the temporal structure function at zero displacement,
+   ``d(τ) = E(0, 0) − E(0, τ) = σ² + D_turb(τ)`` for ``τ = 1, 2, 3`` frames,
+   fitted as ``σ² + β D_model(τ)`` with the fitted turbulence's shape
+   (``β`` absorbs its amplitude error).  Per-slope variances on request.
+7. Uncertainties: block jackknife over the time blocks (each leave-one-out
+   fit warm-started from the full fit), reported as 1-σ.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares, nnls
+
+from ..atmosphere import Atmosphere, Layer
+from ..files import software_version
+from ..wfs import ShackHartmann
+from .empirical import PAIRS, EmpiricalTables, empirical_tables
+from .model import LayerTables
+
+__all__ = ["FittedLayer", "FitResult", "fit_telemetry", "fit_slopes", "default_lags"]
+
+_FIXABLE = ("L0",)
+
+
+def default_lags(n_frames: int, pitch: float, dt: float, slowest: float = 1.0) -> list[int]:
+    """Frame lags for the fit: 0–3 (noise, fast layers), then geometric up to the lag where ``slowest`` m/s moves two pitches.
+
+    The longest lag is capped at a quarter of ``n_frames``.
+    """
+    top = max(4, min(int(round(2 * pitch / (slowest * dt))), n_frames // 4))
+    lags = {0, 1, 2, 3}
+    x = 3.0
+    while x < top:
+        x *= 1.5
+        lags.add(min(int(round(x)), top))
+    return sorted(lags)
+
+
+@dataclass
+class FittedLayer:
+    """One fitted frozen-flow layer (a velocity group: altitude is not observable in single-conjugate AO).
+
+    Directions follow :class:`~stgpao.atmosphere.Layer`: degrees of the
+    velocity vector from the +x axis, in [0, 360).
+    """
+
+    cn2_fraction: float
+    speed_ms: float
+    direction_deg: float
+    cn2_fraction_sigma: float = math.nan
+    speed_sigma_ms: float = math.nan
+    direction_sigma_deg: float = math.nan
+
+    @property
+    def velocity(self) -> NDArray[np.float64]:
+        th = math.radians(self.direction_deg)
+        return np.array([self.speed_ms * math.cos(th), self.speed_ms * math.sin(th)])
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "cn2_fraction": self.cn2_fraction,
+            "cn2_fraction_sigma": self.cn2_fraction_sigma,
+            "speed_ms": self.speed_ms,
+            "speed_sigma_ms": self.speed_sigma_ms,
+            "direction_deg": self.direction_deg,
+            "direction_sigma_deg": self.direction_sigma_deg,
+        }
+
+
+@dataclass
+class FitResult:
+    """Estimated turbulence and noise of a telemetry record.
+
+    Attributes
+    ----------
+    layers : list of FittedLayer
+        Sorted by decreasing Cn² fraction.
+    r0_m, r0_sigma_m : float
+        Fried parameter (m) at ``wavelength_m`` and its 1-σ.
+    L0_m, L0_sigma_m : float
+        Outer scale (m); the sigma is NaN when ``L0`` was fixed.
+    noise_variance_rad2_per_m2, noise_sigma_rad2_per_m2 : float
+        White slope-noise variance (rad²/m²) and its 1-σ.
+    noise_per_slope : ndarray or None
+        Per-slope noise variances (rad²/m²) when requested.
+    frames_used, dropouts : int
+    criterion : str
+        How the number of layers was chosen.
+    elapsed_s : float
+    dt, wavelength_m : float
+    config : dict
+        The telemetry's system sections (telescope, wfs, dm).
+    lags : ndarray of int
+        The fitted frame lags.
+    measured, model, counts : ndarray
+        Measured and model tables ``(L, 4, 2N−1, 2N−1)`` (rad²/m², model
+        including noise and constants) and pair counts ``(L, 2N−1, 2N−1)``.
+    selection : list of dict
+        Per candidate ``K``: held-out residual, and the layers of that fit.
+    """
+
+    layers: list[FittedLayer]
+    r0_m: float
+    r0_sigma_m: float
+    L0_m: float
+    L0_sigma_m: float
+    noise_variance_rad2_per_m2: float
+    noise_sigma_rad2_per_m2: float
+    frames_used: int
+    dropouts: int
+    criterion: str
+    elapsed_s: float
+    dt: float
+    wavelength_m: float
+    config: dict[str, Any]
+    lags: NDArray[np.int64]
+    measured: NDArray[np.float64]
+    model: NDArray[np.float64]
+    counts: NDArray[np.float64]
+    selection: list[dict[str, Any]] = field(default_factory=list)
+    noise_per_slope: NDArray[np.float64] | None = None
+    version: str = field(default_factory=software_version)
+
+    @property
+    def noise_variance(self) -> float:
+        """White slope-noise variance σ² in rad²/m²."""
+        return self.noise_variance_rad2_per_m2
+
+    def atmosphere(self) -> Atmosphere:
+        """The fitted atmosphere (layers as velocity groups) at the telemetry's frame period."""
+        layers = tuple(Layer(cn2=max(l.cn2_fraction, 1e-12), speed=l.speed_ms, direction=l.direction_deg) for l in self.layers)
+        return Atmosphere(r0=self.r0_m, L0=self.L0_m, layers=layers, wavelength=self.wavelength_m, dt=self.dt)
+
+    def atmosphere_section(self) -> dict[str, Any]:
+        """The ``[atmosphere]`` config section of the fit (preset ``"none"``, explicit layers)."""
+        return {
+            "preset": "none",
+            "r0": float(self.r0_m),
+            "wavelength": float(self.wavelength_m),
+            "L0": float(self.L0_m),
+            "dt": float(self.dt),
+            "layers": [
+                {"cn2": float(max(l.cn2_fraction, 1e-12)), "speed": float(l.speed_ms), "direction": float(l.direction_deg)}
+                for l in self.layers
+            ],
+        }
+
+    def snr(self) -> float:
+        """The slope S/N that gives the fitted noise under the fitted atmosphere (stgpao's definition)."""
+        from ..config import build_system, validate_config
+
+        cfg = validate_config({**{k: dict(v) for k, v in self.config.items()}, "atmosphere": self.atmosphere_section()})
+        system = build_system(cfg)
+        var = system.tables("ff", system.noise_S).slope_variance()
+        return float(math.sqrt(var / max(self.noise_variance, 1e-300)))
+
+    def to_config(self) -> dict[str, dict[str, Any]]:
+        """A full, validated configuration: the telemetry's telescope/wfs/dm, the fitted atmosphere, S/N from the noise."""
+        from ..config import validate_config
+
+        user = {k: dict(v) for k, v in self.config.items()}
+        user.setdefault("wfs", {})
+        user["wfs"]["snr"] = self.snr()
+        user["atmosphere"] = self.atmosphere_section()
+        return validate_config(user)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """The ``fit.json`` record."""
+        return {
+            "layers": [l.to_dict() for l in self.layers],
+            "r0_m": self.r0_m,
+            "r0_sigma_m": self.r0_sigma_m,
+            "L0_m": self.L0_m,
+            "noise_variance_rad2_per_m2": self.noise_variance_rad2_per_m2,
+            "frames_used": self.frames_used,
+            "dropouts": self.dropouts,
+            "criterion": self.criterion,
+            "elapsed_s": self.elapsed_s,
+            "version": self.version,
+            "L0_sigma_m": self.L0_sigma_m,
+            "noise_variance_sigma_rad2_per_m2": self.noise_sigma_rad2_per_m2,
+            "wavelength_m": self.wavelength_m,
+            "dt_s": self.dt,
+            "lags_frames": [int(t) for t in self.lags],
+            "selection": self.selection,
+            **({"noise_per_slope_rad2_per_m2": self.noise_per_slope} if self.noise_per_slope is not None else {}),
+        }
+
+
+# --------------------------------------------------------------------------- the least-squares problem
+class _Problem:
+    """Weighted variable-projection least squares on one set of measured tables."""
+
+    def __init__(self, model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64], min_pairs: float) -> None:
+        self.model = model
+        L, _, W, _ = measured.shape
+        N = (W + 1) // 2
+        use = np.broadcast_to((counts >= min_pairs)[:, None], measured.shape).copy()
+        i0 = int(np.nonzero(model.lags == 0)[0][0]) if np.any(model.lags == 0) else None
+        if i0 is not None:  # the noise lives only here: leave it to the noise estimate
+            use[i0, 0, N - 1, N - 1] = False
+            use[i0, 3, N - 1, N - 1] = False
+        self.use = use
+        w = np.sqrt(np.broadcast_to(counts[:, None], measured.shape))[use]
+        self.w = w
+        self.y = measured[use] * w
+        # block id (lag, pair) of each residual, for the constants
+        blk = np.broadcast_to(np.arange(L * 4).reshape(L, 4)[:, :, None, None], measured.shape)[use]
+        self.blk = blk
+        self.nblk = L * 4
+        self.w2sum = np.bincount(blk, weights=w * w, minlength=self.nblk)
+        self._cache: dict[tuple[float, ...], NDArray[np.float64]] = {}
+
+    def column(self, v: NDArray[np.float64], L0: float) -> NDArray[np.float64]:
+        key = (round(float(v[0]), 12), round(float(v[1]), 12), round(float(L0), 12))
+        if key not in self._cache:
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = self.model.tables(v, L0)[self.use] * self.w
+        return self._cache[key]
+
+    def _project(self, A: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Remove the weighted constant of each (lag, pair) block from the columns of ``A`` (weights already applied)."""
+        coef = np.stack([np.bincount(self.blk, weights=A[:, j] * self.w, minlength=self.nblk) for j in range(A.shape[1])], 1)
+        coef /= np.maximum(self.w2sum, 1e-300)[:, None]
+        return A - coef[self.blk] * self.w[:, None]
+
+    def solve(self, vel: NDArray[np.float64], L0: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Amplitudes ``a_l >= 0``, the residual vector and the design columns for velocities ``vel`` (K, 2)."""
+        A = np.stack([self.column(v, L0) for v in vel], axis=1) if len(vel) else np.zeros((self.y.size, 0))
+        P = self._project(np.concatenate([A, self.y[:, None]], axis=1))
+        Ap, yp = P[:, :-1], P[:, -1]
+        if A.shape[1]:
+            scale = np.sqrt((Ap**2).sum(axis=0)) + 1e-300
+            a, _ = nnls(Ap / scale, yp, maxiter=50 * A.shape[1] + 50)
+            a = a / scale
+        else:
+            a = np.zeros(0)
+        return a, yp - Ap @ a, A
+
+    def cost(self, vel: NDArray[np.float64], L0: float) -> float:
+        return float(np.sum(self.solve(vel, L0)[1] ** 2))
+
+    def full_model(self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float, measured: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Model tables on the whole grid: layers plus the fitted per-block constants (noise not included)."""
+        turb = np.zeros(measured.shape)
+        for v, ak in zip(vel, a):
+            turb += ak * self.model.tables(v, L0)
+        diff = (measured - turb)[self.use] * self.w
+        coef = np.bincount(self.blk, weights=diff * self.w, minlength=self.nblk) / np.maximum(self.w2sum, 1e-300)
+        return turb + coef.reshape(measured.shape[0], 4)[:, :, None, None]
+
+
+#: Largest wind speed considered (m/s).
+MAX_SPEED = 60.0
+
+
+def _refine(prob: _Problem, vel: NDArray[np.float64], L0: float, fit_L0: bool, max_nfev: int) -> tuple[NDArray[np.float64], float]:
+    """Nonlinear least squares on the velocities (each component within ±MAX_SPEED) and log L0."""
+    K = len(vel)
+    if K == 0:
+        return vel, L0
+
+    def unpack(x):
+        v = x[: 2 * K].reshape(K, 2)
+        return v, (math.exp(x[2 * K]) if fit_L0 else L0)
+
+    def fun(x):
+        v, l0 = unpack(x)
+        return prob.solve(v, l0)[1]
+
+    x0 = np.concatenate([np.clip(vel.ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED), [math.log(L0)] if fit_L0 else []])
+    lo = np.concatenate([np.full(2 * K, -MAX_SPEED), [math.log(1.0)] if fit_L0 else []])
+    hi = np.concatenate([np.full(2 * K, MAX_SPEED), [math.log(1000.0)] if fit_L0 else []])
+    x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+    res = least_squares(fun, x0, method="trf", bounds=(lo, hi),
+                        x_scale=np.concatenate([np.full(2 * K, 1.0), [0.3] if fit_L0 else []]),
+                        diff_step=1e-4, max_nfev=max_nfev, xtol=1e-4, ftol=1e-7)
+    return unpack(res.x)
+
+
+def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.float64], a: NDArray[np.float64],
+                L0: float, counts: NDArray[np.float64], pitch: float, dt: float) -> list[NDArray[np.float64]]:
+    """Starting velocities for a new layer: the peak of the xx + yy residual map at each lag >= 1."""
+    resid = measured - prob.full_model(vel, a, L0, measured)
+    L, _, W, _ = measured.shape
+    N = (W + 1) // 2
+    out = []
+    for k, tau in enumerate(prob.model.lags):
+        if tau == 0:
+            continue
+        m = resid[k, 0] + resid[k, 3]
+        ok = counts[k] >= max(counts[k].max() * 0.25, 1)
+        m = np.where(ok, m, -np.inf)
+        iy, ix = np.unravel_index(int(np.argmax(m)), m.shape)
+        dy = dx = 0.0
+        if 0 < iy < W - 1 and np.isfinite(m[iy - 1, ix]) and np.isfinite(m[iy + 1, ix]):
+            den = m[iy - 1, ix] - 2 * m[iy, ix] + m[iy + 1, ix]
+            dy = 0.5 * (m[iy - 1, ix] - m[iy + 1, ix]) / den if den < 0 else 0.0
+        if 0 < ix < W - 1 and np.isfinite(m[iy, ix - 1]) and np.isfinite(m[iy, ix + 1]):
+            den = m[iy, ix - 1] - 2 * m[iy, ix] + m[iy, ix + 1]
+            dx = 0.5 * (m[iy, ix - 1] - m[iy, ix + 1]) / den if den < 0 else 0.0
+        shift = np.array([ix - (N - 1) + np.clip(dx, -0.5, 0.5), iy - (N - 1) + np.clip(dy, -0.5, 0.5)])
+        v = -shift * pitch / (tau * dt)
+        if np.all(np.abs(v) < MAX_SPEED):
+            out.append(v)
+    if not out:
+        out.append(np.zeros(2))
+    return out
+
+
+@dataclass
+class _Solution:
+    vel: NDArray[np.float64]
+    a: NDArray[np.float64]
+    L0: float
+    cost: float
+
+
+def _greedy_step(prob: _Problem, measured, counts, vel, a, L0: float, fit_L0: bool, pitch: float, dt: float,
+                 max_nfev: int) -> _Solution:
+    """Add one layer at the best residual-peak candidate, then refit all layers."""
+    best = None
+    for c in _candidates(prob, measured, vel, a, L0, counts, pitch, dt):
+        trial = np.vstack([vel, c])
+        cst = prob.cost(trial, L0)
+        if best is None or cst < best[0]:
+            best = (cst, trial)
+    assert best is not None
+    vel, L0 = _refine(prob, best[1], L0, fit_L0, max_nfev)
+    a, r, _ = prob.solve(vel, L0)
+    return _Solution(vel.copy(), a.copy(), L0, float(np.sum(r**2)))
+
+
+def _greedy(prob: _Problem, measured, counts, k_max: int, L0: float, fit_L0: bool, pitch: float, dt: float,
+            max_nfev: int, progress=None) -> list[_Solution]:
+    vel, a = np.zeros((0, 2)), np.zeros(0)
+    sols = []
+    for _ in range(k_max):
+        sol = _greedy_step(prob, measured, counts, vel, a, L0, fit_L0, pitch, dt, max_nfev)
+        vel, a, L0 = sol.vel, sol.a, sol.L0
+        sols.append(sol)
+        if progress is not None:
+            progress.update(1)
+    return sols
+
+
+#: Function evaluations of a refit while layers are added (the final fit gets more).
+_GREEDY_NFEV = 8
+#: Held-out errors closer than this (relative) to the best count as equal; the smallest such K wins.
+_HELDOUT_TOLERANCE = 1e-3
+#: Held-out criterion: predict frame t + 2 from frames t, t−1 (the FF-GP in slope space).
+_HELDOUT_DELAY = 2
+_HELDOUT_PAST = 2
+
+
+def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
+                   split: int, dt: float) -> float:
+    """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    from ..covariance import CovarianceTables
+    from ..kernels import FrozenFlowKernel
+
+    r0, frac, vel = _summarise(sol)
+    keep = frac > 0
+    kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
+    tabs = CovarianceTables(wfs, kern)
+    times = np.array([_HELDOUT_DELAY] + [-l for l in range(_HELDOUT_PAST)], dtype=float) * dt
+    C = tabs.data_covariance(times, max(noise_variance, 1e-12 * tabs.slope_variance()), lower_only=False)
+    n = wfs.n_slopes
+    cho = cho_factor(C[n:, n:], lower=True)
+    R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
+    ok = ~np.isnan(slopes).any(axis=1)
+    T = slopes.shape[0]
+    t = np.arange(max(split, _HELDOUT_PAST - 1), T - _HELDOUT_DELAY)
+    good = ok[t + _HELDOUT_DELAY] & np.all([ok[t - l] for l in range(_HELDOUT_PAST)], axis=0)
+    t = t[good]
+    if t.size == 0:
+        return math.inf
+    W = np.concatenate([slopes[t - l] for l in range(_HELDOUT_PAST)], axis=1)
+    err = slopes[t + _HELDOUT_DELAY] - W @ R.T
+    return float(np.mean(err**2))
+
+
+# --------------------------------------------------------------------------- noise
+def _noise(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], lags: NDArray[np.int64]) -> float:
+    """σ² from the zero-displacement temporal structure function at lags 1–3 (see the module notes)."""
+    W = emp_tab.shape[-1]
+    c = (W - 1) // 2
+    where = {int(t): k for k, t in enumerate(lags)}
+    e = {t: 0.5 * (emp_tab[where[t], 0, c, c] + emp_tab[where[t], 3, c, c]) for t in (0, 1, 2, 3)}
+    m = {t: 0.5 * (turb[where[t], 0, c, c] + turb[where[t], 3, c, c]) for t in (0, 1, 2, 3)}
+    d_e = np.array([e[0] - e[t] for t in (1, 2, 3)])
+    d_m = np.array([m[0] - m[t] for t in (1, 2, 3)])
+    A = np.stack([np.ones(3), d_m], axis=1)
+    sol, *_ = np.linalg.lstsq(A, d_e, rcond=None)
+    return float(max(sol[0], 0.0))
+
+
+def _noise_per_slope(slopes: NDArray[np.float64], sigma2: float) -> NDArray[np.float64]:
+    """Per-slope σ²_i: the slope's own lag-0 − lag-1 autocovariance difference minus the turbulence part shared by all."""
+    ok = ~np.isnan(slopes).any(axis=1)
+    pair = ok[:-1] & ok[1:]
+    s = np.where(ok[:, None], slopes, 0.0)
+    c0 = np.sum(s[ok] ** 2, axis=0) / ok.sum()
+    c1 = np.sum(s[:-1][pair] * s[1:][pair], axis=0) / pair.sum()
+    d = c0 - c1
+    return np.maximum(d - (d.mean() - sigma2), 0.0)
+
+
+# --------------------------------------------------------------------------- the fit
+def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """(r0, fractions, velocities) of a solution, layers with zero amplitude dropped."""
+    a = np.maximum(sol.a, 0.0)
+    total = float(a.sum())
+    if total <= 0:
+        raise ValueError("the fit found no turbulence in the telemetry (all layer amplitudes are zero)")
+    return total ** (-3 / 5), a / total, sol.vel
+
+
+def _angle(v: NDArray[np.float64]) -> float:
+    return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
+
+
+def fit_slopes(
+    slopes: NDArray[np.float64],
+    wfs: ShackHartmann,
+    dt: float,
+    layers: "int | str" = "auto",
+    fix: dict[str, float] | None = None,
+    lags: Sequence[int] | None = None,
+    blocks: int = 6,
+    max_layers: int = 6,
+    wavelength: float = 500e-9,
+    per_slope_noise: bool = False,
+    config: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters."""
+    t0 = time.perf_counter()
+    slopes = np.asarray(slopes, dtype=np.float64)
+    if slopes.ndim != 2 or slopes.shape[1] != wfs.n_slopes:
+        raise ValueError(f"slopes must be (T, {wfs.n_slopes}) for this sensor, got shape {slopes.shape}")
+    ok = ~np.isnan(slopes).any(axis=1)
+    if not ok.any():
+        raise ValueError("the telemetry holds no valid frame: every frame is a dropout (NaN)")
+    fix = dict({"L0": 20.0} if fix is None else fix)
+    for k in fix:
+        if k not in _FIXABLE:
+            raise ValueError(f"fix accepts only {list(_FIXABLE)} (e.g. fix={{'L0': 20.0}}), got {k!r}")
+    if "L0" in fix and not (isinstance(fix["L0"], (int, float)) and math.isfinite(fix["L0"]) and fix["L0"] > 0):
+        raise ValueError(f"fix['L0'] must be an outer scale > 0 in metres, got {fix['L0']!r}")
+    fit_L0 = "L0" not in fix
+    L0 = float(fix.get("L0", 20.0))
+    if isinstance(layers, str):
+        if layers != "auto":
+            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
+        k_max = int(max_layers)
+    else:
+        if isinstance(layers, bool) or int(layers) != layers or layers < 1:
+            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
+        k_max = int(layers)
+    T = slopes.shape[0]
+    blocks = int(blocks)
+    if blocks < 2:
+        raise ValueError(f"blocks (independent time blocks for the uncertainties) must be >= 2, got {blocks}")
+    pitch = wfs.telescope.pitch
+    if lags is None:
+        if T < 64:
+            raise ValueError(f"the fit needs at least 64 frames of telemetry (lags up to 16 frames), got {T}")
+        lag_list = default_lags(T, pitch, dt)
+    else:
+        lag_list = sorted({int(l) for l in lags})
+        if any(l < 0 for l in lag_list):
+            raise ValueError(f"lags must be frame lags >= 0, got {list(lags)!r}")
+        if not {0, 1, 2, 3} <= set(lag_list):
+            raise ValueError("lags must include 0, 1, 2 and 3 (the noise estimate needs them)")
+        if T < 4 * max(lag_list):
+            raise ValueError(f"the longest lag ({max(lag_list)} frames) needs at least {4 * max(lag_list)} frames of telemetry, got {T}")
+    if T < blocks * 8:
+        raise ValueError(f"{T} frames are too few for {blocks} time blocks")
+    # only lenslets with the sensor's stationary stencil enter the tables (edge lenslets of the lit model
+    # have their own); the noise weights of those lenslets convert their σ² to the mean over all slopes
+    use = np.ones(wfs.n_lenslets, dtype=bool)
+    use[np.asarray(getattr(wfs, "edge_lenslets", np.zeros(0, dtype=np.intp)), dtype=np.intp)] = False
+    if not use.any():
+        raise ValueError("the sensor has no lenslet with the stationary stencil to fit the tables on")
+    weights = np.asarray(getattr(wfs, "noise_weights", np.ones(wfs.n_slopes)), dtype=float)
+    noise_scale = 1.0 / float(np.mean(np.concatenate([weights[: wfs.n_lenslets][use], weights[wfs.n_lenslets :][use]])))
+    emp: EmpiricalTables = empirical_tables(slopes, wfs.telescope, lag_list, dt, blocks=blocks, use=use)
+    if emp.frames_used < 2 * max(lag_list):
+        raise ValueError(f"only {emp.frames_used} valid frames (after {emp.dropouts} dropouts); the lags need {2 * max(lag_list)}")
+    model = LayerTables(wfs, emp.lags, dt)
+    min_pairs = 0.25 * float(emp.counts().max())
+    measured = emp.tables()
+    counts = emp.counts()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + blocks, desc="stgpao fit", unit="step")
+    max_nfev = 25
+    selection: list[dict[str, Any]] = []
+    if layers == "auto":
+        half = np.arange(blocks) < blocks // 2
+        split = int(np.linspace(0, T, blocks + 1).round()[blocks // 2])
+        train_meas, train_counts = emp.tables(half), emp.counts(half)
+        train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
+        scores: list[float] = []
+        sols: list[_Solution] = []
+        vel0, a0, L0k = np.zeros((0, 2)), np.zeros(0), L0
+        for K in range(1, k_max + 1):
+            sol = _greedy_step(train, train_meas, train_counts, vel0, a0, L0k, fit_L0, pitch, dt, _GREEDY_NFEV)
+            vel0, a0, L0k = sol.vel, sol.a, sol.L0
+            sols.append(sol)
+            turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
+            nv = noise_scale * _noise(train_meas, turb, emp.lags)
+            scores.append(_heldout_error(wfs, sol, nv, slopes, split, dt))
+            r0k, fr, _ = _summarise(sol)
+            selection.append({
+                "K": K, "heldout_prediction_error_rad2_per_m2": scores[-1], "train_table_residual": sol.cost, "r0_m": r0k,
+                "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": _angle(v)}
+                           for f, v in zip(fr, sol.vel)],
+            })
+            if bar is not None:
+                bar.update(2)
+            if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
+                break  # two steps past the best: stop
+        # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
+        K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
+        criterion = (
+            f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
+            f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames t..t-{_HELDOUT_PAST - 1} "
+            f"over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
+        )
+        full = _Problem(model, measured, counts, min_pairs)
+        vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, max_nfev)
+        a, r, _ = full.solve(vel, L0f)
+        best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+        if bar is not None:
+            bar.update(2 * (k_max - len(scores)))
+    else:
+        full = _Problem(model, measured, counts, min_pairs)
+        sols = _greedy(full, measured, counts, k_max, L0, fit_L0, pitch, dt, _GREEDY_NFEV, bar)
+        vel, L0f = _refine(full, sols[-1].vel, sols[-1].L0, fit_L0, max_nfev)
+        a, r, _ = full.solve(vel, L0f)
+        best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+        criterion = f"fixed: K = {k_max} layers as requested"
+    # drop layers the NNLS switched off
+    keep = best.a > 0
+    if not keep.any():
+        raise ValueError("the fit found no turbulence in the telemetry (all layer amplitudes are zero)")
+    best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
+    turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
+    sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
+    r0, frac, vel = _summarise(best)
+    # block jackknife
+    jk = []
+    for b in range(blocks):
+        sel = np.ones(blocks, dtype=bool)
+        sel[b] = False
+        pb = _Problem(model, emp.tables(sel), emp.counts(sel), 0.25 * float(emp.counts(sel).max()))
+        vb, L0b = _refine(pb, best.vel, best.L0, fit_L0, _GREEDY_NFEV)
+        ab, _, _ = pb.solve(vb, L0b)
+        sb = _Solution(vb, ab, L0b, 0.0)
+        tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
+        nb = noise_scale * _noise(emp.tables(sel), tb, emp.lags)
+        tot = float(np.maximum(ab, 0).sum())
+        jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    f = (blocks - 1) / blocks
+
+    def jsig(vals) -> float:
+        vals = np.asarray(vals, dtype=float)
+        return float(math.sqrt(f * np.sum((vals - vals.mean()) ** 2)))
+
+    def jsig_angle(vals_deg, centre) -> float:
+        d = (np.asarray(vals_deg) - centre + 180.0) % 360.0 - 180.0
+        return jsig(d)
+
+    out_layers = []
+    for l in range(len(frac)):
+        spd = float(np.hypot(*vel[l]))
+        ang = _angle(vel[l])
+        out_layers.append(FittedLayer(
+            cn2_fraction=float(frac[l]),
+            speed_ms=spd,
+            direction_deg=ang,
+            cn2_fraction_sigma=jsig([j[1][l] for j in jk]),
+            speed_sigma_ms=jsig([np.hypot(*j[2][l]) for j in jk]),
+            direction_sigma_deg=jsig_angle([_angle(j[2][l]) for j in jk], ang),
+        ))
+    out_layers.sort(key=lambda x: -x.cn2_fraction)
+    W = measured.shape[-1]
+    c = (W - 1) // 2
+    model_tab = full.full_model(best.vel, best.a, best.L0, measured)
+    i0 = int(np.nonzero(emp.lags == 0)[0][0])
+    model_tab[i0, 0, c, c] += sigma2 / noise_scale
+    model_tab[i0, 3, c, c] += sigma2 / noise_scale
+    return FitResult(
+        layers=out_layers,
+        r0_m=float(r0),
+        r0_sigma_m=jsig([j[0] for j in jk]),
+        L0_m=float(best.L0),
+        L0_sigma_m=jsig([j[3] for j in jk]) if fit_L0 else math.nan,
+        noise_variance_rad2_per_m2=sigma2,
+        noise_sigma_rad2_per_m2=jsig([j[4] for j in jk]),
+        frames_used=emp.frames_used,
+        dropouts=emp.dropouts,
+        criterion=criterion,
+        elapsed_s=time.perf_counter() - t0,
+        dt=float(dt),
+        wavelength_m=float(wavelength),
+        config={k: dict(v) for k, v in (config or {}).items()},
+        lags=emp.lags,
+        measured=measured,
+        model=model_tab,
+        counts=counts,
+        selection=selection,
+        noise_per_slope=_noise_per_slope(slopes, sigma2) if per_slope_noise else None,
+    )
+
+
+def fit_telemetry(
+    tel,
+    layers: "int | str" = "auto",
+    fix: dict[str, float] | None = None,
+    frames: "slice | None" = None,
+    lags: Sequence[int] | None = None,
+    blocks: int = 6,
+    max_layers: int = 6,
+    wavelength: float = 500e-9,
+    per_slope_noise: bool = False,
+    progress: bool = True,
+) -> FitResult:
+    """Estimate r0, L0, the slope noise and frozen-flow layers from WFS telemetry.
+
+    Parameters
+    ----------
+    tel : stgpao.telemetry.Telemetry
+        Open- or closed-loop telemetry; closed loop is fitted on
+        pseudo-open-loop slopes (:func:`stgpao.telemetry.pseudo_open_loop_slopes`).
+        The ``truth`` group, if any, is never read.
+    layers : "auto" or int
+        Number of layers ``K``, or ``"auto"``: chosen by the held-out table
+        residual (module notes) among ``1..max_layers``.
+    fix : dict
+        Parameters held fixed; default ``{"L0": 20.0}`` (m).  ``{}`` fits ``L0`` too.
+    frames : slice, optional
+        The frames to use (e.g. ``slice(0, 1000)``); default all.
+    lags : sequence of int, optional
+        Frame lags of the tables (must include 0–3); default
+        :func:`default_lags` (up to the lag where 1 m/s moves two pitches,
+        at most a quarter of the frames).
+    blocks : int
+        Time blocks for the jackknife uncertainties (>= 2).
+    max_layers : int
+        Largest ``K`` tried by ``"auto"``.
+    wavelength : float
+        Wavelength (m) the slopes' phase is expressed at, where ``r0`` is quoted.
+    per_slope_noise : bool
+        Also estimate a noise variance per slope.
+    progress : bool
+        tqdm progress bar.
+
+    Returns
+    -------
+    FitResult
+    """
+    from ..telemetry import Telemetry, pseudo_open_loop_slopes, system_from_telemetry
+
+    if not isinstance(tel, Telemetry):
+        raise ValueError(f"tel must be a stgpao.telemetry.Telemetry, got {type(tel).__name__}")
+    system = system_from_telemetry(tel)
+    slopes = pseudo_open_loop_slopes(tel, system)
+    if frames is not None:
+        if not isinstance(frames, slice):
+            raise ValueError(f"frames must be a slice of frame indices, got {frames!r}")
+        slopes = slopes[frames]
+        if slopes.shape[0] == 0:
+            raise ValueError(f"frames {frames!r} select no frame of the {tel.n_frames} in the telemetry")
+    return fit_slopes(
+        slopes, system.wfs(), tel.dt, layers=layers, fix=fix, lags=lags, blocks=blocks, max_layers=max_layers,
+        wavelength=wavelength, per_slope_noise=per_slope_noise, config=tel.config, progress=progress,
+    )

@@ -1,0 +1,89 @@
+"""Model slope cross-covariance tables of one frozen-flow layer, for the fit.
+
+For a single von Kármán layer of unit Cn² weight, Fried parameter 1 m and
+wind velocity ``v`` (``ψ(x, t) = φ(x + v t)``), the covariance of slopes
+``α`` at lenslet ``u + Δ``, frame ``t + τ`` and ``β`` at ``u``, ``t`` is
+
+    T_αβ(Δ, τ; v) = Σ_q X_αβ[q] c(|h (stride Δ + q) + τ v|),
+
+``X_αβ`` the cross-correlation of the sensor's two slope stencils
+(the sensor's stationary stencils ``stencil_x``, ``stencil_y``, gain
+included), ``h`` the node spacing; exposure
+averaging (:attr:`ShackHartmann.exposure_offsets`) averages it over sub-step
+lag differences.  These are the tables of
+:meth:`stgpao.covariance.CovarianceTables.slope_slope` for a one-layer
+:class:`~stgpao.kernels.FrozenFlowKernel` (a test checks it), evaluated for
+all fit lags at once on just the node offsets the stencils reach.  A real
+atmosphere is ``r0^(-5/3) Σ_l w_l T(·; v_l)`` plus the noise ``σ²`` at zero
+lag and zero displacement on ``xx`` and ``yy``: linear in everything but the
+velocities (and ``L0``), which is what the fit exploits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.signal import correlate2d
+
+from ..covariance import _von_karman_fast
+from ..wfs import ShackHartmann
+from .empirical import PAIRS
+
+__all__ = ["LayerTables"]
+
+
+class LayerTables:
+    """Single-layer model tables for one sensor model at fixed frame lags.
+
+    Parameters
+    ----------
+    wfs : ShackHartmann
+        The sensor model the telemetry is interpreted with.
+    lags : sequence of int
+        Frame lags ``τ >= 0``.
+    dt : float
+        Frame period (s).
+    """
+
+    def __init__(self, wfs: ShackHartmann, lags: "list[int] | NDArray[np.int64]", dt: float) -> None:
+        self.wfs = wfs
+        self.lags = np.asarray(lags, dtype=np.int64)
+        self.dt = float(dt)
+        g = wfs.grid
+        self.N = wfs.telescope.n_lenslets
+        # the stationary stencils may reach beyond the lenslet's own nodes (side F' >= footprint); the
+        # common shift of their origin cancels in slope–slope covariances
+        self.h, self.stride, self.F = g.h, g.stride, int(wfs.stencil_x.shape[0])
+        self.R = self.stride * (self.N - 1) + self.F - 1  # node offsets the tables reach
+        st = {"x": wfs.stencil_x, "y": wfs.stencil_y}
+        # X_ab[q + F − 1] = Σ_{p − p' = q} st_a[p] st_b[p']
+        self.xcorr = {ab: correlate2d(st[ab[0]], st[ab[1]], mode="full") for ab in PAIRS}
+        e = wfs.exposure_offsets
+        pairs: dict[float, float] = {}
+        for a in e:
+            for b in e:
+                k = round(float(a - b), 12)
+                pairs[k] = pairs.get(k, 0.0) + 1.0 / len(e) ** 2
+        self.exposure = list(pairs.items())
+        n = np.arange(-self.R, self.R + 1) * self.h
+        self._dx = n[None, :]
+        self._dy = n[:, None]
+
+    def tables(self, velocity: "NDArray[np.float64] | tuple[float, float]", L0: float) -> NDArray[np.float64]:
+        """``T_αβ(Δ, τ; v)`` at the lags, ``(L, 4, 2N−1, 2N−1)`` in rad²/m² for ``r0 = 1 m``, unit weight."""
+        vx, vy = float(velocity[0]), float(velocity[1])
+        N, s, F = self.N, self.stride, self.F
+        W = 2 * N - 1
+        Q = 2 * F - 1
+        X = np.stack([self.xcorr[ab] for ab in PAIRS])  # (4, Q, Q)
+        out = np.zeros((self.lags.size, 4, W, W))
+        for de, w in self.exposure:
+            taus = self.lags * self.dt + de
+            for k, tau in enumerate(taus):
+                r = np.hypot(self._dx + tau * vx, self._dy + tau * vy)
+                K = _von_karman_fast(r, 1.0, float(L0))
+                # windows K[s Δ + q] for every displacement Δ (W × W) and stencil offset q (Q × Q): a strided view
+                st = K.strides
+                win = np.lib.stride_tricks.as_strided(K, shape=(W, W, Q, Q), strides=(s * st[0], s * st[1], st[0], st[1]))
+                out[k] += w * np.einsum("abij,pij->pab", win, X, optimize=True)
+        return out
