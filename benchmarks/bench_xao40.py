@@ -12,7 +12,7 @@ For each requested history ``p`` (``--p 5``, ``--p 16`` or ``--p 5 16``):
    docs/method.md).  ``ratio_to_floor = total_s / cholesky_floor_s`` with the
    faster of the two.
 
-Goals (issue 4): p = 5 under 60 s, within 3× of the floor, under 6 GB;
+Goals: p = 5 under 60 s, within 3× of the floor, under 6 GB;
 p = 16 under 10 minutes in 24 GB.
 
 Run: ``python benchmarks/bench_xao40.py --json out/xao40.json`` (p = 5, ~1 min),
