@@ -163,6 +163,11 @@ class Kernel:
         return SumKernel([self, other])
 
     def __mul__(self, scale: float) -> "Kernel":
+        if isinstance(scale, Kernel):
+            raise ValueError(
+                "a kernel can be multiplied by a number (a scale > 0) or added to another kernel (+), "
+                f"not multiplied by a kernel ({type(self).__name__} * {type(scale).__name__})"
+            )
         return ScaledKernel(self, scale)
 
     __rmul__ = __mul__

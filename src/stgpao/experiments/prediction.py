@@ -57,13 +57,12 @@ def run_prediction(
     t0 = time.perf_counter()
     check_memory(estimate_prediction(cfg), force=force)
     with run_folder(out, cfg, overwrite=overwrite, command=command) as manifest:
-        summary = _run(cfg, Path(out), progress, fits, t0)
+        summary = _run(cfg, Path(out), progress, fits, t0, manifest["run_id"])
         manifest["summary"] = {k: summary[k] for k in ("gain_dm", "rms_dm_nm") if k in summary}
-        summary["run_id"] = manifest["run_id"]
     return summary
 
 
-def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float) -> dict[str, Any]:
+def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, run_id: str) -> dict[str, Any]:
     sysm = build_system(cfg)
     ms = model_settings(cfg)
     priors, lags, delay = ms["priors"], ms["lags"], ms["delay"]
@@ -127,7 +126,9 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float) 
         figs.append(save_figure(fig, out / "gain_dm.png").name)
 
     elapsed = time.perf_counter() - t0
-    summary.update({"config": cfg, "version": software_version(), "elapsed_s": elapsed, "figures": figs})
+    summary.update(
+        {"config": cfg, "version": software_version(), "run_id": run_id, "elapsed_s": elapsed, "figures": figs}
+    )
 
     data = {
         "variance_dm_rad2": var_dm,

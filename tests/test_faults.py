@@ -1,0 +1,449 @@
+"""Fault suite: bad input through the Python API, TOML files and the CLI.
+
+Every case must end in a clear ``ValueError`` (CLI: one line ``stgpao: error:``
+and exit code 2, no traceback unless ``--debug``) that names the field, or in
+a correct result.  Case ids start with ``msg-`` (a message is expected) or
+``ok-`` (a correct result is expected).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stgpao.atmosphere import Atmosphere, Layer, paper_atmosphere
+from stgpao.checks import check_finite
+from stgpao.cli import main
+from stgpao.config import build_system, load_config, model_settings, validate_config
+from stgpao.dm import DeformableMirror
+from stgpao.files import MANIFEST, atomic_path, read_manifest, run_folder, stale_temporaries, verify_manifest
+from stgpao.geometry import Telescope
+from stgpao.kernels import SpatialKernel
+from stgpao.posterior import parse_lags
+from stgpao.resources import check_memory, estimate_prediction, estimate_sizes
+from stgpao.system import AOSystem
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: A system small enough for a full CLI run in about a second.
+TINY = """
+[telescope]
+diameter = 0.8
+obstruction = 0.0
+n_lenslets = 4
+[model]
+priors = ["ff", "sgp"]
+history = 2
+n_angles = 8
+"""
+
+
+def _layer(**kw):
+    return Layer(**({"cn2": 1.0, "speed": 5.0, "direction": 0.0} | kw))
+
+
+def _atm(**kw):
+    return Atmosphere(**({"r0": 0.15, "L0": 20.0, "layers": (_layer(),)} | kw))
+
+
+def _no_lenslet():
+    return Telescope(obstruction=0.99).lenslet_index
+
+
+# ------------------------------------------------------------------ the API door
+API_MESSAGES = [
+    ("msg-telescope-diameter-str", lambda: Telescope(diameter="3.2"), "diameter"),
+    ("msg-telescope-n_lenslets-str", lambda: Telescope(n_lenslets="16"), "n_lenslets"),
+    ("msg-telescope-obstruction-str", lambda: Telescope(obstruction="0.1"), "obstruction"),
+    ("msg-telescope-threshold-nan", lambda: Telescope(illumination_threshold=float("nan")), "illumination_threshold"),
+    ("msg-telescope-no-valid-lenslet", _no_lenslet, "no valid lenslet.*obstruction"),
+    ("msg-atmosphere-r0-str", lambda: _atm(r0="0.15"), "r0"),
+    ("msg-atmosphere-r0-tiny", lambda: _atm(r0=1e-200), "r0"),
+    ("msg-atmosphere-r0-bool", lambda: _atm(r0=True), "r0"),
+    ("msg-atmosphere-dt-huge", lambda: _atm(dt=1e300), "dt"),
+    ("msg-atmosphere-no-layers", lambda: _atm(layers=()), "layers"),
+    ("msg-atmosphere-layers-not-layer", lambda: _atm(layers=({"cn2": 1},)), "Layer"),
+    ("msg-layer-cn2-str", lambda: _layer(cn2="1"), "cn2"),
+    ("msg-layer-speed-huge", lambda: _layer(speed=1e300), "speed"),
+    ("msg-layer-speed-negative", lambda: _layer(speed=-1.0), "speed"),
+    ("msg-layer-direction-inf", lambda: _layer(direction=math.inf), "direction"),
+    ("msg-layer-L0-str", lambda: _layer(L0="20"), "L0"),
+    ("msg-system-snr-str", lambda: AOSystem(snr="100"), "snr"),
+    ("msg-system-snr-huge", lambda: AOSystem(snr=1e200), "snr"),
+    ("msg-system-snr-tiny", lambda: AOSystem(snr=1e-300), "snr"),
+    ("msg-system-telescope-type", lambda: AOSystem(telescope="paper"), "telescope"),
+    ("msg-system-S", lambda: AOSystem(S="3+1"), "S"),
+    ("msg-system-n_angles-float", lambda: AOSystem(n_angles=2.5), "n_angles"),
+    ("msg-dm-cutoff-tiny", lambda: DeformableMirror(Telescope(), cutoff=1e-3), "cutoff"),
+    ("msg-dm-cutoff-huge", lambda: DeformableMirror(Telescope(), cutoff=1e300), "cutoff"),
+    ("msg-dm-coupling-one", lambda: DeformableMirror(Telescope(), coupling=1.0), "coupling"),
+    ("msg-lags-strings", lambda: parse_lags(["1"]), "lag"),
+    ("msg-lags-negative", lambda: parse_lags([0, -1]), "lags"),
+    ("msg-lags-repeated", lambda: parse_lags([0, 0]), "distinct"),
+    ("msg-kernel-times-kernel", lambda: SpatialKernel(0.15, 20.0) * SpatialKernel(0.15, 20.0), "multiplied by a kernel"),
+    ("msg-check-finite-overflow", lambda: check_finite("x", 10**400), "x must be a finite number"),
+    ("msg-estimate-sizes", lambda: estimate_sizes(0, 5, 10, 10), "n_lenslets"),
+]
+
+
+@pytest.mark.parametrize("make, match", [c[1:] for c in API_MESSAGES], ids=[c[0] for c in API_MESSAGES])
+def test_api_refuses_bad_input_naming_the_field(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_ok_api_numpy_scalars_are_stored_as_plain_numbers():
+    t = Telescope(diameter=np.float32(3.2), n_lenslets=np.int64(16))
+    assert type(t.diameter) is float and type(t.n_lenslets) is int
+    assert t.pitch == pytest.approx(0.2)
+    a = _atm(r0=np.float64(0.15))
+    assert type(a.r0) is float
+
+
+def test_ok_api_huge_cn2_normalise_without_overflow():
+    a = _atm(layers=(_layer(cn2=1e308), _layer(cn2=1e308, direction=90.0)))
+    np.testing.assert_allclose(a.weights, [0.5, 0.5])
+    b = _atm(layers=(_layer(cn2=3e307), _layer(cn2=1e307)))
+    np.testing.assert_allclose(b.weights, [0.75, 0.25])
+
+
+# ------------------------------------------------------------------ TOML / config
+TOML_MESSAGES = [
+    ("msg-lags-strings", '[model]\nlags = ["1"]\n', "model.lags"),
+    ("msg-lags-bool", "[model]\nlags = [true]\n", "model.lags"),
+    ("msg-lags-float", "[model]\nlags = [1.5]\n", "model.lags"),
+    ("msg-lags-and-history", "[model]\nlags = [0, 3]\nhistory = 4\n", "model.lags.*model.history"),
+    ("msg-history-negative", "[model]\nhistory = -1\n", "model.history"),
+    ("msg-history-huge", "[model]\nhistory = 100000\n", "model.history"),
+    ("msg-snr-huge", "[wfs]\nsnr = 1e200\n", "wfs.snr"),
+    ("msg-snr-tiny", "[wfs]\nsnr = 1e-300\n", "wfs.snr"),
+    ("msg-snr-string", '[wfs]\nsnr = "100"\n', "wfs.snr"),
+    ("msg-r0-tiny", "[atmosphere]\nr0 = 1e-200\n", "atmosphere.r0"),
+    ("msg-r0-string", '[atmosphere]\nr0 = "0.15"\n', "atmosphere.r0"),
+    ("msg-dt-huge", "[atmosphere]\ndt = 1e300\n", "atmosphere.dt"),
+    ("msg-L0-nan", "[atmosphere]\nL0 = nan\n", "atmosphere.L0"),
+    ("msg-delay-huge", "[model]\ndelay = 1e300\n", "model.delay"),
+    ("msg-delay-negative", "[model]\ndelay = -1.0\n", "model.delay"),
+    ("msg-cutoff-tiny", "[dm]\ncutoff = 1e-3\n", "dm.cutoff"),
+    ("msg-diameter-huge", "[telescope]\ndiameter = 1e300\n", "telescope.diameter"),
+    ("msg-n_lenslets-huge", "[telescope]\nn_lenslets = 1000000\n", "telescope.n_lenslets"),
+    ("msg-n_angles-huge", "[model]\nn_angles = 1000000000\n", "model.n_angles"),
+    ("msg-exposure-huge", "[wfs]\nexposure_time = 1e300\n", "wfs.exposure_time"),
+    ("msg-wavelength-zero", "[atmosphere]\nwavelength = 0.0\n", "atmosphere.wavelength"),
+    ("msg-S-zero", "[wfs]\nS = 0\n", "wfs.S"),
+    ("msg-layer-speed-huge", "[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 1e300\ndirection = 0.0\n",
+     r"atmosphere.layers\[0\].speed"),
+    ("msg-layer-cn2-zero", "[[atmosphere.layers]]\ncn2 = 0.0\nspeed = 5.0\ndirection = 0.0\n",
+     r"atmosphere.layers\[0\].cn2"),
+    ("msg-layer-L0-string", '[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 5.0\ndirection = 0.0\nL0 = "20"\n',
+     r"atmosphere.layers\[0\].L0"),
+    ("msg-layer-missing-speed", "[[atmosphere.layers]]\ncn2 = 1.0\ndirection = 0.0\n", r"layers\[0\].speed"),
+    ("msg-priors-string", '[model]\npriors = "ff"\n', "model.priors"),
+    ("msg-speed-negative", "[model]\nspeed = -1.0\n", "model.speed"),
+    ("msg-ff_layers-range", "[model]\nff_layers = [9]\n", "model.ff_layers"),
+    ("msg-unknown-key", "[dm]\ncouplng = 0.3\n", "dm.couplng"),
+    ("msg-not-toml", "[telescope\n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text, match", [c[1:] for c in TOML_MESSAGES], ids=[c[0] for c in TOML_MESSAGES])
+def test_toml_refuses_bad_values_naming_the_key(tmp_path, text, match):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        build_system(load_config(p))
+
+
+def test_msg_config_directory_and_binary_file_are_named(tmp_path):
+    with pytest.raises(ValueError, match="is a directory"):
+        load_config(tmp_path)
+    b = tmp_path / "binary.toml"
+    b.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(ValueError, match="binary.toml.*not UTF-8"):
+        load_config(b)
+
+
+def test_ok_validate_config_leaves_the_callers_dicts_alone():
+    layers = [{"cn2": 1, "speed": 5, "direction": 0}]
+    user = {"atmosphere": {"preset": "none", "layers": layers}, "model": {"lags": [0, 2]}}
+    cfg = validate_config(user)
+    assert layers == [{"cn2": 1, "speed": 5, "direction": 0}] and type(layers[0]["cn2"]) is int
+    assert user == {"atmosphere": {"preset": "none", "layers": layers}, "model": {"lags": [0, 2]}}
+    # only the design that is used is recorded
+    assert "history" not in cfg["model"] and model_settings(cfg)["lags"] == (0, 2)
+
+
+def test_ok_toml_two_layers_with_cn2_near_the_float_limit(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text(
+        "[[atmosphere.layers]]\ncn2 = 1e308\nspeed = 5.0\ndirection = 0.0\n"
+        "[[atmosphere.layers]]\ncn2 = 1e308\nspeed = 8.0\ndirection = 90.0\n"
+    )
+    np.testing.assert_allclose(build_system(load_config(p)).atmosphere.weights, [0.5, 0.5])
+
+
+# ------------------------------------------------------------------ the CLI in-process
+def _cli(argv, capsys):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def _tiny(tmp_path, extra: str = "", name: str = "tiny.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(TINY + extra)
+    return p
+
+
+CLI_CASES = [
+    ("msg-run-lags-strings", lambda d: ["run", _tiny(d, 'lags = ["1"]\n'), "--out", d / "o"], "model.lags"),
+    ("msg-run-out-is-file", lambda d: ["run", _tiny(d), "--out", _file(d)], "--out"),
+    ("msg-run-out-under-file", lambda d: ["run", _tiny(d), "--out", _file(d) / "sub"], "--out"),
+    ("msg-demo-out-is-file", lambda d: ["demo", "--quick", "--out", _file(d)], "--out"),
+    ("msg-reproduce-out-is-file", lambda d: ["reproduce", "variance", "--quick", "--out", _file(d)], "--out"),
+    ("msg-reproduce-out-under-file", lambda d: ["reproduce", "greedy", "--quick", "--out", _file(d) / "x"], "--out"),
+    ("msg-run-config-directory", lambda d: ["run", d, "--out", d / "o"], "is a directory"),
+    ("msg-run-config-binary", lambda d: ["run", _binary(d), "--out", d / "o"], "bin.toml"),
+    ("msg-run-config-missing", lambda d: ["run", d / "missing.toml", "--out", d / "o"], "missing.toml"),
+    ("msg-run-snr-huge", lambda d: ["run", _tiny(d, "[wfs]\nsnr = 1e200\n"), "--out", d / "o"], "wfs.snr"),
+    ("msg-run-snr-tiny", lambda d: ["run", _tiny(d, "[wfs]\nsnr = 1e-300\n"), "--out", d / "o"], "wfs.snr"),
+    ("msg-run-r0-tiny", lambda d: ["run", _tiny(d, "[atmosphere]\nr0 = 1e-200\n"), "--out", d / "o"], "atmosphere.r0"),
+    ("msg-run-cutoff", lambda d: ["run", _tiny(d, "[dm]\ncutoff = 1e-3\n"), "--out", d / "o"], "dm.cutoff"),
+    ("msg-run-obstruction", lambda d: ["run", _write(d, "obs.toml", "[telescope]\nobstruction = 0.99\n"), "--out", d / "o"],
+     "no valid lenslet"),
+    ("msg-run-too-large", lambda d: ["run", _write(d, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n"
+                                                  "[model]\nhistory = 16\n"), "--out", d / "o"], "memory"),
+    ("msg-run-S-40x40-64", lambda d: ["run", _write(d, "s64.toml", "[telescope]\nn_lenslets = 40\ndiameter = 8.0\n"
+                                                   "[wfs]\nS = 64\n"), "--out", d / "o"], "memory"),
+]
+
+
+def _file(d: Path) -> Path:
+    f = d / "a_file"
+    f.write_text("not a folder\n")
+    return f
+
+
+def _binary(d: Path) -> Path:
+    f = d / "bin.toml"
+    f.write_bytes(bytes(range(128, 256)))
+    return f
+
+
+def _write(d: Path, name: str, text: str) -> Path:
+    p = d / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture
+def eight_gb(monkeypatch):
+    """Pretend 8 GB is available, so that "too large" does not depend on the machine."""
+    import stgpao.resources
+
+    monkeypatch.setattr(stgpao.resources, "available_memory", lambda: 8 * 10**9)
+
+
+@pytest.mark.parametrize("argv, match", [c[1:] for c in CLI_CASES], ids=[c[0] for c in CLI_CASES])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, eight_gb, argv, match):
+    rc, out, err = _cli(argv(tmp_path), capsys)
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("stgpao: error: "), err
+    assert match in lines[0]
+    assert "Traceback" not in err
+
+
+def test_msg_cli_memory_refusal_gives_estimate_available_and_advice(tmp_path, capsys, eight_gb):
+    cfg = _write(tmp_path, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n[model]\nhistory = 16\n")
+    rc, _, err = _cli(["run", cfg, "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    assert "GB of memory at its peak" in err and "is available" in err and "--force" in err and "fewer past frames" in err
+    assert not (tmp_path / "o").exists()  # refused before the folder is touched
+
+
+def test_ok_cli_dry_run_prints_sizes_and_writes_nothing(tmp_path, capsys):
+    cfg = _write(tmp_path, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n[model]\nhistory = 16\n")
+    rc, out, _ = _cli(["run", cfg, "--out", tmp_path / "o", "--dry-run"], capsys)
+    assert rc == 0 and not (tmp_path / "o").exists()
+    assert "slopes 2pM" in out and "estimated peak memory" in out and "estimated time" in out
+    est = estimate_prediction(load_config(cfg))
+    # 2pM slopes: the data covariance alone is (2pM)² float64
+    assert est.n_data == 2 * 16 * est.n_lenslets and est.parts["data covariance C_WW (2pM)^2 float64"] == 8 * est.n_data**2
+    with pytest.raises(ValueError, match="memory"):
+        check_memory(est, available=10**9)
+    check_memory(est, force=True, available=10**9)  # --force
+
+
+def test_ok_cli_demo_quick_says_what_it_runs(tmp_path, capsys):
+    rc, out, _ = _cli(["demo", "--quick", "--dry-run"], capsys)
+    assert rc == 0
+    rc, out, _ = _cli(["run", _tiny(tmp_path), "--out", tmp_path / "o", "--no-progress"], capsys)
+    assert rc == 0
+    from stgpao.cli import _system_words
+
+    assert "reduced" in _system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
+    assert "8x8" in _system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
+    assert "paper" in _system_words(validate_config({}))
+
+
+# ------------------------------------------------------------------ output folders
+def test_ok_rerun_into_a_used_folder(tmp_path, capsys):
+    cfg, out = _tiny(tmp_path), tmp_path / "o"
+    assert _cli(["run", cfg, "--out", out, "--no-progress", "--fits"], capsys)[0] == 0
+    first = read_manifest(out)
+    assert first["status"] == "complete" and verify_manifest(out) == []
+    names = {e["path"] for e in first["files"]}
+    assert {"results.h5", "summary.json", "reconstructor_dm_ff.fits"} <= names
+    # a second run into the same folder is refused, naming --overwrite ...
+    rc, _, err = _cli(["run", cfg, "--out", out, "--no-progress"], capsys)
+    assert rc == 2 and "--overwrite" in err and first["run_id"] in err
+    # ... and with --overwrite the first run's files are gone (no stale FITS reconstructor beside new results)
+    assert _cli(["run", cfg, "--out", out, "--no-progress", "--overwrite"], capsys)[0] == 0
+    second = read_manifest(out)
+    assert second["run_id"] != first["run_id"] and verify_manifest(out) == []
+    assert not list(out.glob("*.fits"))
+    assert {p.name for p in out.iterdir()} == {e["path"] for e in second["files"]} | {MANIFEST}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["run_id"] == second["run_id"]
+
+
+def test_msg_folder_with_foreign_files_is_refused_even_with_overwrite(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    for extra in ([], ["--overwrite"]):
+        rc, _, err = _cli(["run", _tiny(tmp_path), "--out", out, "--no-progress", *extra], capsys)
+        assert rc == 2 and "notes.txt" in err
+    assert (out / "notes.txt").read_text() == "mine\n"
+
+
+def test_ok_manifest_checksums_detect_a_changed_file(tmp_path):
+    with run_folder(tmp_path / "o", {"a": 1}) as m:
+        (tmp_path / "o" / "x.txt").write_text("x")
+    assert m["status"] == "complete" and verify_manifest(tmp_path / "o") == []
+    (tmp_path / "o" / "x.txt").write_text("y")
+    assert verify_manifest(tmp_path / "o") == ["x.txt: checksum differs"]
+
+
+def test_ok_failed_run_is_recorded_and_its_temporaries_removed(tmp_path):
+    out = tmp_path / "o"
+    with pytest.raises(RuntimeError):
+        with run_folder(out, {}):
+            (out / "part.json").write_text("{}")
+            (out / ".results.h5.abcd1234.h5").write_bytes(b"half")  # as atomic_path names it
+            raise RuntimeError("boom")
+    m = read_manifest(out)
+    assert m["status"] == "failed" and "boom" in m["error"] and not stale_temporaries(out)
+    with pytest.raises(ValueError, match="overwrite"):
+        with run_folder(out, {}):
+            pass
+    with run_folder(out, {}, overwrite=True):
+        pass
+    assert not (out / "part.json").exists() and read_manifest(out)["status"] == "complete"
+
+
+_KILL_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from stgpao.files import atomic_path, run_folder
+    out = sys.argv[1]
+    with run_folder(out, {"case": "kill -9"}):
+        with atomic_path(out + "/results.h5") as tmp:
+            tmp.write_bytes(b"x" * 100000)
+            print("writing", flush=True)
+            time.sleep(60)
+    """
+)
+
+
+def _kill_during_write(out: Path) -> None:
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    child = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(out)], stdout=subprocess.PIPE, env=env, text=True)
+    try:
+        assert child.stdout.readline().strip() == "writing"
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    assert child.returncode == -signal.SIGKILL
+
+
+def test_ok_kill_9_during_a_write_then_rerun(tmp_path, capsys):
+    out = tmp_path / "o"
+    _kill_during_write(out)
+    temps = stale_temporaries(out)
+    assert len(temps) == 1 and temps[0].name.startswith(".results.h5.")
+    assert not (out / "results.h5").exists() and read_manifest(out)["status"] == "running"
+    # the killed run's folder is refused without --overwrite, naming it; its temporaries are cleaned anyway
+    rc, _, err = _cli(["run", _tiny(tmp_path), "--out", out, "--no-progress"], capsys)
+    assert rc == 2 and "'running'" in err and not stale_temporaries(out)
+    assert _cli(["run", _tiny(tmp_path), "--out", out, "--no-progress", "--overwrite"], capsys)[0] == 0
+    assert verify_manifest(out) == [] and not stale_temporaries(out)
+
+
+def test_ok_atomic_temporaries_are_recognised_by_their_prefix(tmp_path):
+    (tmp_path / ".bashrc").write_text("")
+    (tmp_path / ".notes.txt").write_text("")
+    with pytest.raises(KeyError):
+        with atomic_path(tmp_path / "summary.json") as tmp:
+            assert stale_temporaries(tmp_path) == [tmp]
+            raise KeyError("interrupted")
+    assert stale_temporaries(tmp_path) == [] and not (tmp_path / "summary.json").exists()
+
+
+# ------------------------------------------------------------------ subprocess: no traceback
+def _stgpao(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    return subprocess.run([sys.executable, "-m", "stgpao.cli", *argv], capture_output=True, text=True, cwd=cwd,
+                          env=env, timeout=120)
+
+
+def test_msg_subprocess_no_traceback_unless_debug(tmp_path):
+    _write(tmp_path, "bad.toml", '[model]\nlags = ["1"]\n')
+    r = _stgpao("run", "bad.toml", "--out", "o", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.count("\n") == 1
+    assert "model.lags" in r.stderr
+    r = _stgpao("--debug", "run", "bad.toml", "--out", "o", cwd=tmp_path)
+    assert r.returncode == 1 and "Traceback" in r.stderr and "model.lags" in r.stderr
+
+
+def test_msg_subprocess_out_is_a_file(tmp_path):
+    _file(tmp_path)
+    r = _stgpao("demo", "--quick", "--out", "a_file", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "--out" in r.stderr
+
+
+# ------------------------------------------------------------------ memory estimate vs measurement
+def _benchmark_points():
+    pts = []
+    for name, key in (("scaling_N", "N_sweep"), ("scaling_p", "p_sweep")):
+        data = json.loads((ROOT / "benchmarks" / "results" / f"{name}.json").read_text())
+        pts += [(q["n_lenslets"], q["p"], q["n_actuators"], q["n_nodes"], q["peak_gb"]) for q in data["results"][key]["points"]]
+    data = json.loads((ROOT / "benchmarks" / "results" / "xao40_p16.json").read_text())["results"]["p16"]
+    pts.append((data["n_lenslets"], 16, data["n_actuators"], data["n_nodes"], data["peak_gb"]))
+    return pts
+
+
+def test_ok_memory_estimate_within_20_percent_of_the_measured_benchmark_peaks():
+    pts = _benchmark_points()
+    assert len(pts) >= 20
+    for M, p, a, m, peak_gb in pts:
+        est = estimate_sizes(M, p, a, m).peak_bytes / 1e9
+        assert 0.8 <= est / peak_gb <= 1.2, (M, p, est, peak_gb)
+
+
+def test_ok_memory_estimate_grows_as_the_square_of_the_slopes():
+    a = estimate_sizes(1000, 8, 1000, 10000)
+    b = estimate_sizes(1000, 16, 1000, 10000)
+    ca, cb = (e.parts["data covariance C_WW (2pM)^2 float64"] for e in (a, b))
+    assert cb == 4 * ca and b.peak_bytes > 3 * (a.peak_bytes - a.parts["interpreter and libraries"])
