@@ -93,6 +93,8 @@ API_MESSAGES = [
     ("msg-kernel-times-kernel", lambda: SpatialKernel(0.15, 20.0) * SpatialKernel(0.15, 20.0), "multiplied by a kernel"),
     ("msg-check-finite-overflow", lambda: check_finite("x", 10**400), "x must be a finite number"),
     ("msg-estimate-sizes", lambda: estimate_sizes(0, 5, 10, 10), "n_lenslets"),
+    ("msg-predictor-too-large",
+     lambda: AOSystem(telescope=Telescope(diameter=20.0, n_lenslets=100)).predictor("ff", lags=16), "GB of memory"),
 ]
 
 

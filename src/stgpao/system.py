@@ -12,7 +12,8 @@ from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
-from .posterior import Predictor
+from .posterior import Predictor, parse_lags
+from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import ShackHartmann
 
@@ -20,6 +21,10 @@ __all__ = ["AOSystem", "PRIORS", "paper_system"]
 
 #: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
 PRIORS = ("ff", "waff", "sgp", "mix")
+
+#: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
+#: (or the data covariance is singular to working precision).
+SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
 
 #: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
 #: (or the data covariance is singular to working precision).
@@ -74,6 +79,10 @@ class AOSystem:
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
         self.noise_S = self.S if self.noise_S is None else parse_discretization(self.noise_S)
+        if not isinstance(self.telescope, Telescope):
+            raise ValueError(f"telescope must be a stgpao Telescope, got {type(self.telescope).__name__}")
+        if not isinstance(self.atmosphere, Atmosphere):
+            raise ValueError(f"atmosphere must be a stgpao Atmosphere, got {type(self.atmosphere).__name__}")
         if not isinstance(self.telescope, Telescope):
             raise ValueError(f"telescope must be a stgpao Telescope, got {type(self.telescope).__name__}")
         if not isinstance(self.atmosphere, Atmosphere):
@@ -164,9 +173,17 @@ class AOSystem:
         delay: float = 2.0,
         S: Discretization | None = None,
         phase_space: bool | None = None,
+        force: bool = False,
     ) -> Predictor:
-        """A predictor for ``prior`` with past frames ``lags`` and ``delay`` frames."""
+        """A predictor for ``prior`` with past frames ``lags`` and ``delay`` frames.
+
+        Its peak memory is estimated first (:mod:`stgpao.resources`); one that
+        would not fit in the memory available is refused with a ``ValueError``
+        unless ``force``.
+        """
         S = self.S if S is None else parse_discretization(S)
+        est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes)
+        check_memory(est, force=force)
         return Predictor(
             self.wfs(S),
             self.kernel(prior),
