@@ -41,8 +41,9 @@ class HoldBaseline:
         Hold time in frames.
     dt : float
         Frame period in seconds.
-    noise_variance : float
-        Slope-noise variance in rad²/m².
+    noise_variance : float or ndarray (2M,)
+        Slope-noise variance in rad²/m²: the mean σ² (spread by the sensor's
+        ``noise`` model) or one variance per slope of a frame.
     dm : DeformableMirror, optional
     phase_space : bool, optional
     """
@@ -52,7 +53,7 @@ class HoldBaseline:
     true_kernel: Kernel
     delay: float
     dt: float
-    noise_variance: float
+    noise_variance: float | NDArray[np.float64]
     dm: DeformableMirror | None = None
     phase_space: bool | None = None
 

@@ -4,7 +4,8 @@ A configuration has the sections below; every key is optional and defaults
 to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
 
     [telescope]   diameter (m), obstruction (fraction of D), n_lenslets, illumination_threshold
-    [wfs]         S (1, "2+1", 4, 6, 8, ...), snr, exposure_time (s), exposure_substeps, wavelength (m)
+    [wfs]         S (1, "2+1", 4, 6, 8, ...), snr, exposure_time (s), exposure_substeps, wavelength (m),
+                  model ("stencil" or "lit"), noise ("uniform" or "photon"), gain (optical gain, > 0)
     [dm]          coupling, cutoff (pitches)
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
@@ -30,6 +31,7 @@ from .geometry import Telescope, parse_discretization
 from .kernels import check_waff_speed
 from .posterior import parse_lags
 from .system import PRIORS, SNR_RANGE, AOSystem
+from .wfs import WFS_MODELS, WFS_NOISE
 
 __all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "model_settings", "dumps_toml"]
 
@@ -40,7 +42,7 @@ DEFAULT_CONFIG: dict[str, dict[str, Any]] = tomllib.loads(DEFAULT_TOML)
 _LAYER_KEYS = {"cn2", "speed", "direction", "L0", "direction_rate"}
 _NUMBER_KEYS = {
     "telescope": {"diameter", "obstruction", "illumination_threshold"},
-    "wfs": {"snr", "exposure_time", "wavelength"},
+    "wfs": {"snr", "exposure_time", "wavelength", "gain"},
     "dm": {"coupling", "cutoff"},
     "atmosphere": {"r0", "wavelength", "L0", "dt"},
     "model": {"delay", "speed_spread"},
@@ -77,8 +79,11 @@ def default_config() -> dict[str, dict[str, Any]]:
 
 
 def _number(path: str, v: Any) -> float:
+    if path.endswith("L0") and isinstance(v, float) and v == math.inf:
+        return v  # L0 = inf: Kolmogorov turbulence
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise ValueError(f"config key '{path}' must be a finite number, got {v!r}")
+        also = " (or inf: Kolmogorov)" if path.endswith("L0") else ""
+        raise ValueError(f"config key '{path}' must be a finite number{also}, got {v!r}")
     return float(v)
 
 
@@ -124,6 +129,11 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
             cfg[section][key] = v
     # section-specific checks
     cfg["wfs"]["S"] = _parse_S(cfg["wfs"]["S"])
+    for key, accepted in (("model", WFS_MODELS), ("noise", WFS_NOISE)):
+        if cfg["wfs"][key] not in accepted:
+            raise ValueError(f"config key 'wfs.{key}' must be one of {list(accepted)}, got {cfg['wfs'][key]!r}")
+    if cfg["wfs"]["gain"] <= 0:
+        raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {cfg['wfs']['gain']!r}")
     preset = cfg["atmosphere"]["preset"]
     if preset not in ("paper", "none"):
         raise ValueError(f"config key 'atmosphere.preset' must be 'paper' or 'none', got {preset!r}")
@@ -248,6 +258,9 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         dm_cutoff=d["cutoff"],
         exposure_time=w["exposure_time"],
         exposure_substeps=w["exposure_substeps"],
+        wfs_model=w["model"],
+        wfs_noise=w["noise"],
+        wfs_gain=w["gain"],
         n_angles=m["n_angles"],
         speed_spread=m["speed_spread"],
         n_speeds=m["n_speeds"],

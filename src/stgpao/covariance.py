@@ -15,6 +15,19 @@ the same stencil, so
 
 Nothing is built point by point.  Exposure averaging (see :mod:`stgpao.wfs`)
 averages the tables over sub-step lag differences.
+
+Edge lenslets (``model="lit"``, :attr:`ShackHartmann.edge_lenslets`) have
+their own stencils ``a_e`` (rows ``A_E`` of the operator), so their slopes
+are not stationary.  The tables above stay those of the stationary stencil
+``ā`` (evaluated at every lenslet, interior or not, on the infinite node
+lattice), and only the edge rows and columns are replaced:
+
+* edge × any slope: ``Cov(a_eᵀφ(t+τ), ā_j φ(t)) = Σ_n a_e[n] U_β(n − o_j, τ)``,
+  a gather from the node–slope table over the few nodes the edge stencils
+  touch;
+* edge × edge: ``A_E K_τ[Z, Z] A_Eᵀ`` over those nodes ``Z``;
+* node × edge slope: ``C_τ A_Eᵀ`` (a gather for the node-size frame, FFT
+  products with the node covariance for projections).
 """
 
 from __future__ import annotations
@@ -28,6 +41,7 @@ from numpy.typing import NDArray
 from scipy.special import gamma, kv
 
 from .atmosphere import VK_COVARIANCE_CONSTANT
+from .checks import check_nonnegative
 from .kernels import FrozenFlowKernel, Kernel, ScaledKernel, SumKernel
 from .wfs import ShackHartmann
 
@@ -129,11 +143,16 @@ class CovarianceTables:
         self.kernel = kernel
         g = wfs.grid
         self.grid = g
-        self.half = g.n_side + g.footprint  # lattice half extent (nodes)
+        self.footprint = int(wfs.stencil_x.shape[0])  # stencil side F' (F, or S + 2 for the lit pixel stencil)
+        self.shift = int(wfs.stencil_shift)  # stencil node p sits at lenslet origin − shift + p
+        self.half = g.n_side + max(g.footprint, self.footprint)  # lattice half extent (nodes)
         self._k: dict[float, NDArray[np.float64]] = {}
         self._ss: dict[float, dict[str, NDArray[np.float64]]] = {}
         self._st: dict[float, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._ee: dict[float, NDArray[np.float64]] = {}
+        self._es: dict[float, NDArray[np.float64]] = {}
         self._stencil_xcorr = self._stencil_cross_correlations()
+        self.edge = wfs.edge_slopes  # slope indices within a frame with their own stencil
 
     # ------------------------------------------------------------------ lattices
     def kernel_table(self, tau: float) -> NDArray[np.float64]:
@@ -149,7 +168,7 @@ class CovarianceTables:
         return self._k[k]
 
     def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:
-        F = self.grid.footprint
+        F = self.footprint
         st = {"x": self.wfs.stencil_x, "y": self.wfs.stencil_y}
         out = {}
         for a in "xy":
@@ -176,7 +195,7 @@ class CovarianceTables:
     # ------------------------------------------------------------- slope tables
     def _raw_slope_slope(self, tau: float) -> dict[str, NDArray[np.float64]]:
         K = self.kernel_table(tau)
-        N, s, E, F = self.wfs.telescope.n_lenslets, self.grid.stride, self.half, self.grid.footprint
+        N, s, E, F = self.wfs.telescope.n_lenslets, self.grid.stride, self.half, self.footprint
         out = {}
         for ab, X in self._stencil_xcorr.items():
             T = np.zeros((2 * N - 1, 2 * N - 1))
@@ -219,7 +238,7 @@ class CovarianceTables:
                 for de in e:
                     K = self.kernel_table(tau - de)
                     for qy, qx in np.argwhere(stencil != 0):
-                        oy, ox = E - off - qy, E - off - qx
+                        oy, ox = E - off - qy + self.shift, E - off - qx + self.shift
                         U += stencil[qy, qx] * K[oy : oy + width, ox : ox + width]
                 res.append(U / len(e))
             self._st[k] = (res[0], res[1])
@@ -244,41 +263,133 @@ class CovarianceTables:
         return (vy * width + vx).astype(np.int32)
 
     # ------------------------------------------------------------- assemblies
-    def data_covariance(self, times: NDArray[np.float64], noise_variance: float, lower_only: bool = True) -> NDArray[np.float64]:
-        """``C_WW + σ² I`` for frames at ``times`` (s), shape ``(2pM, 2pM)``.
+    def data_covariance(
+        self, times: NDArray[np.float64], noise_variance: "float | NDArray[np.float64]", lower_only: bool = True
+    ) -> NDArray[np.float64]:
+        """``C_WW + C_n`` for frames at ``times`` (s), shape ``(2pM, 2pM)``.
 
-        With ``lower_only`` only the diagonal and lower blocks are filled (all
-        a Cholesky factorisation reads); the blocks above stay zero.
+        ``noise_variance`` is the mean slope-noise variance ``σ²`` (float,
+        rad²/m², spread over the slopes by the sensor's ``noise`` model:
+        :attr:`ShackHartmann.noise_weights`), or one variance per slope of a
+        frame (``2M``), the same in every frame.  With ``lower_only`` only the
+        diagonal and lower blocks are filled (all a Cholesky factorisation
+        reads); the blocks above stay zero.
         """
         times = np.asarray(times, dtype=float)
         M = self.wfs.n_lenslets
         n = 2 * M * len(times)
+        nv = np.asarray(noise_variance, dtype=float)
+        if nv.ndim == 0:
+            nv = check_nonnegative("noise_variance", float(nv)) * self.wfs.noise_weights
+        else:
+            nv = self.wfs.slope_noise_variance(nv)
         C = np.zeros((n, n))
         idx = self._lenslet_pair_index
+        E = self.edge
         for a, ta in enumerate(times):
             for b, tb in enumerate(times):
                 if lower_only and b > a:
                     continue
                 T = self.slope_slope(ta - tb)
+                r, c = 2 * M * a, 2 * M * b
                 for i, al in enumerate("xy"):
                     for j, be in enumerate("xy"):
-                        r0, c0 = 2 * M * a + i * M, 2 * M * b + j * M
+                        r0, c0 = r + i * M, c + j * M
                         C[r0 : r0 + M, c0 : c0 + M] = T[al + be].ravel()[idx]
-        C[np.diag_indices(n)] += noise_variance
+                if E.size:
+                    C[r + E, c : c + 2 * M] = self.edge_slope_covariance(ta - tb)
+                    C[r : r + 2 * M, c + E] = self.edge_slope_covariance(tb - ta).T
+                    C[np.ix_(r + E, c + E)] = self.edge_edge_covariance(ta - tb)
+        C[np.diag_indices(n)] += np.tile(nv, len(times))
         return C
+
+    # ------------------------------------------------------------ edge lenslets
+    @cached_property
+    def _edge_support(self) -> tuple[NDArray[np.intp], sp.csr_matrix]:
+        """Nodes ``Z`` the edge stencils touch, and ``A_E[:, Z]``."""
+        A_E = self.wfs.edge_operator
+        Z = np.unique(A_E.indices).astype(np.intp)
+        return Z, A_E[:, Z].tocsr()
+
+    def edge_slope_covariance(self, tau: float) -> NDArray[np.float64]:
+        """``Cov(A_E φ(t + τ), ā φ(t))``: edge slopes against the stationary stencil at every lenslet, ``(n_E, 2M)``."""
+        k = _key(tau)
+        if k not in self._es:
+            Z, AZ = self._edge_support
+            idx = self._node_lenslet_index[Z]
+            e = self.wfs.exposure_offsets
+            acc = 0.0
+            for de in e:  # the edge side's exposure average (slope_target averages the other side)
+                Ux, Uy = self.slope_target(tau + de)
+                acc = acc + np.concatenate([AZ @ Ux.ravel()[idx], AZ @ Uy.ravel()[idx]], axis=1)
+            self._es[k] = acc / len(e)
+        return self._es[k]
+
+    @cached_property
+    def _edge_pair_index(self) -> NDArray[np.intp]:
+        Z, _ = self._edge_support
+        ni = self.grid.node_index[Z]
+        E, w = self.half, 2 * self.half + 1
+        dy = ni[:, 0:1] - ni[None, :, 0] + E
+        dx = ni[:, 1:2] - ni[None, :, 1] + E
+        return (dy * w + dx).astype(np.intp)
+
+    def edge_edge_covariance(self, tau: float) -> NDArray[np.float64]:
+        """``Cov(A_E φ(t + τ), A_E φ(t)) = A_E K_τ[Z, Z] A_Eᵀ``, ``(n_E, n_E)`` in rad²/m²."""
+        k = _key(tau)
+        if k not in self._ee:
+            if _key(-tau) in self._ee:
+                return self._ee[_key(-tau)].T
+            _, AZ = self._edge_support
+            acc = 0.0
+            for de, w in self._exposure_pairs():
+                KZ = self.kernel_table(tau + de).ravel()[self._edge_pair_index]
+                acc = acc + w * np.asarray(AZ @ (AZ @ KZ.T).T)
+                del KZ
+            self._ee[k] = acc
+        return self._ee[k]
 
     def cross_covariance_frame(self, tau: float) -> NDArray[np.float64]:
         """``Cov(φ(nodes, t*), w(t_a))`` with ``tau = t* − t_a``: ``(n_nodes, 2M)`` in rad²/m."""
         Ux, Uy = self.slope_target(tau)
         idx = self._node_lenslet_index
-        return np.concatenate([Ux.ravel()[idx], Uy.ravel()[idx]], axis=1)
+        X = np.concatenate([Ux.ravel()[idx], Uy.ravel()[idx]], axis=1)
+        if self.edge.size:
+            Z, AZ = self._edge_support
+            g, E, w = self.grid, self.half, 2 * self.half + 1
+            a, b = g.node_index, g.node_index[Z]
+            e = self.wfs.exposure_offsets
+            Ks = [self.kernel_table(tau - de).ravel() for de in e]
+            for c0 in range(0, g.n_nodes, 2048):
+                ai = a[c0 : c0 + 2048]
+                ij = (ai[:, 0:1] - b[None, :, 0] + E) * w + (ai[:, 1:2] - b[None, :, 1] + E)
+                X[c0 : c0 + 2048, self.edge] = sum((AZ @ K[ij].T).T for K in Ks) / len(e)
+        return X
+
+    def edge_node_products(self, taus: "list[float] | NDArray[np.float64]", reduce=None) -> list[NDArray[np.float64]]:
+        """``reduce(C_τ A_Eᵀ)`` for each ``τ``: node covariances with the edge slopes (FFT products, shared column FFTs).
+
+        ``C_τ A_Eᵀ`` (n_nodes × n_E) is ``Cov(φ(nodes, t + τ), A_E φ(t))``, with
+        the slopes averaged over the exposure.
+        """
+        e = self.wfs.exposure_offsets
+        lags = [float(t) - de for t in taus for de in e]
+        P = self.node_products_many(lags, self.wfs.edge_operator.T.tocsc(), reduce=reduce)
+        n = len(e)
+        return [sum(P[i * n : (i + 1) * n]) / n for i in range(len(taus))]
 
     def cross_covariance_products(
-        self, taus: "list[float] | NDArray[np.float64]", columns: NDArray[np.float64] | sp.spmatrix, chunk: int = 128
+        self,
+        taus: "list[float] | NDArray[np.float64]",
+        columns: NDArray[np.float64] | sp.spmatrix,
+        chunk: int = 128,
+        edge_columns: bool = True,
     ) -> list[NDArray[np.float64]]:
         """``columnsᵀ @ cross_covariance_frame(τ)`` for several ``τ``, shape ``(k, 2M)`` each.
 
-        The node-size ``C_*W`` is never formed.  Writing a node as
+        With ``edge_columns=False`` the edge slopes' columns are left as the
+        stationary stencil's (a caller that fills them itself, e.g. by
+        :meth:`edge_node_products`).  The node-size ``C_*W`` is never formed.  Writing a node as
         ``stride · z + r`` (coarse cell ``z``, phase ``r``) and a lenslet
         origin as ``stride · j``, ``Σ_i V[i, c] U_α(y_i − o_j)`` is a sum over
         the ``stride²`` phases of coarse-lattice cross-correlations, done by
@@ -339,13 +450,21 @@ class CovarianceTables:
             del G
             out[:, c0:c1, :] = corr.reshape(L * L, c, k2)[sel].transpose(2, 1, 0)
             del corr
-        return [np.concatenate([out[2 * i], out[2 * i + 1]], axis=1) for i in range(len(taus))]
+        res = [np.concatenate([out[2 * i], out[2 * i + 1]], axis=1) for i in range(len(taus))]
+        if edge_columns and self.edge.size:
+            Vt = cols.T.tocsr() if is_sparse else cols.T
+            for r, P in zip(res, self.edge_node_products(list(taus), reduce=lambda Y: Vt @ Y)):
+                r[:, self.edge] = P
+        return res
 
     def slope_variance(self) -> float:
-        """Mean slope variance ``mean(diag(A C Aᵀ))`` at zero lag, rad²/m²."""
+        """Mean slope variance ``mean(diag(A C Aᵀ))`` over the valid slopes at zero lag, rad²/m² (gain included)."""
         T = self.slope_slope(0.0)
-        N = self.wfs.telescope.n_lenslets
-        return 0.5 * float(T["xx"][N - 1, N - 1] + T["yy"][N - 1, N - 1])
+        N, M = self.wfs.telescope.n_lenslets, self.wfs.n_lenslets
+        diag = np.concatenate([np.full(M, T["xx"][N - 1, N - 1]), np.full(M, T["yy"][N - 1, N - 1])])
+        if self.edge.size:
+            diag[self.edge] = np.diag(self.edge_edge_covariance(0.0))
+        return float(diag.mean())
 
     # --------------------------------------------------- node–node via FFT
     def _fft_shape(self) -> tuple[int, int]:

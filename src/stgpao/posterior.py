@@ -82,10 +82,14 @@ class Predictor:
         Delay ``d`` in frames (real, >= 0); the target is at ``t = d Δt``.
     dt : float
         Frame period Δt in seconds.
-    noise_variance : float, optional
-        White slope-noise variance σ² in rad²/m².  Either this or ``snr``.
+    noise_variance : float or ndarray (2M,), optional
+        White slope noise in rad²/m²: the mean variance σ² (float; spread over
+        the slopes by the sensor's ``noise`` model, :mod:`stgpao.wfs`), or one
+        variance per slope of a frame (the same in every frame).  Either this
+        or ``snr``.
     snr : float, optional
-        S/N with ``σ² = mean(diag(A C Aᵀ)) / snr²`` (docs/method.md, "Noise").
+        S/N with the mean noise variance ``σ² = mean(diag(A C Aᵀ)) / snr²``
+        (docs/method.md, "Noise").
     dm : DeformableMirror, optional
         DM for DM-space outputs; default: the telescope's Fried DM with κ = 0.4.
     phase_space : bool, optional
@@ -101,7 +105,7 @@ class Predictor:
         lags: Iterable[int] | int = 5,
         delay: float = 2.0,
         dt: float = 2e-3,
-        noise_variance: float | None = None,
+        noise_variance: float | NDArray[np.float64] | None = None,
         snr: float | None = None,
         dm: DeformableMirror | None = None,
         phase_space: bool | None = None,
@@ -122,7 +126,10 @@ class Predictor:
             if snr is None:
                 raise ValueError("give noise_variance (rad²/m²) or snr (> 0)")
             noise_variance = self.tables.slope_variance() / check_positive("snr", snr) ** 2
-        self.noise_variance = check_positive("noise_variance", noise_variance)
+        if np.ndim(noise_variance) == 0:
+            self.noise_variance: float | NDArray[np.float64] = check_positive("noise_variance", noise_variance)
+        else:
+            self.noise_variance = wfs.slope_noise_variance(noise_variance)
         self.snr = snr
         self.dm = dm if dm is not None else DeformableMirror(wfs.telescope)
         self.fit_op = dm_fit if dm_fit is not None else self.dm.fit(wfs.grid)
@@ -142,6 +149,11 @@ class Predictor:
     def target_time(self) -> float:
         """Time of the predicted frame, ``delay · dt`` (s)."""
         return self.delay * self.dt
+
+    @property
+    def slope_noise_variance(self) -> NDArray[np.float64]:
+        """Noise variance of each slope of a frame (2M,), rad²/m²."""
+        return self.wfs.slope_noise_variance(self.noise_variance)
 
     @property
     def n_data(self) -> int:
@@ -308,10 +320,11 @@ class Predictor:
         return {
             "kernel": self.kernel.to_dict(),
             "S": self.wfs.S,
+            "wfs": self.wfs.to_dict(),
             "lags": list(self.lags),
             "delay": self.delay,
             "dt": self.dt,
-            "noise_variance": self.noise_variance,
+            "noise_variance": float(np.mean(self.noise_variance)),
             "snr": self.snr,
             "n_data": self.n_data,
             "jitter": self.jitter,

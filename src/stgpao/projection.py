@@ -19,7 +19,9 @@ nothing, so the products depend only on displacements:
 
 Each table is one FFT correlation per lag.  Only the edge actuators (and the
 piston column ``1``) go through the per-column FFT products of
-:class:`stgpao.covariance.CovarianceTables`; at 40×40 about half of the
+:class:`stgpao.covariance.CovarianceTables`, and the columns of edge slopes
+with their own stencils (``model="lit"``) through FFT products of those
+stencils; at 40×40 about half of the
 actuators are interior, at 16×16 almost none.  For the symmetric ``C_τ``
 (``τ = 0``), the mirror symmetries of the centred pupil (checked on ``H``
 and on the kernel table) leave one edge actuator in eight to compute.  For an interior pair every
@@ -117,7 +119,12 @@ class DMProjection:
         t, fit = self.tables, self.fit
         M = t.wfs.n_lenslets
         taus = [float(x) for x in taus]
-        edge_prods = t.cross_covariance_products(taus, self._columns(self.edge))
+        edge_prods = t.cross_covariance_products(taus, self._columns(self.edge), edge_columns=False)
+        if t.edge.size:  # edge lenslets' own stencils (model="lit"): [H_edge, 1]ᵀ C_τ A_Eᵀ by FFT products
+            Ht_edge = fit.Ht[self.edge]
+            edge_cols = t.edge_node_products(
+                taus, reduce=lambda Y: np.vstack([Ht_edge @ Y, Y.sum(axis=0, keepdims=True)])
+            )
         out = []
         if self.interior.size:
             off = t.grid.stride * (t.wfs.telescope.n_lenslets - 1)
@@ -134,8 +141,33 @@ class DMProjection:
                 for k, U in enumerate(t.slope_target(tau)):
                     S = _correlate_valid(np.pad(U, R), fit.template)  # S[off + D] = S_α,τ(D)
                     raw[self.interior, k * M : (k + 1) * M] = S[iy, ix]
+            if t.edge.size:
+                P_e = edge_cols[len(out)]
+                raw[self.edge[:, None], t.edge[None, :]] = P_e[:-1]
+                raw[-1, t.edge] = P_e[-1]
+                if self.interior.size:
+                    raw[self.interior[:, None], t.edge[None, :]] = self._interior_edge_block(tau)
             out.append(raw)
         return out
+
+    def _interior_edge_block(self, tau: float) -> NDArray[np.float64]:
+        """``H_Iᵀ C_τ A_Eᵀ`` (interior actuators × edge slopes) from one template–kernel correlation per lag.
+
+        For an interior actuator ``(H_aᵀ C_τ)[n] = Q_τ(b_a − n)`` with
+        ``Q_τ(D) = Σ_u T[u] K_τ(D + u)``, gathered over the nodes the edge
+        stencils touch; slopes averaged over the exposure.
+        """
+        t, fit = self.tables, self.fit
+        Z, AZ = t._edge_support
+        R, Eh = self._R, t.half
+        b = fit.base_nodes[self.interior]
+        nz = t.grid.node_index[Z]
+        e = t.wfs.exposure_offsets
+        acc = 0.0
+        for de in e:
+            Q = _correlate_valid(np.pad(t.kernel_table(tau - de), R), fit.template)  # Q[Eh + D]
+            acc = acc + Q[Eh + b[:, 0:1] - nz[None, :, 0], Eh + b[:, 1:2] - nz[None, :, 1]]
+        return np.asarray((AZ @ (acc / len(e)).T).T)
 
     def cross_covariance(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
         """``G Π C_*W(τ)`` for each ``τ`` (s): ``(n_act, 2M)`` in rad²/m."""

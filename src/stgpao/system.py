@@ -15,16 +15,12 @@ from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
 from .posterior import Predictor, parse_lags
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
-from .wfs import ShackHartmann
+from .wfs import WFS_MODELS, WFS_NOISE, ShackHartmann
 
 __all__ = ["AOSystem", "PRIORS", "paper_system"]
 
 #: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
 PRIORS = ("ff", "waff", "sgp", "mix")
-
-#: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
-#: (or the data covariance is singular to working precision).
-SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
 
 #: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
 #: (or the data covariance is singular to working precision).
@@ -59,6 +55,14 @@ class AOSystem:
         (see :func:`stgpao.kernels.waff_speed`).
     ff_layers : sequence of int
         Layers modelled as frozen flow in the ``"mix"`` prior (the rest is WAFF).
+    wfs_model : "stencil" or "lit"
+        Slope model (:mod:`stgpao.wfs`): the paper's stencils, or the gradient
+        averaged over each lenslet's lit area.
+    wfs_noise : "uniform" or "photon"
+        Slope-noise distribution; ``snr`` sets the mean variance either way.
+    wfs_gain : float
+        Optical gain of the sensor: model slopes are ``wfs_gain ×`` the average
+        gradient (calibrate it on the turbulence, e.g. with a small dither).
     """
 
     telescope: Telescope = field(default_factory=paper_telescope)
@@ -75,14 +79,13 @@ class AOSystem:
     n_speeds: int = 5
     ff_layers: Sequence[int] = (0,)
     waff_speed: str | float = "vector_mean"
+    wfs_model: str = "stencil"
+    wfs_noise: str = "uniform"
+    wfs_gain: float = 1.0
 
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
         self.noise_S = self.S if self.noise_S is None else parse_discretization(self.noise_S)
-        if not isinstance(self.telescope, Telescope):
-            raise ValueError(f"telescope must be a stgpao Telescope, got {type(self.telescope).__name__}")
-        if not isinstance(self.atmosphere, Atmosphere):
-            raise ValueError(f"atmosphere must be a stgpao Atmosphere, got {type(self.atmosphere).__name__}")
         if not isinstance(self.telescope, Telescope):
             raise ValueError(f"telescope must be a stgpao Telescope, got {type(self.telescope).__name__}")
         if not isinstance(self.atmosphere, Atmosphere):
@@ -100,6 +103,9 @@ class AOSystem:
             self.waff_speed = check_waff_speed(self.waff_speed)
         except ValueError as exc:
             raise ValueError(f"waff_speed: {exc}") from None
+        check_choice("wfs_model", self.wfs_model, WFS_MODELS)
+        check_choice("wfs_noise", self.wfs_noise, WFS_NOISE)
+        self.wfs_gain = check_positive("wfs_gain", self.wfs_gain)
         self._wfs: dict = {}
         self._tables: dict = {}
         self._fits: dict = {}
@@ -109,7 +115,10 @@ class AOSystem:
         """The sensor model at discretization ``S`` (default: the system's), cached."""
         S = self.S if S is None else parse_discretization(S)
         if S not in self._wfs:
-            self._wfs[S] = ShackHartmann(self.telescope, S, self.exposure_time, self.exposure_substeps)
+            self._wfs[S] = ShackHartmann(
+                self.telescope, S, self.exposure_time, self.exposure_substeps,
+                model=self.wfs_model, noise=self.wfs_noise, gain=self.wfs_gain,
+            )
         return self._wfs[S]
 
     @cached_property
@@ -162,7 +171,10 @@ class AOSystem:
 
     @cached_property
     def noise_variance(self) -> float:
-        """Slope-noise variance σ² (rad²/m²) from ``snr`` at ``noise_S`` under the true atmosphere."""
+        """Mean slope-noise variance σ² (rad²/m²) from ``snr`` at ``noise_S`` under the true atmosphere.
+
+        The sensor's ``noise`` model spreads it over the slopes (:attr:`ShackHartmann.noise_weights`).
+        """
         return self.tables("ff", self.noise_S).slope_variance() / self.snr**2
 
     # --------------------------------------------------------------- models
@@ -228,6 +240,9 @@ class AOSystem:
             "ff_layers": list(self.ff_layers),
             "waff_speed": self.waff_speed,
             "waff_speed_m_s": self.waff_speed_m_s,
+            "wfs_model": self.wfs_model,
+            "wfs_noise": self.wfs_noise,
+            "wfs_gain": self.wfs_gain,
         }
 
     @property
