@@ -50,9 +50,11 @@ from ..checks import check_positive
 
 __all__ = ["layer_translation", "PeriodicScreen", "screen_size", "screen_memory_bytes"]
 
+#: finufft's upsampling factor (1.25: a smaller fine grid, and faster here than 2 at the same precision).
+UPSAMPLING = 1.25
 #: Bytes per Fourier mode a screen needs while it is drawn and evaluated: the complex
-#: coefficients (16), two normal draws (16) and finufft's 2×-upsampled complex grid (64).
-BYTES_PER_MODE = 96
+#: coefficients (16), the mode variances and normal draws (24), finufft's upsampled complex grid (25).
+BYTES_PER_MODE = 16 + 24 + int(math.ceil(16 * UPSAMPLING**2))
 
 
 def layer_translation(layer: Layer, times: ArrayLike) -> NDArray[np.float64]:
@@ -115,7 +117,7 @@ class PeriodicScreen:
     size: tuple[float, float]
     pixel: float
     rng: np.random.Generator
-    eps: float = 1e-9
+    eps: float = 1e-8
 
     def __post_init__(self) -> None:
         check_positive("r0", self.r0)
@@ -147,10 +149,15 @@ class PeriodicScreen:
         import finufft
 
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        # finufft wants points in [-π, π): the phase of mode k at x is 2π k x / L
-        ax = np.mod(2 * np.pi * xy[:, 0] / self.lengths[0] + np.pi, 2 * np.pi) - np.pi
-        ay = np.mod(2 * np.pi * xy[:, 1] / self.lengths[1] + np.pi, 2 * np.pi) - np.pi
-        return finufft.nufft2d2(ax, ay, coef, eps=self.eps, isign=1).real
+        # the phase of mode k at x is 2π k x / L; finufft folds angles outside [-π, π) itself,
+        # so bring them near 0 (relative to the torus) first: the precision holds for |angle| < a few π
+        ax = xy[:, 0] * (1.0 / self.lengths[0])
+        ay = xy[:, 1] * (1.0 / self.lengths[1])
+        ax -= np.round(ax)
+        ay -= np.round(ay)
+        ax *= 2 * np.pi
+        ay *= 2 * np.pi
+        return finufft.nufft2d2(ax, ay, coef, eps=self.eps, isign=1, upsampfac=UPSAMPLING).real
 
     def __call__(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Phase (rad) at points ``xy (..., 2)`` (m), exact up to ``eps``; shape ``xy.shape[:-1]``."""

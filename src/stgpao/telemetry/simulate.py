@@ -41,7 +41,7 @@ __all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "
 
 #: Telemetry engines.
 ENGINES = ("stgpao", "hcipy")
-_POINTS_PER_CALL = 4_000_000  # non-uniform FFT targets per call (memory ~ 100 B per point)
+_POINTS_PER_CALL = 10_000_000  # non-uniform FFT targets per call (memory ~ 60 B per point)
 
 
 def truth_section(system: AOSystem) -> dict[str, Any]:
@@ -70,32 +70,38 @@ def simulate_phase(
     rngs: list[np.random.Generator],
     oversample: float = 2.0,
     margin: float = 2.0,
-    eps: float = 1e-9,
+    eps: float = 1e-8,
     max_memory_gb: float = 4.0,
     progress: bool = True,
+    points: NDArray[np.float64] | None = None,
+    spacing: float | None = None,
 ) -> NDArray[np.float64]:
     """Phase (rad) at the system's nodes at ``times`` (s), shape ``(len(times), n_nodes)``.
 
     One independent :class:`~stgpao.telemetry.screens.PeriodicScreen` per
     layer (``rngs[l]`` draws it), translated by
     :func:`~stgpao.telemetry.screens.layer_translation` and evaluated exactly.
-    Screen pixel ``h / oversample`` (``h`` the node spacing); torus margin
-    ``margin · L0``.  Refuses (``ValueError``) when a screen would need more
-    than ``max_memory_gb``.
+    Screen pixel ``spacing / oversample`` (``spacing`` defaults to the node
+    spacing ``h``); torus margin ``margin · L0``.  ``points`` (m, ``(n, 2)``)
+    replaces the nodes (e.g. a physical simulation's pupil pixels).  Refuses
+    (``ValueError``) when a screen would need more than ``max_memory_gb``.
     """
     from tqdm.auto import tqdm
 
     check_positive("oversample", oversample)
     check_positive("margin", margin)
     grid = system.wfs().grid
-    xy = grid.xy
+    xy = grid.xy if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 2)
     atm = system.atmosphere
-    pixel = grid.h / oversample
+    pixel = (grid.h if spacing is None else check_positive("spacing", spacing)) / oversample
     times = np.asarray(times, dtype=np.float64)
     plan = []
     for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
         s = layer_translation(layer, times)
-        size = screen_size(xy.min(0) + s.min(0), xy.max(0) + s.max(0), L0, margin)
+        # the box swept by the points, at least the pupil square (one torus for nodes and pupil pixels)
+        half = system.telescope.diameter / 2
+        lo, hi = np.minimum(xy.min(0), -half), np.maximum(xy.max(0), half)
+        size = screen_size(lo + s.min(0), hi + s.max(0), L0, margin)
         need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0]
         if need > max_memory_gb * 2**30:
             raise ValueError(

@@ -1,0 +1,34 @@
+"""The "hcipy" telemetry engine: HCIPy's physical Shack-Hartmann on the same exact screens."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stgpao.config import validate_config
+from stgpao.telemetry import simulate_telemetry
+
+pytest.importorskip("hcipy")
+
+CFG = {
+    "telescope": {"n_lenslets": 4, "diameter": 0.8, "obstruction": 0.0},
+    "atmosphere": {"preset": "none", "L0": 2.0, "layers": [{"cn2": 1.0, "speed": 8.0, "direction": 30.0}]},
+}
+
+
+def test_physical_sensor_sees_the_same_turbulence_as_the_linear_one():
+    cfg = validate_config(CFG)
+    phys = simulate_telemetry(cfg, 30, engine="hcipy", seed=1, progress=False)
+    lin = simulate_telemetry(cfg, 30, engine="stgpao", seed=1, progress=False)
+    assert phys.loop == "open" and phys.slopes.shape == lin.slopes.shape
+    assert phys.truth["wfs"]["sensor"] == "hcipy" and phys.truth["noise_variance"] > 0
+    np.testing.assert_allclose(phys.truth_dm, lin.truth_dm, atol=1e-9)  # one seed, one atmosphere
+    # centroids of the diffracted spots follow the model's average gradients of that turbulence
+    assert np.corrcoef(phys.slopes.ravel(), lin.slopes.ravel())[0, 1] > 0.9
+    # photon noise at the configured S/N: achieved within 20 %
+    assert phys.truth["wfs"]["achieved_snr"] == pytest.approx(cfg["wfs"]["snr"], rel=0.2)
+
+
+def test_physical_engine_is_open_loop_only():
+    with pytest.raises(ValueError, match="open-loop"):
+        simulate_telemetry(validate_config(CFG), 5, engine="hcipy", loop="closed", progress=False)
