@@ -185,3 +185,30 @@ def test_bad_simulation_input():
         simulate_telemetry(cfg, 10**6, progress=False)
     with pytest.raises(ValueError, match="validated configuration"):
         simulate_telemetry({"telescope": {}}, 5, progress=False)
+
+
+@pytest.mark.parametrize("noise", ["uniform", "photon"])
+def test_noise_has_the_configured_snr(noise):
+    """Same seed, two S/N: the difference is the noise draw scaled by σ_a − σ_b per slope, so it
+    measures σ² = mean model slope variance / S/N², spread by the sensor's noise weights."""
+    from stgpao.config import build_system
+
+    def cfg(snr):
+        c = _small_system_cfg(layers=[{"cn2": 1.0, "speed": 5.0, "direction": 30.0}])
+        c["telescope"]["obstruction"] = 0.3  # partly lit lenslets: photon weights differ from one
+        c["wfs"].update(snr=snr, noise=noise)
+        return c
+
+    T = 400
+    a, b = (simulate_telemetry(cfg(s), T, seed=9, progress=False) for s in (5.0, 50.0))
+    system = build_system(cfg(5.0))
+    wfs = system.wfs()
+    sigma2 = system.tables("ff").slope_variance() / 5.0**2
+    assert a.truth["noise_variance"] == pytest.approx(sigma2)
+    per_slope = wfs.slope_noise_variance(sigma2)
+    scale = np.sqrt(per_slope) * (1 - 5.0 / 50.0)  # σ_a − σ_b
+    xi = (a.slopes - b.slopes) / scale
+    assert np.var(xi) == pytest.approx(1.0, rel=0.06)
+    assert abs(np.mean(xi)) < 0.05
+    if noise == "photon":
+        assert per_slope.max() > 1.2 * per_slope.min()

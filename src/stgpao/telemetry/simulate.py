@@ -4,8 +4,9 @@ Engines:
 
 * ``"stgpao"``: the package's linear sensor :meth:`~stgpao.wfs.ShackHartmann.slopes`
   on the phase of exact translating screens (:mod:`stgpao.telemetry.screens`)
-  at the nodes of the configured discretization, plus white noise of variance
-  :attr:`~stgpao.system.AOSystem.noise_variance`;
+  at the nodes of the configured discretization, plus white noise of mean
+  variance :attr:`~stgpao.system.AOSystem.noise_variance` spread over the
+  slopes by the sensor's noise model (:meth:`~stgpao.wfs.ShackHartmann.slope_noise_variance`);
 * ``"hcipy"``: the physical Shack–Hartmann of ``stgpao validate hcipy``
   (:mod:`stgpao.telemetry.physical`).
 
@@ -203,7 +204,8 @@ def simulate_telemetry(
     phase = phase_all[:frames]
     sensed = phase if wfs.exposure_time == 0 else phase_all[frames:].reshape(frames, offsets.size, -1).mean(axis=1)
     sigma2 = float(system.noise_variance)
-    noise = math.sqrt(sigma2) * rngs[-1].standard_normal((frames, wfs.n_slopes))
+    # white noise, mean variance σ², spread over the slopes by the sensor's noise model (uniform or photon)
+    noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[-1].standard_normal((frames, wfs.n_slopes))
     dm_fit = system.dm_fit()
     kw: dict[str, Any] = {}
     if loop == "open":
