@@ -241,3 +241,7 @@ def test_cli_simulate(tmp_path, capsys):
     assert "frames" in capsys.readouterr().err and not bad.exists()
     assert main(["simulate", str(tmp_path / "none.toml"), "--frames", "5", "--out", str(bad)]) == 2
     assert "does not exist" in capsys.readouterr().err and not list(tmp_path.glob(".bad*"))
+    again = ["simulate", str(cfg), "--frames", "5", "--out", str(out), "--no-progress"]
+    assert main(again) == 2 and "--overwrite" in capsys.readouterr().err
+    assert read_telemetry(out).n_frames == 30  # untouched
+    assert main(again + ["--overwrite"]) == 0 and read_telemetry(out).n_frames == 5

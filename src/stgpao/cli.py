@@ -123,6 +123,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import load_config
     from .telemetry import simulate_telemetry, write_telemetry
 
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a folder; give the telemetry file to write (e.g. tel.h5)")
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"--out {str(out)!r} exists; pass --overwrite to replace it")
     cfg = load_config(args.config)
     t0 = time.perf_counter()
     tel = simulate_telemetry(
@@ -249,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--loop", choices=["open", "closed"], default="open", help="open loop, or an integrator driving the DM")
     sm.add_argument("--gain", type=float, default=0.5, help="closed-loop integrator gain (default 0.5)")
     sm.add_argument("--delay", type=int, default=2, help="closed-loop delay in frames (default 2)")
+    sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.add_argument("--no-progress", action="store_true")
     sm.set_defaults(func=_cmd_simulate)
 
