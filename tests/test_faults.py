@@ -449,3 +449,43 @@ def test_ok_memory_estimate_grows_as_the_square_of_the_slopes():
     b = estimate_sizes(1000, 16, 1000, 10000)
     ca, cb = (e.parts["data covariance C_WW (2pM)^2 float64"] for e in (a, b))
     assert cb == 4 * ca and b.peak_bytes > 3 * (a.peak_bytes - a.parts["interpreter and libraries"])
+
+
+# ------------------------------------------------------------------ L0 -> inf: the Kolmogorov limit
+def test_ok_structure_function_tends_to_kolmogorov_as_L0_grows():
+    from stgpao.atmosphere import KOLMOGOROV_CONSTANT, structure_function
+
+    assert KOLMOGOROV_CONSTANT == pytest.approx(6.88, abs=0.005)  # Fried's 6.88
+    r = np.array([0.01, 0.2, 3.2])
+    kol = structure_function(r, 0.15, math.inf)
+    np.testing.assert_allclose(kol, 6.88 * (r / 0.15) ** (5 / 3), rtol=1e-3)
+    dev = [1 - structure_function(r, 0.15, L0) / kol for L0 in (1e4, 1e6, 1e8)]
+    # the von Karman correction falls as (r/L0)^(1/3): a factor 100^(1/3) = 4.64 per step of 100 in L0
+    for a, b in zip(dev, dev[1:]):
+        assert np.all(b > 0) and np.all(a / b == pytest.approx(100 ** (1 / 3), rel=0.05))
+
+
+@pytest.mark.parametrize("L0", [20.0, 1e4, 1e8, math.inf], ids=["ok-L0-20", "ok-L0-1e4", "ok-L0-1e8", "ok-L0-inf"])
+def test_ok_relative_kernels_are_finite_and_match_the_direct_form_where_it_is_accurate(L0):
+    from stgpao.kernels import FrozenFlowKernel, WindAveragedKernel
+
+    layers = (_layer(L0=L0), _layer(cn2=0.5, speed=12.0, direction=100.0))
+    atm = _atm(L0=L0, layers=layers)
+    for k in (FrozenFlowKernel.from_atmosphere(atm), WindAveragedKernel.from_atmosphere(atm, n_angles=8),
+              SpatialKernel(0.15, L0)):
+        assert k.relative_lattice(0.1, 12, 0.0)[12, 12] == 0.0
+        rel = k.relative_lattice(0.1, 12, 0.004)
+        assert np.all(np.isfinite(rel)) and np.all(rel <= 0.0)  # c(r) <= c(0)
+        if L0 == 20.0:
+            direct = k.lattice(0.1, 12, 0.004) - k.variance
+            np.testing.assert_allclose(rel, direct, rtol=1e-12, atol=1e-12 * k.variance)
+
+
+def test_msg_kolmogorov_has_no_finite_covariance():
+    from stgpao.atmosphere import von_karman_covariance
+
+    assert _atm(L0=math.inf).L0 == math.inf
+    with pytest.raises(ValueError, match="L0 = inf"):
+        von_karman_covariance(0.0, 0.15, math.inf)
+    with pytest.raises(ValueError, match="L0"):
+        _atm(L0=-math.inf)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import gamma, kv
 
-from .checks import check_finite, check_positive, check_range
+from .checks import check_finite, check_outer_scale, check_positive, check_range
 
 __all__ = [
     "VK_COVARIANCE_CONSTANT",
@@ -40,6 +40,13 @@ VK_PSD_CONSTANT: float = float(
     (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3))
 )
 _XK_AT_ZERO: float = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^(5/6) K_(5/6)(x)
+
+#: Kolmogorov's structure-function constant, ``D(r) = 6.8839 (r / r0)^(5/3)``: the small-``r/L0`` limit of
+#: :func:`structure_function`, ``2 C (2π)^(5/3) · π / (2 sin(5π/6)) · 2^(−5/6) / Γ(11/6)``.
+KOLMOGOROV_CONSTANT: float = float(
+    2 * VK_COVARIANCE_CONSTANT * (2 * math.pi) ** (5 / 3) * math.pi / (2 * math.sin(5 * math.pi / 6))
+    * 2 ** (-5 / 6) / gamma(11 / 6)
+)
 
 #: Accepted ranges (bounds of physical sense that keep every covariance finite):
 #: r0 in metres, the wavelength in metres, the frame period in seconds, wind speeds in m/s.
@@ -65,10 +72,15 @@ def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.floa
     -------
     ndarray
         Covariance in rad², same shape as ``r``; exact at ``r = 0`` (analytic
-        limit ``x^(5/6) K_(5/6)(x) → 2^(-1/6) Γ(5/6)``).
+        limit ``x^(5/6) K_(5/6)(x) → 2^(-1/6) Γ(5/6)``).  Kolmogorov turbulence
+        (``L0 = inf``) has no finite covariance: use :func:`structure_function`.
     """
     check_positive("r0", r0)
-    check_positive("L0", L0)
+    if check_outer_scale("L0", L0) == math.inf:
+        raise ValueError(
+            "L0 = inf (Kolmogorov) has no finite phase covariance; use structure_function, or the "
+            "piston-free quantities (slopes, DM space) that stgpao builds from it"
+        )
     r = np.asarray(r, dtype=np.float64)
     x = 2 * math.pi * np.abs(r) / L0
     out = np.empty_like(x)
@@ -112,17 +124,16 @@ def _xk_deficit(x: NDArray[np.float64]) -> NDArray[np.float64]:
     big = x >= 2.0
     out[big] = _XK_AT_ZERO - x[big] ** nu * kv(nu, x[big])
     xs = x[~big]
-    q = (xs / 2) ** 2
+    q = (xs / 2) ** 2  # < 1: the terms fall faster than 1/(k!)², 20 of them reach 1e-30
     s_plus = np.zeros_like(xs)
     s_minus = np.zeros_like(xs)
-    term_p = 1.0 / gamma(nu + 1) * np.ones_like(xs)  # k = 0 term of Σ q^k / (k! Γ(k+ν+1))
-    term_m = np.ones_like(xs)
-    for k in range(0, 30):
+    term_p = np.full_like(xs, 1.0 / gamma(nu + 1))  # k = 0 term of Σ q^k / (k! Γ(k+ν+1))
+    term_m = q / gamma(2 - nu)  # k = 1 term of Σ_{k>=1} q^k / (k! Γ(k−ν+1))
+    for k in range(0, 20):
         s_plus += term_p
-        if k >= 1:
-            s_minus += term_m
-        term_p = term_p * q / ((k + 1) * (k + 1 + nu))
-        term_m = (q ** (k + 1)) / (math.factorial(k + 1) * gamma(k + 2 - nu))
+        s_minus += term_m
+        term_p = term_p * (q / ((k + 1) * (k + 1 + nu)))
+        term_m = term_m * (q / ((k + 2) * (k + 2 - nu)))
     out[~big] = math.pi / (2 * math.sin(nu * math.pi)) * (
         xs ** (2 * nu) * 2 ** (-nu) * s_plus - 2**nu * s_minus
     )
@@ -134,11 +145,15 @@ def structure_function(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64
 
     Evaluated without cancellation (series of the Bessel functions at small
     ``r/L0``), so it is accurate even for ``L0 / r`` of 10⁹.  For ``r ≪ L0``
-    it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``.
+    it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``, which ``L0 = inf``
+    gives exactly (:data:`KOLMOGOROV_CONSTANT`).
     """
     check_positive("r0", r0)
-    check_positive("L0", L0)
-    x = 2 * math.pi * np.abs(np.asarray(r, dtype=np.float64)) / L0
+    L0 = check_outer_scale("L0", L0)
+    r = np.abs(np.asarray(r, dtype=np.float64))
+    if L0 == math.inf:
+        return KOLMOGOROV_CONSTANT * (r / r0) ** (5 / 3)
+    x = 2 * math.pi * r / L0
     return 2.0 * VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _xk_deficit(np.atleast_1d(x)).reshape(x.shape)
 
 
@@ -160,7 +175,7 @@ class Layer:
     direction : float
         Direction of the wind velocity vector in degrees from the +x axis.
     L0 : float or None
-        Outer scale of this layer in metres; ``None`` takes the atmosphere's.
+        Outer scale of this layer in metres (``math.inf``: Kolmogorov); ``None`` takes the atmosphere's.
     direction_rate : float
         Rate of change of the wind direction in degrees per second (default 0).
         Only simulated telemetry turns the screen (:mod:`stgpao.telemetry`); a
@@ -185,7 +200,7 @@ class Layer:
         if self.speed < 0:
             raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
         if self.L0 is not None:
-            object.__setattr__(self, "L0", check_positive("layer L0", self.L0))
+            object.__setattr__(self, "L0", check_outer_scale("layer L0", self.L0))
 
     @property
     def velocity(self) -> NDArray[np.float64]:
@@ -203,7 +218,8 @@ class Atmosphere:
     r0 : float
         Fried parameter in metres at ``wavelength``.
     L0 : float
-        Default outer scale in metres.
+        Default outer scale in metres; ``math.inf`` gives Kolmogorov turbulence
+        (every covariance stgpao builds is piston-free, hence finite).
     layers : sequence of Layer
         The layers; their ``cn2`` are normalised to sum to one.
     wavelength : float
@@ -221,7 +237,7 @@ class Atmosphere:
     def __post_init__(self) -> None:
         # store plain floats; bound the extremes that would overflow (r0^(-5/3)) or exhaust memory
         object.__setattr__(self, "r0", check_range("r0", self.r0, *R0_RANGE, "m", "the Fried parameter"))
-        object.__setattr__(self, "L0", check_positive("L0", self.L0))
+        object.__setattr__(self, "L0", check_outer_scale("L0", self.L0))
         object.__setattr__(self, "wavelength", check_range("wavelength", self.wavelength, *WAVELENGTH_RANGE, "m"))
         object.__setattr__(self, "dt", check_range("dt", self.dt, *DT_RANGE, "s", "the frame period"))
         layers = tuple(self.layers)

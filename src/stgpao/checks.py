@@ -50,6 +50,20 @@ def check_positive(name: str, value: Any) -> float:
     return v
 
 
+def check_outer_scale(name: str, value: Any) -> float:
+    """Return an outer scale ``L0`` (m) as float: finite and > 0, or ``math.inf`` (Kolmogorov turbulence)."""
+    if not isinstance(value, (str, bytes, bool, np.bool_)):
+        try:
+            if float(value) == math.inf:
+                return math.inf
+        except (TypeError, ValueError, OverflowError):
+            pass
+    try:
+        return check_positive(name, value)
+    except ValueError:
+        raise ValueError(f"{name} must be a number > 0 (m), or inf for Kolmogorov turbulence, got {value!r}") from None
+
+
 def check_nonnegative(name: str, value: Any) -> float:
     """Return ``value`` as float; refuse values that are not finite and >= 0."""
     v = check_finite(name, value)

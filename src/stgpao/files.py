@@ -82,7 +82,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
 
 
 def jsonable(obj: Any) -> Any:
-    """Convert numpy scalars/arrays, tuples and paths to JSON-friendly values (NaN → None)."""
+    """Convert numpy scalars/arrays, tuples and paths to JSON-friendly values (NaN → None, ±inf → "inf", "-inf")."""
     if isinstance(obj, Mapping):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -93,6 +93,8 @@ def jsonable(obj: Any) -> Any:
         return int(obj)
     if isinstance(obj, (np.floating, float)):
         v = float(obj)
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"  # e.g. L0 = inf (Kolmogorov); JSON has no infinity
         return v if math.isfinite(v) else None
     if isinstance(obj, (np.bool_,)):
         return bool(obj)

@@ -19,8 +19,8 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .atmosphere import Atmosphere, von_karman_covariance
-from .checks import check_finite, check_int, check_nonnegative, check_positive
+from .atmosphere import Atmosphere, structure_function, von_karman_covariance
+from .checks import check_finite, check_int, check_nonnegative, check_outer_scale, check_positive
 
 __all__ = [
     "Kernel",
@@ -38,6 +38,11 @@ __all__ = [
 def _lattice_offsets(h: float, half: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     v = np.arange(-half, half + 1) * h
     return np.meshgrid(v, v, indexing="xy")  # dx varies along columns, dy along rows
+
+
+def _vk_relative(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """``c(r) − c(0) = −D(r)/2`` (rad²) without cancellation against ``c(0) ∝ (L0/r0)^(5/3)``; finite at L0 = inf."""
+    return -0.5 * structure_function(r, r0, L0)
 
 
 def _radial_lattice(radial, h: float, half: int) -> NDArray[np.float64]:
@@ -153,6 +158,22 @@ class Kernel:
         """Point variance ``k(0, 0)`` in rad²."""
         return float(self(0.0, 0.0, 0.0))
 
+    def relative(self, dx: ArrayLike, dy: ArrayLike, tau: ArrayLike = 0.0) -> NDArray[np.float64]:
+        """``k((dx, dy), τ) − k(0, 0)`` in rad²: the kernel less its point variance.
+
+        Piston-free quantities (slopes, DM-space covariances, the piston-free
+        phase) do not change when a constant is added to the kernel, so they
+        can be built from this form, which stgpao's kernels evaluate from the
+        structure function (``−Σ ρ_l D_l/2``) without cancellation against
+        ``c(0) ∝ (L0/r0)^(5/3)``, and which stays finite for ``L0 = inf``
+        (Kolmogorov).  This generic version subtracts :attr:`variance`.
+        """
+        return self(dx, dy, tau) - self.variance
+
+    def relative_lattice(self, h: float, half: int, tau: float) -> NDArray[np.float64]:
+        """:meth:`relative` on the lattice of :meth:`lattice` (same layout)."""
+        return self.lattice(h, half, tau) - self.variance
+
     def spatial(self) -> "Kernel":
         """The kernel at zero lag as a static (purely spatial) kernel."""
         return _FrozenAtZeroLag(self)
@@ -189,6 +210,12 @@ class _FrozenAtZeroLag(Kernel):
     def lattice(self, h, half, tau):
         return self.base.lattice(h, half, 0.0)
 
+    def relative(self, dx, dy, tau=0.0):
+        return self.base.relative(dx, dy, 0.0)
+
+    def relative_lattice(self, h, half, tau):
+        return self.base.relative_lattice(h, half, 0.0)
+
     def to_dict(self):
         return {"type": "spatial_part", "of": self.base.to_dict()}
 
@@ -208,7 +235,7 @@ class SpatialKernel(Kernel):
 
     def __init__(self, r0: float, L0: float, weight: float = 1.0) -> None:
         self.r0 = check_positive("r0", r0)
-        self.L0 = check_positive("L0", L0)
+        self.L0 = check_outer_scale("L0", L0)
         self.weight = check_positive("weight", weight)
 
     @classmethod
@@ -222,6 +249,13 @@ class SpatialKernel(Kernel):
 
     def lattice(self, h, half, tau):
         return _radial_lattice(lambda r: self.weight * von_karman_covariance(r, self.r0, self.L0), h, half)
+
+    def relative(self, dx, dy, tau=0.0):
+        r = np.hypot(np.asarray(dx, float), np.asarray(dy, float))
+        return self.weight * _vk_relative(r, self.r0, self.L0)
+
+    def relative_lattice(self, h, half, tau):
+        return _radial_lattice(lambda r: self.weight * _vk_relative(r, self.r0, self.L0), h, half)
 
     def to_dict(self):
         return {"type": "spatial", "r0": self.r0, "L0": self.L0, "weight": self.weight}
@@ -245,7 +279,7 @@ class FrozenFlowKernel(Kernel):
 
     def __init__(self, r0: float, L0: Sequence[float], weights: Sequence[float], velocities: ArrayLike) -> None:
         self.r0 = check_positive("r0", r0)
-        self.L0s = np.array([check_positive("L0", v) for v in np.atleast_1d(L0)], dtype=float)
+        self.L0s = np.array([check_outer_scale("L0", v) for v in np.atleast_1d(L0)], dtype=float)
         self.weights = np.array([check_positive("layer weight", w) for w in np.atleast_1d(weights)], dtype=float)
         vel = np.asarray(velocities, dtype=float).reshape(-1, 2)
         if not np.all(np.isfinite(vel)):
@@ -277,6 +311,20 @@ class FrozenFlowKernel(Kernel):
             w = float(self.weights.sum())
             return _radial_lattice(lambda r: w * von_karman_covariance(r, self.r0, self.L0s[0]), h, half)
         return super().lattice(h, half, tau)
+
+    def relative(self, dx, dy, tau=0.0):
+        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
+        out = np.zeros(dx.shape)
+        for w, L0, v in zip(self.weights, self.L0s, self.velocities):
+            out += w * _vk_relative(np.hypot(dx + tau * v[0], dy + tau * v[1]), self.r0, L0)
+        return out
+
+    def relative_lattice(self, h, half, tau):
+        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
+            w = float(self.weights.sum())
+            return _radial_lattice(lambda r: w * _vk_relative(r, self.r0, self.L0s[0]), h, half)
+        dx, dy = _lattice_offsets(h, half)
+        return self.relative(dx, dy, tau)
 
     def to_dict(self):
         return {
@@ -325,7 +373,7 @@ class WindAveragedKernel(Kernel):
         n_speeds: int = 5,
     ) -> None:
         self.r0 = check_positive("r0", r0)
-        self.L0 = check_positive("L0", L0)
+        self.L0 = check_outer_scale("L0", L0)
         self.speed = check_nonnegative("speed", check_finite("wind speed", speed))
         self.weight = check_positive("weight", weight)
         self.n_angles = check_int("n_angles", n_angles, 1)
@@ -383,20 +431,21 @@ class WindAveragedKernel(Kernel):
         x, w = np.polynomial.legendre.leggauss(self.n_speeds)
         return self.speed + self.speed_spread * x, w / 2
 
-    def radial(self, rho: ArrayLike, tau: float) -> NDArray[np.float64]:
-        """The kernel as a function of ``|δ|`` (m) at lag ``tau`` (s)."""
+    def radial(self, rho: ArrayLike, tau: float, relative: bool = False) -> NDArray[np.float64]:
+        """The kernel as a function of ``|δ|`` (m) at lag ``tau`` (s); with ``relative``, less ``k(0, 0)``."""
         rho = np.asarray(rho, dtype=float)
+        c = _vk_relative if relative else von_karman_covariance
         if tau == 0.0:
-            return self.weight * von_karman_covariance(rho, self.r0, self.L0)
+            return self.weight * c(rho, self.r0, self.L0)
         theta = 2 * math.pi * np.arange(self.n_angles) / self.n_angles
         cos = np.cos(theta)
         out = np.zeros(rho.shape)
         speeds, sw = self._speed_nodes()
         for s, ws in zip(speeds, sw):
             u = tau * s
-            for c in cos:
-                r = np.sqrt(np.maximum(rho**2 + u**2 + 2 * rho * u * c, 0.0))
-                out += ws * von_karman_covariance(r, self.r0, self.L0)
+            for cth in cos:
+                r = np.sqrt(np.maximum(rho**2 + u**2 + 2 * rho * u * cth, 0.0))
+                out += ws * c(r, self.r0, self.L0)
         return self.weight * out / self.n_angles
 
     def __call__(self, dx, dy, tau=0.0):
@@ -410,6 +459,18 @@ class WindAveragedKernel(Kernel):
 
     def lattice(self, h, half, tau):
         return _radial_lattice(lambda r: self.radial(r, float(tau)), h, half)
+
+    def relative(self, dx, dy, tau=0.0):
+        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
+        rho = np.hypot(dx, dy)
+        out = np.empty(rho.shape)
+        for t in np.unique(tau):
+            sel = tau == t
+            out[sel] = self.radial(rho[sel], float(t), relative=True)
+        return out
+
+    def relative_lattice(self, h, half, tau):
+        return _radial_lattice(lambda r: self.radial(r, float(tau), relative=True), h, half)
 
     def to_dict(self):
         return {
@@ -445,6 +506,12 @@ class SumKernel(Kernel):
     def lattice(self, h, half, tau):
         return sum(p.lattice(h, half, tau) for p in self.parts)
 
+    def relative(self, dx, dy, tau=0.0):
+        return sum(p.relative(dx, dy, tau) for p in self.parts)
+
+    def relative_lattice(self, h, half, tau):
+        return sum(p.relative_lattice(h, half, tau) for p in self.parts)
+
     def to_dict(self):
         return {"type": "sum", "parts": [p.to_dict() for p in self.parts]}
 
@@ -464,6 +531,12 @@ class ScaledKernel(Kernel):
 
     def lattice(self, h, half, tau):
         return self.scale * self.base.lattice(h, half, tau)
+
+    def relative(self, dx, dy, tau=0.0):
+        return self.scale * self.base.relative(dx, dy, tau)
+
+    def relative_lattice(self, h, half, tau):
+        return self.scale * self.base.relative_lattice(h, half, tau)
 
     def to_dict(self):
         return {"type": "scaled", "scale": self.scale, "base": self.base.to_dict()}
