@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Sequence
 
 import numpy as np
@@ -156,6 +157,7 @@ class FitResult:
     counts: NDArray[np.float64]
     selection: list[dict[str, Any]] = field(default_factory=list)
     noise_per_slope: NDArray[np.float64] | None = None
+    noise_note: str = "estimated"
     version: str = field(default_factory=software_version)
 
     @property
@@ -183,13 +185,13 @@ class FitResult:
         }
 
     def snr(self) -> float:
-        """The slope S/N that gives the fitted noise under the fitted atmosphere (stgpao's definition)."""
+        """The slope S/N that gives the fitted noise under the fitted atmosphere (stgpao's definition; at most 1e5)."""
         from ..config import build_system, validate_config
 
         cfg = validate_config({**{k: dict(v) for k, v in self.config.items()}, "atmosphere": self.atmosphere_section()})
         system = build_system(cfg)
         var = system.tables("ff", system.noise_S).slope_variance()
-        return float(math.sqrt(var / max(self.noise_variance, 1e-300)))
+        return float(min(math.sqrt(var / max(self.noise_variance, 1e-300)), 1e5))
 
     def to_config(self) -> dict[str, dict[str, Any]]:
         """A full, validated configuration: the telemetry's telescope/wfs/dm, the fitted atmosphere, S/N from the noise."""
@@ -216,6 +218,7 @@ class FitResult:
             "version": self.version,
             "L0_sigma_m": self.L0_sigma_m,
             "noise_variance_sigma_rad2_per_m2": self.noise_sigma_rad2_per_m2,
+            "noise_note": self.noise_note,
             "wavelength_m": self.wavelength_m,
             "dt_s": self.dt,
             "lags_frames": [int(t) for t in self.lags],
@@ -249,11 +252,16 @@ class _Problem:
         self._cache: dict[tuple[float, ...], NDArray[np.float64]] = {}
 
     def column(self, v: NDArray[np.float64], L0: float) -> NDArray[np.float64]:
+        """Weighted model column of one layer (unit amplitude) on the residual entries."""
+        return self._columns(v, L0)[0]
+
+    def _columns(self, v: NDArray[np.float64], L0: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         key = (round(float(v[0]), 12), round(float(v[1]), 12), round(float(L0), 12))
         if key not in self._cache:
             if len(self._cache) > 256:
                 self._cache.clear()
-            self._cache[key] = self.model.tables(v, L0)[self.use] * self.w
+            col = self.model.tables(v, L0)[self.use] * self.w
+            self._cache[key] = (col, self._project(col[:, None])[:, 0])
         return self._cache[key]
 
     def _project(self, A: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -262,18 +270,20 @@ class _Problem:
         coef /= np.maximum(self.w2sum, 1e-300)[:, None]
         return A - coef[self.blk] * self.w[:, None]
 
-    def solve(self, vel: NDArray[np.float64], L0: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Amplitudes ``a_l >= 0``, the residual vector and the design columns for velocities ``vel`` (K, 2)."""
-        A = np.stack([self.column(v, L0) for v in vel], axis=1) if len(vel) else np.zeros((self.y.size, 0))
-        P = self._project(np.concatenate([A, self.y[:, None]], axis=1))
-        Ap, yp = P[:, :-1], P[:, -1]
-        if A.shape[1]:
-            scale = np.sqrt((Ap**2).sum(axis=0)) + 1e-300
-            a, _ = nnls(Ap / scale, yp, maxiter=50 * A.shape[1] + 50)
-            a = a / scale
-        else:
-            a = np.zeros(0)
-        return a, yp - Ap @ a, A
+    @cached_property
+    def y_projected(self) -> NDArray[np.float64]:
+        return self._project(self.y[:, None])[:, 0]
+
+    def solve(self, vel: NDArray[np.float64], L0: float) -> tuple[NDArray[np.float64], NDArray[np.float64], None]:
+        """Amplitudes ``a_l >= 0`` and the residual vector for velocities ``vel`` (K, 2), constants projected out."""
+        yp = self.y_projected
+        if len(vel) == 0:
+            return np.zeros(0), yp.copy(), None
+        Ap = np.stack([self._columns(v, L0)[1] for v in vel], axis=1)
+        # NNLS through the thin QR: min |Ap a − yp| = min |R a − Qᵀ yp| (plus a constant)
+        Q, R = np.linalg.qr(Ap)
+        a, _ = nnls(R, Q.T @ yp, maxiter=50 * Ap.shape[1] + 50)
+        return a, yp - Ap @ a, None
 
     def cost(self, vel: NDArray[np.float64], L0: float) -> float:
         return float(np.sum(self.solve(vel, L0)[1] ** 2))
@@ -388,6 +398,8 @@ _GREEDY_NFEV = 8
 _HELDOUT_TOLERANCE = 1e-3
 #: Held-out criterion: predict frame t + 2 from frames t, t−1 (the FF-GP in slope space).
 _HELDOUT_DELAY = 2
+#: Smallest noise variance of the selection predictor, relative to the slope variance (S/N 100).
+_HELDOUT_MIN_NOISE = 1e-4
 _HELDOUT_PAST = 2
 
 
@@ -404,7 +416,9 @@ def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, sl
     kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
     tabs = CovarianceTables(wfs, kern)
     times = np.array([_HELDOUT_DELAY] + [-l for l in range(_HELDOUT_PAST)], dtype=float) * dt
-    C = tabs.data_covariance(times, max(noise_variance, 1e-12 * tabs.slope_variance()), lower_only=False)
+    # the selection predictor never assumes S/N > 100: a noise estimate near zero (unresolved at high S/N) would
+    # make it interpolate the noise
+    C = tabs.data_covariance(times, max(noise_variance, _HELDOUT_MIN_NOISE * tabs.slope_variance()), lower_only=False)
     n = wfs.n_slopes
     cho = cho_factor(C[n:, n:], lower=True)
     R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
@@ -432,7 +446,7 @@ def _noise(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], lags: NDArra
     d_m = np.array([m[0] - m[t] for t in (1, 2, 3)])
     A = np.stack([np.ones(3), d_m], axis=1)
     sol, *_ = np.linalg.lstsq(A, d_e, rcond=None)
-    return float(max(sol[0], 0.0))
+    return float(sol[0])  # may come out <= 0 where the noise is not resolved (the caller decides)
 
 
 def _noise_per_slope(slopes: NDArray[np.float64], sigma2: float) -> NDArray[np.float64]:
@@ -467,7 +481,7 @@ def fit_slopes(
     layers: "int | str" = "auto",
     fix: dict[str, float] | None = None,
     lags: Sequence[int] | None = None,
-    blocks: int = 6,
+    blocks: int = 5,
     max_layers: int = 6,
     wavelength: float = 500e-9,
     per_slope_noise: bool = False,
@@ -632,6 +646,13 @@ def fit_slopes(
             direction_sigma_deg=jsig_angle([_angle(j[2][l]) for j in jk], ang),
         ))
     out_layers.sort(key=lambda x: -x.cn2_fraction)
+    noise_sigma = jsig([j[4] for j in jk])
+    noise_note = "estimated"
+    if sigma2 <= noise_sigma:
+        # not resolved: the white noise is below what these frames can separate from the turbulence's own
+        # 1–3 frame decorrelation (typical at high S/N); report its 1-σ level as an upper estimate
+        noise_note = f"not resolved (estimate {sigma2:.3g} <= its 1-sigma {noise_sigma:.3g}); the 1-sigma level is reported"
+        sigma2 = max(noise_sigma, 1e-12)
     W = measured.shape[-1]
     c = (W - 1) // 2
     model_tab = full.full_model(best.vel, best.a, best.L0, measured)
@@ -645,7 +666,8 @@ def fit_slopes(
         L0_m=float(best.L0),
         L0_sigma_m=jsig([j[3] for j in jk]) if fit_L0 else math.nan,
         noise_variance_rad2_per_m2=sigma2,
-        noise_sigma_rad2_per_m2=jsig([j[4] for j in jk]),
+        noise_sigma_rad2_per_m2=noise_sigma,
+        noise_note=noise_note,
         frames_used=emp.frames_used,
         dropouts=emp.dropouts,
         criterion=criterion,
@@ -668,7 +690,7 @@ def fit_telemetry(
     fix: dict[str, float] | None = None,
     frames: "slice | None" = None,
     lags: Sequence[int] | None = None,
-    blocks: int = 6,
+    blocks: int = 5,
     max_layers: int = 6,
     wavelength: float = 500e-9,
     per_slope_noise: bool = False,
