@@ -125,16 +125,16 @@ def test_fit_recovers_one_layer_r0_and_noise(one_layer):
     assert abs(lay.speed_ms - 10.0) < max(4 * lay.speed_sigma_ms, 0.3) and abs(lay.speed_ms - 10.0) < 1.0
     assert abs((lay.direction_deg - 40.0 + 180) % 360 - 180) < max(4 * lay.direction_sigma_deg, 2.0)
     assert abs(res.r0_m - 0.15) < max(4 * res.r0_sigma_m, 0.01) and abs(res.r0_m / 0.15 - 1) < 0.15
+    # the noise rests on the interior lenslets only (16 of 48 at 8x8 with the lit model): judged by its uncertainty
     nv = tel.truth["noise_variance"]
-    assert abs(res.noise_variance / nv - 1) < (0.1 if LIT else 0.3)
-    if LIT:
-        assert abs(res.noise_variance - nv) < 4 * res.noise_sigma_rad2_per_m2 + 0.02 * nv
+    assert abs(res.noise_variance / nv - 1) < 0.3
+    assert abs(res.noise_variance - nv) < 3 * res.noise_sigma_rad2_per_m2 + 0.02 * nv
     assert res.frames_used == 600 and res.dropouts == 0
     # the fitted configuration is a valid config with the telemetry's system and the fitted atmosphere
     cfg_fit = res.to_config()
     assert cfg_fit["telescope"]["n_lenslets"] == 8 and cfg_fit["atmosphere"]["preset"] == "none"
     assert math.isclose(cfg_fit["atmosphere"]["r0"], res.r0_m)
-    assert abs(cfg_fit["wfs"]["snr"] / 10.0 - 1) < (0.1 if LIT else 0.2)  # S/N 10 from the fitted noise
+    assert abs(cfg_fit["wfs"]["snr"] / 10.0 - 1) < 0.2  # S/N 10 from the fitted noise
     assert validate_config(__import__("tomllib").loads(dumps_toml(cfg_fit))) == cfg_fit
 
 
