@@ -22,6 +22,7 @@ from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
 from .posterior import Predictor  # noqa: E402
 from .system import AOSystem, paper_system  # noqa: E402
 from .wfs import ShackHartmann  # noqa: E402
+from .estimation import FitResult, fit_telemetry  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -43,5 +44,7 @@ __all__ = [
     "HoldBaseline",
     "AOSystem",
     "paper_system",
+    "fit_telemetry",
+    "FitResult",
     "__version__",
 ]
