@@ -159,7 +159,9 @@ def dense_joint(pred: Predictor):
     for a in range(p):
         Ab[a * m : (a + 1) * m, a * n : (a + 1) * n] = A
     nv = np.asarray(pred.noise_variance, dtype=float).ravel()
-    noise = np.full(p * m, nv[0]) if nv.size == 1 else np.tile(nv, p * m // nv.size)
+    if nv.size == 1:  # the mean σ², spread over the slopes by the sensor's noise model (uniform: ones)
+        nv = nv[0] * np.asarray(getattr(wfs, "noise_weights", np.ones(m)), dtype=float)
+    noise = np.tile(nv, p)
     return C, Ab, noise
 
 
