@@ -47,6 +47,8 @@ API_MODULES = [
     ("stgpao.simulate", "simulate"),
     ("stgpao.linalg", "linalg"),
     ("stgpao.files", "files"),
+    ("stgpao.resources", "resources"),
+    ("stgpao.blas", "blas"),
     ("stgpao.telemetry", "telemetry"),
     ("stgpao.estimation", "estimation"),
 ]
