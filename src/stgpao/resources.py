@@ -33,6 +33,9 @@ __all__ = [
     "BASE_BYTES",
     "FLOP_RATE",
     "PROJECTION_RATE",
+    "HOLD_PROJECTIONS",
+    "RUN_OVERHEAD_BYTES",
+    "RUN_OVERHEAD_SECONDS",
     "RunEstimate",
     "estimate_sizes",
     "estimate_prediction",
@@ -46,6 +49,11 @@ BASE_BYTES: int = 130_000_000
 FLOP_RATE: float = 8.6e10
 #: Node × actuator projection entries per second (FFT products) on the same machine.
 PROJECTION_RATE: float = 3.2e6
+#: Node × actuator DM projections the S-GP reconstruct-and-hold baseline holds at once (measured, 24×24 and 32×32).
+HOLD_PROJECTIONS: int = 7
+#: Figures, HDF5 and JSON writing of a prediction study beyond its arrays: bytes and seconds (measured, 8×8 to 16×16).
+RUN_OVERHEAD_BYTES: int = 60_000_000
+RUN_OVERHEAD_SECONDS: float = 2.0
 
 _GB = 1e9
 
@@ -102,7 +110,15 @@ class RunEstimate:
         return "\n".join(lines)
 
 
-def estimate_sizes(n_lenslets: int, n_frames: int, n_actuators: int, n_nodes: int, n_priors: int = 1) -> RunEstimate:
+def estimate_sizes(
+    n_lenslets: int,
+    n_frames: int,
+    n_actuators: int,
+    n_nodes: int,
+    n_priors: int = 1,
+    phase_space: bool = False,
+    projections: int = 1,
+) -> RunEstimate:
     """Peak memory and time of ``n_priors`` predictors built in turn, from the sizes alone.
 
     Parameters
@@ -114,10 +130,17 @@ def estimate_sizes(n_lenslets: int, n_frames: int, n_actuators: int, n_nodes: in
     n_actuators, n_nodes : int
         DM actuators and phase nodes of the discretization.
     n_priors : int
-        Predictors built one after the other.
+        Predictors built one after the other (their float32 reconstructors are kept).
+    phase_space : bool
+        Whether the phase-space products are kept (the node × slope
+        cross-covariance and its whitened copy, ``2 × 8 m n`` bytes; see
+        :data:`stgpao.posterior.PHASE_SPACE_LIMIT`).
+    projections : int
+        Node × actuator DM projections alive at once (1 for a predictor; the
+        S-GP hold baseline holds about :data:`HOLD_PROJECTIONS`).
     """
     for name, v in (("n_lenslets", n_lenslets), ("n_frames", n_frames), ("n_actuators", n_actuators),
-                    ("n_nodes", n_nodes), ("n_priors", n_priors)):
+                    ("n_nodes", n_nodes), ("n_priors", n_priors), ("projections", projections)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
     n = 2 * n_lenslets * n_frames
@@ -125,19 +148,33 @@ def estimate_sizes(n_lenslets: int, n_frames: int, n_actuators: int, n_nodes: in
     parts = {
         "data covariance C_WW (2pM)^2 float64": 8 * n * n,
         "cross-covariances, reconstructor": int(3.5 * 8 * n * a),
-        "DM projection (nodes x actuators)": 8 * m * a,
+        "DM projection (nodes x actuators)": 8 * m * a * projections,
+        "phase-space products (nodes x 2pM)": 2 * 8 * m * n if phase_space else 0,
         "kept float32 reconstructors": 4 * n * a * (n_priors - 1),
         "interpreter and libraries": BASE_BYTES,
     }
-    seconds = n_priors * ((n**3 / 3 + 2 * n**2 * a) / FLOP_RATE + m * a / PROJECTION_RATE)
+    flops = n**3 / 3 + 2 * n**2 * a + (n**2 * m if phase_space else 0)
+    seconds = n_priors * (flops / FLOP_RATE + projections * m * a / PROJECTION_RATE)
     return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
+
+
+def _phase_space_default(n_nodes: int, n_data: int) -> bool:
+    from .posterior import PHASE_SPACE_LIMIT
+
+    return n_nodes * n_data <= PHASE_SPACE_LIMIT
 
 
 def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
     """Estimate of the prediction study (``stgpao run``/``demo``) of a validated configuration.
 
     Builds only the geometry (telescope, node grid, DM): nothing of the size
-    of a covariance.
+    of a covariance.  The arrays of the two stages, the GP predictors (``p``
+    frames) and the S-GP hold baseline (one frame, two kernels, about
+    :data:`HOLD_PROJECTIONS` DM projections), are added (measured: what the
+    first stage frees is mostly not returned to the system before the second
+    runs), with every prior's kept float32 reconstructor and
+    :data:`RUN_OVERHEAD_BYTES` for the figures and files.  Measured peaks of
+    runs from 8×8 to 32×32 lenslets lie within 0.8–1.2 of this.
     """
     from .config import model_settings
     from .dm import DeformableMirror
@@ -147,9 +184,22 @@ def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
     grid = PhaseGrid(tel, cfg["wfs"]["S"])
     dm = DeformableMirror(tel, cfg["dm"]["coupling"], cfg["dm"]["cutoff"])
     ms = model_settings(cfg)
+    M, a, m = tel.n_valid, dm.n_actuators, grid.n_nodes
     gp = [p for p in ms["priors"] if p != "sgp"]
-    frames = len(ms["lags"]) if gp else 1
-    return estimate_sizes(tel.n_valid, frames, dm.n_actuators, grid.n_nodes, max(1, len(ms["priors"])))
+    stages = []
+    if gp:
+        p = len(ms["lags"])
+        stages.append(estimate_sizes(M, p, a, m, len(gp), _phase_space_default(m, 2 * M * p)))
+    if "sgp" in ms["priors"]:
+        stages.append(estimate_sizes(M, 1, a, m, 1, _phase_space_default(m, 2 * M), HOLD_PROJECTIONS))
+    big = max(stages, key=lambda e: e.peak_bytes)
+    # the stages' arrays add up: memory the GP stage freed is largely not returned before the hold baseline runs
+    parts = {k: sum(e.parts[k] for e in stages) for k in big.parts}
+    parts["interpreter and libraries"] = BASE_BYTES
+    parts["kept float32 reconstructors"] = sum(4 * e.n_data * a * e.n_priors for e in stages)
+    parts["figures and result files"] = RUN_OVERHEAD_BYTES
+    seconds = sum(e.seconds for e in stages) + RUN_OVERHEAD_SECONDS
+    return RunEstimate(M, big.n_frames, big.n_data, a, m, len(ms["priors"]), parts, int(sum(parts.values())), seconds)
 
 
 def available_memory() -> int:
