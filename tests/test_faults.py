@@ -280,8 +280,9 @@ def test_ok_cli_dry_run_prints_sizes_and_writes_nothing(tmp_path, capsys):
     assert rc == 0 and not (tmp_path / "o").exists()
     assert "slopes 2pM" in out and "estimated peak memory" in out and "estimated time" in out
     est = estimate_prediction(load_config(cfg))
-    # 2pM slopes: the data covariance alone is (2pM)² float64
-    assert est.n_data == 2 * 16 * est.n_lenslets and est.parts["data covariance C_WW (2pM)^2 float64"] == 8 * est.n_data**2
+    # 2pM slopes: the data covariances are (2pM)² float64, of the GP predictors and of the one-frame S-GP baseline
+    assert est.n_data == 2 * 16 * est.n_lenslets
+    assert est.parts["data covariance C_WW (2pM)^2 float64"] == 8 * est.n_data**2 + 8 * (2 * est.n_lenslets) ** 2
     with pytest.raises(ValueError, match="memory"):
         check_memory(est, available=10**9)
     check_memory(est, force=True, available=10**9)  # --force
