@@ -223,6 +223,11 @@ CLI_CASES = [
     ("msg-run-cutoff", lambda d: ["run", _tiny(d, "[dm]\ncutoff = 1e-3\n"), "--out", d / "o"], "dm.cutoff"),
     ("msg-run-obstruction", lambda d: ["run", _write(d, "obs.toml", "[telescope]\nobstruction = 0.99\n"), "--out", d / "o"],
      "no valid lenslet"),
+    ("msg-validate-out-under-file", lambda d: ["validate", "hcipy", "--quick", "--out", _file(d) / "v"], "--out"),
+    ("msg-simulate-out-under-file", lambda d: ["simulate", _tiny(d), "--frames", "4", "--out", _file(d) / "t.h5"],
+     "--out"),
+    ("msg-fit-missing-telemetry", lambda d: ["fit", d / "missing.h5", "--out", d / "f"], "missing.h5"),
+    ("msg-fit-not-hdf5", lambda d: ["fit", _write(d, "t.h5", "text"), "--out", d / "f"], "not an HDF5 file"),
     ("msg-run-too-large", lambda d: ["run", _write(d, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n"
                                                   "[model]\nhistory = 16\n"), "--out", d / "o"], "memory"),
     ("msg-run-S-40x40-64", lambda d: ["run", _write(d, "s64.toml", "[telescope]\nn_lenslets = 40\ndiameter = 8.0\n"

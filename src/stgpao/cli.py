@@ -121,6 +121,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import time
 
     from .config import load_config
+    from .files import check_output_file
     from .telemetry import simulate_telemetry, write_telemetry
 
     out = Path(args.out)
@@ -128,6 +129,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {str(out)!r} is a folder; give the telemetry file to write (e.g. tel.h5)")
     if out.exists() and not args.overwrite:
         raise ValueError(f"--out {str(out)!r} exists; pass --overwrite to replace it")
+    check_output_file(out)  # before the simulation, not after it
     cfg = load_config(args.config)
     t0 = time.perf_counter()
     tel = simulate_telemetry(

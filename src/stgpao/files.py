@@ -41,6 +41,7 @@ __all__ = [
     "jsonable",
     "software_version",
     "MANIFEST",
+    "check_output_file",
     "run_folder",
     "read_manifest",
     "verify_manifest",
@@ -304,6 +305,17 @@ def _remove_previous_run(folder: Path, manifest: dict[str, Any]) -> list[str]:
             removed.append(p.relative_to(folder.resolve()).as_posix())
     (folder / MANIFEST).unlink(missing_ok=True)
     return removed
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """Refuse an output file path whose folder is, or lies under, an existing file (before any work is done)."""
+    path = Path(path)
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"output file (--out) {str(path)!r} lies under {str(parent)!r}, which is a file")
+        if parent.exists():
+            break
+    return path
 
 
 def _prepare_folder(out: Path) -> None:
