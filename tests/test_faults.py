@@ -495,3 +495,18 @@ def test_msg_kolmogorov_has_no_finite_covariance():
         von_karman_covariance(0.0, 0.15, math.inf)
     with pytest.raises(ValueError, match="L0"):
         _atm(L0=-math.inf)
+
+
+def test_ok_reproduce_writes_the_hdf5_before_the_json(tmp_path, monkeypatch):
+    from stgpao.experiments import reproduce
+
+    monkeypatch.setitem(reproduce.EXPERIMENTS, "fake", lambda out, **kw: ({"setup": {}}, {"x": np.arange(3.0)}))
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # the process is stopped between the two writes
+
+    monkeypatch.setattr(reproduce, "write_json", killed)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run("fake", tmp_path / "o", quick=True, progress=False)
+    assert (tmp_path / "o" / "results.h5").exists() and not (tmp_path / "o" / "results.json").exists()
+    assert read_manifest(tmp_path / "o")["status"] == "failed"
