@@ -510,3 +510,27 @@ def test_ok_reproduce_writes_the_hdf5_before_the_json(tmp_path, monkeypatch):
         reproduce.run("fake", tmp_path / "o", quick=True, progress=False)
     assert (tmp_path / "o" / "results.h5").exists() and not (tmp_path / "o" / "results.json").exists()
     assert read_manifest(tmp_path / "o")["status"] == "failed"
+
+
+@pytest.mark.parametrize(
+    "exc, rc, text",
+    [
+        (MemoryError("Unable to allocate 453. GiB"), 2, "out of memory"),
+        (OverflowError("(34, 'Numerical result out of range')"), 2, "too extreme"),
+        (ZeroDivisionError("float division by zero"), 2, "too extreme"),
+        (PermissionError(13, "Permission denied", "/root/x"), 2, "Permission denied"),
+        (RuntimeError("a bug"), 1, "internal error"),
+    ],
+    ids=["msg-memory-error", "msg-overflow", "msg-zero-division", "msg-permission", "msg-internal-error"],
+)
+def test_cli_other_error_classes_are_one_line(tmp_path, capsys, monkeypatch, exc, rc, text):
+    import stgpao.experiments.prediction as prediction
+
+    def boom(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(prediction, "run_prediction", boom)
+    got, _, err = _cli(["run", _tiny(tmp_path), "--out", tmp_path / "o"], capsys)
+    assert got == rc and len(err.strip().splitlines()) == 1 and text in err and "Traceback" not in err
+    with pytest.raises(type(exc)):
+        main(["--debug", "run", str(_tiny(tmp_path)), "--out", str(tmp_path / "o")])
