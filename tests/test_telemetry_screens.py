@@ -11,8 +11,8 @@ from stgpao.atmosphere import Atmosphere, Layer, structure_function, von_karman_
 from stgpao.config import validate_config
 from stgpao.kernels import FrozenFlowKernel
 from stgpao.telemetry import pseudo_open_loop_slopes, simulate_telemetry, system_from_telemetry
-from stgpao.telemetry.screens import PeriodicScreen, layer_translation
-from stgpao.telemetry.simulate import simulate_phase
+from stgpao.telemetry.screens import NodeRemainder, PeriodicScreen, layer_translation
+from stgpao.telemetry.simulate import node_remainder, simulate_phase
 from stgpao.wfs import slope_stencils
 from stgpao.geometry import PhaseGrid, Telescope
 
@@ -33,36 +33,42 @@ def test_translation_is_the_integral_of_the_velocity():
     np.testing.assert_allclose(s[0], 0.0, atol=1e-15)
 
 
-def test_screen_covariance_is_von_karman():
-    """The construction's exact covariance (periodised, band-limited) against the continuous model.
+def test_screens_plus_remainder_have_the_von_karman_covariance():
+    """Band-limited screen + node-lattice remainder: their exact covariances against the continuous model.
 
-    Structure function at 1..10 node separations in three directions, and the
-    S = 4 slope covariance: the power lost beyond the band 1/(2p) = 1/h costs
-    2.5 % of D(h), < 1 % from 2 nodes on, and 0.15 % of the slope variance.
+    Structure function at 1..10 node separations in three directions and the
+    S = 4 slope covariances at several lenslet displacements, at the paper's
+    L0 = 20 m, r0 = 15 cm, h = 5 cm: within 2e-4 (D) and 1e-5 of the slope
+    variance (what the slope-noise estimate at S/N 100, σ² = 1e-4 of it, needs).
+    The screen alone misses the power beyond its band.
     """
     L0 = 20.0  # the paper's outer scale, a 3.2 m pupil plus the default 2 L0 margin
     scr = PeriodicScreen(R0, L0, 1.0, (3.2 + 2 * L0, 3.2 + 2 * L0), H / 2, np.random.default_rng(1))
-    r = np.arange(0, 11) * H
-    angles = np.radians([0.0, 30.0, 45.0])
-    radial = np.stack([r[None, :] * np.cos(angles)[:, None], r[None, :] * np.sin(angles)[:, None]], -1)  # (3, 11, 2)
     grid = PhaseGrid(Telescope(), 4)
+    rest = NodeRemainder(R0, [L0], [1.0], H, scr.band, grid.n_side, np.random.default_rng(2))
+    m = np.arange(0, 11)
+    dirs = [(0, 1), (1, 1), (2, 1)]  # (my, mx) lattice directions
+    radial = np.stack([np.stack([m * dx * H, m * dy * H], -1) for dy, dx in dirs])  # (3, 11, 2)
     ax, _ = slope_stencils(grid)
     iy, ix = np.nonzero(ax != 0)
     w = ax[iy, ix]
-    lenslet_shifts = [(0, 0), (1, 0), (0, 2)]
-    pairs = np.stack([
-        np.stack([(ix[:, None] - ix[None, :]) * H + lx * 0.2, (iy[:, None] - iy[None, :]) * H + ly * 0.2], -1)
-        for lx, ly in lenslet_shifts
-    ])  # (3, n, n, 2)
+    lenslet_shifts = [(0, 0), (1, 0), (0, 2), (3, 1)]
+    my = np.stack([(iy[:, None] - iy[None, :]) + 4 * ly for lx, ly in lenslet_shifts])
+    mx = np.stack([(ix[:, None] - ix[None, :]) + 4 * lx for lx, ly in lenslet_shifts])
+    pairs = np.stack([mx * H, my * H], -1)
     c = scr.covariance(np.concatenate([radial.reshape(-1, 2), pairs.reshape(-1, 2)]))  # one evaluation
     c_radial, c_pairs = c[: radial.size // 2].reshape(3, 11), c[radial.size // 2 :].reshape(pairs.shape[:-1])
-    for cr in c_radial:
-        assert cr[0] == pytest.approx(von_karman_covariance(0.0, R0, L0), rel=1e-3)
-        rel = 2 * (cr[0] - cr[1:]) / structure_function(r[1:], R0, L0) - 1
-        assert abs(rel[0]) < 0.03 and np.all(np.abs(rel[1:]) < 0.01), rel
-    for cp, pr in zip(c_pairs, pairs):
+    slope_var = w @ von_karman_covariance(np.hypot(pairs[0, ..., 0], pairs[0, ..., 1]), R0, L0) @ w
+    for (dy, dx), cb in zip(dirs, c_radial):
+        ct = cb + rest.covariance(m * dy, m * dx)
+        r = m[1:] * H * math.hypot(dx, dy)
+        assert ct[0] == pytest.approx(von_karman_covariance(0.0, R0, L0), rel=1e-4)
+        np.testing.assert_allclose(2 * (ct[0] - ct[1:]), structure_function(r, R0, L0), rtol=2e-4)
+    for k, (cb, pr) in enumerate(zip(c_pairs, pairs)):
         model = w @ von_karman_covariance(np.hypot(pr[..., 0], pr[..., 1]), R0, L0) @ w
-        assert w @ cp @ w == pytest.approx(model, rel=5e-3), (w @ cp @ w, model)
+        total = w @ (cb + rest.covariance(my[k], mx[k])) @ w
+        assert abs(total - model) < 1e-5 * slope_var, (lenslet_shifts[k], total, model)
+    assert w @ c_pairs[0] @ w < (1 - 1e-3) * slope_var  # the screen alone is short of it
 
 
 def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposite_shift():
@@ -71,7 +77,8 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
     ``D(δ, τ) = E[(φ(x + δ, t + τ) − φ(x, t))²] = 2 (k(0, 0) − k(δ, τ))`` with
     ``k(δ, τ) = c(|δ + τ v|)``, at separations 1..10 nodes and lags 0..3
     frames (0.4 node per frame, at 30°), over 80 seeded runs of a 0.8 m
-    pupil with L0 = 1 m (statistical precision ~10 %).  The opposite convention,
+    pupil with L0 = 1 m (statistical precision ~10 %), screens and remainder
+    as ``simulate_telemetry`` draws them.  The opposite convention,
     ``k(δ, −τ)``, is refused.
     """
     from stgpao.config import build_system
@@ -86,19 +93,26 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
     est = np.zeros((len(offsets), len(lags)))
     runs = 80
     for seed in range(runs):
-        img = grid.to_image(simulate_phase(system, lags * dt, [np.random.default_rng(seed)], progress=False))
+        rngs = [np.random.default_rng(seed), np.random.default_rng(10_000 + seed)]
+        img = grid.to_image(simulate_phase(system, lags * dt, rngs[:1], remainder_rng=rngs[1], progress=False))
         for i, (dy, dx) in enumerate(offsets):
             ys, xs = slice(max(0, -dy), n - max(0, dy)), slice(max(0, -dx), n - max(0, dx))
             ys2, xs2 = slice(max(0, dy), n + min(0, dy)), slice(max(0, dx), n + min(0, dx))
             for k in lags:
                 est[i, k] += np.nanmean((img[k][ys2, xs2] - img[0][ys, xs]) ** 2) / runs
     c0 = kern(0.0, 0.0, 0.0)
+    rest_var = node_remainder(system, 2.0, np.random.default_rng(0)).variance
     for i, (dy, dx) in enumerate(offsets):
         for k in lags:
             model = 2 * (c0 - kern(dx * grid.h, dy * grid.h, k * dt))
             opposite = 2 * (c0 - kern(dx * grid.h, dy * grid.h, -k * dt))
-            # 80 small pupils give ~10 % statistical precision (the construction's accuracy,
-            # 1-2.5 %, is checked exactly in test_screen_covariance_is_von_karman)
+            # 80 small pupils give ~10 % statistical precision (the construction's accuracy is
+            # checked exactly in test_screens_plus_remainder_have_the_von_karman_covariance).
+            # Below one node at lag >= 1 the remainder's missing frozen-flow correlation shows.
+            r = math.hypot(dx * grid.h + k * dt * kern.velocities[0][0], dy * grid.h + k * dt * kern.velocities[0][1])
+            if k > 0 and r < grid.h:
+                assert 0.75 * model < est[i, k] < 1.25 * model + 2 * rest_var
+                continue
             assert est[i, k] == pytest.approx(model, rel=0.25), (offsets[i], k, est[i, k], model)
             if abs(opposite - model) > 0.5 * model:
                 assert abs(est[i, k] - model) < 0.5 * abs(opposite - model)

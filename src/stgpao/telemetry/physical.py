@@ -3,7 +3,8 @@
 The turbulence is the same exact translating screens as the ``"stgpao"``
 engine (:mod:`stgpao.telemetry.screens`; one seed gives both engines the
 same screens), evaluated at the HCIPy pupil pixels (and, for the truth,
-exactly at stgpao's nodes).  The sensor is
+exactly at stgpao's nodes; without the node-lattice remainder of the
+``"stgpao"`` engine, which lives on the nodes, not on the pupil pixels).  The sensor is
 HCIPy's diffractive Shack–Hartmann of :class:`stgpao.hcipy.optics.PhysicalAO`
 (lenslets on stgpao's, Fresnel propagation at the WFS wavelength,
 centre-of-gravity centroids): slopes are calibrated by the interaction-matrix

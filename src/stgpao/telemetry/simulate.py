@@ -36,7 +36,7 @@ from ..checks import check_choice, check_int, check_positive
 from ..system import AOSystem
 from .files import SYSTEM_SECTIONS, Telemetry
 from .pseudo_open_loop import interaction_matrix
-from .screens import PeriodicScreen, layer_translation, screen_memory_bytes, screen_size
+from .screens import NodeRemainder, PeriodicScreen, layer_translation, screen_memory_bytes, screen_size
 
 __all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "ENGINES"]
 
@@ -76,6 +76,7 @@ def simulate_phase(
     progress: bool = True,
     points: NDArray[np.float64] | None = None,
     spacing: float | None = None,
+    remainder_rng: np.random.Generator | None = None,
 ) -> NDArray[np.float64]:
     """Phase (rad) at the system's nodes at ``times`` (s), shape ``(len(times), n_nodes)``.
 
@@ -86,6 +87,10 @@ def simulate_phase(
     spacing ``h``); torus margin ``margin · L0``.  ``points`` (m, ``(n, 2)``)
     replaces the nodes (e.g. a physical simulation's pupil pixels).  Refuses
     (``ValueError``) when a screen would need more than ``max_memory_gb``.
+    With ``remainder_rng`` (nodes only), each time also gets an independent
+    :class:`~stgpao.telemetry.screens.NodeRemainder` draw: the power beyond
+    the screens' band, so that the phase at one time has exactly the von
+    Kármán covariance.
     """
     from tqdm.auto import tqdm
 
@@ -122,7 +127,17 @@ def simulate_phase(
                 phase[a:b] += screen(xy[None, :, :] + s[a:b, None, :])
                 bar.update(1)
             del screen
+    if remainder_rng is not None:
+        if points is not None:
+            raise ValueError("the band remainder is drawn on the node lattice: remainder_rng needs points=None")
+        node_remainder(system, oversample, remainder_rng).draw(grid.node_index, phase)
     return phase
+
+
+def node_remainder(system: AOSystem, oversample: float, rng: np.random.Generator) -> NodeRemainder:
+    """The :class:`~stgpao.telemetry.screens.NodeRemainder` of screens at pixel ``h / oversample`` on the system's nodes."""
+    grid, atm = system.wfs().grid, system.atmosphere
+    return NodeRemainder(atm.r0, atm.outer_scales, atm.weights, grid.h, 0.5 * oversample / grid.h, grid.n_side, rng)
 
 
 def _config_system(cfg: dict) -> AOSystem:
@@ -191,7 +206,7 @@ def simulate_telemetry(
     system = _config_system(cfg)
     wfs = system.wfs()
     dt = system.atmosphere.dt
-    seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 1)
+    seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 2)  # layers, noise, remainder
     rngs = [np.random.default_rng(s) for s in seeds]
     t = np.arange(frames) * dt
     offsets = wfs.exposure_offsets
@@ -200,12 +215,24 @@ def simulate_telemetry(
         times = np.concatenate([t, times])
     else:
         times = t
-    phase_all = simulate_phase(system, times, rngs[:-1], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress)
+    n_layers = len(system.atmosphere.layers)
+    phase_all = simulate_phase(
+        system, times, rngs[:n_layers], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress
+    )
     phase = phase_all[:frames]
     sensed = phase if wfs.exposure_time == 0 else phase_all[frames:].reshape(frames, offsets.size, -1).mean(axis=1)
+    # the power beyond the screens' band, one draw per frame (NodeRemainder): lag-0 statistics exact
+    grid = wfs.grid
+    rest = node_remainder(system, oversample, rngs[-1])
+    if sensed is phase:
+        rest.draw(grid.node_index, phase)
+    else:  # the same draw for the frame's instant and its exposure
+        r = rest.draw(grid.node_index, np.zeros_like(phase))
+        phase += r
+        sensed += r
     sigma2 = float(system.noise_variance)
     # white noise, mean variance σ², spread over the slopes by the sensor's noise model (uniform or photon)
-    noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[-1].standard_normal((frames, wfs.n_slopes))
+    noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[n_layers].standard_normal((frames, wfs.n_slopes))
     dm_fit = system.dm_fit()
     kw: dict[str, Any] = {}
     if loop == "open":
