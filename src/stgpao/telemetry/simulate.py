@@ -159,6 +159,7 @@ def simulate_telemetry(
     progress: bool = True,
     oversample: float = 2.0,
     max_memory_gb: float = 4.0,
+    remainder: bool = True,
 ) -> Telemetry:
     """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
 
@@ -184,6 +185,11 @@ def simulate_telemetry(
     oversample, max_memory_gb :
         Screen pixel ``h / oversample``; refuse screens above this memory
         (:func:`simulate_phase`).
+    remainder : bool
+        Add the power beyond the screens' band at the nodes, one independent
+        draw per frame (:class:`~stgpao.telemetry.screens.NodeRemainder`):
+        exact covariance within a frame, white in time.  ``False``: screens
+        only (frozen, band-limited: 0.15 % short in slope variance at h = 5 cm).
 
     Returns
     -------
@@ -224,7 +230,9 @@ def simulate_telemetry(
     # the power beyond the screens' band, one draw per frame (NodeRemainder): lag-0 statistics exact
     grid = wfs.grid
     rest = node_remainder(system, oversample, rngs[-1])
-    if sensed is phase:
+    if not remainder:
+        pass
+    elif sensed is phase:
         rest.draw(grid.node_index, phase)
     else:  # the same draw for the frame's instant and its exposure
         r = rest.draw(grid.node_index, np.zeros_like(phase))
