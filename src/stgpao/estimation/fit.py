@@ -22,7 +22,7 @@ Method (see ``docs/telemetry-fit.md``):
    the candidate that lowers the residual most is kept, then all layers are
    refitted.
 5. ``layers="auto"``: the greedy sequence is fitted on the first half of the
-   time blocks; for each ``K`` the FF-GP built from that fit predicts, in
+   frames; for each ``K`` the FF-GP built from that fit predicts, in
    slope space, frame ``t + 2`` from frames ``t, t − 1`` of the second half,
    and ``K`` is the one with the smallest mean squared prediction error
    (held-out prediction error: it measures what the fit is for, a predictor,
@@ -327,8 +327,13 @@ def _refine(prob: _Problem, vel: NDArray[np.float64], L0: float, fit_L0: bool, m
 
 
 def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.float64], a: NDArray[np.float64],
-                L0: float, counts: NDArray[np.float64], pitch: float, dt: float) -> list[NDArray[np.float64]]:
-    """Starting velocities for a new layer: the peak of the xx + yy residual map at each lag >= 1."""
+                L0: float, counts: NDArray[np.float64], pitch: float, dt: float, per_lag: int = 3) -> list[NDArray[np.float64]]:
+    """Starting velocities for a new layer: the highest local maxima of the xx + yy residual map at each lag >= 1.
+
+    Several peaks per lag, so that a layer the residual of the slow ones hides at the centre is proposed too.
+    """
+    from scipy.ndimage import maximum_filter
+
     resid = measured - prob.full_model(vel, a, L0, measured)
     L, _, W, _ = measured.shape
     N = (W + 1) // 2
@@ -336,21 +341,22 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
     for k, tau in enumerate(prob.model.lags):
         if tau == 0:
             continue
-        m = resid[k, 0] + resid[k, 3]
         ok = counts[k] >= max(counts[k].max() * 0.25, 1)
-        m = np.where(ok, m, -np.inf)
-        iy, ix = np.unravel_index(int(np.argmax(m)), m.shape)
-        dy = dx = 0.0
-        if 0 < iy < W - 1 and np.isfinite(m[iy - 1, ix]) and np.isfinite(m[iy + 1, ix]):
-            den = m[iy - 1, ix] - 2 * m[iy, ix] + m[iy + 1, ix]
-            dy = 0.5 * (m[iy - 1, ix] - m[iy + 1, ix]) / den if den < 0 else 0.0
-        if 0 < ix < W - 1 and np.isfinite(m[iy, ix - 1]) and np.isfinite(m[iy, ix + 1]):
-            den = m[iy, ix - 1] - 2 * m[iy, ix] + m[iy, ix + 1]
-            dx = 0.5 * (m[iy, ix - 1] - m[iy, ix + 1]) / den if den < 0 else 0.0
-        shift = np.array([ix - (N - 1) + np.clip(dx, -0.5, 0.5), iy - (N - 1) + np.clip(dy, -0.5, 0.5)])
-        v = -shift * pitch / (tau * dt)
-        if np.all(np.abs(v) < MAX_SPEED):
-            out.append(v)
+        m = np.where(ok, resid[k, 0] + resid[k, 3], -np.inf)
+        peaks = np.argwhere((m == maximum_filter(m, size=3, mode="constant", cval=-np.inf)) & np.isfinite(m) & (m > 0))
+        peaks = sorted(peaks.tolist(), key=lambda q: -m[q[0], q[1]])[:per_lag]
+        for iy, ix in peaks:
+            dy = dx = 0.0
+            if 0 < iy < W - 1 and np.isfinite(m[iy - 1, ix]) and np.isfinite(m[iy + 1, ix]):
+                den = m[iy - 1, ix] - 2 * m[iy, ix] + m[iy + 1, ix]
+                dy = 0.5 * (m[iy - 1, ix] - m[iy + 1, ix]) / den if den < 0 else 0.0
+            if 0 < ix < W - 1 and np.isfinite(m[iy, ix - 1]) and np.isfinite(m[iy, ix + 1]):
+                den = m[iy, ix - 1] - 2 * m[iy, ix] + m[iy, ix + 1]
+                dx = 0.5 * (m[iy, ix - 1] - m[iy, ix + 1]) / den if den < 0 else 0.0
+            shift = np.array([ix - (N - 1) + np.clip(dx, -0.5, 0.5), iy - (N - 1) + np.clip(dy, -0.5, 0.5)])
+            v = -shift * pitch / (tau * dt)
+            if np.hypot(*v) < MAX_SPEED:
+                out.append(v)
     if not out:
         out.append(np.zeros(2))
     return out
@@ -554,9 +560,9 @@ def fit_slopes(
     max_nfev = 25
     selection: list[dict[str, Any]] = []
     if layers == "auto":
-        half = np.arange(blocks) < blocks // 2
-        split = int(np.linspace(0, T, blocks + 1).round()[blocks // 2])
-        train_meas, train_counts = emp.tables(half), emp.counts(half)
+        split = T // 2
+        half_emp = empirical_tables(slopes[:split], wfs.telescope, lag_list, dt, blocks=1, use=use)
+        train_meas, train_counts = half_emp.tables(), half_emp.counts()
         train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
         scores: list[float] = []
         sols: list[_Solution] = []
