@@ -115,6 +115,9 @@ def test_layer_tables_scale_as_r0_power_and_move_with_the_wind():
     m = tab[1, 0] + tab[1, 3]
     iy, ix = np.unravel_index(np.argmax(m), m.shape)
     assert (iy - 15, ix - 15) == (0, -5)
+    # tables cut at a displacement are the centre window of the full ones
+    cut = LayerTables(wfs, [0, 50], 2e-3, max_displacement=6).tables(v, 20.0)
+    np.testing.assert_allclose(cut, tab[..., 15 - 6 : 15 + 7, 15 - 6 : 15 + 7], rtol=1e-12, atol=1e-12)
 
 
 # ------------------------------------------------------------------ the fit

@@ -476,6 +476,12 @@ def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.f
     return total ** (-3 / 5), a / total, sol.vel
 
 
+def _cropper(N: int, D: int):
+    """Cut tables ``(..., 2N−1, 2N−1)`` to their centre ``(..., 2D+1, 2D+1)``."""
+    c = N - 1
+    return lambda t: t[..., c - D : c + D + 1, c - D : c + D + 1]
+
+
 def _angle(v: NDArray[np.float64]) -> float:
     return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
 
@@ -493,6 +499,7 @@ def fit_slopes(
     per_slope_noise: bool = False,
     config: dict[str, Any] | None = None,
     progress: bool = True,
+    max_displacement: int | None = 15,
 ) -> FitResult:
     """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters."""
     t0 = time.perf_counter()
@@ -548,10 +555,11 @@ def fit_slopes(
     emp: EmpiricalTables = empirical_tables(slopes, wfs.telescope, lag_list, dt, blocks=blocks, use=use)
     if emp.frames_used < 2 * max(lag_list):
         raise ValueError(f"only {emp.frames_used} valid frames (after {emp.dropouts} dropouts); the lags need {2 * max(lag_list)}")
-    model = LayerTables(wfs, emp.lags, dt)
+    model = LayerTables(wfs, emp.lags, dt, max_displacement=max_displacement)
+    crop = _cropper(wfs.telescope.n_lenslets, model.D)
     min_pairs = 0.25 * float(emp.counts().max())
-    measured = emp.tables()
-    counts = emp.counts()
+    measured = crop(emp.tables())
+    counts = crop(emp.counts())
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -562,7 +570,7 @@ def fit_slopes(
     if layers == "auto":
         split = T // 2
         half_emp = empirical_tables(slopes[:split], wfs.telescope, lag_list, dt, blocks=1, use=use)
-        train_meas, train_counts = half_emp.tables(), half_emp.counts()
+        train_meas, train_counts = crop(half_emp.tables()), crop(half_emp.counts())
         train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
         scores: list[float] = []
         sols: list[_Solution] = []
@@ -617,12 +625,12 @@ def fit_slopes(
     for b in range(blocks):
         sel = np.ones(blocks, dtype=bool)
         sel[b] = False
-        pb = _Problem(model, emp.tables(sel), emp.counts(sel), 0.25 * float(emp.counts(sel).max()))
+        pb = _Problem(model, crop(emp.tables(sel)), crop(emp.counts(sel)), 0.25 * float(emp.counts(sel).max()))
         vb, L0b = _refine(pb, best.vel, best.L0, fit_L0, _GREEDY_NFEV)
         ab, _, _ = pb.solve(vb, L0b)
         sb = _Solution(vb, ab, L0b, 0.0)
         tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
-        nb = noise_scale * _noise(emp.tables(sel), tb, emp.lags)
+        nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
         tot = float(np.maximum(ab, 0).sum())
         jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
         if bar is not None:
@@ -701,6 +709,7 @@ def fit_telemetry(
     wavelength: float = 500e-9,
     per_slope_noise: bool = False,
     progress: bool = True,
+    max_displacement: int | None = 15,
 ) -> FitResult:
     """Estimate r0, L0, the slope noise and frozen-flow layers from WFS telemetry.
 
@@ -731,6 +740,10 @@ def fit_telemetry(
         Also estimate a noise variance per slope.
     progress : bool
         tqdm progress bar.
+    max_displacement : int or None
+        Fit the tables out to this lenslet displacement (default 15; ``None``:
+        all). Larger displacements hold few pairs and little of the wind; the
+        cost of the model tables goes as its square.
 
     Returns
     -------
@@ -751,4 +764,5 @@ def fit_telemetry(
     return fit_slopes(
         slopes, system.wfs(), tel.dt, layers=layers, fix=fix, lags=lags, blocks=blocks, max_layers=max_layers,
         wavelength=wavelength, per_slope_noise=per_slope_noise, config=tel.config, progress=progress,
+        max_displacement=max_displacement,
     )

@@ -43,14 +43,20 @@ class LayerTables:
         Frame lags ``τ >= 0``.
     dt : float
         Frame period (s).
+    max_displacement : int, optional
+        Tabulate only ``|Δi|, |Δj| <= max_displacement`` lenslets (the cost
+        goes as its square); default all.
     """
 
-    def __init__(self, wfs: ShackHartmann, lags: "list[int] | NDArray[np.int64]", dt: float) -> None:
+    def __init__(self, wfs: ShackHartmann, lags: "list[int] | NDArray[np.int64]", dt: float, max_displacement: int | None = None) -> None:
         self.wfs = wfs
         self.lags = np.asarray(lags, dtype=np.int64)
         self.dt = float(dt)
         g = wfs.grid
-        self.N = wfs.telescope.n_lenslets
+        N = wfs.telescope.n_lenslets
+        #: Largest lenslet displacement |Δi|, |Δj| tabulated (default all, N − 1): tables are (2D+1, 2D+1).
+        self.D = N - 1 if max_displacement is None else max(0, min(int(max_displacement), N - 1))
+        self.N = self.D + 1  # the tables are those of an (D+1)-wide grid: the centre window of the full ones
         # the stationary stencils may reach beyond the lenslet's own nodes (side F' >= footprint); the
         # common shift of their origin cancels in slope–slope covariances
         self.h, self.stride, self.F = g.h, g.stride, int(wfs.stencil_x.shape[0])
@@ -70,7 +76,10 @@ class LayerTables:
         self._dy = n[:, None]
 
     def tables(self, velocity: "NDArray[np.float64] | tuple[float, float]", L0: float) -> NDArray[np.float64]:
-        """``T_αβ(Δ, τ; v)`` at the lags, ``(L, 4, 2N−1, 2N−1)`` in rad²/m² for ``r0 = 1 m``, unit weight."""
+        """``T_αβ(Δ, τ; v)`` at the lags, ``(L, 4, 2D+1, 2D+1)`` in rad²/m² for ``r0 = 1 m``, unit weight.
+
+        Indexed ``[D + Δi, D + Δj]`` (``D = max_displacement``; with the default the full ``(2N−1)²`` tables).
+        """
         vx, vy = float(velocity[0]), float(velocity[1])
         N, s, F = self.N, self.stride, self.F
         W = 2 * N - 1
