@@ -42,17 +42,23 @@ from stgpao.system import AOSystem  # noqa: E402
 LAPACK_SAFE_N = 15000  # docs/method.md: one-call dpotrf/dsyrk crashed from n ≈ 16,000 on SkylakeX kernels
 
 
-def xao_system(N: int = 40, diameter: float = 8.0, S: int = 4, snr: float = 100.0) -> AOSystem:
+def xao_system(
+    N: int = 40, diameter: float = 8.0, S: int = 4, snr: float = 100.0, wfs_model: str = "stencil",
+    wfs_noise: str = "uniform",
+) -> AOSystem:
     """8 m telescope (14 % obstruction), ``N×N`` SH, ``(N+1)²`` DM at κ = 0.4, paper atmosphere."""
-    return AOSystem(telescope=Telescope(diameter, 0.14, N), atmosphere=paper_atmosphere(), S=S, snr=snr)
+    return AOSystem(telescope=Telescope(diameter, 0.14, N), atmosphere=paper_atmosphere(), S=S, snr=snr,
+                    wfs_model=wfs_model, wfs_noise=wfs_noise)
 
 
-def run_stgpao(N: int, diameter: float, p: int, delay: float = 2.0) -> tuple[dict, np.ndarray, np.ndarray]:
-    """Time stgpao's DM-space reconstructor and posterior variance map from scratch."""
+def run_stgpao(
+    N: int, diameter: float, p: int, delay: float = 2.0, sensor: tuple[str, str] = ("stencil", "uniform")
+) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Time stgpao's DM-space reconstructor and posterior variance map from scratch (sensor: model, noise)."""
     stages: dict[str, float] = {}
     with C.Phase("stgpao") as ph:
         t0 = time.perf_counter()
-        system = xao_system(N, diameter)
+        system = xao_system(N, diameter, wfs_model=sensor[0], wfs_noise=sensor[1])
         pred = system.predictor("ff", lags=p, delay=delay, phase_space=False)
         stages["setup_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -120,7 +126,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--N", type=int, default=40, help="lenslets across (default 40)")
     ap.add_argument("--diameter", type=float, default=8.0)
     ap.add_argument("--tiny", action="store_true", help="smoke test: N=8, D=1.6 m")
+    ap.add_argument("--sensors", nargs="+", default=["stencil:uniform"],
+                    help="slope model:noise pairs timed in the same run, e.g. stencil:uniform lit:photon")
     args = ap.parse_args(argv)
+    sensors = [tuple(x.split(":")) for x in args.sensors]
+    if any(len(x) != 2 for x in sensors):
+        ap.error(f"--sensors takes model:noise pairs (e.g. lit:photon), got {args.sensors}")
     if args.tiny:
         args.N, args.diameter = 8, 1.6
     C.header(f"bench_xao40 N={args.N} D={args.diameter} p={args.p}")
@@ -128,25 +139,37 @@ def main(argv: list[str] | None = None) -> int:
                                 "layers": 7, "delay": 2.0, "snr": 100.0, "dm": f"{args.N + 1}x{args.N + 1}, coupling 0.4"}}
     rows = []
     for p in args.p:
-        info, R, var = run_stgpao(args.N, args.diameter, p)
-        del R, var
-        gc.collect()
-        floor = cholesky_floor(args.N, args.diameter, p)
-        info.update(floor)
-        info["ratio_to_floor"] = info["total_s"] / floor["cholesky_floor_s"]
-        info["loadavg_1min"] = os.getloadavg()[0]
-        info["goals"] = (
-            {"total_s<60": info["total_s"] < 60, "ratio<=3": info["ratio_to_floor"] <= 3, "peak_gb<6": info["peak_gb"] < 6}
-            if p <= 5 else {"total_s<600": info["total_s"] < 600, "peak_gb<24": info["peak_gb"] < 24}
-        )
-        results[f"p{p}"] = info
-        st = info["stages"]
-        rows.append([p, info["n_data"], info["total_s"], st["fit_s"], st["reconstructor_s"], st["variance_map_s"],
-                     floor["stgpao_cholesky_s"], floor["lapack_dpotrf_s"], info["ratio_to_floor"], info["peak_gb"],
-                     info["c_ww_gb"], info["loadavg_1min"]])
-        C.write_results(args.json, results, vars(args))  # after each p, so a long run leaves its part
+        floor = None
+        for sensor in sensors:
+            info, R, var = run_stgpao(args.N, args.diameter, p, sensor=sensor)  # type: ignore[arg-type]
+            info["sensor"] = ":".join(sensor)
+            del R, var
+            gc.collect()
+            if floor is None:  # the floor is the same matrix size for every sensor model
+                floor = cholesky_floor(args.N, args.diameter, p)
+            info.update(floor)
+            info["ratio_to_floor"] = info["total_s"] / floor["cholesky_floor_s"]
+            info["loadavg_1min"] = os.getloadavg()[0]
+            info["goals"] = (
+                {"total_s<60": info["total_s"] < 60, "ratio<=3": info["ratio_to_floor"] <= 3, "peak_gb<6": info["peak_gb"] < 6}
+                if p <= 5 else {"total_s<600": info["total_s"] < 600, "peak_gb<24": info["peak_gb"] < 24}
+            )
+            key = f"p{p}" if sensor == ("stencil", "uniform") else f"p{p}_{sensor[0]}_{sensor[1]}"
+            results[key] = info
+            st = info["stages"]
+            rows.append([p, info["sensor"], info["n_data"], info["total_s"], st["fit_s"], st["reconstructor_s"],
+                         st["variance_map_s"], floor["stgpao_cholesky_s"], floor["lapack_dpotrf_s"],
+                         info["ratio_to_floor"], info["peak_gb"], info["c_ww_gb"], info["loadavg_1min"]])
+            C.write_results(args.json, results, vars(args))  # after each run, so a long run leaves its part
+        base = results.get(f"p{p}")
+        for sensor in sensors:
+            key = f"p{p}_{sensor[0]}_{sensor[1]}"
+            if base is not None and key in results:
+                results[key]["time_over_stencil_uniform"] = results[key]["total_s"] / base["total_s"]
+        C.write_results(args.json, results, vars(args))
     C.print_table(
-        ["p", "2pM", "total_s", "fit_s", "R_s", "var_s", "chol_st_s", "dpotrf_s", "x_floor", "peak_GB", "C_WW_GB", "load"],
+        ["p", "sensor", "2pM", "total_s", "fit_s", "R_s", "var_s", "chol_st_s", "dpotrf_s", "x_floor", "peak_GB", "C_WW_GB",
+         "load"],
         rows,
         title=f"XAO {args.N}x{args.N}, {args.diameter} m, S=4, FF-GP 7 layers: R_DM (float32) + posterior variance map",
     )

@@ -89,9 +89,31 @@ def test_open_loop_prediction_beats_hold_and_matches_prediction_loosely(quick_ru
         for m in ("sgp", "waff", "ff"):
             assert 0.4 < r[m]["ratio"] < 3.0
             assert 0.5 < r[m]["linear_sensor_ratio"] < 1.6
-            # the excess over 1 comes from the sensor model: edge lenslets and the gain in turbulence
-            assert 0.6 < r[m]["edge_linear_and_gain_corrected_ratio"] < 1.4
-            assert r[m]["edge_linear_and_gain_corrected_ratio"] < r[m]["ratio"]
+            # with the gain measured on the turbulence the model holds; the flat-wavefront gain overstates it
+            assert 0.6 < r[m]["ratio_to_true_atmosphere"] < 1.6
+            assert r[m]["flat_gain_ratio_to_true_atmosphere"] > r[m]["ratio_to_true_atmosphere"]
+
+
+def test_dither_gain_on_turbulence_is_below_the_flat_gain(quick_run):
+    sm = quick_run[1]["sensor_model"]
+    dz = sm["dither"]
+    assert 0.7 < dz["gain"] < dz["gain_flat"] < 1.05  # a broadened, truncated spot moves less per unit tilt
+    assert abs(dz["gain_x"] - dz["gain_y"]) < 0.03
+    assert 0.8 < sm["gain_on_turbulence"] < 1.0
+
+
+def test_binned_centroid_is_hcipys_centre_of_gravity():
+    pytest.importorskip("hcipy")
+    from stgpao.hcipy.optics import PhysicalAO
+    from stgpao.system import paper_system
+
+    psys = PhysicalAO(paper_system(), 12, spot_sampling=3.0)
+    x, y = np.asarray(psys.grid.x), np.asarray(psys.grid.y)
+    image = psys.sh_image(3 * np.sin(5 * x + 2 * y) + 20 * x)
+    s = psys.raw_slopes(image)
+    np.testing.assert_allclose(psys._binned_centroids(image), s, rtol=1e-9, atol=1e-9 * np.abs(s).max())
+    # with 12 pupil pixels per lenslet the S = 4 nodes are pixel centres: the sampling is exact
+    np.testing.assert_allclose(psys.sample_nodes(x), psys.system.wfs().grid.xy[:, 0], atol=1e-12)
 
 
 def test_closed_loop_ff_beats_best_integrator(quick_run):
@@ -110,3 +132,21 @@ def test_wrong_wind_direction_costs_ff_gp(quick_run):
     assert wrong and all(v["measured_nm"] > me["ff_nm"] for v in wrong)
     # stgpao's error of the mismatched reconstructor under the true atmosphere also grows
     assert all(v["expected_nm"] > v["own_posterior_nm"] for v in wrong)
+
+
+def test_model_gain_term_reproduces_the_hcipy_interaction_matrix(quick_run):
+    """ShackHartmann(gain=g) A H against HCIPy's push-pull interaction matrix (raw slopes per coefficient)."""
+    h5py = pytest.importorskip("h5py")
+    from stgpao.system import paper_system
+
+    out, res = quick_run
+    with h5py.File(out / "results.h5", "r") as f:
+        D = np.asarray(f["calibration/D_meas"])
+    g = res["calibration"]["gain"]
+    cfg = res["config"]
+    sysm = paper_system(S=4, wfs_model=cfg["wfs_model"], wfs_gain=g)
+    model = np.asarray((sysm.wfs().operator @ sysm.dm_fit().H).todense())
+    unit = np.asarray((paper_system(S=4, wfs_model=cfg["wfs_model"]).wfs().operator @ sysm.dm_fit().H).todense())
+    np.testing.assert_allclose(model, g * unit, rtol=1e-12, atol=1e-12 * np.abs(unit).max())
+    misfit = np.linalg.norm(D - model) / np.linalg.norm(model)
+    assert misfit < 0.12 and misfit < np.linalg.norm(D - unit) / np.linalg.norm(unit)

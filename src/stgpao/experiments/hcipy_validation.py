@@ -6,13 +6,18 @@ at κ = 0.4, seven frozen-flow layers, r0 = 0.15 m at 500 nm, L0 = 20 m,
 predictors (S = 4, p = 5, delay 2) are run on its telemetry:
 
 1. **calibration** of the diffractive SH sensor against stgpao's linear
-   model (gain, sign, axes, linearity on tilts and on turbulence);
+   model (gain, sign, axes, linearity on tilts and on turbulence), and the
+   optical gain *on the turbulence* from a small tilt dither, which becomes
+   the sensor model's ``gain``;
 2. **open loop**: S-GP + hold, WAFF-GP and FF-GP on photon-noise telemetry
    at S/N 100 and 4; the measured DM-space residual of the predicted frame
-   against stgpao's predicted variance (posterior, or exact hold error);
-   the same predictors on *linear-sensor* telemetry (``A φ`` of the same
-   HCIPy phase plus white noise) separate atmosphere effects from sensor
-   effects;
+   against stgpao's predicted variance (posterior, or exact hold error) and
+   against its expected error under the true atmosphere; the same with the
+   flat-wavefront gain only and with the other slope model (``lit``); the
+   same predictors on *linear-sensor* telemetry (``g A φ`` of the same HCIPy
+   phase, sampled exactly at the nodes, plus white noise) separate
+   atmosphere effects from sensor effects; and a table over detector designs
+   (pixels per lenslet, pixel scale, field) on shorter telemetry;
 3. **closed loop**: SCAO with a 2-frame delay; integrator (gain scan) and
    the three predictors on pseudo-open-loop slopes; residual RMS, H-band
    Strehl and the long-exposure contrast in the wind-driven halo;
@@ -50,14 +55,26 @@ def settings(quick: bool = False) -> dict[str, Any]:
         "history": 5,
         "delay": 2,
         "snrs": list(SNRS),
-        "pixels_per_lenslet": 8,
-        "spot_sampling": 2.0,
+        "pixels_per_lenslet": 12,  # pupil pixels per lenslet: the S = 4 nodes are pixel centres (exact sampling)
+        "spot_sampling": 3.0,  # pupil pixels per λ/d: 12 / 3 = a 4 λ/d field
+        "detector_binning": 2,  # 6 × 6 detector pixels of 0.67 λ/d per lenslet
+        "wfs_model": "stencil",  # the model that matches the physical sensor (with the on-turbulence gain)
+        "wfs_noise": "photon",
+        "alt_wfs_model": "lit",  # reported beside it: right about an ideal lenslet, not about this centroid
+        "dither_amplitude": 0.05,  # λ_wfs/d
+        "dither_every": 10 if quick else 5,
+        "detector_designs": [] if quick else [  # besides the main design (12 pupil pixels per lenslet each)
+            {"spot_sampling": 2.0, "detector_binning": 1},
+            {"spot_sampling": 4.0, "detector_binning": 2},
+            {"spot_sampling": 3.0, "detector_binning": 1},
+        ],
+        "n_design_frames": 600,
         "wfs_wavelength": 0.79e-6,
         "science_wavelength": 1.65e-6,
         "n_open_loop": 200 if quick else 2000,
         "n_closed_loop": 120 if quick else 1000,
         "n_warmup": 20 if quick else 50,
-        "integrator_gains": [0.3, 0.5] if quick else [0.2, 0.3, 0.4, 0.5, 0.6, 0.7],
+        "integrator_gains": [0.3, 0.5] if quick else [0.5, 0.6],
         "closed_loop_snrs": [100.0] if quick else list(SNRS),
         "model_error_snrs": [100.0] if quick else list(SNRS),
         "direction_errors_deg": [30.0] if quick else [-90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 10.0, 20.0, 30.0, 45.0, 60.0, 90.0],
@@ -119,7 +136,7 @@ def run(out: Path, quick: bool = False, progress: bool = True, seed: int = 0) ->
 
 
 def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
-    from ..hcipy.calibration import calibrate, linearity
+    from ..hcipy.calibration import calibrate, dither_gain, linearity
     from ..hcipy.closed_loop import Integrator, PseudoOpenLoop, halo_region, run_closed_loop
     from ..hcipy.open_loop import (
         dm_residual_variance, mismatched_ff, paper_predictors, perturbed_atmosphere, truth_predictor,
@@ -143,10 +160,12 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
         return time.time()
 
     t0 = time.time()
-    sysm = paper_system(S=cfg["S"], snr=100.0)
+    model_kw = dict(wfs_model=cfg["wfs_model"], wfs_noise=cfg["wfs_noise"])
+    sysm = paper_system(S=cfg["S"], snr=100.0, **model_kw)  # unit gain: the flat-calibrated sensor model
     atm = sysm.atmosphere
     lam0 = atm.wavelength
-    psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"], cfg["spot_sampling"])
+    psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
+                      cfg["spot_sampling"], detector_binning=cfg["detector_binning"])
     fit = sysm.dm_fit()
     p, d = cfg["history"], cfg["delay"]
 
@@ -160,6 +179,12 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     T_cl = cfg["n_closed_loop"] + cfg["n_warmup"]
     hc_atm = make_atmosphere(atm, psys.grid, ss_atm)
     phase = simulate_phase(hc_atm, max(T_ol, T_cl), atm.dt, lam0, progress)
+    dither = dither_gain(psys, phase[:T_ol], cfg["dither_amplitude"], cfg["dither_every"], progress)
+    # the model gain, in the units of the flat-calibrated slopes (raw / interaction-matrix gain)
+    turb_gain = dither["gain"] / cal.gain
+    sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=turb_gain, **model_kw)
+    sys_alt = paper_system(S=cfg["S"], snr=100.0, wfs_model=cfg["alt_wfs_model"], wfs_noise=cfg["wfs_noise"],
+                           wfs_gain=turb_gain)
     t0 = tick("turbulence", t0)
 
     # ------------------------------------------------------------- telemetry
@@ -218,22 +243,19 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     specs_by_snr: dict[float, dict] = {}
     maps: dict[str, Any] = {}
     for snr in SNRS:
-        nv = tel.noise_variance[snr]
-        specs = paper_predictors(sysm, nv, p, float(d))
-        specs_by_snr[snr] = specs
-        lin_slopes = tel.model + math.sqrt(nv) * lin_rng.standard_normal(tel.model.shape)
-        # physical slopes on the fully illuminated lenslets, linear-model slopes (same photon noise) on the edge ones
-        hybrid = tel.noisy[snr].copy()
-        hybrid[:, ~rows_int] = (tel.model + tel.noisy[snr] - tel.clean)[:, ~rows_int]
+        nv = tel.noise_variance[snr]  # measured mean noise variance; the photon model spreads it over the slopes
+        specs = paper_predictors(sys_turb, nv, p, float(d))  # the sensor model with the on-turbulence gain
+        specs_flat = paper_predictors(sysm, nv, p, float(d))  # the same with the flat-wavefront gain only
+        specs_alt = paper_predictors(sys_alt, nv, p, float(d))  # the other slope model, on-turbulence gain
+        specs_by_snr[snr] = specs_flat  # closed loop: pseudo-open-loop slopes carry the calibrated (flat) gain
+        w = sys_turb.wfs().noise_weights
+        lin_slopes = turb_gain * tel.model + np.sqrt(nv * w) * lin_rng.standard_normal(tel.model.shape)
         res: dict[str, dict] = {}
         for name, spec in specs.items():
             vmap, per = dm_residual_variance(spec, tel.noisy[snr], truth, fit, frames, d)
             lmap, _ = dm_residual_variance(spec, lin_slopes, truth, fit, frames, d)
-            hmap, _ = dm_residual_variance(spec, hybrid, truth, fit, frames, d)
-            gmap, _ = dm_residual_variance(spec, tel.noisy[snr] / lin_all["gain"], truth, fit, frames, d)
-            both = hybrid.copy()
-            both[:, rows_int] /= lin_int["gain"]
-            bmap, _ = dm_residual_variance(spec, both, truth, fit, frames, d)
+            fmap, _ = dm_residual_variance(specs_flat[name], tel.noisy[snr], truth, fit, frames, d)
+            smap, _ = dm_residual_variance(specs_alt[name], tel.noisy[snr], truth, fit, frames, d)
             meas, pred, tru = float(vmap.mean()), float(spec.predicted_map.mean()), float(spec.truth_map.mean())
             half = len(per) // 2
             res[name] = {
@@ -248,9 +270,10 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
                 "ratio_interior_nodes": float(vmap[interior_nodes].mean() / spec.predicted_map[interior_nodes].mean()),
                 "linear_sensor_measured_nm": _nm(float(lmap.mean()), lam0),
                 "linear_sensor_ratio": float(lmap.mean()) / pred,
-                "linear_edge_lenslets_ratio": float(hmap.mean()) / pred,
-                "turbulence_gain_corrected_ratio": float(gmap.mean()) / pred,
-                "edge_linear_and_gain_corrected_ratio": float(bmap.mean()) / pred,
+                "linear_sensor_ratio_to_true_atmosphere": float(lmap.mean()) / tru,
+                "flat_gain_ratio": float(fmap.mean()) / float(specs_flat[name].predicted_map.mean()),
+                "flat_gain_ratio_to_true_atmosphere": float(fmap.mean()) / float(specs_flat[name].truth_map.mean()),
+                "alt_model_ratio_to_true_atmosphere": float(smap.mean()) / float(specs_alt[name].truth_map.mean()),
                 "measured_rad2": meas,
                 "predicted_rad2": pred,
             }
@@ -261,6 +284,12 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
             res[name]["gain_over_sgp_measured"] = res["sgp"]["measured_rad2"] / res[name]["measured_rad2"]
             res[name]["gain_over_sgp_predicted"] = res["sgp"]["predicted_rad2"] / res[name]["predicted_rad2"]
         open_loop[f"{snr:g}"] = res
+    # detector designs: the same turbulence through other spot samplings and detector pixels (open loop)
+    designs = [_design_row(psys.to_dict(), dither, cal.gain, open_loop)]
+    T_d = min(cfg["n_design_frames"] + (p - 1) + d, T_ol)
+    for k, dd in enumerate(cfg["detector_designs"]):
+        designs.append(_detector_design(sysm, cfg, dd, phase[:T_d], truth[:T_d], np.random.default_rng([seed, 77, k]),
+                                        progress))
     t0 = tick("open loop", t0)
 
     # ---------------------------------------------------------- 4. model error
@@ -268,12 +297,12 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     for snr in cfg["model_error_snrs"]:
         nv = tel.noise_variance[snr]
         ref = open_loop[f"{snr:g}"]
-        truth_pred = truth_predictor(sysm, nv, p, float(d))
+        truth_pred = truth_predictor(sys_turb, nv, p, float(d))
         rows = []
         variants = [("direction", float(e), 1.0) for e in cfg["direction_errors_deg"]]
         variants += [("speed", 0.0, float(f)) for f in cfg["speed_factors"]]
         for kind, rot, fac in tqdm(variants, desc=f"model error S/N {snr:g}", disable=not progress, leave=False):
-            spec = mismatched_ff(sysm, perturbed_atmosphere(atm, rot, fac), nv, p, float(d), truth=truth_pred)
+            spec = mismatched_ff(sys_turb, perturbed_atmosphere(atm, rot, fac), nv, p, float(d), truth=truth_pred)
             vmap, _ = dm_residual_variance(spec, tel.noisy[snr], truth, fit, frames, d)
             rows.append({
                 "kind": kind,
@@ -369,6 +398,10 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
             "n_edge_lenslets": int((~interior_l).sum()),
         },
         "telemetry": telemetry_summary,
+        "sensor_model": {"model": cfg["wfs_model"], "noise": cfg["wfs_noise"], "gain_on_turbulence": turb_gain,
+                         "gain_flat": 1.0, "dither": dither,
+                         "note": "gains in units of the flat-calibrated slopes (raw / interaction-matrix gain)"},
+        "detector_designs": designs,
         "atmosphere_checks": atmosphere_checks,
         "open_loop": open_loop["100"],
         "open_loop_by_snr": open_loop,
@@ -412,6 +445,54 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     return results
 
 
+def _design_row(physical: dict, dither: dict, flat_gain: float, open_loop: dict) -> dict:
+    """One row of the detector-design table: design, gains, open-loop ratios (flat and on-turbulence gain)."""
+    row = {k: physical[k] for k in ("detector_pixels_per_lenslet", "detector_pixel_lambda_over_d", "field_lambda_over_d",
+                                     "spot_sampling", "detector_binning")}
+    row.update({"flat_gain": flat_gain, "dither_gain": dither["gain"], "dither_gain_flat": dither["gain_flat"],
+                "turbulence_over_flat": dither["gain"] / flat_gain, "by_snr": {}})
+    for snr, res in open_loop.items():
+        row["by_snr"][snr] = {
+            n: {"ratio": res[n]["ratio_to_true_atmosphere"], "flat_gain_ratio": res[n]["flat_gain_ratio_to_true_atmosphere"]}
+            for n in NAMES
+        }
+    return row
+
+
+def _detector_design(sysm, cfg: dict, design: dict, phase, truth, rng: np.random.Generator, progress: bool) -> dict:
+    """Open-loop ratios of the three predictors for one detector design (shorter telemetry, same turbulence)."""
+    from ..hcipy.calibration import dither_gain
+    from ..hcipy.open_loop import dm_residual_variance, paper_predictors
+    from ..hcipy.optics import PhysicalAO
+    from ..hcipy.telemetry import record_telemetry
+    from ..system import paper_system
+
+    psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
+                      design["spot_sampling"], detector_binning=design["detector_binning"])
+    p, d = cfg["history"], cfg["delay"]
+    dither = dither_gain(psys, phase, cfg["dither_amplitude"], cfg["dither_every"], progress)
+    flat = dither["gain_flat"]  # the flat-wavefront tilt gain calibrates this design's slopes
+    tel = record_telemetry(psys, phase, SNRS, flat, rng, progress=progress)
+    model_kw = dict(wfs_model=cfg["wfs_model"], wfs_noise=cfg["wfs_noise"])
+    sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=dither["gain"] / flat, **model_kw)
+    frames = np.arange(p - 1, phase.shape[0] - d)
+    fit = sysm.dm_fit()
+    open_loop: dict[str, dict] = {}
+    for snr in SNRS:
+        nv = tel.noise_variance[snr]
+        res: dict[str, dict] = {}
+        for key, system in (("turb", sys_turb), ("flat", sysm)):
+            for name, spec in paper_predictors(system, nv, p, float(d)).items():
+                vmap, _ = dm_residual_variance(spec, tel.noisy[snr], truth, fit, frames, d)
+                r = res.setdefault(name, {})
+                r["ratio_to_true_atmosphere" if key == "turb" else "flat_gain_ratio_to_true_atmosphere"] = (
+                    float(vmap.mean()) / float(spec.truth_map.mean()))
+        open_loop[f"{snr:g}"] = res
+    row = _design_row(psys.to_dict(), dither, flat, open_loop)
+    row["n_frames"] = int(len(frames))
+    return row
+
+
 def _write_text(path: Path, text: str) -> None:
     from ..files import atomic_path
 
@@ -433,22 +514,44 @@ def markdown_tables(results: dict) -> str:
         f"| non-linear + unmodelled slope fraction, all / interior / edge | {100 * c['turbulence_residual_fraction']:.1f} % / "
         f"{100 * c['turbulence_residual_fraction_interior_lenslets']:.1f} % / "
         f"{100 * c['turbulence_residual_fraction_edge_lenslets']:.1f} % |",
-        "",
     ]
-    lines += ["| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | linear sensor ratio | "
-              "edge lenslets linear, ratio | turbulence-gain corrected, ratio | both, ratio | interior nodes ratio |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    sm = results.get("sensor_model")
+    if sm:
+        dz = sm["dither"]
+        lines += [
+            f"| dither gain on turbulence (raw), x / y / flat wavefront | {dz['gain_x']:.3f} / {dz['gain_y']:.3f} / "
+            f"{dz['gain_flat']:.3f} |",
+            f"| model gain on turbulence (flat-calibrated units) | {sm['gain_on_turbulence']:.3f} |",
+        ]
+    lines.append("")
+    lines += ["| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | ratio to true atmosphere | "
+              "flat gain, ratio | lit model, ratio | linear sensor ratio | interior nodes ratio | halves |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for snr, res in results["open_loop_by_snr"].items():
         for m in NAMES:
             r = res[m]
             lines.append(
                 f"| {LABELS[m]} | {snr} | {r['measured_nm']:.1f} | {r['predicted_nm']:.1f} | {r['ratio']:.2f} | "
-                f"{r['linear_sensor_ratio']:.2f} | {r.get('linear_edge_lenslets_ratio', float('nan')):.2f} | "
-                f"{r.get('turbulence_gain_corrected_ratio', float('nan')):.2f} | "
-                f"{r.get('edge_linear_and_gain_corrected_ratio', float('nan')):.2f} | "
-                f"{r['ratio_interior_nodes']:.2f} |"
+                f"{r['ratio_to_true_atmosphere']:.2f} | {r.get('flat_gain_ratio_to_true_atmosphere', float('nan')):.2f} | "
+                f"{r.get('alt_model_ratio_to_true_atmosphere', float('nan')):.2f} | "
+                f"{r.get('linear_sensor_ratio_to_true_atmosphere', r['linear_sensor_ratio']):.2f} | "
+                f"{r['ratio_interior_nodes']:.2f} | {r['ratio_first_half']:.2f} / {r['ratio_second_half']:.2f} |"
             )
     lines.append("")
+    if results.get("detector_designs"):
+        lines += ["| detector: px / lenslet | pixel (λ/d) | field (λ/d) | flat gain | dither gain | turbulence / flat | "
+                  "S/N | S-GP hold | WAFF-GP | FF-GP | flat gain: S-GP / WAFF / FF |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for row in results["detector_designs"]:
+            for snr, r in row["by_snr"].items():
+                lines.append(
+                    f"| {row['detector_pixels_per_lenslet']} | {row['detector_pixel_lambda_over_d']:.2f} | "
+                    f"{row['field_lambda_over_d']:.1f} | {row['flat_gain']:.3f} | {row['dither_gain']:.3f} | "
+                    f"{row['turbulence_over_flat']:.3f} | {snr} | {r['sgp']['ratio']:.2f} | {r['waff']['ratio']:.2f} | "
+                    f"{r['ff']['ratio']:.2f} | {r['sgp']['flat_gain_ratio']:.2f} / {r['waff']['flat_gain_ratio']:.2f} / "
+                    f"{r['ff']['flat_gain_ratio']:.2f} |"
+                )
+        lines.append("")
     lines += ["| closed loop | S/N | residual RMS (nm) | open-loop + fitting (nm) | Strehl H (LE) | Maréchal H | "
               "halo contrast | halo / perpendicular | halo gain vs integrator |",
               "|---|---|---|---|---|---|---|---|---|"]

@@ -52,9 +52,20 @@ PAPER: dict[str, Any] = {
 QUICK_TELESCOPE = dict(diameter=1.6, obstruction=0.14, n_lenslets=8)
 
 
+#: The paper's sensor model: the S-stencils of sec. 5.3, equal noise on every slope, unit gain.
+PAPER_SENSOR: dict[str, Any] = {"wfs_model": "stencil", "wfs_noise": "uniform", "wfs_gain": 1.0}
+
+
 def make_system(quick: bool, S: Discretization, snr: float, dt: float = 2e-3, **kwargs) -> AOSystem:
-    """The paper's AO system (or the reduced quick one) at discretization ``S``, slope S/N ``snr``, frame period ``dt`` (s)."""
+    """The paper's AO system (or the reduced quick one) at discretization ``S``, slope S/N ``snr``, frame period ``dt`` (s).
+
+    The sensor is the paper's: the stencil slope model, uniform noise and unit
+    gain (:mod:`stgpao.wfs`), pinned here so the reproduction does not follow
+    a change of the package defaults.
+    """
     tel = Telescope(**QUICK_TELESCOPE) if quick else paper_telescope()
+    for key, value in PAPER_SENSOR.items():
+        kwargs.setdefault(key, value)
     return AOSystem(telescope=tel, atmosphere=paper_atmosphere(dt=dt), S=S, snr=snr, **kwargs)
 
 

@@ -12,7 +12,14 @@ Three measurements, all noise-free:
   functions) gives the small-signal gain ``g = ⟨D_meas, D_model⟩ / ‖D_model‖²``
   per axis, the cross-axis leakage and the relative misfit;
 * **linearity on turbulence** – the regression of noise-free telemetry
-  slopes on the model slopes of the same phase (:func:`linearity`).
+  slopes on the model slopes of the same phase (:func:`linearity`);
+* **gain on turbulence** – a small tilt dither (±``amplitude`` λ_wfs/d, x
+  and y, every ``every``-th frame) added to the turbulent wavefront; the
+  push–pull difference of the raw slopes over the applied tilt is the
+  centroid gain the sensor has *in* turbulence (:func:`dither_gain`), which
+  a real system can measure the same way while it runs.  Intra-lenslet
+  turbulence broadens the spot and the field cuts it, so this gain is lower
+  than the flat-wavefront one.
 
 The telemetry is calibrated with the interaction-matrix gain (what a real
 system measures); the turbulence regression says how much the effective gain
@@ -30,7 +37,7 @@ from tqdm.auto import tqdm
 
 from .optics import PhysicalAO
 
-__all__ = ["Calibration", "calibrate", "tilt_curve", "interaction_matrix", "linearity"]
+__all__ = ["Calibration", "calibrate", "tilt_curve", "interaction_matrix", "linearity", "dither_gain"]
 
 
 def _gain(meas: NDArray, model: NDArray) -> float:
@@ -86,6 +93,60 @@ def interaction_matrix(psys: PhysicalAO, amplitude: float = 0.5, progress: bool 
         D[:, a] = (plus - minus) / (2 * amplitude)
     psys.set_dm(None)
     return D
+
+
+def dither_gain(
+    psys: PhysicalAO,
+    phase: NDArray,
+    amplitude: float = 0.05,
+    every: int = 5,
+    progress: bool = True,
+) -> dict:
+    """Raw centroid gain measured with a push–pull tilt dither on turbulent wavefronts (noise-free).
+
+    Parameters
+    ----------
+    psys : PhysicalAO
+    phase : (T, n_pixels²)
+        Turbulent phase (rad at λ0); frames ``0, every, 2 every, …`` are dithered.
+    amplitude : float
+        Dither tilt in ``λ_wfs / d`` per lenslet (small signal).
+    every : int
+        Dither every ``every``-th frame.
+
+    Returns
+    -------
+    dict
+        ``gain`` (both axes; raw slope per applied average gradient, rad/m per
+        rad/m), ``gain_x``, ``gain_y``, ``gain_flat`` (the same dither on a
+        flat wavefront), ``n_frames``, ``amplitude_lambda_over_d``.
+    """
+    x, y = np.asarray(psys.grid.x), np.asarray(psys.grid.y)
+    a = amplitude * (psys.wfs_wavelength / psys.d) * 2 * math.pi / psys.wavelength0  # rad/m at λ0
+    M = psys.system.telescope.n_valid
+    frames = np.arange(0, phase.shape[0], max(1, int(every)))
+    psys.set_dm(None)
+
+    def response(ph: NDArray) -> tuple[float, float]:
+        dx = psys.raw_slopes(psys.sh_image(ph + a * x)) - psys.raw_slopes(psys.sh_image(ph - a * x))
+        dy = psys.raw_slopes(psys.sh_image(ph + a * y)) - psys.raw_slopes(psys.sh_image(ph - a * y))
+        return float(dx[:M].mean() / (2 * a)), float(dy[M:].mean() / (2 * a))
+
+    gx, gy = [], []
+    for k in tqdm(frames, desc="dither gain", disable=not progress, leave=False):
+        rx, ry = response(np.asarray(phase[k], dtype=np.float64))
+        gx.append(rx)
+        gy.append(ry)
+    fx, fy = response(np.zeros(psys.grid.size))
+    return {
+        "gain": float(0.5 * (np.mean(gx) + np.mean(gy))),
+        "gain_x": float(np.mean(gx)),
+        "gain_y": float(np.mean(gy)),
+        "gain_sd_per_frame": float(np.std(0.5 * (np.array(gx) + np.array(gy)))),
+        "gain_flat": 0.5 * (fx + fy),
+        "n_frames": int(len(frames)),
+        "amplitude_lambda_over_d": float(amplitude),
+    }
 
 
 def linearity(raw: NDArray[np.float64], model: NDArray[np.float64], n_bins: int = 15) -> dict:

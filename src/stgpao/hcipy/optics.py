@@ -13,7 +13,14 @@ pixels (HCIPy Fresnel propagation over the focal length; the detector pixel
 equals the pupil pixel ``δ``).  The f-number is set so the diffraction scale
 ``λ F#`` equals ``spot_sampling · δ`` at the WFS wavelength (2: Nyquist).
 Centroids come from HCIPy's ``ShackHartmannWavefrontSensorEstimator`` over
-stgpao's valid lenslets, in stgpao's order.  A centroid offset ``Δ`` (m on the
+stgpao's valid lenslets, in stgpao's order.  With ``detector_binning = b > 1``
+the detector pixel is ``b × b`` pupil pixels (the image is binned before a
+centre-of-gravity centroid over each lenslet's ``(n/b)²`` pixels), so the
+detector design (pixels per lenslet, pixel scale ``b/spot_sampling`` λ/d,
+field ``pixels_per_lenslet/spot_sampling`` λ/d) is chosen apart from the
+pupil sampling.  With 12 pupil pixels per lenslet the S = 4 nodes of stgpao
+lie on pixel centres (node ``k`` on pixel ``3k + 1``): the phase at the nodes
+is then sampled exactly.  A centroid offset ``Δ`` (m on the
 detector) is the tilt angle ``Δ / f``; the *raw* slope in stgpao units (rad/m
 of phase at the atmosphere's wavelength ``λ0``) is ``(Δ / f) · 2π / λ0``.
 The calibrated slope divides it by the sensor gain measured in
@@ -58,7 +65,9 @@ class PhysicalAO:
     science_wavelength : float
         Science wavelength in metres (1.65 µm, H band).
     spot_sampling : float
-        ``λ_wfs F# / δ``: detector pixels per diffraction unit (2 = Nyquist).
+        ``λ_wfs F# / δ``: pupil pixels per diffraction unit (2 = Nyquist when unbinned).
+    detector_binning : int
+        Pupil pixels per detector pixel side (divides ``pixels_per_lenslet``).
     psf_sampling, psf_radius : float
         Science focal grid: pixels per ``λ/D`` and radius in ``λ/D``.
     """
@@ -72,8 +81,15 @@ class PhysicalAO:
         spot_sampling: float = 2.0,
         psf_sampling: float = 4.0,
         psf_radius: float = 12.0,
+        detector_binning: int = 1,
     ) -> None:
         hp = require_hcipy()
+        self.detector_binning = int(detector_binning)
+        if self.detector_binning < 1 or int(pixels_per_lenslet) % self.detector_binning:
+            raise ValueError(
+                f"detector_binning must be an integer >= 1 dividing pixels_per_lenslet={pixels_per_lenslet}, "
+                f"got {detector_binning!r}"
+            )
         self.system = system
         tel = system.telescope
         self.D, self.N, self.d = tel.diameter, tel.n_lenslets, tel.pitch
@@ -174,12 +190,30 @@ class PhysicalAO:
 
         A lenslet that received no photon gives a zero slope.
         """
+        if self.detector_binning > 1:
+            return self._binned_centroids(image)
         field = self._hp.Field(np.asarray(image, dtype=np.float64), self.grid)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # scipy.ndimage.measurements in HCIPy
             warnings.simplefilter("ignore", RuntimeWarning)  # 0/0 in an empty lenslet
             c = np.asarray(self.estimator.estimate([field]), dtype=np.float64)
         s = c.reshape(-1) * self.raw_slope_per_metre
+        s[~np.isfinite(s)] = 0.0
+        return s
+
+    def _binned_centroids(self, image: NDArray) -> NDArray[np.float64]:
+        """Centre-of-gravity slopes over ``b × b`` binned detector pixels, stgpao's lenslet order."""
+        N, n, b = self.N, self.pixels_per_lenslet, self.detector_binning
+        nb = n // b
+        img = np.asarray(image, dtype=np.float64).reshape(N, nb, b, N, nb, b).sum(axis=(2, 5))  # [i, py, j, px]
+        li = self.system.telescope.lenslet_index
+        blocks = img[li[:, 0], :, li[:, 1], :]  # (M, nb, nb) indexed [py, px]
+        c = (np.arange(nb) + 0.5) * b * self.delta - self.d / 2  # binned pixel centres from the lenslet centre (m)
+        tot = blocks.sum(axis=(1, 2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cx = np.einsum("mij,j->m", blocks, c) / tot
+            cy = np.einsum("mij,i->m", blocks, c) / tot
+        s = np.concatenate([cx, cy]) * self.raw_slope_per_metre
         s[~np.isfinite(s)] = 0.0
         return s
 
@@ -241,6 +275,10 @@ class PhysicalAO:
             "wfs_wavelength": self.wfs_wavelength,
             "science_wavelength": self.science_wavelength,
             "spot_sampling": self.spot_sampling,
+            "detector_binning": self.detector_binning,
+            "detector_pixels_per_lenslet": self.pixels_per_lenslet // self.detector_binning,
+            "detector_pixel_lambda_over_d": self.detector_binning / self.spot_sampling,
+            "field_lambda_over_d": self.pixels_per_lenslet / self.spot_sampling,
             "f_number": self.f_number,
             "focal_length_m": self.focal_length,
             "detector_pixel_arcsec": self.delta / self.focal_length * 206264.806,

@@ -36,11 +36,13 @@ class Telemetry:
     Attributes
     ----------
     phase_nodes : (T, n_nodes)
-        True phase (rad at λ0) at the stgpao S-grid nodes (bilinear from the HCIPy screens).
+        True phase (rad at λ0) at the stgpao S-grid nodes (from the HCIPy screens:
+        exact where the nodes are pixel centres, bilinear otherwise).
     clean : (T, 2M)
         Noise-free physical slopes, calibrated (raw / gain), rad/m.
     model : (T, 2M)
-        Linear-model slopes ``A φ`` of the same phase (stgpao's operator), rad/m.
+        Linear-model slopes ``A φ`` of the same phase (``model_wfs``, by default
+        the system's sensor model), rad/m.
     noisy : dict S/N → (T, 2M)
         Calibrated physical slopes with photon noise.
     flux : dict S/N → float
@@ -108,31 +110,37 @@ def record_telemetry(
     rng: np.random.Generator,
     n_flux_frames: int = 40,
     progress: bool = True,
+    model_wfs=None,
 ) -> Telemetry:
     """Record open-loop telemetry of ``phase`` (T, n_pixels², rad at λ0).
 
     Two passes over the frames: noise-free slopes first (they define the slope
     variance, hence ``σ²`` for each S/N), then photon-noise slopes at the flux
-    that gives that ``σ²``.
+    that gives that ``σ²`` (the noise-free images of the first pass are kept
+    in float32 for the second).
     """
     sysm = psys.system
+    wfs = sysm.wfs() if model_wfs is None else model_wfs
     T = phase.shape[0]
     psys.set_dm(None)
-    clean = np.empty((T, sysm.wfs().n_slopes))
+    clean = np.empty((T, wfs.n_slopes))
+    images: list[NDArray[np.float32]] = []
     for k in tqdm(range(T), desc="SH telemetry (noise-free)", disable=not progress, leave=False):
-        clean[k] = psys.raw_slopes(psys.sh_image(phase[k])) / gain
+        im = psys.sh_image(phase[k])
+        images.append(im.astype(np.float32))
+        clean[k] = psys.raw_slopes(im) / gain
     nodes = psys.sample_nodes(phase)
-    tel = Telemetry(phase_nodes=nodes, clean=clean, model=sysm.wfs().slopes(nodes), gain=gain)
+    tel = Telemetry(phase_nodes=nodes, clean=clean, model=wfs.slopes(nodes), gain=gain)
     tel.slope_variance = float(np.mean(clean**2))
 
     sub = np.unique(np.linspace(0, T - 1, min(n_flux_frames, T)).astype(int))
-    images = [psys.sh_image(phase[k]) for k in sub]
+    sub_images = [images[k].astype(np.float64) for k in sub]
     for snr in snrs:
-        tel.flux[snr] = _flux_for(psys, images, clean[sub], tel.slope_variance / snr**2, gain, rng)
+        tel.flux[snr] = _flux_for(psys, sub_images, clean[sub], tel.slope_variance / snr**2, gain, rng)
     for snr in snrs:
         tel.noisy[snr] = np.empty_like(clean)
     for k in tqdm(range(T), desc="SH telemetry (photon noise)", disable=not progress, leave=False):
-        image = psys.sh_image(phase[k])
+        image = images[k].astype(np.float64)
         for snr in snrs:
             tel.noisy[snr][k] = _noisy_slopes(psys, image, tel.flux[snr], gain, rng)
     for snr in snrs:
