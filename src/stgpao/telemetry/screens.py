@@ -61,8 +61,9 @@ __all__ = ["layer_translation", "PeriodicScreen", "NodeRemainder", "band_taper",
 #: finufft's upsampling factor (1.25: a smaller fine grid, and faster here than 2 at the same precision).
 UPSAMPLING = 1.25
 #: Bytes per Fourier mode a screen needs while it is drawn and evaluated: the complex
-#: coefficients (16), the mode variances and normal draws (24), finufft's upsampled complex grid (25).
-BYTES_PER_MODE = 16 + 24 + int(math.ceil(16 * UPSAMPLING**2))
+#: coefficients (16), the mode variances, normal draws and their temporaries (48),
+#: finufft's upsampled complex grid (25); 1.4 GB peak measured for 11 M modes and 40 M points.
+BYTES_PER_MODE = 16 + 48 + int(math.ceil(16 * UPSAMPLING**2))
 
 
 def layer_translation(layer: Layer, times: ArrayLike) -> NDArray[np.float64]:

@@ -101,6 +101,9 @@ def simulate_phase(
     atm = system.atmosphere
     pixel = (grid.h if spacing is None else check_positive("spacing", spacing)) / oversample
     times = np.asarray(times, dtype=np.float64)
+    if len(rngs) < len(atm.layers):
+        raise ValueError(f"rngs must hold one generator per layer ({len(atm.layers)}), got {len(rngs)}")
+    chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
     plan = []
     for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
         s = layer_translation(layer, times)
@@ -108,7 +111,8 @@ def simulate_phase(
         half = system.telescope.diameter / 2
         lo, hi = np.minimum(xy.min(0), -half), np.maximum(xy.max(0), half)
         size = screen_size(lo + s.min(0), hi + s.max(0), L0, margin)
-        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0]
+        # the screen, the phase array and one call's points (coordinates, angles, complex values)
+        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0] + 64 * chunk * xy.shape[0]
         if need > max_memory_gb * 2**30:
             raise ValueError(
                 f"layer {l}'s screen needs about {need / 2**30:.1f} GB ({size[0]:.0f} m x {size[1]:.0f} m at "
@@ -117,7 +121,6 @@ def simulate_phase(
             )
         plan.append((s, size, L0, w))
     phase = np.zeros((times.size, xy.shape[0]))
-    chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
     n_calls = sum(math.ceil(times.size / chunk) for _ in plan)
     with tqdm(total=n_calls, desc="screens", unit="call", disable=not progress, leave=False) as bar:
         for (s, size, L0, w), rng in zip(plan, rngs):
