@@ -60,9 +60,9 @@ def settings(quick: bool = False) -> dict[str, Any]:
         "detector_binning": 2,  # 6 × 6 detector pixels of 0.67 λ/d per lenslet
         "wfs_model": "stencil",  # the model that matches the physical sensor (with the on-turbulence gain)
         "wfs_noise": "photon",
-        "alt_wfs_model": "lit",  # reported beside it: right about an ideal lenslet, not about this centroid
+        "alt_wfs_model": None if quick else "lit",  # beside it: right about an ideal lenslet, not this centroid
         "dither_amplitude": 0.05,  # λ_wfs/d
-        "dither_every": 10 if quick else 5,
+        "dither_every": 20 if quick else 5,
         "detector_designs": [] if quick else [  # besides the main design (12 pupil pixels per lenslet each)
             {"spot_sampling": 2.0, "detector_binning": 1},
             {"spot_sampling": 4.0, "detector_binning": 2},
@@ -183,8 +183,8 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     # the model gain, in the units of the flat-calibrated slopes (raw / interaction-matrix gain)
     turb_gain = dither["gain"] / cal.gain
     sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=turb_gain, **model_kw)
-    sys_alt = paper_system(S=cfg["S"], snr=100.0, wfs_model=cfg["alt_wfs_model"], wfs_noise=cfg["wfs_noise"],
-                           wfs_gain=turb_gain)
+    sys_alt = None if cfg["alt_wfs_model"] is None else paper_system(
+        S=cfg["S"], snr=100.0, wfs_model=cfg["alt_wfs_model"], wfs_noise=cfg["wfs_noise"], wfs_gain=turb_gain)
     t0 = tick("turbulence", t0)
 
     # ------------------------------------------------------------- telemetry
@@ -246,7 +246,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
         nv = tel.noise_variance[snr]  # measured mean noise variance; the photon model spreads it over the slopes
         specs = paper_predictors(sys_turb, nv, p, float(d))  # the sensor model with the on-turbulence gain
         specs_flat = paper_predictors(sysm, nv, p, float(d))  # the same with the flat-wavefront gain only
-        specs_alt = paper_predictors(sys_alt, nv, p, float(d))  # the other slope model, on-turbulence gain
+        specs_alt = {} if sys_alt is None else paper_predictors(sys_alt, nv, p, float(d))  # the other slope model
         specs_by_snr[snr] = specs_flat  # closed loop: pseudo-open-loop slopes carry the calibrated (flat) gain
         w = sys_turb.wfs().noise_weights
         lin_slopes = turb_gain * tel.model + np.sqrt(nv * w) * lin_rng.standard_normal(tel.model.shape)
@@ -255,7 +255,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
             vmap, per = dm_residual_variance(spec, tel.noisy[snr], truth, fit, frames, d)
             lmap, _ = dm_residual_variance(spec, lin_slopes, truth, fit, frames, d)
             fmap, _ = dm_residual_variance(specs_flat[name], tel.noisy[snr], truth, fit, frames, d)
-            smap, _ = dm_residual_variance(specs_alt[name], tel.noisy[snr], truth, fit, frames, d)
+            smap = None if not specs_alt else dm_residual_variance(specs_alt[name], tel.noisy[snr], truth, fit, frames, d)[0]
             meas, pred, tru = float(vmap.mean()), float(spec.predicted_map.mean()), float(spec.truth_map.mean())
             half = len(per) // 2
             res[name] = {
@@ -273,7 +273,8 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
                 "linear_sensor_ratio_to_true_atmosphere": float(lmap.mean()) / tru,
                 "flat_gain_ratio": float(fmap.mean()) / float(specs_flat[name].predicted_map.mean()),
                 "flat_gain_ratio_to_true_atmosphere": float(fmap.mean()) / float(specs_flat[name].truth_map.mean()),
-                "alt_model_ratio_to_true_atmosphere": float(smap.mean()) / float(specs_alt[name].truth_map.mean()),
+                "alt_model_ratio_to_true_atmosphere": (
+                    float("nan") if smap is None else float(smap.mean()) / float(specs_alt[name].truth_map.mean())),
                 "measured_rad2": meas,
                 "predicted_rad2": pred,
             }
