@@ -169,6 +169,22 @@ def test_fit_auto_separates_a_slow_and_a_fast_layer():
     assert abs(res.noise_variance / tel.truth["noise_variance"] - 1) < 0.3
 
 
+def test_fit_closed_loop_through_pseudo_open_loop_slopes():
+    """An integrator (gain 0.5, delay 2) on the same atmosphere and noise: the fit of the pseudo-open-loop
+    slopes is the fit of the open-loop slopes, and finds the wind."""
+    cfg = _config([(1.0, 10.0, 40.0)])
+    closed = simulate_telemetry(cfg, 600, seed=5, loop="closed", gain=0.5, delay=2, progress=False)
+    opened = simulate_telemetry(cfg, 600, seed=5, loop="open", progress=False)
+    assert closed.loop == "closed" and np.abs(closed.slopes - opened.slopes).max() > 0.1 * np.abs(opened.slopes).max()
+    rc = fit_telemetry(closed, layers=1, progress=False)
+    ro = fit_telemetry(opened, layers=1, progress=False)
+    (lc,), (lo,) = rc.layers, ro.layers
+    assert lc.speed_ms == pytest.approx(lo.speed_ms, rel=1e-5) and lc.direction_deg == pytest.approx(lo.direction_deg, abs=1e-3)
+    assert rc.r0_m == pytest.approx(ro.r0_m, rel=1e-5)
+    assert rc.noise_variance == pytest.approx(ro.noise_variance, rel=1e-3)
+    assert abs(lc.speed_ms - 10.0) < 1.0 and abs((lc.direction_deg - 40.0 + 180) % 360 - 180) < 5.0
+
+
 def test_fit_refuses_bad_input(one_layer):
     cfg, tel = one_layer
     nan = Telemetry(slopes=np.full_like(tel.slopes, np.nan), dt=tel.dt, config=tel.config)
