@@ -49,6 +49,13 @@ extrapolation).  Every lit stencil is exact for tilt and blind to piston; on
 the vertex grids (``S = 1``, ``"2+1"``) the interior lit stencil equals the
 plain one, because their nodes already lie on the lenslet edges.
 
+Which model to use: ``"lit"`` is right about an ideal lenslet (a sensor that
+averages the exact gradient over the lit area; at S/N 100 the phase below the
+node spacing still shows on large apertures), ``"stencil"`` is pessimistic
+about it.  On a physical centre-of-gravity sensor (spot truncation, pixels)
+the stencil with the gain measured on the turbulence matches the measured
+error, and ``"lit"`` is too optimistic (docs/VALIDATION.md).
+
 Gain: the model slope is ``gain ×`` the average gradient (the sensor's optical
 gain; 1 for an ideal sensor); every stencil carries the factor.
 
@@ -137,7 +144,7 @@ def _lit_gradient_weights(
         Lenslets where a cell was moved onto the lenslet's own nodes.
     """
     L, n_q = lit.shape[0], lit.shape[1]
-    F, s, h = grid.footprint, grid.stride, grid.h
+    F, h = grid.footprint, grid.h
     d = grid.telescope.pitch
     u = (np.arange(n_q) + 0.5) / n_q * d  # sub-point offset from the lenslet corner (m)
     # lattice coordinate of a sub-point: node k sits at corner(origin) + (k − origin + node_offset) h
@@ -168,7 +175,6 @@ def _lit_gradient_weights(
             gy = (1 if dy else -1) * bx / h
             parts.append((lens, ky + dy, kx + dx, norm * gx, norm * gy))
     cat = lambda i: np.concatenate([np.ravel(p[i]) for p in parts])  # noqa: E731
-    del s
     return cat(0), cat(1), cat(2), cat(3), cat(4), moved
 
 

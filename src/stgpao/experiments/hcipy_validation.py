@@ -242,6 +242,10 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     open_loop: dict[str, dict] = {}
     specs_by_snr: dict[float, dict] = {}
     maps: dict[str, Any] = {}
+    # diagnostic (needs the true phase): the edge lenslets' slope variance the sensor model leaves unexplained,
+    # per slope, noise-free; added as white noise on the edge slopes it sizes the edge-lenslet departure
+    edge_slopes = ~rows_int
+    model_error_var = np.mean((tel.clean - sys_turb.wfs().slopes(tel.phase_nodes)) ** 2, axis=0) * edge_slopes
     for snr in SNRS:
         nv = tel.noise_variance[snr]  # measured mean noise variance; the photon model spreads it over the slopes
         specs = paper_predictors(sys_turb, nv, p, float(d))  # the sensor model with the on-turbulence gain
@@ -249,6 +253,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
         specs_alt = {} if sys_alt is None else paper_predictors(sys_alt, nv, p, float(d))  # the other slope model
         specs_by_snr[snr] = specs_flat  # closed loop: pseudo-open-loop slopes carry the calibrated (flat) gain
         w = sys_turb.wfs().noise_weights
+        specs_edge = paper_predictors(sys_turb, nv * w + model_error_var, p, float(d))
         lin_slopes = turb_gain * tel.model + np.sqrt(nv * w) * lin_rng.standard_normal(tel.model.shape)
         res: dict[str, dict] = {}
         for name, spec in specs.items():
@@ -256,6 +261,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
             lmap, _ = dm_residual_variance(spec, lin_slopes, truth, fit, frames, d)
             fmap, _ = dm_residual_variance(specs_flat[name], tel.noisy[snr], truth, fit, frames, d)
             smap = None if not specs_alt else dm_residual_variance(specs_alt[name], tel.noisy[snr], truth, fit, frames, d)[0]
+            emap, _ = dm_residual_variance(specs_edge[name], tel.noisy[snr], truth, fit, frames, d)
             meas, pred, tru = float(vmap.mean()), float(spec.predicted_map.mean()), float(spec.truth_map.mean())
             half = len(per) // 2
             res[name] = {
@@ -273,6 +279,8 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
                 "linear_sensor_ratio_to_true_atmosphere": float(lmap.mean()) / tru,
                 "flat_gain_ratio": float(fmap.mean()) / float(specs_flat[name].predicted_map.mean()),
                 "flat_gain_ratio_to_true_atmosphere": float(fmap.mean()) / float(specs_flat[name].truth_map.mean()),
+                "edge_model_error_noise_ratio_to_true_atmosphere": float(emap.mean()) / float(
+                    specs_edge[name].truth_map.mean()),
                 "alt_model_ratio_to_true_atmosphere": (
                     float("nan") if smap is None else float(smap.mean()) / float(specs_alt[name].truth_map.mean())),
                 "measured_rad2": meas,
@@ -526,8 +534,9 @@ def markdown_tables(results: dict) -> str:
         ]
     lines.append("")
     lines += ["| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | ratio to true atmosphere | "
-              "flat gain, ratio | lit model, ratio | linear sensor ratio | interior nodes ratio | halves |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "flat gain, ratio | lit model, ratio | edge model error as noise, ratio | linear sensor ratio | "
+              "interior nodes ratio | halves |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for snr, res in results["open_loop_by_snr"].items():
         for m in NAMES:
             r = res[m]
@@ -535,6 +544,7 @@ def markdown_tables(results: dict) -> str:
                 f"| {LABELS[m]} | {snr} | {r['measured_nm']:.1f} | {r['predicted_nm']:.1f} | {r['ratio']:.2f} | "
                 f"{r['ratio_to_true_atmosphere']:.2f} | {r.get('flat_gain_ratio_to_true_atmosphere', float('nan')):.2f} | "
                 f"{r.get('alt_model_ratio_to_true_atmosphere', float('nan')):.2f} | "
+                f"{r.get('edge_model_error_noise_ratio_to_true_atmosphere', float('nan')):.2f} | "
                 f"{r.get('linear_sensor_ratio_to_true_atmosphere', r['linear_sensor_ratio']):.2f} | "
                 f"{r['ratio_interior_nodes']:.2f} | {r['ratio_first_half']:.2f} / {r['ratio_second_half']:.2f} |"
             )
