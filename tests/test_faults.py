@@ -534,3 +534,85 @@ def test_cli_other_error_classes_are_one_line(tmp_path, capsys, monkeypatch, exc
     assert got == rc and len(err.strip().splitlines()) == 1 and text in err and "Traceback" not in err
     with pytest.raises(type(exc)):
         main(["--debug", "run", str(_tiny(tmp_path)), "--out", str(tmp_path / "o")])
+
+
+# ------------------------------------------------------------------ L0 -> inf through the predictors
+def _tiny_system(L0: float) -> AOSystem:
+    layers = (_layer(cn2=0.7, speed=8.3, direction=31.0), _layer(cn2=0.3, speed=17.0, direction=200.0))
+    return AOSystem(telescope=Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4), atmosphere=_atm(L0=L0, layers=layers),
+                    S=4, snr=100.0, n_angles=8)
+
+
+@pytest.fixture(scope="module")
+def l0_sweep():
+    out = {}
+    for L0 in (20.0, 1e4, 1e6, 1e8, math.inf):
+        p = _tiny_system(L0).predictor("ff", lags=2, delay=2.0)
+        out[L0] = (p.prior_covariance_dm, p.posterior_variance_dm)
+    return out
+
+
+@pytest.mark.parametrize("L0", [1e4, 1e6, 1e8, math.inf], ids=["ok-L0-1e4", "ok-L0-1e6", "ok-L0-1e8", "ok-L0-inf"])
+def test_ok_dm_prior_stays_positive_semidefinite_as_L0_grows(l0_sweep, L0):
+    C, var = l0_sweep[L0]
+    w = np.linalg.eigvalsh(C)
+    assert w.min() >= -1e-9 * w.max(), (w.min(), w.max())
+    assert np.all(np.isfinite(var)) and np.all(var > 0)
+
+
+def test_ok_predictions_converge_smoothly_to_the_kolmogorov_limit(l0_sweep):
+    kol = l0_sweep[math.inf][1]
+    dev = [np.max(np.abs(l0_sweep[L0][1] / kol - 1)) for L0 in (1e4, 1e6, 1e8)]
+    assert dev[0] > dev[1] > dev[2] and dev[2] < 0.01
+    # the von Karman correction of the piston-free statistics falls as L0^(-1/3): 100^(1/3) = 4.6 per step
+    for a, b in zip(dev, dev[1:]):
+        assert 3.0 < a / b < 6.5, dev
+    # and the outer scale matters at 20 m: the 20 m posterior is not the Kolmogorov one
+    assert np.max(np.abs(l0_sweep[20.0][1] / kol - 1)) > 5 * dev[0]
+
+
+def test_msg_predictor_is_immutable():
+    p = _tiny_system(20.0).predictor("ff", lags=2, delay=2.0)
+    before = p.posterior_variance_dm.copy()
+    for name, value in (("delay", 3.0), ("noise_variance", 1.0), ("lags", (0, 1, 2))):
+        with pytest.raises(AttributeError, match=f"Predictor.{name} cannot be changed"):
+            setattr(p, name, value)
+    np.testing.assert_array_equal(p.posterior_variance_dm, before)
+    # a new predictor at another delay predicts worse (further ahead), as it should
+    q = _tiny_system(20.0).predictor("ff", lags=2, delay=3.0)
+    assert np.mean(q.posterior_variance_dm) > np.mean(before)
+
+
+def test_ok_predict_accepts_a_batch_and_keeps_its_reconstructor(rng, monkeypatch):
+    p = _tiny_system(20.0).predictor("ff", lags=2, delay=2.0)
+    W = rng.standard_normal((7, p.n_data))
+    R = p.reconstructor_dm()
+    calls = []
+    solve = p.factor.solve_upper
+    monkeypatch.setattr(p.factor, "solve_upper", lambda b: calls.append(1) or solve(b))
+    batch = p.predict(W)
+    np.testing.assert_allclose(batch, W @ R.T, rtol=1e-12, atol=1e-12 * np.abs(W @ R.T).max())
+    np.testing.assert_allclose(p.predict(W[3]), batch[3], rtol=1e-12)
+    assert len(calls) == 1  # solved once, then reused
+    with pytest.raises(ValueError, match="finite"):
+        p.predict(np.full(p.n_data, np.nan))
+    with pytest.raises(ValueError, match="2pM"):
+        p.predict(W[:, :-1])
+
+
+def test_msg_predictor_delay_extreme():
+    with pytest.raises(ValueError, match="delay"):
+        _tiny_system(20.0).predictor("ff", lags=2, delay=1e300)
+    with pytest.raises(ValueError, match="delay"):
+        _tiny_system(20.0).predictor("waff", lags=2, delay=1e300)
+
+
+@pytest.mark.parametrize("snr", [1e200, 1e-300, "100"], ids=["msg-predictor-snr-huge", "msg-predictor-snr-tiny", "msg-predictor-snr-str"])
+def test_msg_predictor_snr_extremes(snr):
+    from stgpao.posterior import Predictor
+    from stgpao.wfs import ShackHartmann
+    from stgpao.kernels import FrozenFlowKernel
+
+    tel = Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4)
+    with pytest.raises(ValueError, match="snr"):
+        Predictor(ShackHartmann(tel, 4), FrozenFlowKernel.from_atmosphere(paper_atmosphere()), lags=2, snr=snr)

@@ -61,7 +61,8 @@ def test_node_products_equal_dense(tiny_telescope, two_layer_atm, rng):
     t = CovarianceTables(wfs, k)
     X = rng.normal(size=(wfs.grid.n_nodes, 5))
     xy = wfs.grid.xy
-    C = k(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 3e-3)
+    # the tables hold the kernel less its point variance k(0, 0) (a constant piston-free products remove)
+    C = k(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 3e-3) - k.variance
     np.testing.assert_allclose(t.node_products(3e-3, X), C @ X, rtol=1e-9, atol=1e-9 * np.abs(C @ X).max())
 
 

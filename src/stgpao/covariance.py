@@ -40,7 +40,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.special import gamma, kv
 
-from .atmosphere import VK_COVARIANCE_CONSTANT
+from .atmosphere import KOLMOGOROV_CONSTANT, VK_COVARIANCE_CONSTANT, structure_function
 from .checks import check_nonnegative
 from .kernels import FrozenFlowKernel, Kernel, ScaledKernel, SumKernel
 from .wfs import ShackHartmann
@@ -94,14 +94,49 @@ class _VonKarmanShape:
 _SHAPES: dict[float, _VonKarmanShape] = {}
 
 
-def _von_karman_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
-    """:func:`stgpao.atmosphere.von_karman_covariance` through :class:`_VonKarmanShape`."""
-    x = (2 * np.pi / L0) * np.abs(r)
+#: Beyond ``x = 2πr/L0 = 700`` the shape ``x^(5/6) K_(5/6)(x) < 1e-300``: zero, not tabulated.
+_X_NEGLIGIBLE = 700.0
+#: Below ``x = 0.3`` the relative form ``c(r) − c(0)`` comes from the structure-function series.
+_X_SERIES = 0.3
+
+
+def _shape(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x^(5/6) K_(5/6)(x)`` through the cached :class:`_VonKarmanShape` (``x < _X_NEGLIGIBLE``)."""
     s_need = float(np.cbrt(x.max())) if x.size else 0.0
     s_max = max(1.0, np.ceil(s_need * 4.0 + 1e-9) / 4.0)  # quarter steps: few cached shapes
     if s_max not in _SHAPES:
         _SHAPES[s_max] = _VonKarmanShape(s_max)
-    return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _SHAPES[s_max](x)
+    return _SHAPES[s_max](x)
+
+
+def _von_karman_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
+    """:func:`stgpao.atmosphere.von_karman_covariance` through :class:`_VonKarmanShape`."""
+    x = (2 * np.pi / L0) * np.abs(r)
+    out = np.zeros(x.shape)
+    far = x >= _X_NEGLIGIBLE  # e.g. a huge delay: nothing to tabulate, the covariance is 0
+    out[~far] = _shape(x[~far])
+    return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * out
+
+
+def _von_karman_relative_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
+    """``c(r) − c(0) = −D(r)/2`` in rad², fast and without cancellation against ``c(0) ∝ (L0/r0)^(5/3)``.
+
+    The structure-function series (:func:`stgpao.atmosphere.structure_function`)
+    where ``x = 2πr/L0 < 0.3``, the tabulated shape above (where
+    ``f(0) − f(x)`` is not small), ``−c(0)`` beyond ``x = 700``; Kolmogorov's
+    ``−3.44 (r/r0)^(5/3)`` for ``L0 = inf``.
+    """
+    r = np.abs(r)
+    if L0 == np.inf:
+        return -0.5 * KOLMOGOROV_CONSTANT * (r / r0) ** (5 / 3)
+    x = (2 * np.pi / L0) * r
+    scale = VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3)
+    out = np.full(x.shape, -scale * _XK_AT_ZERO)
+    small = x < _X_SERIES
+    mid = ~small & (x < _X_NEGLIGIBLE)
+    out[small] = -0.5 * structure_function(r[small], r0, L0)
+    out[mid] = scale * (_shape(x[mid]) - _XK_AT_ZERO)
+    return out
 
 
 def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np.float64]:
@@ -123,6 +158,27 @@ def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np
             out += w * _von_karman_fast(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
         return out
     return kernel.lattice(h, half, tau)
+
+
+def _fast_relative_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np.float64]:
+    """``kernel.relative_lattice(h, half, tau)`` (the kernel less ``k(0, 0)``), frozen-flow layers fast.
+
+    Frozen-flow layers go through :func:`_von_karman_relative_fast`; other
+    kernels (and the radially symmetric zero lag) use their own
+    ``relative_lattice``.
+    """
+    if type(kernel) is SumKernel:
+        return sum(_fast_relative_lattice(p, h, half, tau) for p in kernel.parts)  # type: ignore[return-value]
+    if type(kernel) is ScaledKernel:
+        return kernel.scale * _fast_relative_lattice(kernel.base, h, half, tau)
+    if type(kernel) is FrozenFlowKernel and not (tau == 0.0 and np.all(kernel.L0s == kernel.L0s[0])):
+        v = np.arange(-half, half + 1) * h
+        dx, dy = np.meshgrid(v, v, indexing="xy")
+        out = np.zeros(dx.shape)
+        for w, L0, vel in zip(kernel.weights, kernel.L0s, kernel.velocities):
+            out += w * _von_karman_relative_fast(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
+        return out
+    return kernel.relative_lattice(h, half, tau)
 
 
 class CovarianceTables:
@@ -156,7 +212,15 @@ class CovarianceTables:
 
     # ------------------------------------------------------------------ lattices
     def kernel_table(self, tau: float) -> NDArray[np.float64]:
-        """``K_τ`` on the node lattice, ``(2E+1, 2E+1)`` indexed ``[E + dy, E + dx]``."""
+        """``K_τ − k(0, 0)`` on the node lattice, ``(2E+1, 2E+1)`` indexed ``[E + dy, E + dx]``.
+
+        The kernel less its point variance (:meth:`stgpao.kernels.Kernel.relative`):
+        every quantity built from these tables is piston-free (slopes, the
+        piston-projected phase, DM space), hence unchanged by a constant, and
+        leaving ``c(0) ∝ (L0/r0)^(5/3)`` out avoids the cancellation that made
+        the DM-space prior indefinite for ``L0 ≳ 1e5 m``; ``L0 = inf``
+        (Kolmogorov) is then finite too.
+        """
         if self.kernel.static:
             tau = 0.0
         k = _key(tau)
@@ -164,7 +228,7 @@ class CovarianceTables:
             if k < 0 and _key(-tau) in self._k:
                 self._k[k] = self._k[_key(-tau)][::-1, ::-1]
             else:
-                self._k[k] = _fast_lattice(self.kernel, self.grid.h, self.half, float(tau))
+                self._k[k] = _fast_relative_lattice(self.kernel, self.grid.h, self.half, float(tau))
         return self._k[k]
 
     def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:
@@ -480,9 +544,11 @@ class CovarianceTables:
         return sfft.rfft2(K[E - w : E + w + 1, E - w : E + w + 1], s=self._fft_shape(), workers=-1)
 
     def node_products(self, tau: float, columns: NDArray[np.float64] | sp.spmatrix, chunk: int = 64) -> NDArray[np.float64]:
-        """``C_τ @ columns`` with ``C_τ[i, j] = k(y_i − y_j, tau)`` over the grid nodes.
+        """``C_τ @ columns`` with ``C_τ[i, j] = k(y_i − y_j, tau) − k(0, 0)`` over the grid nodes.
 
-        ``columns`` is ``(n_nodes, k)`` (dense or sparse); returns ``(n_nodes, k)``.
+        The kernel less its point variance, as in :meth:`kernel_table`: a
+        constant that every piston-free product removes.  ``columns`` is
+        ``(n_nodes, k)`` (dense or sparse); returns ``(n_nodes, k)``.
         Computed as FFT convolutions of the lattice table with the column images.
         """
         return self.node_products_many([tau], columns, chunk=chunk)[0]

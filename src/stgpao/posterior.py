@@ -33,7 +33,7 @@ from .dm import DeformableMirror, DMFit
 from .kernels import Kernel
 from .linalg import CholeskyFactor, factorize
 from .projection import DMProjection
-from .checks import check_finite, check_nonnegative, check_positive
+from .checks import check_finite, check_nonnegative, check_positive, check_range
 from .wfs import ShackHartmann
 
 __all__ = ["Predictor", "parse_lags"]
@@ -67,8 +67,22 @@ def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
     return tuple(clean)
 
 
+#: The parameters a Predictor's factorization and cached results depend on: fixed after construction.
+_DEFINING = frozenset({"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "fit_op", "tables",
+                       "phase_space"})
+#: Largest delay accepted, in frames (the prediction horizon).
+MAX_DELAY_FRAMES = 1000.0
+#: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
+#: (or the data covariance is singular to working precision).
+SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
+
+
 class Predictor:
     """Minimum-variance predictor of the frame ``delay`` frames after the latest one.
+
+    A predictor is immutable: its factorization and every cached result
+    depend on its parameters, so setting one (``p.delay = 3``) raises
+    ``AttributeError``; build a new predictor instead.
 
     Parameters
     ----------
@@ -118,6 +132,8 @@ class Predictor:
         self.kernel = kernel
         self.lags = parse_lags(lags)
         self.delay = check_nonnegative("delay", delay)
+        if self.delay > MAX_DELAY_FRAMES:
+            raise ValueError(f"delay must be between 0 and {MAX_DELAY_FRAMES:g} frames, got {delay!r}")
         self.dt = check_positive("dt", dt)
         if tables is not None and (tables.wfs is not wfs or tables.kernel is not kernel):
             raise ValueError("tables must have been built for the same wfs and kernel")
@@ -125,7 +141,8 @@ class Predictor:
         if noise_variance is None:
             if snr is None:
                 raise ValueError("give noise_variance (rad²/m²) or snr (> 0)")
-            noise_variance = self.tables.slope_variance() / check_positive("snr", snr) ** 2
+            snr = check_range("snr", snr, *SNR_RANGE, why="noise variance = mean slope variance / snr²")
+            noise_variance = self.tables.slope_variance() / snr**2
         if np.ndim(noise_variance) == 0:
             self.noise_variance: float | NDArray[np.float64] = check_positive("noise_variance", noise_variance)
         else:
@@ -138,6 +155,15 @@ class Predictor:
             phase_space = wfs.grid.n_nodes * n_data <= PHASE_SPACE_LIMIT
         self.phase_space = bool(phase_space)
         self._fitted = False
+        self._initialised = True
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in _DEFINING and self.__dict__.get("_initialised", False):
+            raise AttributeError(
+                f"Predictor.{name} cannot be changed: the factorization and every cached result depend on it; "
+                f"build a new Predictor (e.g. AOSystem.predictor(prior, lags=..., delay=...))"
+            )
+        object.__setattr__(self, name, value)
 
     # --------------------------------------------------------------- geometry
     @property
@@ -245,13 +271,23 @@ class Predictor:
         """``tr`` of the DM-space posterior covariance over the grid nodes (rad²)."""
         return float(np.sum(self.posterior_variance_dm))
 
+    @cached_property
+    def _predict_reconstructor(self) -> NDArray[np.float64]:
+        return self.reconstructor_dm()
+
     def predict(self, slopes: NDArray) -> NDArray[np.float64]:
-        """Posterior-mean DM coefficients from stacked slopes ``(..., 2pM)``."""
+        """Posterior-mean DM coefficients (rad) from stacked slopes (rad/m).
+
+        ``slopes`` is one stacked frame ``(2pM,)`` or a batch ``(n, 2pM)``
+        (any leading axes); the float64 reconstructor is computed on the
+        first call and kept, so each call is one matrix product.
+        """
         slopes = np.asarray(slopes, dtype=float)
-        if slopes.shape[-1] != self.n_data:
+        if slopes.ndim == 0 or slopes.shape[-1] != self.n_data:
             raise ValueError(f"slopes must have {self.n_data} entries on the last axis (2pM), got {slopes.shape}")
-        R = self.reconstructor_dm()
-        return slopes @ R.T
+        if not np.all(np.isfinite(slopes)):
+            raise ValueError("slopes must be finite numbers; got NaN or inf (a dropped frame? mask it out first)")
+        return slopes @ self._predict_reconstructor.T
 
     # ---------------------------------------------------------- phase space
     def _require_phase(self) -> None:

@@ -12,7 +12,7 @@ from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMFit
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
-from .posterior import Predictor, parse_lags
+from .posterior import SNR_RANGE, Predictor, parse_lags
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import WFS_MODELS, WFS_NOISE, ShackHartmann
@@ -21,10 +21,6 @@ __all__ = ["AOSystem", "PRIORS", "paper_system"]
 
 #: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
 PRIORS = ("ff", "waff", "sgp", "mix")
-
-#: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
-#: (or the data covariance is singular to working precision).
-SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
 
 
 @dataclass
