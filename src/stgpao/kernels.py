@@ -299,32 +299,32 @@ class FrozenFlowKernel(Kernel):
         idx = _layer_indices(atm, layers)
         return cls(atm.r0, atm.outer_scales[idx], atm.weights[idx], atm.velocities[idx])
 
-    def __call__(self, dx, dy, tau=0.0):
+    def _layer_sum(self, radial, dx, dy, tau) -> NDArray[np.float64]:
+        """``Σ_l w_l radial(|δ + τ v_l|, r0, L0_l)`` for a radial von Kármán form."""
         dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
         out = np.zeros(dx.shape)
         for w, L0, v in zip(self.weights, self.L0s, self.velocities):
-            out += w * von_karman_covariance(np.hypot(dx + tau * v[0], dy + tau * v[1]), self.r0, L0)
+            out += w * radial(np.hypot(dx + tau * v[0], dy + tau * v[1]), self.r0, L0)
         return out
+
+    def _layer_lattice(self, radial, h, half, tau) -> NDArray[np.float64]:
+        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
+            w = float(self.weights.sum())
+            return _radial_lattice(lambda r: w * radial(r, self.r0, self.L0s[0]), h, half)
+        dx, dy = _lattice_offsets(h, half)
+        return self._layer_sum(radial, dx, dy, tau)
+
+    def __call__(self, dx, dy, tau=0.0):
+        return self._layer_sum(von_karman_covariance, dx, dy, tau)
 
     def lattice(self, h, half, tau):
-        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
-            w = float(self.weights.sum())
-            return _radial_lattice(lambda r: w * von_karman_covariance(r, self.r0, self.L0s[0]), h, half)
-        return super().lattice(h, half, tau)
+        return self._layer_lattice(von_karman_covariance, h, half, tau)
 
     def relative(self, dx, dy, tau=0.0):
-        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
-        out = np.zeros(dx.shape)
-        for w, L0, v in zip(self.weights, self.L0s, self.velocities):
-            out += w * _vk_relative(np.hypot(dx + tau * v[0], dy + tau * v[1]), self.r0, L0)
-        return out
+        return self._layer_sum(_vk_relative, dx, dy, tau)
 
     def relative_lattice(self, h, half, tau):
-        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
-            w = float(self.weights.sum())
-            return _radial_lattice(lambda r: w * _vk_relative(r, self.r0, self.L0s[0]), h, half)
-        dx, dy = _lattice_offsets(h, half)
-        return self.relative(dx, dy, tau)
+        return self._layer_lattice(_vk_relative, h, half, tau)
 
     def to_dict(self):
         return {
