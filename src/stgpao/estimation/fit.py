@@ -362,6 +362,21 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
     return out
 
 
+#: Speed factors of the two halves of a split layer (same direction): a velocity group that has merged a
+#: slower and a faster layer is split into one slower and one faster than it.
+_SPLIT_FACTORS = ((0.55, 1.3), (0.8, 1.6), (0.3, 1.1))
+
+
+def _split_trials(vel: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+    """Trial velocity sets with one fitted layer replaced by two along its direction (``_SPLIT_FACTORS``)."""
+    out = []
+    for j in range(len(vel)):
+        rest = np.delete(vel, j, axis=0)
+        for lo, hi in _SPLIT_FACTORS:
+            out.append(np.vstack([rest, lo * vel[j], hi * vel[j]]))
+    return out
+
+
 @dataclass
 class _Solution:
     vel: NDArray[np.float64]
@@ -374,8 +389,9 @@ def _greedy_step(prob: _Problem, measured, counts, vel, a, L0: float, fit_L0: bo
                  max_nfev: int) -> _Solution:
     """Add one layer at the best residual-peak candidate, then refit all layers."""
     best = None
-    for c in _candidates(prob, measured, vel, a, L0, counts, pitch, dt):
-        trial = np.vstack([vel, c])
+    trials = [np.vstack([vel, c]) for c in _candidates(prob, measured, vel, a, L0, counts, pitch, dt)]
+    trials += _split_trials(vel)
+    for trial in trials:
         cst = prob.cost(trial, L0)
         if best is None or cst < best[0]:
             best = (cst, trial)
@@ -409,9 +425,13 @@ _HELDOUT_MIN_NOISE = 1e-4
 _HELDOUT_PAST = 2
 
 
-def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                   split: int, dt: float) -> float:
-    """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
+def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
+                       start: int, dt: float) -> NDArray[np.float64]:
+    """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
+
+    The prediction is ``E[s(t + 2) | s(t), s(t − 1)]`` under the fitted frozen-flow layers and noise; frames whose
+    window holds a dropout are skipped.
+    """
     from scipy.linalg import cho_factor, cho_solve
 
     from ..covariance import CovarianceTables
@@ -430,14 +450,72 @@ def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, sl
     R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
     ok = ~np.isnan(slopes).any(axis=1)
     T = slopes.shape[0]
-    t = np.arange(max(split, _HELDOUT_PAST - 1), T - _HELDOUT_DELAY)
+    t = np.arange(max(start, _HELDOUT_PAST - 1), T - _HELDOUT_DELAY)
     good = ok[t + _HELDOUT_DELAY] & np.all([ok[t - l] for l in range(_HELDOUT_PAST)], axis=0)
     t = t[good]
     if t.size == 0:
-        return math.inf
+        return np.zeros((0, n))
     W = np.concatenate([slopes[t - l] for l in range(_HELDOUT_PAST)], axis=1)
-    err = slopes[t + _HELDOUT_DELAY] - W @ R.T
-    return float(np.mean(err**2))
+    return slopes[t + _HELDOUT_DELAY] - W @ R.T
+
+
+def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
+                   split: int, dt: float) -> float:
+    """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
+    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
+    return float(np.mean(err**2)) if err.size else math.inf
+
+
+#: Layers slower than this many pitches per predictor horizon keep their table velocity in the refinement.
+_SLOW_PITCHES = 0.05
+#: Iterations of the prediction-error refinement of the velocities (each costs 2K + 1 predictor builds).
+_PREDICTION_NFEV = 5
+
+
+def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise_variance: float,
+                       slopes: NDArray[np.float64], dt: float) -> _Solution:
+    """Refine the velocities on the slope-prediction error of the fitted frames (amplitudes from the tables).
+
+    The table fit's velocities are biased where the sampling error of a few seconds of tables is correlated
+    (weak or merged layers, low S/N); the mean squared error of the FF-GP prediction of frame ``t + 2`` from
+    ``t, t − 1`` over the same frames measures what the fit is for.  For each trial velocity set the layer
+    amplitudes (Cn², r0) stay those of the table fit (non-negative least squares at those velocities).
+    The velocities are adjusted on the first half of the frames and kept only where they also lower the
+    prediction error of the second half, and keep every layer.
+    """
+    half = slopes.shape[0] // 2
+    # layers that move less than _SLOW_PITCHES of a pitch over the predictor's horizon keep the table velocity:
+    # the prediction barely sees their motion, the long lags of the tables do
+    horizon = (_HELDOUT_DELAY + _HELDOUT_PAST - 1) * dt
+    free = np.hypot(sol.vel[:, 0], sol.vel[:, 1]) * horizon >= _SLOW_PITCHES * wfs.telescope.pitch
+    if not free.any():
+        return sol
+
+    def full_vel(x):
+        v = sol.vel.copy()
+        v[free] = x.reshape(-1, 2)
+        return v
+
+    def fun(x, part=slice(0, half), start=0):
+        v = full_vel(x)
+        a, _, _ = prob.solve(v, sol.L0)
+        if not np.any(a > 0):
+            return np.full(slopes.shape[1], 1e6)
+        err = _prediction_errors(wfs, _Solution(v, a, sol.L0, 0.0), noise_variance, slopes[part], start, dt)
+        return err.ravel() / math.sqrt(max(err.size, 1))
+
+    x0 = np.clip(sol.vel[free].ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED)
+    res = least_squares(fun, x0, method="trf", bounds=(-MAX_SPEED, MAX_SPEED), x_scale=1.0, diff_step=1e-3,
+                        max_nfev=_PREDICTION_NFEV, xtol=1e-3, ftol=1e-6)
+    v = full_vel(res.x)
+    a, r, _ = prob.solve(v, sol.L0)
+    check = slice(max(half - _HELDOUT_PAST - _HELDOUT_DELAY, 0), None)
+    before = float(np.sum(fun(x0, check, _HELDOUT_PAST + _HELDOUT_DELAY) ** 2))
+    after = float(np.sum(fun(res.x, check, _HELDOUT_PAST + _HELDOUT_DELAY) ** 2))
+    if not after < before or not np.all(a > 0):
+        # no held-out gain, or it merged layers the tables and the choice of K keep apart: keep the table fit
+        return sol
+    return _Solution(v, a, sol.L0, float(np.sum(r**2)))
 
 
 # --------------------------------------------------------------------------- noise
@@ -500,6 +578,7 @@ def fit_slopes(
     config: dict[str, Any] | None = None,
     progress: bool = True,
     max_displacement: int | None = 15,
+    refine_prediction: bool = True,
 ) -> FitResult:
     """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters."""
     t0 = time.perf_counter()
@@ -619,6 +698,12 @@ def fit_slopes(
     best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
     turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
     sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
+    if refine_prediction:
+        best = _refine_prediction(full, wfs, best, sigma2, slopes, dt)
+        keep = best.a > 0
+        best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
+        turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
+        sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
     r0, frac, vel = _summarise(best)
     # block jackknife
     jk = []
