@@ -20,7 +20,8 @@ Method (see ``docs/telemetry-fit.md``):
    of a new layer is read off the peak of the ``xx + yy`` residual map at
    one of the lags (``v = −Δ_peak d / τ``, the pattern moving toward ``−v``),
    the candidate that lowers the residual most is kept, then all layers are
-   refitted.
+   refitted.  Each fitted layer is also tried split into two along its
+   direction (a merged slower + faster group).
 5. ``layers="auto"``: the greedy sequence is fitted on the first half of the
    frames; for each ``K`` the FF-GP built from that fit predicts, in
    slope space, frame ``t + 2`` from frames ``t, t − 1`` of the second half,
@@ -29,6 +30,10 @@ Method (see ``docs/telemetry-fit.md``):
    and needs no count of effective samples as BIC would — the table entries
    are strongly correlated).  The sequence stops two steps past the best;
    ``K`` is then refitted on all frames.
+   The velocities of that fit are refined on the FF-GP slope-prediction
+   error (first half of the frames; kept only if the second half improves;
+   slow layers keep the table velocity), the amplitudes staying the table
+   fit's (:func:`_refine_prediction`).
 6. Noise: the temporal structure function at zero displacement,
    ``d(τ) = E(0, 0) − E(0, τ) = σ² + D_turb(τ)`` for ``τ = 1, 2, 3`` frames,
    fitted as ``σ² + β D_model(τ)`` with the fitted turbulence's shape
