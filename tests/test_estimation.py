@@ -231,6 +231,18 @@ def test_cli_fit_and_evaluate_write_their_files(one_layer, tmp_path, capsys):
     assert abs(t["measured_rad2"] / t["predicted_rad2"] - 1) < 0.25
     assert ev["ff"]["measured_rad2"] < ev["sgp"]["measured_rad2"]
     assert ev["ff"]["measured_rad2"] / t["measured_rad2"] < 1.15
+    # each output folder belongs to one run: a manifest lists the files; a rerun needs --overwrite
+    from stgpao.files import read_manifest
+
+    for folder, names in (("fit", {"fit.json", "fitted.toml", "fit.h5", "fit_maps.png", "fit_layers.png"}),
+                          ("ev", {"evaluate.json"})):
+        man = read_manifest(tmp_path / folder)
+        assert man["status"] == "complete" and {f["path"] for f in man["files"]} == names
+    capsys.readouterr()
+    fit_again = ["fit", str(path), "--out", str(tmp_path / "fit"), "--layers", "1", "--frames", ":400", "--no-progress"]
+    assert main(fit_again) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert main([*fit_again, "--overwrite"]) == 0
 
 
 def test_cli_fit_bad_files_exit_2_without_output(tmp_path, capsys):

@@ -150,7 +150,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     layers = args.layers if args.layers == "auto" else _layers_arg(args.layers)
     res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
-                  progress=not args.no_progress, per_slope_noise=args.per_slope_noise)
+                  progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,
+                  command=" ".join(["stgpao", *args.argv]))
     print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
     print(f"  r0 {res.r0_m:.4f} ± {res.r0_sigma_m:.4f} m, L0 {res.L0_m:g} m, noise {res.noise_variance:.4g} rad^2/m^2")
     for l in res.layers:
@@ -171,7 +172,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .estimation.report import parse_frames
     from .experiments.evaluate import run_evaluate
 
-    res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress)
+    res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress,
+                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]))
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
@@ -268,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="hold a parameter fixed (default L0=20; 'none' fits L0 too)")
     ft.add_argument("--frames", metavar="A:B", help="use frames A..B-1 only (either side may be empty)")
     ft.add_argument("--per-slope-noise", action="store_true", help="also estimate a noise variance per slope")
+    ft.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ft.add_argument("--no-progress", action="store_true")
     ft.set_defaults(func=_cmd_fit)
 
@@ -276,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--config", required=True, help="TOML configuration whose predictors to apply (e.g. a fitted.toml)")
     ev.add_argument("--out", required=True, help="output folder: evaluate.json")
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
+    ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
     return p

@@ -152,11 +152,21 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
 
 
 def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
-            frames: slice | None = None, progress: bool = True, per_slope_noise: bool = False) -> FitResult:
-    """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``."""
+            frames: slice | None = None, progress: bool = True, per_slope_noise: bool = False,
+            overwrite: bool = False, command: str = "stgpao fit") -> FitResult:
+    """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
+
+    The folder is owned by this run (:func:`stgpao.files.run_folder`: a manifest
+    written first and last, another run's folder refused unless ``overwrite``);
+    it is touched only once the fit has succeeded, so a bad input writes nothing.
+    """
+    from ..files import run_folder
     from ..telemetry import read_telemetry
 
     tel = read_telemetry(path)
     res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, progress=progress, per_slope_noise=per_slope_noise)
-    write_fit(res, out, truth=tel.truth)
+    record = {"telemetry": str(path), "layers": layers, "fix": fix or {}, "frames": str(frames),
+              "per_slope_noise": per_slope_noise}
+    with run_folder(out, record, overwrite=overwrite, command=command):
+        write_fit(res, out, truth=tel.truth)
     return res

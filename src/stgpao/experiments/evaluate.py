@@ -122,8 +122,12 @@ def evaluate_predictors(
 
 
 def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: slice | None = None,
-                 progress: bool = True) -> dict[str, Any]:
-    """``stgpao evaluate``: write ``evaluate.json`` into ``out`` and return its content."""
+                 progress: bool = True, overwrite: bool = False, command: str = "stgpao evaluate") -> dict[str, Any]:
+    """``stgpao evaluate``: write ``evaluate.json`` into ``out`` and return its content.
+
+    ``out`` is owned by this run (:func:`stgpao.files.run_folder`) and touched
+    only once the evaluation has succeeded.
+    """
     from ..config import load_config, model_settings, build_system
     from ..telemetry import pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
 
@@ -160,7 +164,10 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     }
     from ..files import software_version
 
+    from ..files import run_folder
+
     record["version"] = software_version()
-    write_json(Path(out) / "evaluate.json", record)
+    with run_folder(out, record["settings"], overwrite=overwrite, command=command):
+        write_json(Path(out) / "evaluate.json", record)
     record["config_priors"] = record_cfg
     return record
