@@ -139,46 +139,28 @@ def _von_karman_relative_fast(r: NDArray[np.float64], r0: float, L0: float) -> N
     return out
 
 
-def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np.float64]:
-    """``kernel.lattice(h, half, tau)``, with frozen-flow layers through the tabulated von Kármán shape.
+def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float, relative: bool = False) -> NDArray[np.float64]:
+    """``kernel.lattice(h, half, tau)`` (or ``relative_lattice``: the kernel less ``k(0, 0)``), frozen-flow layers fast.
 
-    Other kernels (and the radially symmetric zero lag) use their own
-    ``lattice``.  Same sums in the same order as
-    :meth:`FrozenFlowKernel.__call__`; differences are at the 1e-14 level.
+    Frozen-flow layers go through the tabulated von Kármán shape
+    (:func:`_von_karman_fast`, or :func:`_von_karman_relative_fast` for the
+    relative form); other kernels (and the radially symmetric zero lag) use
+    their own ``lattice`` / ``relative_lattice``.  Same sums in the same order
+    as :class:`FrozenFlowKernel`; differences are at the 1e-14 level.
     """
     if type(kernel) is SumKernel:
-        return sum(_fast_lattice(p, h, half, tau) for p in kernel.parts)  # type: ignore[return-value]
+        return sum(_fast_lattice(p, h, half, tau, relative) for p in kernel.parts)  # type: ignore[return-value]
     if type(kernel) is ScaledKernel:
-        return kernel.scale * _fast_lattice(kernel.base, h, half, tau)
+        return kernel.scale * _fast_lattice(kernel.base, h, half, tau, relative)
     if type(kernel) is FrozenFlowKernel and not (tau == 0.0 and np.all(kernel.L0s == kernel.L0s[0])):
+        radial = _von_karman_relative_fast if relative else _von_karman_fast
         v = np.arange(-half, half + 1) * h
         dx, dy = np.meshgrid(v, v, indexing="xy")
         out = np.zeros(dx.shape)
         for w, L0, vel in zip(kernel.weights, kernel.L0s, kernel.velocities):
-            out += w * _von_karman_fast(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
+            out += w * radial(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
         return out
-    return kernel.lattice(h, half, tau)
-
-
-def _fast_relative_lattice(kernel: Kernel, h: float, half: int, tau: float) -> NDArray[np.float64]:
-    """``kernel.relative_lattice(h, half, tau)`` (the kernel less ``k(0, 0)``), frozen-flow layers fast.
-
-    Frozen-flow layers go through :func:`_von_karman_relative_fast`; other
-    kernels (and the radially symmetric zero lag) use their own
-    ``relative_lattice``.
-    """
-    if type(kernel) is SumKernel:
-        return sum(_fast_relative_lattice(p, h, half, tau) for p in kernel.parts)  # type: ignore[return-value]
-    if type(kernel) is ScaledKernel:
-        return kernel.scale * _fast_relative_lattice(kernel.base, h, half, tau)
-    if type(kernel) is FrozenFlowKernel and not (tau == 0.0 and np.all(kernel.L0s == kernel.L0s[0])):
-        v = np.arange(-half, half + 1) * h
-        dx, dy = np.meshgrid(v, v, indexing="xy")
-        out = np.zeros(dx.shape)
-        for w, L0, vel in zip(kernel.weights, kernel.L0s, kernel.velocities):
-            out += w * _von_karman_relative_fast(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
-        return out
-    return kernel.relative_lattice(h, half, tau)
+    return kernel.relative_lattice(h, half, tau) if relative else kernel.lattice(h, half, tau)
 
 
 class CovarianceTables:
@@ -228,7 +210,7 @@ class CovarianceTables:
             if k < 0 and _key(-tau) in self._k:
                 self._k[k] = self._k[_key(-tau)][::-1, ::-1]
             else:
-                self._k[k] = _fast_relative_lattice(self.kernel, self.grid.h, self.half, float(tau))
+                self._k[k] = _fast_lattice(self.kernel, self.grid.h, self.half, float(tau), relative=True)
         return self._k[k]
 
     def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:

@@ -448,26 +448,23 @@ class WindAveragedKernel(Kernel):
                 out += ws * c(r, self.r0, self.L0)
         return self.weight * out / self.n_angles
 
-    def __call__(self, dx, dy, tau=0.0):
+    def _evaluate(self, dx, dy, tau, relative: bool) -> NDArray[np.float64]:
         dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
         rho = np.hypot(dx, dy)
         out = np.empty(rho.shape)
         for t in np.unique(tau):
             sel = tau == t
-            out[sel] = self.radial(rho[sel], float(t))
+            out[sel] = self.radial(rho[sel], float(t), relative=relative)
         return out
+
+    def __call__(self, dx, dy, tau=0.0):
+        return self._evaluate(dx, dy, tau, relative=False)
 
     def lattice(self, h, half, tau):
         return _radial_lattice(lambda r: self.radial(r, float(tau)), h, half)
 
     def relative(self, dx, dy, tau=0.0):
-        dx, dy, tau = np.broadcast_arrays(np.asarray(dx, float), np.asarray(dy, float), np.asarray(tau, float))
-        rho = np.hypot(dx, dy)
-        out = np.empty(rho.shape)
-        for t in np.unique(tau):
-            sel = tau == t
-            out[sel] = self.radial(rho[sel], float(t), relative=True)
-        return out
+        return self._evaluate(dx, dy, tau, relative=True)
 
     def relative_lattice(self, h, half, tau):
         return _radial_lattice(lambda r: self.radial(r, float(tau), relative=True), h, half)
