@@ -69,8 +69,8 @@ def test_paper_atmosphere_preset():
     assert atm.weights.sum() == pytest.approx(1.0)
     v = np.array([8.5, 6.55, 6.6, 6.7, 22, 9.5, 5.6])
     c = np.array([0.672, 0.051, 0.028, 0.106, 0.08, 0.052, 0.01])
-    assert atm.effective_wind_speed == pytest.approx(np.sum(v * c) / c.sum())
-    assert atm.tau0 == pytest.approx(6.88 ** (-0.6) * 0.15 / atm.effective_wind_speed)
+    assert atm.mean_wind_speed == pytest.approx(np.sum(v * c) / c.sum())
+    assert atm.wind_speed_53 == pytest.approx((np.sum(v ** (5 / 3) * c) / c.sum()) ** 0.6)
     assert atm.r0_at(550e-9) == pytest.approx(0.168, abs=5e-4)  # the paper's "16.8 cm"
     # velocity convention: direction 90° is +y
     lay = Layer(cn2=1, speed=10, direction=90)
@@ -105,3 +105,19 @@ def test_nan_wind_is_refused(field):
 def test_atmosphere_needs_layers():
     with pytest.raises(ValueError, match="layers"):
         Atmosphere(r0=0.15, L0=20, layers=())
+
+
+def test_tau0_is_where_the_frozen_flow_temporal_structure_function_reaches_one_radian_squared():
+    """Kolmogorov frozen flow: D(τ) = Σ w_l 6.88 (|v_l| τ / r0)^(5/3), so D(τ0) = 1 rad² with the 5/3-moment speed."""
+    from stgpao.atmosphere import Atmosphere, Layer
+    from stgpao.kernels import FrozenFlowKernel
+
+    atm = Atmosphere(
+        r0=0.15, L0=math.inf,
+        layers=(Layer(cn2=0.7, speed=8.0, direction=30.0), Layer(cn2=0.3, speed=25.0, direction=200.0)),
+    )
+    k = FrozenFlowKernel.from_atmosphere(atm)
+    structure = -2 * float(k.relative(0.0, 0.0, atm.tau0))  # 2 (k(0, 0) − k(0, τ0)) at one point
+    assert structure == pytest.approx(1.0, rel=1e-3)  # 6.88 against the exact 6.8839
+    assert atm.mean_wind_speed == pytest.approx(0.7 * 8 + 0.3 * 25)
+    assert atm.wind_speed_53 > atm.mean_wind_speed  # a power mean of order 5/3 exceeds the linear mean

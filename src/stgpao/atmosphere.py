@@ -266,14 +266,27 @@ class Atmosphere:
         return np.array([self.L0 if lay.L0 is None else lay.L0 for lay in self.layers])
 
     @property
-    def effective_wind_speed(self) -> float:
-        """Cn²-weighted mean of the wind speeds ``Σ ρ_l |v_l|`` in m/s (the WAFF-GP speed is another reading: docs/method.md)."""
+    def mean_wind_speed(self) -> float:
+        """Cn²-weighted linear mean of the wind speeds ``Σ ρ_l |v_l|`` in m/s.
+
+        Not the WAFF-GP speed, which by default is the magnitude of the
+        Cn²-weighted mean velocity vector (see :func:`stgpao.kernels.waff_speed`).
+        """
         return float(np.sum(self.weights * np.array([lay.speed for lay in self.layers])))
 
     @property
+    def wind_speed_53(self) -> float:
+        """The 5/3-moment wind speed ``(Σ ρ_l |v_l|^(5/3))^(3/5)`` in m/s, which sets the coherence time."""
+        return float(np.sum(self.weights * np.array([lay.speed for lay in self.layers]) ** (5 / 3)) ** (3 / 5))
+
+    @property
     def tau0(self) -> float:
-        """Coherence time ``τ0 = 6.88^(-3/5) r0 / |v_avg|`` in seconds (paper eq. for τ0)."""
-        v = self.effective_wind_speed
+        """Coherence time ``τ0 = 6.88^(-3/5) r0 / v̄`` (≈ 0.314 r0 / v̄) in seconds, at the r0 wavelength.
+
+        ``v̄`` is the standard 5/3-moment speed :attr:`wind_speed_53` (Roddier
+        1981).  The paper writes the same formula with its ``|v_avg|``.
+        """
+        v = self.wind_speed_53
         if v == 0:
             return math.inf
         return 6.88 ** (-3 / 5) * self.r0 / v

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -315,6 +316,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     shows the traceback instead.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
+    # The command line only writes figures to files: a non-interactive backend unless the user chose one.
+    os.environ.setdefault("MPLBACKEND", "Agg")
     args = build_parser().parse_args(argv)
     args.argv = argv
     try:

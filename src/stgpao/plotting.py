@@ -4,14 +4,11 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from numpy.typing import NDArray
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-
-from .geometry import PhaseGrid  # noqa: E402
+from .geometry import PhaseGrid
 
 __all__ = ["map_panels", "LABELS"]
 

@@ -58,9 +58,6 @@ def _truth_layers(truth: dict[str, Any] | None) -> list[dict[str, float]]:
 
 
 def _maps_figure(res: FitResult, n_rows: int):
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     L = min(n_rows, len(res.lags))
@@ -85,9 +82,6 @@ def _maps_figure(res: FitResult, n_rows: int):
 
 
 def _layers_figure(res: FitResult, truth: list[dict[str, float]]):
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 5.5))

@@ -625,9 +625,6 @@ def _crossover(rows: list[dict], kind: str, level: float, at_zero: float, key: s
 
 # ------------------------------------------------------------------ figures
 def _figures(out, psys, cal, lin, open_loop, model_error, cl, cl_runs, halo, maps, sysm) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names: list[str] = []
