@@ -569,6 +569,121 @@ def _angle(v: NDArray[np.float64]) -> float:
     return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
 
 
+def _jackknife(model, emp, crop, best, fit_L0: bool, noise_scale: float, blocks: int, bar) -> list[tuple]:
+    """Leave-one-block-out refits from ``best``: ``(r0 scale, Cn² fractions, velocities, L0, σ²)`` per block."""
+    jk = []
+    for b in range(blocks):
+        sel = np.ones(blocks, dtype=bool)
+        sel[b] = False
+        pb = _Problem(model, crop(emp.tables(sel)), crop(emp.counts(sel)), 0.25 * float(emp.counts(sel).max()))
+        vb, L0b = _refine(pb, best.vel, best.L0, fit_L0, _GREEDY_NFEV)
+        ab, _, _ = pb.solve(vb, L0b)
+        tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
+        nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
+        tot = float(np.maximum(ab, 0).sum())
+        jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
+        if bar is not None:
+            bar.update(1)
+    return jk
+
+
+def _jackknife_sigma(vals, blocks: int) -> float:
+    """Block-jackknife 1-σ: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``."""
+    vals = np.asarray(vals, dtype=float)
+    return float(math.sqrt((blocks - 1) / blocks * np.sum((vals - vals.mean()) ** 2)))
+
+
+def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, split: int, k_max: int, L0: float,
+                        fit_L0: bool, noise_scale: float, selection: list, bar) -> tuple[list, list[float]]:
+    """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors.
+
+    Appends one record per K to ``selection``; stops two steps past the best.
+    """
+    pitch = wfs.telescope.pitch
+    half_emp = empirical_tables(slopes[:split], wfs.telescope, lag_list, dt, blocks=1, use=use)
+    train_meas, train_counts = crop(half_emp.tables()), crop(half_emp.counts())
+    train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
+    scores: list[float] = []
+    sols: list[_Solution] = []
+    vel0, a0, L0k = np.zeros((0, 2)), np.zeros(0), L0
+    for K in range(1, k_max + 1):
+        sol = _greedy_step(train, train_meas, train_counts, vel0, a0, L0k, fit_L0, pitch, dt, _GREEDY_NFEV)
+        vel0, a0, L0k = sol.vel, sol.a, sol.L0
+        sols.append(sol)
+        turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
+        nv = noise_scale * _noise(train_meas, turb, half_emp.lags)
+        scores.append(_heldout_error(wfs, sol, nv, slopes, split, dt))
+        r0k, fr, _ = _summarise(sol)
+        selection.append({
+            "K": K, "heldout_prediction_error_rad2_per_m2": scores[-1], "train_table_residual": sol.cost, "r0_m": r0k,
+            "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": _angle(v)}
+                       for f, v in zip(fr, sol.vel)],
+        })
+        if bar is not None:
+            bar.update(2)
+        if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
+            break  # two steps past the best: stop
+    return sols, scores
+
+
+def _fitted_layers(frac, vel, jk: list[tuple], blocks: int) -> list["FittedLayer"]:
+    """The fitted layers, strongest first, with their block-jackknife 1-σ."""
+    out_layers = []
+    for l in range(len(frac)):
+        spd = float(np.hypot(*vel[l]))
+        ang = _angle(vel[l])
+        out_layers.append(FittedLayer(
+            cn2_fraction=float(frac[l]),
+            speed_ms=spd,
+            direction_deg=ang,
+            cn2_fraction_sigma=_jackknife_sigma([j[1][l] for j in jk], blocks),
+            speed_sigma_ms=_jackknife_sigma([np.hypot(*j[2][l]) for j in jk], blocks),
+            direction_sigma_deg=_jackknife_sigma(
+                (np.asarray([_angle(j[2][l]) for j in jk]) - ang + 180.0) % 360.0 - 180.0, blocks
+            ),
+        ))
+    out_layers.sort(key=lambda x: -x.cn2_fraction)
+    return out_layers
+
+
+def _fit_settings(fix, layers, max_layers, blocks, lags, T: int, pitch: float, dt: float):
+    """Checked fit settings: ``(fix, fit_L0, L0, k_max, blocks, lags)``; a clear ``ValueError`` otherwise."""
+    fix = dict({"L0": 20.0} if fix is None else fix)
+    for k in fix:
+        if k not in _FIXABLE:
+            raise ValueError(f"fix accepts only {list(_FIXABLE)} (e.g. fix={{'L0': 20.0}}), got {k!r}")
+    if "L0" in fix and not (isinstance(fix["L0"], (int, float)) and math.isfinite(fix["L0"]) and fix["L0"] > 0):
+        raise ValueError(f"fix['L0'] must be an outer scale > 0 in metres, got {fix['L0']!r}")
+    fit_L0 = "L0" not in fix
+    L0 = float(fix.get("L0", 20.0))
+    if isinstance(layers, str):
+        if layers != "auto":
+            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
+        k_max = int(max_layers)
+    else:
+        if isinstance(layers, bool) or int(layers) != layers or layers < 1:
+            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
+        k_max = int(layers)
+    blocks = int(blocks)
+    if blocks < 2:
+        raise ValueError(f"blocks (independent time blocks for the uncertainties) must be >= 2, got {blocks}")
+    if lags is None:
+        if T < 64:
+            raise ValueError(f"the fit needs at least 64 frames of telemetry (lags up to 16 frames), got {T}")
+        lag_list = default_lags(T, pitch, dt)
+    else:
+        lag_list = sorted({int(l) for l in lags})
+        if any(l < 0 for l in lag_list):
+            raise ValueError(f"lags must be frame lags >= 0, got {list(lags)!r}")
+        if not {0, 1, 2, 3} <= set(lag_list):
+            raise ValueError("lags must include 0, 1, 2 and 3 (the noise estimate needs them)")
+        if T < 4 * max(lag_list):
+            raise ValueError(f"the longest lag ({max(lag_list)} frames) needs at least {4 * max(lag_list)} frames of telemetry, got {T}")
+    if T < blocks * 8:
+        raise ValueError(f"{T} frames are too few for {blocks} time blocks")
+    return fix, fit_L0, L0, k_max, blocks, lag_list
+
+
 def fit_slopes(
     slopes: NDArray[np.float64],
     wfs: ShackHartmann,
@@ -593,41 +708,9 @@ def fit_slopes(
     ok = ~np.isnan(slopes).any(axis=1)
     if not ok.any():
         raise ValueError("the telemetry holds no valid frame: every frame is a dropout (NaN)")
-    fix = dict({"L0": 20.0} if fix is None else fix)
-    for k in fix:
-        if k not in _FIXABLE:
-            raise ValueError(f"fix accepts only {list(_FIXABLE)} (e.g. fix={{'L0': 20.0}}), got {k!r}")
-    if "L0" in fix and not (isinstance(fix["L0"], (int, float)) and math.isfinite(fix["L0"]) and fix["L0"] > 0):
-        raise ValueError(f"fix['L0'] must be an outer scale > 0 in metres, got {fix['L0']!r}")
-    fit_L0 = "L0" not in fix
-    L0 = float(fix.get("L0", 20.0))
-    if isinstance(layers, str):
-        if layers != "auto":
-            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
-        k_max = int(max_layers)
-    else:
-        if isinstance(layers, bool) or int(layers) != layers or layers < 1:
-            raise ValueError(f"layers must be 'auto' or a number of layers >= 1, got {layers!r}")
-        k_max = int(layers)
     T = slopes.shape[0]
-    blocks = int(blocks)
-    if blocks < 2:
-        raise ValueError(f"blocks (independent time blocks for the uncertainties) must be >= 2, got {blocks}")
     pitch = wfs.telescope.pitch
-    if lags is None:
-        if T < 64:
-            raise ValueError(f"the fit needs at least 64 frames of telemetry (lags up to 16 frames), got {T}")
-        lag_list = default_lags(T, pitch, dt)
-    else:
-        lag_list = sorted({int(l) for l in lags})
-        if any(l < 0 for l in lag_list):
-            raise ValueError(f"lags must be frame lags >= 0, got {list(lags)!r}")
-        if not {0, 1, 2, 3} <= set(lag_list):
-            raise ValueError("lags must include 0, 1, 2 and 3 (the noise estimate needs them)")
-        if T < 4 * max(lag_list):
-            raise ValueError(f"the longest lag ({max(lag_list)} frames) needs at least {4 * max(lag_list)} frames of telemetry, got {T}")
-    if T < blocks * 8:
-        raise ValueError(f"{T} frames are too few for {blocks} time blocks")
+    fix, fit_L0, L0, k_max, blocks, lag_list = _fit_settings(fix, layers, max_layers, blocks, lags, T, pitch, dt)
     # only lenslets with the sensor's stationary stencil enter the tables (edge lenslets of the lit model
     # have their own); the noise weights of those lenslets convert their σ² to the mean over all slopes
     use = np.ones(wfs.n_lenslets, dtype=bool)
@@ -653,29 +736,8 @@ def fit_slopes(
     selection: list[dict[str, Any]] = []
     if layers == "auto":
         split = T // 2
-        half_emp = empirical_tables(slopes[:split], wfs.telescope, lag_list, dt, blocks=1, use=use)
-        train_meas, train_counts = crop(half_emp.tables()), crop(half_emp.counts())
-        train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
-        scores: list[float] = []
-        sols: list[_Solution] = []
-        vel0, a0, L0k = np.zeros((0, 2)), np.zeros(0), L0
-        for K in range(1, k_max + 1):
-            sol = _greedy_step(train, train_meas, train_counts, vel0, a0, L0k, fit_L0, pitch, dt, _GREEDY_NFEV)
-            vel0, a0, L0k = sol.vel, sol.a, sol.L0
-            sols.append(sol)
-            turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
-            nv = noise_scale * _noise(train_meas, turb, emp.lags)
-            scores.append(_heldout_error(wfs, sol, nv, slopes, split, dt))
-            r0k, fr, _ = _summarise(sol)
-            selection.append({
-                "K": K, "heldout_prediction_error_rad2_per_m2": scores[-1], "train_table_residual": sol.cost, "r0_m": r0k,
-                "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": _angle(v)}
-                           for f, v in zip(fr, sol.vel)],
-            })
-            if bar is not None:
-                bar.update(2)
-            if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
-                break  # two steps past the best: stop
+        sols, scores = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
+                                           noise_scale, selection, bar)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
         criterion = (
@@ -710,46 +772,14 @@ def fit_slopes(
         turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
         sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
     r0, frac, vel = _summarise(best)
-    # block jackknife
-    jk = []
-    for b in range(blocks):
-        sel = np.ones(blocks, dtype=bool)
-        sel[b] = False
-        pb = _Problem(model, crop(emp.tables(sel)), crop(emp.counts(sel)), 0.25 * float(emp.counts(sel).max()))
-        vb, L0b = _refine(pb, best.vel, best.L0, fit_L0, _GREEDY_NFEV)
-        ab, _, _ = pb.solve(vb, L0b)
-        sb = _Solution(vb, ab, L0b, 0.0)
-        tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
-        nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
-        tot = float(np.maximum(ab, 0).sum())
-        jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
-        if bar is not None:
-            bar.update(1)
+    jk = _jackknife(model, emp, crop, best, fit_L0, noise_scale, blocks, bar)
     if bar is not None:
         bar.close()
-    f = (blocks - 1) / blocks
 
     def jsig(vals) -> float:
-        vals = np.asarray(vals, dtype=float)
-        return float(math.sqrt(f * np.sum((vals - vals.mean()) ** 2)))
+        return _jackknife_sigma(vals, blocks)
 
-    def jsig_angle(vals_deg, centre) -> float:
-        d = (np.asarray(vals_deg) - centre + 180.0) % 360.0 - 180.0
-        return jsig(d)
-
-    out_layers = []
-    for l in range(len(frac)):
-        spd = float(np.hypot(*vel[l]))
-        ang = _angle(vel[l])
-        out_layers.append(FittedLayer(
-            cn2_fraction=float(frac[l]),
-            speed_ms=spd,
-            direction_deg=ang,
-            cn2_fraction_sigma=jsig([j[1][l] for j in jk]),
-            speed_sigma_ms=jsig([np.hypot(*j[2][l]) for j in jk]),
-            direction_sigma_deg=jsig_angle([_angle(j[2][l]) for j in jk], ang),
-        ))
-    out_layers.sort(key=lambda x: -x.cn2_fraction)
+    out_layers = _fitted_layers(frac, vel, jk, blocks)
     noise_sigma = jsig([j[4] for j in jk])
     noise_note = "estimated"
     if sigma2 <= noise_sigma:
