@@ -421,6 +421,8 @@ def _greedy(prob: _Problem, measured, counts, k_max: int, L0: float, fit_L0: boo
 
 #: Function evaluations of a refit while layers are added (the final fit gets more).
 _GREEDY_NFEV = 8
+#: Iterations of the final table refit of the chosen layers.
+_FINAL_NFEV = 25
 #: Held-out errors closer than this (relative) to the best count as equal; the smallest such K wins.
 _HELDOUT_TOLERANCE = 1e-3
 #: Held-out criterion: predict frame t + 2 from frames t, t−1 (the FF-GP in slope space).
@@ -646,6 +648,16 @@ def _fitted_layers(frac, vel, jk: list[tuple], blocks: int) -> list["FittedLayer
     return out_layers
 
 
+def _model_tables_with_noise(full, best, measured, lags, noise: float) -> NDArray[np.float64]:
+    """The fitted model tables, with the white noise on the zero-lag, zero-displacement xx and yy entries."""
+    c = (measured.shape[-1] - 1) // 2
+    model_tab = full.full_model(best.vel, best.a, best.L0, measured)
+    i0 = int(np.nonzero(np.asarray(lags) == 0)[0][0])
+    model_tab[i0, 0, c, c] += noise
+    model_tab[i0, 3, c, c] += noise
+    return model_tab
+
+
 def _fit_settings(fix, layers, max_layers, blocks, lags, T: int, pitch: float, dt: float):
     """Checked fit settings: ``(fix, fit_L0, L0, k_max, blocks, lags)``; a clear ``ValueError`` otherwise."""
     fix = dict({"L0": 20.0} if fix is None else fix)
@@ -727,12 +739,9 @@ def fit_slopes(
     min_pairs = 0.25 * float(emp.counts().max())
     measured = crop(emp.tables())
     counts = crop(emp.counts())
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    from tqdm.auto import tqdm
 
-        bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + blocks, desc="stgpao fit", unit="step")
-    max_nfev = 25
+    bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + blocks, desc="stgpao fit", unit="step") if progress else None
     selection: list[dict[str, Any]] = []
     if layers == "auto":
         split = T // 2
@@ -746,7 +755,7 @@ def fit_slopes(
             f"over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
         )
         full = _Problem(model, measured, counts, min_pairs)
-        vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, max_nfev)
+        vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
         a, r, _ = full.solve(vel, L0f)
         best = _Solution(vel, a, L0f, float(np.sum(r**2)))
         if bar is not None:
@@ -754,7 +763,7 @@ def fit_slopes(
     else:
         full = _Problem(model, measured, counts, min_pairs)
         sols = _greedy(full, measured, counts, k_max, L0, fit_L0, pitch, dt, _GREEDY_NFEV, bar)
-        vel, L0f = _refine(full, sols[-1].vel, sols[-1].L0, fit_L0, max_nfev)
+        vel, L0f = _refine(full, sols[-1].vel, sols[-1].L0, fit_L0, _FINAL_NFEV)
         a, r, _ = full.solve(vel, L0f)
         best = _Solution(vel, a, L0f, float(np.sum(r**2)))
         criterion = f"fixed: K = {k_max} layers as requested"
@@ -775,30 +784,21 @@ def fit_slopes(
     jk = _jackknife(model, emp, crop, best, fit_L0, noise_scale, blocks, bar)
     if bar is not None:
         bar.close()
-
-    def jsig(vals) -> float:
-        return _jackknife_sigma(vals, blocks)
-
     out_layers = _fitted_layers(frac, vel, jk, blocks)
-    noise_sigma = jsig([j[4] for j in jk])
+    noise_sigma = _jackknife_sigma([j[4] for j in jk], blocks)
     noise_note = "estimated"
     if sigma2 <= noise_sigma:
         # not resolved: the white noise is below what these frames can separate from the turbulence's own
         # 1–3 frame decorrelation (typical at high S/N); report its 1-σ level as an upper estimate
         noise_note = f"not resolved (estimate {sigma2:.3g} <= its 1-sigma {noise_sigma:.3g}); the 1-sigma level is reported"
         sigma2 = max(noise_sigma, 1e-12)
-    W = measured.shape[-1]
-    c = (W - 1) // 2
-    model_tab = full.full_model(best.vel, best.a, best.L0, measured)
-    i0 = int(np.nonzero(emp.lags == 0)[0][0])
-    model_tab[i0, 0, c, c] += sigma2 / noise_scale
-    model_tab[i0, 3, c, c] += sigma2 / noise_scale
+    model_tab = _model_tables_with_noise(full, best, measured, emp.lags, sigma2 / noise_scale)
     return FitResult(
         layers=out_layers,
         r0_m=float(r0),
-        r0_sigma_m=jsig([j[0] for j in jk]),
+        r0_sigma_m=_jackknife_sigma([j[0] for j in jk], blocks),
         L0_m=float(best.L0),
-        L0_sigma_m=jsig([j[3] for j in jk]) if fit_L0 else math.nan,
+        L0_sigma_m=_jackknife_sigma([j[3] for j in jk], blocks) if fit_L0 else math.nan,
         noise_variance_rad2_per_m2=sigma2,
         noise_sigma_rad2_per_m2=noise_sigma,
         noise_note=noise_note,
