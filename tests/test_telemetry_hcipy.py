@@ -23,13 +23,13 @@ def test_physical_sensor_sees_the_same_turbulence_as_the_linear_one():
     lin = simulate_telemetry(cfg, 30, engine="stgpao", seed=1, progress=False)
     assert phys.loop == "open" and phys.slopes.shape == lin.slopes.shape
     assert phys.truth["wfs"]["sensor"] == "hcipy" and phys.truth["noise_variance"] > 0
-    # one seed, one atmosphere: the screens of the "stgpao" engine, seen here without its
-    # node-lattice remainder (the physical sensor sees the screens at its pupil pixels)
+    # one seed, one atmosphere: the screens of the "stgpao" engine (without the optional
+    # node-lattice remainder: the physical sensor sees the screens at its pupil pixels)
     system = build_system(cfg)
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(1).spawn(len(system.atmosphere.layers))]
     nodes = simulate_phase(system, np.arange(30) * system.atmosphere.dt, rngs, progress=False)
     np.testing.assert_allclose(phys.truth_dm, system.dm_fit().fit_phase(nodes), atol=1e-7)
-    assert np.std(lin.truth_dm - phys.truth_dm) < 0.15 * np.std(lin.truth_dm)  # the remainder, DM-fitted
+    assert np.std(lin.truth_dm - phys.truth_dm) < 0.15 * np.std(lin.truth_dm)  # at most the remainder, DM-fitted
     # centroids of the diffracted spots follow the model's average gradients of that turbulence
     assert np.corrcoef(phys.slopes.ravel(), lin.slopes.ravel())[0, 1] > 0.9
     # photon noise at the configured S/N: achieved within 20 %

@@ -224,8 +224,10 @@ class NodeRemainder:
     remainder has exactly the von Kármán covariance at every separation
     within a frame.  Each frame gets an independent draw: the remainder's
     frozen-flow correlation between frames (``c_rest(δ + τ v)``, at most its
-    variance, ~0.1 % of a slope's variance at h = 5 cm) is what the
-    simulation leaves out.  Aliases ``|n| ≤ n_alias`` are summed exactly,
+    variance, 0.1–0.2 % of a slope's variance at h = 5 cm) is what the
+    simulation leaves out, and makes a lag-0 excess that a noise estimate
+    reads as slope noise; ``simulate_telemetry`` therefore adds it only with
+    ``remainder=True``.  Aliases ``|n| ≤ n_alias`` are summed exactly,
     the rest as the integral of the Kolmogorov tail.
     """
 

@@ -162,7 +162,7 @@ def simulate_telemetry(
     progress: bool = True,
     oversample: float = 2.0,
     max_memory_gb: float = 4.0,
-    remainder: bool = True,
+    remainder: bool = False,
 ) -> Telemetry:
     """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
 
@@ -189,10 +189,14 @@ def simulate_telemetry(
         Screen pixel ``h / oversample``; refuse screens above this memory
         (:func:`simulate_phase`).
     remainder : bool
-        Add the power beyond the screens' band at the nodes, one independent
-        draw per frame (:class:`~stgpao.telemetry.screens.NodeRemainder`):
-        exact covariance within a frame, white in time.  ``False``: screens
-        only (frozen, band-limited: 0.15 % short in slope variance at h = 5 cm).
+        ``False`` (default): screens only, frozen at every scale, band-limited
+        (at ``oversample = 2`` and h = 5 cm about 0.1 % short in slope
+        variance, a deficit spread over all lags alike).  ``True``: add the
+        power beyond the screens' band at the nodes, one independent draw per
+        frame (:class:`~stgpao.telemetry.screens.NodeRemainder`): exact
+        covariance within a frame, but white in time, so the lag-0 covariance
+        exceeds the lagged ones by the remainder's slope variance (about 9 σ²
+        at S/N 100), which a noise estimate reads as slope noise.
 
     Returns
     -------
