@@ -226,3 +226,25 @@ def test_noise_has_the_configured_snr(noise):
     assert abs(np.mean(xi)) < 0.05
     if noise == "photon":
         assert per_slope.max() > 1.2 * per_slope.min()
+
+
+def test_default_telemetry_is_frozen_at_every_scale():
+    """One lenslet pitch per frame toward −x: each frame's slopes are the previous frame's one
+    lenslet over (no white-in-time sub-band part); the optional remainder breaks that."""
+    dt, pitch = 2e-3, 0.2
+    cfg = _small_system_cfg(dt=dt, layers=[{"cn2": 1.0, "speed": pitch / dt, "direction": 0.0}])
+    cfg["wfs"]["snr"] = 1e6  # noise ~1e-6 of the slopes
+    for remainder, bound in ((False, 1e-4), (True, None)):
+        tel = simulate_telemetry(cfg, 12, seed=4, progress=False, remainder=remainder)
+        telescope = system_from_telemetry(tel).telescope
+        li, N, M = telescope.lenslet_index, telescope.n_lenslets, tel.n_slopes // 2
+        img = np.full((12, 2, N, N), np.nan)
+        img[:, 0, li[:, 0], li[:, 1]] = tel.slopes[:, :M]
+        img[:, 1, li[:, 0], li[:, 1]] = tel.slopes[:, M:]
+        now, before = img[1:, :, :, :-1], img[:-1, :, :, 1:]  # ψ(x, t + dt) = ψ(x + v dt, t)
+        ok = np.isfinite(now) & np.isfinite(before)
+        err = np.abs(now - before)[ok].max() / np.nanstd(img)
+        if bound is not None:
+            assert ok.sum() > 100 and err < bound
+        else:
+            assert err > 1e-2
