@@ -52,7 +52,7 @@ def reconstructor(N: int, diameter: float, p: int, synthetic: bool) -> tuple[np.
     M2 = pred.wfs.n_slopes
     if synthetic:
         rng = np.random.default_rng(0)
-        R = rng.standard_normal((pred.fit_op.n_actuators, pred.n_data), dtype=np.float32)
+        R = rng.standard_normal((pred.dm_ls.n_actuators, pred.n_data), dtype=np.float32)
         return R, M2, {"synthetic": True, "build_s": 0.0}
     t0 = time.perf_counter()
     R = pred.reconstructor_dm(np.float32)

@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
 
     results = {
         "target": {"N": args.N, "S": args.S, "p": args.p, "delay": args.delay, "prior": "ff", "n_state": n_target,
-                   "n_nodes": target.wfs().grid.n_nodes, "n_data": pred.n_data, "n_actuators": pred.fit_op.n_actuators},
+                   "n_nodes": target.wfs().grid.n_nodes, "n_data": pred.n_data, "n_actuators": pred.dm_ls.n_actuators},
         "baseline_s": baseline_s,
         "baseline_extrapolated": extrapolated,
         "baseline_peak_gb": baseline_peak,

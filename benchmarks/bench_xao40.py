@@ -62,7 +62,7 @@ def run_stgpao(
         pred = system.predictor("ff", lags=p, delay=delay, phase_space=False)
         stages["setup_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        pred.fit()
+        pred.factorize()
         stages["fit_s"] = time.perf_counter() - t0  # tables, C_WW, Cholesky, B = GΠC_*W, Z = L⁻¹Bᵀ
         t0 = time.perf_counter()
         R = pred.reconstructor_dm(np.float32)
@@ -78,7 +78,7 @@ def run_stgpao(
         "n_data": pred.n_data,
         "n_nodes": pred.wfs.grid.n_nodes,
         "n_lenslets": pred.wfs.n_lenslets,
-        "n_actuators": pred.fit_op.n_actuators,
+        "n_actuators": pred.dm_ls.n_actuators,
         "R_shape": list(R.shape),
         "R_dtype": str(R.dtype),
         "c_ww_gb": pred.n_data**2 * 8 / 1e9,

@@ -53,7 +53,7 @@ def test_budget_terms_and_the_dropped_cross_term_equal_the_dense_ones(small_syst
     A = Ab[:, :n]
     Pi = np.eye(n) - 1.0 / n
     C00, Ct0 = C[:n, :n], C[n:, :n]
-    fit = hb.truth.fit_op
+    fit = hb.truth.dm_ls
     G = fit.project(np.eye(n))
     temporal = G @ Pi @ (2 * C00 - Ct0 - Ct0.T) @ Pi @ G.T
     scale = np.abs(G @ Pi @ C00 @ Pi @ G.T).max()  # the terms cancel from this size; FFT round-off ~1e-9 of it

@@ -104,7 +104,7 @@ def test_dither_gain_on_turbulence_is_below_the_flat_gain(quick_run):
 
 def test_binned_centroid_is_hcipys_centre_of_gravity():
     pytest.importorskip("hcipy")
-    from stgpao.hcipy.optics import PhysicalAO
+    from stgpao.endtoend.optics import PhysicalAO
     from stgpao.system import paper_system
 
     psys = PhysicalAO(paper_system(), 12, spot_sampling=3.0)
@@ -145,8 +145,8 @@ def test_model_gain_term_reproduces_the_hcipy_interaction_matrix(quick_run):
     g = res["calibration"]["gain"]
     cfg = res["config"]
     sysm = paper_system(S=4, wfs_model=cfg["wfs_model"], wfs_gain=g)
-    model = np.asarray((sysm.wfs().operator @ sysm.dm_fit().H).todense())
-    unit = np.asarray((paper_system(S=4, wfs_model=cfg["wfs_model"]).wfs().operator @ sysm.dm_fit().H).todense())
+    model = np.asarray((sysm.wfs().operator @ sysm.dm_least_squares().H).todense())
+    unit = np.asarray((paper_system(S=4, wfs_model=cfg["wfs_model"]).wfs().operator @ sysm.dm_least_squares().H).todense())
     np.testing.assert_allclose(model, g * unit, rtol=1e-12, atol=1e-12 * np.abs(unit).max())
     misfit = np.linalg.norm(D - model) / np.linalg.norm(model)
     assert misfit < 0.12 and misfit < np.linalg.norm(D - unit) / np.linalg.norm(unit)

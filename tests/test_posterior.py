@@ -20,14 +20,14 @@ from oracles import dense_error_covariance, dense_prior, prior_kernel, state_spa
 def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, S)
     k = prior_kernel(prior, two_layer_atm, n_angles=16)
-    pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20).fit()
+    pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20).factorize()
     C_post, R, C = state_space(pred)
     assert np.linalg.cond(C) < 1e10  # the oracle itself is trustworthy
     np.testing.assert_allclose(pred.posterior_variance_phase, np.diag(C_post), rtol=1e-8, atol=1e-8 * np.max(np.diag(C_post)))
     assert np.max(np.abs(pred.reconstructor_phase() - R)) <= 1e-8 * np.max(np.abs(R))
     np.testing.assert_allclose(pred.posterior_covariance_phase(), C_post, atol=1e-8 * np.max(np.diag(C_post)))
     # DM space: the fit of the phase-space quantities
-    G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
+    G = pred.dm_ls.project(np.eye(wfs.grid.n_nodes))
     np.testing.assert_allclose(pred.reconstructor_dm(), G @ R, rtol=1e-8, atol=1e-8 * np.abs(G @ R).max())
     Cdm = G @ C_post @ G.T
     np.testing.assert_allclose(pred.posterior_covariance_dm, Cdm, atol=1e-8 * np.abs(Cdm).max())
@@ -96,7 +96,7 @@ def test_adding_a_past_frame_never_increases_the_trace(lags, extra, delay):
     k = FrozenFlowKernel.from_atmosphere(atm)
     t = CovarianceTables(wfs, k)
     a = Predictor(wfs, k, lags=lags, delay=delay, dt=atm.dt, snr=10, tables=t)
-    b = Predictor(wfs, k, lags=list(lags) + [extra], delay=delay, dt=atm.dt, snr=10, tables=t, dm_fit=a.fit_op)
+    b = Predictor(wfs, k, lags=list(lags) + [extra], delay=delay, dt=atm.dt, snr=10, tables=t, dm_ls=a.dm_ls)
     assert b.a_optimality_dm() <= a.a_optimality_dm() * (1 + 1e-10)
     assert np.sum(b.posterior_variance_phase) <= np.sum(a.posterior_variance_phase) * (1 + 1e-10)
 
@@ -106,7 +106,7 @@ def test_predict_is_the_state_space_posterior_mean(tiny_telescope, two_layer_atm
     pred = Predictor(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, snr=50)
     W = rng.normal(size=(3, pred.n_data))
     _, R, _ = state_space(pred)  # the paper's reconstructor, from the hand-written kernel and stencil
-    G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
+    G = pred.dm_ls.project(np.eye(wfs.grid.n_nodes))
     ref = W @ (G @ R).T
     np.testing.assert_allclose(pred.predict(W), ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
     R32 = pred.reconstructor_dm(np.float32)
@@ -122,7 +122,7 @@ def test_error_of_another_estimator_equals_the_dense_error(tiny_telescope, two_l
         wfs, WindAveragedKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, noise_variance=ff.noise_variance
     )
     # Cov(G Π φ* − R W) for the WAFF-GP reconstructor under the FF-GP truth, from the dense joint prior
-    G = ff.fit_op.project(np.eye(wfs.grid.n_nodes))
+    G = ff.dm_ls.project(np.eye(wfs.grid.n_nodes))
     E = dense_error_covariance(ff, waff.reconstructor_phase())
     ref = G @ E @ G.T
     got = ff.error_covariance_dm(waff.reconstructor_dm())
@@ -162,13 +162,13 @@ def test_parse_lags():
 def test_dm_projection_matches_direct_projection_with_exposure_averaging(tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, 4, exposure_time=1.2e-3, exposure_substeps=3)
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
-    pred = Predictor(wfs, k, lags=[0, 3], delay=1.7, dt=two_layer_atm.dt, snr=30).fit()
+    pred = Predictor(wfs, k, lags=[0, 3], delay=1.7, dt=two_layer_atm.dt, snr=30).factorize()
     direct = np.concatenate(
-        [pred.fit_op.project(pred.tables.cross_covariance_frame(pred.target_time - t)) for t in pred.times], axis=1
+        [pred.dm_ls.project(pred.tables.cross_covariance_frame(pred.target_time - t)) for t in pred.times], axis=1
     )
     np.testing.assert_allclose(pred.cross_dm, direct, rtol=1e-9, atol=1e-9 * np.abs(direct).max())
     # and the DM prior equals the projection of the dense node covariance
     xy = wfs.grid.xy
     C = k(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 0.0)
-    G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
+    G = pred.dm_ls.project(np.eye(wfs.grid.n_nodes))
     np.testing.assert_allclose(pred.prior_covariance_dm, G @ C @ G.T, rtol=1e-9, atol=1e-9 * np.abs(C).max())

@@ -37,7 +37,7 @@ def test_influence_matrix_is_the_truncated_gaussian(S, medium_telescope):
 def test_interior_actuators_have_their_whole_cutoff_disc_on_nodes_in_use(S, medium_telescope):
     grid = ShackHartmann(medium_telescope, S).grid
     dm = DeformableMirror(medium_telescope, cutoff=2.0)
-    fit = dm.fit(grid)
+    fit = dm.least_squares(grid)
     # every lattice point (in use or not) within the cutoff of each actuator
     pad = 3 * grid.stride + 2
     k = np.arange(-pad, grid.n_side + pad)
@@ -60,7 +60,7 @@ def test_table_projection_equals_dense_projection(S, exposure, medium_telescope,
     wfs = ShackHartmann(medium_telescope, S, **extra)
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
     tables = CovarianceTables(wfs, k)
-    fit = DeformableMirror(medium_telescope, cutoff=2.0).fit(wfs.grid)
+    fit = DeformableMirror(medium_telescope, cutoff=2.0).least_squares(wfs.grid)
     proj = DMProjection(tables, fit)
     assert proj.interior.size >= 4 and proj.edge.size >= 4
     G = fit.project(np.eye(wfs.grid.n_nodes))  # dense G Π
@@ -80,15 +80,15 @@ def test_dm_space_with_interior_actuators_equals_state_space(S, prior, medium_te
     wfs = ShackHartmann(medium_telescope, S)
     k = prior_kernel(prior, two_layer_atm, n_angles=12)
     dm = DeformableMirror(medium_telescope, cutoff=2.0)
-    pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20, dm=dm).fit()
+    pred = Predictor(wfs, k, lags=[0, 2], delay=1.5, dt=two_layer_atm.dt, snr=20, dm=dm).factorize()
     assert pred.projection.interior.size >= 4
     C_post, R, _ = state_space(pred)
-    G = pred.fit_op.project(np.eye(wfs.grid.n_nodes))
+    G = pred.dm_ls.project(np.eye(wfs.grid.n_nodes))
     np.testing.assert_allclose(pred.reconstructor_dm(), G @ R, rtol=1e-8, atol=1e-8 * np.abs(G @ R).max())
     Cdm = G @ C_post @ G.T
     np.testing.assert_allclose(pred.posterior_covariance_dm, Cdm, atol=1e-8 * np.abs(Cdm).max())
     # the fast surface variance is the diagonal of Π H C Hᵀ Π
-    PiH = pred.fit_op.H.toarray()
+    PiH = pred.dm_ls.H.toarray()
     PiH -= PiH.mean(axis=0, keepdims=True)
     np.testing.assert_allclose(pred.posterior_variance_dm, np.einsum("ij,jk,ik->i", PiH, Cdm, PiH), rtol=1e-8)
 
@@ -96,7 +96,7 @@ def test_dm_space_with_interior_actuators_equals_state_space(S, prior, medium_te
 def test_projection_refuses_a_fit_on_another_grid(medium_telescope, two_layer_atm):
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
     tables = CovarianceTables(ShackHartmann(medium_telescope, 1), k)
-    fit = DeformableMirror(medium_telescope).fit(ShackHartmann(medium_telescope, 2).grid)
+    fit = DeformableMirror(medium_telescope).least_squares(ShackHartmann(medium_telescope, 2).grid)
     with pytest.raises(ValueError, match="same PhaseGrid"):
         DMProjection(tables, fit)
 
@@ -104,10 +104,10 @@ def test_projection_refuses_a_fit_on_another_grid(medium_telescope, two_layer_at
 def test_mirror_symmetries_are_found_only_where_they_hold(medium_telescope, two_layer_atm):
     wfs = ShackHartmann(medium_telescope, 3)
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
-    proj = DMProjection(CovarianceTables(wfs, k), DeformableMirror(medium_telescope, cutoff=2.0).fit(wfs.grid))
+    proj = DMProjection(CovarianceTables(wfs, k), DeformableMirror(medium_telescope, cutoff=2.0).least_squares(wfs.grid))
     gens = proj._mirror_symmetries(0.0)  # isotropic at equal times, centred pupil: both flips and the transpose
     assert len(gens) == 3
     for p in gens:
-        assert sorted(p) == list(range(proj.fit.n_actuators)) and np.any(p != np.arange(p.size))
+        assert sorted(p) == list(range(proj.dm_ls.n_actuators)) and np.any(p != np.arange(p.size))
     # with the wind the lag-τ kernel has none of them (layers at 31° and 200°)
     assert proj._mirror_symmetries(3e-3) == []

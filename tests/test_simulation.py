@@ -23,7 +23,7 @@ def mc_setup():
     tel = Telescope(0.8, 0.0, 4)
     wfs = ShackHartmann(tel, 4)
     k = FrozenFlowKernel.from_atmosphere(atm)
-    pred = Predictor(wfs, k, lags=[0, 1, 2], delay=2.0, dt=atm.dt, snr=10).fit()
+    pred = Predictor(wfs, k, lags=[0, 1, 2], delay=2.0, dt=atm.dt, snr=10).factorize()
     rng = np.random.default_rng(2024)
     times = list(pred.times) + [pred.target_time]
     phi = sample_phase(k, wfs.grid.xy, times, N_DRAWS, rng)  # independent dense sampler
@@ -45,8 +45,8 @@ def test_phase_space_error_variance_matches_posterior(mc_setup):
 
 def test_dm_space_error_variance_matches_posterior(mc_setup):
     pred, phi, W = mc_setup
-    c_true = pred.fit_op.fit_phase(phi[:, -1])
-    err = pred.fit_op.surface(c_true - pred.predict(W))
+    c_true = pred.dm_ls.project_phase(phi[:, -1])
+    err = pred.dm_ls.surface(c_true - pred.predict(W))
     assert np.sum(np.mean(err**2, axis=0)) == pytest.approx(np.sum(pred.posterior_variance_dm), rel=0.05)
 
 
@@ -59,15 +59,15 @@ def test_prediction_beats_the_prior(mc_setup):
 
 def test_joint_sampler_matches_posterior_and_hold_baseline():
     sysm = AOSystem(telescope=Telescope(0.8, 0.0, 4), S="2+1", snr=20)
-    truth = sysm.predictor("ff", lags=[0, 1], delay=2.0).fit()
+    truth = sysm.predictor("ff", lags=[0, 1], delay=2.0).factorize()
     W, c = sample_data_and_target(truth, 4000, np.random.default_rng(7))
-    err = sysm.dm_fit().surface(c - truth.predict(W))
+    err = sysm.dm_least_squares().surface(c - truth.predict(W))
     assert np.sum(np.mean(err**2, axis=0)) == pytest.approx(np.sum(truth.posterior_variance_dm), rel=0.05)
     # the exact reconstruct-and-hold error of S-GP, by Monte Carlo on frame 0 only
     hb = sysm.hold_baseline(delay=2.0)
     R = hb.spatial.reconstructor_dm()
     M2 = sysm.wfs().n_slopes
-    err_h = sysm.dm_fit().surface(c - W[:, :M2] @ R.T)
+    err_h = sysm.dm_least_squares().surface(c - W[:, :M2] @ R.T)
     assert np.sum(np.mean(err_h**2, axis=0)) == pytest.approx(np.sum(hb.exact_variance_dm), rel=0.05)
     assert np.sum(hb.exact_variance_dm) > np.sum(truth.posterior_variance_dm)
 

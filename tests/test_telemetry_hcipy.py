@@ -28,7 +28,7 @@ def test_physical_sensor_sees_the_same_turbulence_as_the_linear_one():
     system = build_system(cfg)
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(1).spawn(len(system.atmosphere.layers))]
     nodes = simulate_phase(system, np.arange(30) * system.atmosphere.dt, rngs, progress=False)
-    np.testing.assert_allclose(phys.truth_dm, system.dm_fit().fit_phase(nodes), atol=1e-7)
+    np.testing.assert_allclose(phys.truth_dm, system.dm_least_squares().project_phase(nodes), atol=1e-7)
     assert np.std(lin.truth_dm - phys.truth_dm) < 0.15 * np.std(lin.truth_dm)  # at most the remainder, DM-fitted
     # centroids of the diffracted spots follow the model's average gradients of that turbulence
     assert np.corrcoef(phys.slopes.ravel(), lin.slopes.ravel())[0, 1] > 0.9

@@ -123,7 +123,7 @@ def test_dm_cross_covariance_with_edge_rows_uses_interior_and_edge_actuators(two
     assert proj.interior.size > 0 and proj.edge.size > 0 and pr.tables.edge.size > 0
     for tau in (2e-3, 5e-3):
         X = pr.tables.cross_covariance_frame(tau)
-        ref = np.vstack([pr.fit_op.Ht @ X, X.sum(axis=0, keepdims=True)])
+        ref = np.vstack([pr.dm_ls.Ht @ X, X.sum(axis=0, keepdims=True)])
         np.testing.assert_allclose(proj.raw_cross([tau])[0], ref, rtol=1e-9, atol=1e-11 * np.abs(ref).max())
 
 

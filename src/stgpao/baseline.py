@@ -62,7 +62,7 @@ class HoldBaseline:
         common = dict(dt=self.dt, noise_variance=self.noise_variance, dm=self.dm, phase_space=self.phase_space)
         self.spatial = Predictor(self.wfs, self.spatial_kernel, lags=[0], delay=0.0, **common)
         self.truth = Predictor(
-            self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_fit=self.spatial.fit_op, **common
+            self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_ls=self.spatial.dm_ls, **common
         )
 
     @property
@@ -83,7 +83,7 @@ class HoldBaseline:
     @cached_property
     def temporal_variance_dm(self) -> NDArray[np.float64]:
         """DM-space temporal variance map (rad²)."""
-        return self.truth.fit_op.surface_variance(self.temporal_covariance_dm)
+        return self.truth.dm_ls.surface_variance(self.temporal_covariance_dm)
 
     @cached_property
     def budget_variance_dm(self) -> NDArray[np.float64]:
@@ -98,7 +98,7 @@ class HoldBaseline:
     @cached_property
     def exact_variance_dm(self) -> NDArray[np.float64]:
         """Exact DM-space error variance map of reconstruct-and-hold (rad²)."""
-        return self.truth.fit_op.surface_variance(self.exact_covariance_dm)
+        return self.truth.dm_ls.surface_variance(self.exact_covariance_dm)
 
     # ------------------------------------------------------------- phase space
     @cached_property

@@ -108,16 +108,16 @@ class DesignEvaluator:
         self.delay = check_nonnegative("delay", delay)
         self.dt = float(system.atmosphere.dt)
         self.tables = system.tables(prior, self.S)
-        self.fit_op = system.dm_fit(self.S)
+        self.dm_ls = system.dm_least_squares(self.S)
         self.noise_variance = float(system.noise_variance)
         self.n_slopes = system.wfs(self.S).n_slopes
-        H = self.fit_op.H
-        cs = self.fit_op.col_sums
+        H = self.dm_ls.H
+        cs = self.dm_ls.col_sums
         if space == "dm":
-            self.Q = (self.fit_op.Ht @ H).toarray() - np.outer(cs, cs) / self.fit_op.n  # HᵀΠH
+            self.Q = (self.dm_ls.Ht @ H).toarray() - np.outer(cs, cs) / self.dm_ls.n  # HᵀΠH
         else:
-            self.Q = np.eye(self.fit_op.n_actuators)
-        self.projection = DMProjection(self.tables, self.fit_op)
+            self.Q = np.eye(self.dm_ls.n_actuators)
+        self.projection = DMProjection(self.tables, self.dm_ls)
         self.prior_covariance_dm = self.projection.covariance(0.0)
         self.prior_trace = float(np.sum(self.prior_covariance_dm * self.Q))
         self._cross: dict[int, NDArray[np.float64]] = {}

@@ -25,7 +25,7 @@ from scipy.linalg import cho_factor, cho_solve
 from .geometry import PhaseGrid, Telescope
 from .checks import check_positive, check_range
 
-__all__ = ["DeformableMirror", "DMFit"]
+__all__ = ["DeformableMirror", "DMLeastSquares"]
 
 
 class DeformableMirror:
@@ -124,15 +124,15 @@ class DeformableMirror:
         keep = rows >= 0
         return sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(grid.n_nodes, len(base)))
 
-    def fit(self, grid: PhaseGrid) -> "DMFit":
+    def least_squares(self, grid: PhaseGrid) -> "DMLeastSquares":
         """The least-squares fitting operator onto this DM over ``grid``'s nodes."""
-        return DMFit(self, grid)
+        return DMLeastSquares(self, grid)
 
     def to_dict(self) -> dict:
         return {"coupling": self.coupling, "cutoff": self.cutoff, "n_actuators": self.n_actuators}
 
 
-class DMFit:
+class DMLeastSquares:
     """Least-squares fit of piston-free phase on a grid onto the DM (``G Π``).
 
     Attributes
@@ -181,7 +181,7 @@ class DMFit:
         """``(HᵀH)⁻¹ rhs`` for actuator-space right-hand sides ``(n_act, k)``."""
         return cho_solve(self._cho, rhs)
 
-    def fit_phase(self, phase: NDArray[np.float64]) -> NDArray[np.float64]:
+    def project_phase(self, phase: NDArray[np.float64]) -> NDArray[np.float64]:
         """DM coefficients of phase vector(s) ``(..., n_nodes)`` → ``(..., n_act)``."""
         phase = np.asarray(phase, dtype=float)
         flat = phase.reshape(-1, self.n)

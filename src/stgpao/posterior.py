@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .covariance import CovarianceTables
-from .dm import DeformableMirror, DMFit
+from .dm import DeformableMirror, DMLeastSquares
 from .kernels import Kernel
 from .linalg import CholeskyFactor, factorize
 from .projection import DMProjection
@@ -68,7 +68,7 @@ def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
 
 
 #: The parameters a Predictor's factorization and cached results depend on: fixed after construction.
-_DEFINING = frozenset({"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "fit_op", "tables",
+_DEFINING = frozenset({"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "dm_ls", "tables",
                        "phase_space"})
 #: Largest delay accepted, in frames (the prediction horizon).
 MAX_DELAY_FRAMES = 1000.0
@@ -124,7 +124,7 @@ class Predictor:
         dm: DeformableMirror | None = None,
         phase_space: bool | None = None,
         tables: CovarianceTables | None = None,
-        dm_fit: DMFit | None = None,
+        dm_ls: DMLeastSquares | None = None,
     ) -> None:
         if not isinstance(wfs, ShackHartmann):
             raise ValueError(f"wfs must be a ShackHartmann, got {type(wfs).__name__}")
@@ -149,7 +149,7 @@ class Predictor:
             self.noise_variance = wfs.slope_noise_variance(noise_variance)
         self.snr = snr
         self.dm = dm if dm is not None else DeformableMirror(wfs.telescope)
-        self.fit_op = dm_fit if dm_fit is not None else self.dm.fit(wfs.grid)
+        self.dm_ls = dm_ls if dm_ls is not None else self.dm.least_squares(wfs.grid)
         n_data = 2 * wfs.n_lenslets * len(self.lags)
         if phase_space is None:
             phase_space = wfs.grid.n_nodes * n_data <= PHASE_SPACE_LIMIT
@@ -187,7 +187,7 @@ class Predictor:
         return 2 * self.wfs.n_lenslets * len(self.lags)
 
     # -------------------------------------------------------------- fitting
-    def fit(self) -> "Predictor":
+    def factorize(self) -> "Predictor":
         """Factor ``C_WW + σ²I`` and project the cross-covariance (idempotent)."""
         if self._fitted:
             return self
@@ -216,7 +216,7 @@ class Predictor:
     @cached_property
     def projection(self) -> DMProjection:
         """DM-space projections of this predictor's covariances (:mod:`stgpao.projection`)."""
-        return DMProjection(self.tables, self.fit_op)
+        return DMProjection(self.tables, self.dm_ls)
 
     def _project_cross_covariance(self) -> NDArray[np.float64]:
         """``B = G Π C_*W`` (n_act × 2pM) without forming the node-size ``C_*W``."""
@@ -226,7 +226,7 @@ class Predictor:
     @property
     def whitened_cross_dm(self) -> NDArray[np.float64]:
         """``Z = L⁻¹ Bᵀ`` (2pM × n_act): DM-space cross-covariance whitened by the data factor."""
-        return self.fit()._Zdm
+        return self.factorize()._Zdm
 
     @property
     def whitened_cross_phase(self) -> NDArray[np.float64]:
@@ -237,7 +237,7 @@ class Predictor:
     @property
     def jitter(self) -> float:
         """Jitter added to the diagonal of ``C_WW + C_n`` (rad²/m²; 0 if none)."""
-        return self.fit().factor.jitter
+        return self.factorize().factor.jitter
 
     # ------------------------------------------------------------- DM space
     @cached_property
@@ -248,23 +248,23 @@ class Predictor:
     @cached_property
     def posterior_covariance_dm(self) -> NDArray[np.float64]:
         """Posterior covariance of the DM coefficients of the predicted frame, rad²."""
-        self.fit()
+        self.factorize()
         C = self.prior_covariance_dm - self._Zdm.T @ self._Zdm
         return 0.5 * (C + C.T)
 
     @cached_property
     def posterior_variance_dm(self) -> NDArray[np.float64]:
         """DM-space posterior variance map at the grid nodes (piston-free), rad²."""
-        return self.fit_op.surface_variance(self.posterior_covariance_dm)
+        return self.dm_ls.surface_variance(self.posterior_covariance_dm)
 
     @cached_property
     def prior_variance_dm(self) -> NDArray[np.float64]:
         """DM-space prior variance map at the grid nodes, rad²."""
-        return self.fit_op.surface_variance(self.prior_covariance_dm)
+        return self.dm_ls.surface_variance(self.prior_covariance_dm)
 
     def reconstructor_dm(self, dtype: type = np.float64) -> NDArray:
         """``R_DM`` (n_act × 2pM): stacked past slopes (rad/m) → DM coefficients (rad)."""
-        self.fit()
+        self.factorize()
         return np.ascontiguousarray(self.factor.solve_upper(self._Zdm).T, dtype=dtype)
 
     def a_optimality_dm(self) -> float:
@@ -293,7 +293,7 @@ class Predictor:
     def _require_phase(self) -> None:
         if not self.phase_space:
             raise ValueError("this Predictor was built with phase_space=False; rebuild with phase_space=True")
-        self.fit()
+        self.factorize()
 
     @cached_property
     def prior_variance_phase(self) -> NDArray[np.float64]:
@@ -335,10 +335,10 @@ class Predictor:
         ``Cov(c* − R W) = C_post + (R − R_opt)(C_WW + C_n)(R − R_opt)ᵀ``, where
         ``R`` maps the same data layout (``lags``) to DM coefficients.
         """
-        self.fit()
+        self.factorize()
         R = np.asarray(R, dtype=float)
-        if R.shape != (self.fit_op.n_actuators, self.n_data):
-            raise ValueError(f"R must be {(self.fit_op.n_actuators, self.n_data)}, got {R.shape}")
+        if R.shape != (self.dm_ls.n_actuators, self.n_data):
+            raise ValueError(f"R must be {(self.dm_ls.n_actuators, self.n_data)}, got {R.shape}")
         D = self.factor.matmul_lower(R - self.reconstructor_dm())
         return self.posterior_covariance_dm + D @ D.T
 

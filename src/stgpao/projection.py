@@ -7,7 +7,7 @@ projector ``Π = I − 11ᵀ/n``.  Both need the node-size products ``Hᵀ C_τ 
 ``Hᵀ C_*W``.
 
 Every column of ``H`` is one influence template placed at the actuator's base
-node and cut to the nodes in use (:class:`stgpao.dm.DMFit`).  For an
+node and cut to the nodes in use (:class:`stgpao.dm.DMLeastSquares`).  For an
 *interior* actuator, whose template lies wholly on nodes in use, the cut does
 nothing, so the products depend only on displacements:
 
@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from scipy.signal import fftconvolve
 
 from .covariance import CovarianceTables
-from .dm import DMFit
+from .dm import DMLeastSquares
 
 __all__ = ["DMProjection"]
 
@@ -85,43 +85,43 @@ def _fill_orbits(raw: NDArray[np.float64], reps: NDArray[np.intp], gens: list[ND
 
 
 class DMProjection:
-    """DM-space prior and cross-covariances of a sensor model, kernel and DM fit.
+    """DM-space prior and cross-covariances of a sensor model, kernel and DM least-squares operator.
 
     Parameters
     ----------
     tables : CovarianceTables
         Tables of the sensor model and kernel.
-    fit : DMFit
-        Least-squares DM fit on the same phase grid.
+    dm_ls : DMLeastSquares
+        Least-squares DM fitting operator on the same phase grid.
     """
 
-    def __init__(self, tables: CovarianceTables, fit: DMFit) -> None:
-        a, b = fit.grid, tables.grid
+    def __init__(self, tables: CovarianceTables, dm_ls: DMLeastSquares) -> None:
+        a, b = dm_ls.grid, tables.grid
         same = a is b or (
             a.S == b.S and a.h == b.h and a.n_side == b.n_side and np.array_equal(a.node_index, b.node_index)
         )
         if not same:
-            raise ValueError("tables and fit must be built on the same PhaseGrid (same telescope and discretization S)")
+            raise ValueError("tables and dm_ls must be built on the same PhaseGrid (same telescope and discretization S)")
         self.tables = tables
-        self.fit = fit
-        self.interior = np.nonzero(fit.interior)[0]
-        self.edge = np.nonzero(~fit.interior)[0]
-        self._R = fit.template.shape[0] // 2
+        self.dm_ls = dm_ls
+        self.interior = np.nonzero(dm_ls.interior)[0]
+        self.edge = np.nonzero(~dm_ls.interior)[0]
+        self._R = dm_ls.template.shape[0] // 2
 
     # ------------------------------------------------------------- raw products
     def _columns(self, actuators: NDArray[np.intp]) -> sp.csc_matrix:
         """``[H_a, 1]``: some actuators' columns of ``H`` and the piston column (sparse)."""
-        fit = self.fit
-        return sp.hstack([fit.H[:, actuators], sp.csc_matrix(np.ones((fit.n, 1)))], format="csc")
+        dm_ls = self.dm_ls
+        return sp.hstack([dm_ls.H[:, actuators], sp.csc_matrix(np.ones((dm_ls.n, 1)))], format="csc")
 
     def raw_cross(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
         """``[H, 1]ᵀ C_*W(τ)`` for each ``τ = t* − t_frame`` (s): ``(n_act + 1, 2M)`` in rad²/m."""
-        t, fit = self.tables, self.fit
+        t, dm_ls = self.tables, self.dm_ls
         M = t.wfs.n_lenslets
         taus = [float(x) for x in taus]
         edge_prods = t.cross_covariance_products(taus, self._columns(self.edge), edge_columns=False)
         if t.edge.size:  # edge lenslets' own stencils (model="lit"): [H_edge, 1]ᵀ C_τ A_Eᵀ by FFT products
-            Ht_edge = fit.Ht[self.edge]
+            Ht_edge = dm_ls.Ht[self.edge]
             edge_cols = t.edge_node_products(
                 taus, reduce=lambda Y: np.vstack([Ht_edge @ Y, Y.sum(axis=0, keepdims=True)])
             )
@@ -129,17 +129,17 @@ class DMProjection:
         if self.interior.size:
             off = t.grid.stride * (t.wfs.telescope.n_lenslets - 1)
             o = t.grid.lenslet_origins()
-            b = fit.base_nodes[self.interior]
+            b = dm_ls.base_nodes[self.interior]
             iy = off + b[:, 0:1] - o[None, :, 0]
             ix = off + b[:, 1:2] - o[None, :, 1]
             R = self._R
         for tau, P in zip(taus, edge_prods):
-            raw = np.empty((fit.n_actuators + 1, 2 * M))
+            raw = np.empty((dm_ls.n_actuators + 1, 2 * M))
             raw[self.edge] = P[:-1]
             raw[-1] = P[-1]
             if self.interior.size:
                 for k, U in enumerate(t.slope_target(tau)):
-                    S = _correlate_valid(np.pad(U, R), fit.template)  # S[off + D] = S_α,τ(D)
+                    S = _correlate_valid(np.pad(U, R), dm_ls.template)  # S[off + D] = S_α,τ(D)
                     raw[self.interior, k * M : (k + 1) * M] = S[iy, ix]
             if t.edge.size:
                 P_e = edge_cols[len(out)]
@@ -157,23 +157,23 @@ class DMProjection:
         ``Q_τ(D) = Σ_u T[u] K_τ(D + u)``, gathered over the nodes the edge
         stencils touch; slopes averaged over the exposure.
         """
-        t, fit = self.tables, self.fit
+        t, dm_ls = self.tables, self.dm_ls
         Z, AZ = t._edge_support
         R, Eh = self._R, t.half
-        b = fit.base_nodes[self.interior]
+        b = dm_ls.base_nodes[self.interior]
         nz = t.grid.node_index[Z]
         e = t.wfs.exposure_offsets
         acc = 0.0
         for de in e:
-            Q = _correlate_valid(np.pad(t.kernel_table(tau - de), R), fit.template)  # Q[Eh + D]
+            Q = _correlate_valid(np.pad(t.kernel_table(tau - de), R), dm_ls.template)  # Q[Eh + D]
             acc = acc + Q[Eh + b[:, 0:1] - nz[None, :, 0], Eh + b[:, 1:2] - nz[None, :, 1]]
         return np.asarray((AZ @ (acc / len(e)).T).T)
 
     def cross_covariance(self, taus: Sequence[float]) -> list[NDArray[np.float64]]:
         """``G Π C_*W(τ)`` for each ``τ`` (s): ``(n_act, 2M)`` in rad²/m."""
-        fit = self.fit
-        n_act = fit.n_actuators
-        return [fit.solve_normal(P[:n_act] - np.outer(fit.col_sums, P[n_act] / fit.n)) for P in self.raw_cross(taus)]
+        dm_ls = self.dm_ls
+        n_act = dm_ls.n_actuators
+        return [dm_ls.solve_normal(P[:n_act] - np.outer(dm_ls.col_sums, P[n_act] / dm_ls.n)) for P in self.raw_cross(taus)]
 
     def _mirror_symmetries(self, tau: float) -> list[NDArray[np.intp]]:
         """Actuator permutations of the pupil's mirror symmetries that leave ``H`` and ``C_τ`` unchanged.
@@ -184,12 +184,12 @@ class DMProjection:
         table ``K_τ`` onto itself (to 1e-12 of its maximum): then
         ``(Hᵀ C_τ H)[g b, g a] = (Hᵀ C_τ H)[b, a]``.
         """
-        fit, g = self.fit, self.tables.grid
+        dm_ls, g = self.dm_ls, self.tables.grid
         K = self.tables.kernel_table(tau)
         node_id = np.full((g.n_side, g.n_side), -1, dtype=np.intp)
         node_id[g.node_index[:, 0], g.node_index[:, 1]] = np.arange(g.n_nodes)
-        ai = fit.dm.actuator_index
-        na = fit.dm.n_across
+        ai = dm_ls.dm.actuator_index
+        na = dm_ls.dm.n_across
         act_id = np.full((na, na), -1, dtype=np.intp)
         act_id[ai[:, 0], ai[:, 1]] = np.arange(len(ai))
         candidates = {
@@ -197,7 +197,7 @@ class DMProjection:
             "flip_x": (lambda y, x, n: (y, n - 1 - x), K[:, ::-1]),
             "transpose": (lambda y, x, n: (x, y), K.T),
         }
-        H = fit.H.tocsr()
+        H = dm_ls.H.tocsr()
         out = []
         for f, Kg in candidates.values():
             if np.max(np.abs(Kg - K)) > 1e-12 * np.max(np.abs(K)):
@@ -219,9 +219,9 @@ class DMProjection:
         actuator per orbit of the pupil's mirror symmetries is computed (up to
         8-fold fewer FFT products); the other columns are its permutations.
         """
-        t, fit = self.tables, self.fit
+        t, dm_ls = self.tables, self.dm_ls
         tau = float(tau)
-        n_act, n = fit.n_actuators, fit.n
+        n_act, n = dm_ls.n_actuators, dm_ls.n
         symmetric = tau == 0.0 or t.kernel.static
         E = self.edge
         gens = self._mirror_symmetries(tau) if symmetric else []
@@ -230,23 +230,23 @@ class DMProjection:
         Ys = t.node_products_many(lags, self._columns(reps))
         Yp, Ym = Ys[0], Ys[-1]  # C_τ [H_reps, 1] and C_−τ [H_reps, 1]
         raw = np.empty((n_act, n_act))
-        raw[:, reps] = fit.Ht @ Yp[:, :-1]  # (Hᵀ C_τ H)[:, e]
+        raw[:, reps] = dm_ls.Ht @ Yp[:, :-1]  # (Hᵀ C_τ H)[:, e]
         if gens:
             _fill_orbits(raw, reps, gens)
         # (Hᵀ C_τ H)[e, :] = (H_aᵀ C_−τ H_e)ᵀ
-        raw[E, :] = raw[:, E].T if symmetric else (fit.Ht @ Ym[:, :-1]).T
+        raw[E, :] = raw[:, E].T if symmetric else (dm_ls.Ht @ Ym[:, :-1]).T
         if self.interior.size:
             K = t.kernel_table(tau)
             Eh, R = t.half, self._R
-            A = _correlate_valid(np.pad(fit.template, 2 * R), fit.template)  # A[2R + w]
+            A = _correlate_valid(np.pad(dm_ls.template, 2 * R), dm_ls.template)  # A[2R + w]
             Q = _correlate_valid(np.pad(K, 2 * R), A)  # Q[Eh + D] = Σ_w A(w) K(D + w)
-            b = fit.base_nodes[self.interior]
+            b = dm_ls.base_nodes[self.interior]
             I = self.interior
             raw[np.ix_(I, I)] = Q[Eh + b[:, 0:1] - b[None, :, 0], Eh + b[:, 1:2] - b[None, :, 1]]
-        c = fit.col_sums
+        c = dm_ls.col_sums
         m_p, m_m = Yp[:, -1], Ym[:, -1]  # C_τ 1, C_−τ 1
-        raw -= np.outer(c, fit.Ht @ m_m) / n  # c (1ᵀ C_τ H) / n
-        raw -= np.outer(fit.Ht @ m_p, c) / n  # (Hᵀ C_τ 1) cᵀ / n
+        raw -= np.outer(c, dm_ls.Ht @ m_m) / n  # c (1ᵀ C_τ H) / n
+        raw -= np.outer(dm_ls.Ht @ m_p, c) / n  # (Hᵀ C_τ 1) cᵀ / n
         raw += np.outer(c, c) * (m_p.sum() / n**2)
         return raw
 
@@ -257,9 +257,9 @@ class DMProjection:
         piston-free phase; it is symmetrised against round-off unless
         ``symmetric=False`` (default: symmetrise when ``τ = 0``).
         """
-        fit = self.fit
+        dm_ls = self.dm_ls
         raw = self.raw_covariance(tau)
-        out = fit.solve_normal(fit.solve_normal(raw).T).T
+        out = dm_ls.solve_normal(dm_ls.solve_normal(raw).T).T
         if symmetric is None:
             symmetric = float(tau) == 0.0 or self.tables.kernel.static
         return 0.5 * (out + out.T) if symmetric else out

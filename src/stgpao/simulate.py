@@ -103,7 +103,7 @@ def sample_data_and_target(
     """
     n_draws = check_int("n_draws", n_draws, 1)
     gen = _generator(rng)
-    p = predictor.fit()
+    p = predictor.factorize()
     L = np.tril(p.factor.data)
     xi1 = gen.standard_normal((p.n_data, n_draws))
     W = (L @ xi1).T

@@ -9,7 +9,7 @@ from typing import Iterable, Sequence
 from .atmosphere import Atmosphere, paper_atmosphere
 from .baseline import HoldBaseline
 from .covariance import CovarianceTables
-from .dm import DeformableMirror, DMFit
+from .dm import DeformableMirror, DMLeastSquares
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
 from .posterior import SNR_RANGE, Predictor, parse_lags
@@ -104,7 +104,7 @@ class AOSystem:
         self.wfs_gain = check_positive("wfs_gain", self.wfs_gain)
         self._wfs: dict = {}
         self._tables: dict = {}
-        self._fits: dict = {}
+        self._dm_ls: dict = {}
 
     # ----------------------------------------------------------------- parts
     def wfs(self, S: Discretization | None = None) -> ShackHartmann:
@@ -121,12 +121,12 @@ class AOSystem:
     def dm(self) -> DeformableMirror:
         return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff)
 
-    def dm_fit(self, S: Discretization | None = None) -> DMFit:
+    def dm_least_squares(self, S: Discretization | None = None) -> DMLeastSquares:
         """The DM fitting operator over the nodes of discretization ``S`` (cached)."""
         S = self.S if S is None else parse_discretization(S)
-        if S not in self._fits:
-            self._fits[S] = self.dm.fit(self.wfs(S).grid)
-        return self._fits[S]
+        if S not in self._dm_ls:
+            self._dm_ls[S] = self.dm.least_squares(self.wfs(S).grid)
+        return self._dm_ls[S]
 
     def kernel(self, prior: str) -> Kernel:
         """The prior kernel by name: ``"ff"``, ``"waff"``, ``"sgp"`` or ``"mix"``; cached."""
@@ -200,7 +200,7 @@ class AOSystem:
             dt=self.atmosphere.dt,
             noise_variance=self.noise_variance,
             dm=self.dm,
-            dm_fit=self.dm_fit(S),
+            dm_ls=self.dm_least_squares(S),
             tables=self.tables(prior, S),
             phase_space=phase_space,
         )

@@ -44,13 +44,13 @@ def compute(
     n_draws = 200 if quick else 2000
     snr, delay, lags = 100.0, 2.0, 5
     system = make_system(quick, 8, snr, noise_S=8, waff_speed=waff_speed)
-    fit8 = system.dm_fit(8)
+    fit8 = system.dm_least_squares(8)
     Q = (fit8.Ht @ fit8.H).toarray() - np.outer(fit8.col_sums, fit8.col_sums) / fit8.n
     n_nodes = fit8.n
     steps = [("truth", None)] + [(m, S) for m in MODELS for S in DISCRETIZATIONS]
     bar = tqdm(total=len(steps) + 1, desc="discretization", unit="model", disable=not progress)
     bar.set_postfix_str("truth S=8")
-    truth = system.predictor("ff", lags=lags, delay=delay, S=8, phase_space=False).fit()
+    truth = system.predictor("ff", lags=lags, delay=delay, S=8, phase_space=False).factorize()
     rng = np.random.default_rng(seed)
     W, c = sample_data_and_target(truth, n_draws, rng)
     bar.update()

@@ -7,8 +7,8 @@ window is complete, and compared with the true DM coefficients of the
 predicted frame, ``truth_dm[k + d]``.  The measured DM-space residual
 variance is the frame and node average of ``(Π H (c* − ĉ))²``, the quantity
 the model predicts as the node average of its posterior variance (the exact
-hold error for S-GP): the conventions of :mod:`stgpao.hcipy.open_loop`,
-whose :func:`~stgpao.hcipy.open_loop.dm_residual_variance` does the sums.
+hold error for S-GP): the conventions of :mod:`stgpao.endtoend.open_loop`,
+whose :func:`~stgpao.endtoend.open_loop.dm_residual_variance` does the sums.
 
 When the file has a ``truth`` group, the same priors are also built from the
 true atmosphere and noise and reported under ``"truth"``.  Real telemetry has
@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from ..atmosphere import rad_to_nm
 from ..files import write_json
-from ..hcipy.open_loop import PredictorSpec, dm_residual_variance, stack_history
+from ..endtoend.open_loop import PredictorSpec, dm_residual_variance, stack_history
 from ..system import AOSystem
 
 __all__ = ["predictor_specs", "evaluable_frames", "evaluate_predictors", "run_evaluate"]
@@ -76,7 +76,7 @@ def evaluate_predictors(
     d = int(delay)
     ok = ~np.isnan(slopes).any(axis=1)
     specs = predictor_specs(system, priors, lags, float(d))
-    fit = system.dm_fit()
+    fit = system.dm_least_squares()
     lam = system.atmosphere.wavelength
     out: dict[str, dict[str, float]] = {}
     D = None

@@ -80,7 +80,7 @@ def _phase_space_check(system, prior: str, designs: dict[str, list[int]], K: int
     """
     from ..design import HistorySweep
 
-    big = system.predictor(prior, lags=K, delay=delay, phase_space=True).fit()
+    big = system.predictor(prior, lags=K, delay=delay, phase_space=True).factorize()
     red = np.einsum("ij,ij->i", big.whitened_cross_phase, big.whitened_cross_phase)
     m = system.wfs().n_slopes
     tr0 = float(np.sum(big.prior_variance_phase))

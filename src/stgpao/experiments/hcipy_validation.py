@@ -2,7 +2,7 @@
 
 The paper's system (3.2 m, 14 % obstruction, 16×16 SH at 0.79 µm, 17×17 DM
 at κ = 0.4, seven frozen-flow layers, r0 = 0.15 m at 500 nm, L0 = 20 m,
-Δt = 2 ms) is simulated with HCIPy (:mod:`stgpao.hcipy`), and stgpao's
+Δt = 2 ms) is simulated with HCIPy (:mod:`stgpao.endtoend`), and stgpao's
 predictors (S = 4, p = 5, delay 2) are run on its telemetry:
 
 1. **calibration** of the diffractive SH sensor against stgpao's linear
@@ -120,7 +120,7 @@ def run(out: Path, quick: bool = False, progress: bool = True, seed: int = 0) ->
     """
     from threadpoolctl import threadpool_limits
 
-    from ..hcipy import require_hcipy
+    from ..endtoend import require_hcipy
 
     require_hcipy()
     # The simulation is a long chain of small FFTs and matrix products: extra BLAS or
@@ -136,14 +136,14 @@ def run(out: Path, quick: bool = False, progress: bool = True, seed: int = 0) ->
 
 
 def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
-    from ..hcipy.calibration import calibrate, dither_gain, linearity
-    from ..hcipy.closed_loop import Integrator, PseudoOpenLoop, halo_region, run_closed_loop
-    from ..hcipy.open_loop import (
+    from ..endtoend.calibration import calibrate, dither_gain, linearity
+    from ..endtoend.closed_loop import Integrator, PseudoOpenLoop, halo_region, run_closed_loop
+    from ..endtoend.open_loop import (
         dm_residual_variance, mismatched_ff, paper_predictors, perturbed_atmosphere, truth_predictor,
     )
-    from ..hcipy.optics import PhysicalAO
-    from ..hcipy.telemetry import record_telemetry
-    from ..hcipy.turbulence import make_atmosphere, simulate_phase
+    from ..endtoend.optics import PhysicalAO
+    from ..endtoend.telemetry import record_telemetry
+    from ..endtoend.turbulence import make_atmosphere, simulate_phase
     from ..system import paper_system
 
     t_start = time.time()
@@ -166,7 +166,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     lam0 = atm.wavelength
     psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
                       cfg["spot_sampling"], detector_binning=cfg["detector_binning"])
-    fit = sysm.dm_fit()
+    fit = sysm.dm_least_squares()
     p, d = cfg["history"], cfg["delay"]
 
     # ------------------------------------------------------------ 1. calibration
@@ -216,7 +216,7 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
             ),
         }
 
-    truth = fit.fit_phase(tel.phase_nodes)  # DM coefficients of the true phase, every frame
+    truth = fit.project_phase(tel.phase_nodes)  # DM coefficients of the true phase, every frame
     frames = np.arange(p - 1, T_ol - d)
     # atmosphere checks in DM space (noise-free truth)
     hold100 = sysm.hold_baseline(delay=d)
@@ -470,10 +470,10 @@ def _design_row(physical: dict, dither: dict, flat_gain: float, open_loop: dict)
 
 def _detector_design(sysm, cfg: dict, design: dict, phase, truth, rng: np.random.Generator, progress: bool) -> dict:
     """Open-loop ratios of the three predictors for one detector design (shorter telemetry, same turbulence)."""
-    from ..hcipy.calibration import dither_gain
-    from ..hcipy.open_loop import dm_residual_variance, paper_predictors
-    from ..hcipy.optics import PhysicalAO
-    from ..hcipy.telemetry import record_telemetry
+    from ..endtoend.calibration import dither_gain
+    from ..endtoend.open_loop import dm_residual_variance, paper_predictors
+    from ..endtoend.optics import PhysicalAO
+    from ..endtoend.telemetry import record_telemetry
     from ..system import paper_system
 
     psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
@@ -485,7 +485,7 @@ def _detector_design(sysm, cfg: dict, design: dict, phase, truth, rng: np.random
     model_kw = dict(wfs_model=cfg["wfs_model"], wfs_noise=cfg["wfs_noise"])
     sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=dither["gain"] / flat, **model_kw)
     frames = np.arange(p - 1, phase.shape[0] - d)
-    fit = sysm.dm_fit()
+    fit = sysm.dm_least_squares()
     open_loop: dict[str, dict] = {}
     for snr in SNRS:
         nv = tel.noise_variance[snr]

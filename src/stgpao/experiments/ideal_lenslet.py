@@ -90,7 +90,7 @@ def ideal_lenslet_ratios(
         cmap = fid[q * gc.node_index[:, 0] + (q - 1) // 2, q * gc.node_index[:, 1] + (q - 1) // 2]
         if np.any(cmap < 0):
             raise RuntimeError("internal error: a model node is not a node of the fine grid")
-        fit = msys.dm_fit()
+        fit = msys.dm_least_squares()
         P0 = msys.predictor("ff", lags=1).prior_covariance_dm
         for snr in snrs:
             nv = ftab.slope_variance() / snr**2  # white noise of the ideal slopes, the same for the model
@@ -102,7 +102,7 @@ def ideal_lenslet_ratios(
                     R, lags = hold.spatial.reconstructor_dm(), [0]
                     predicted = float(np.mean(hold.exact_variance_dm))
                 else:
-                    common = dict(lags=history, delay=delay, dt=dt, noise_variance=nv, dm=msys.dm, dm_fit=fit)
+                    common = dict(lags=history, delay=delay, dt=dt, noise_variance=nv, dm=msys.dm, dm_ls=fit)
                     pm = Predictor(msys.wfs(), msys.kernel(prior), tables=msys.tables(prior), **common)
                     R, lags = pm.reconstructor_dm(), list(pm.lags)
                     if prior == "ff":

@@ -53,7 +53,7 @@ def _maps_for(system, delay: float, lags: int) -> dict[str, Any]:
         out.setdefault("jitter", {})[prior] = p.jitter
     # true errors under the FF (true) atmosphere of the WAFF-GP reconstructor and of
     # reconstruct-and-hold written in the same p-frame data layout (beyond the paper)
-    truth, fit = preds["ff"], preds["ff"].fit_op
+    truth, fit = preds["ff"], preds["ff"].dm_ls
     out["true_error_dm"] = {"waff": fit.surface_variance(truth.error_covariance_dm(preds["waff"].reconstructor_dm()))}
     R_hold = np.zeros((fit.n_actuators, truth.n_data))
     R_hold[:, : system.wfs().n_slopes] = hb.spatial.reconstructor_dm()

@@ -100,7 +100,7 @@ class Telemetry:
         the residual after the DM (``dm_commands``).
     dm_commands : ndarray (T, n_actuators) or None
         Closed loop: the DM command in force at each frame, rad (the DM
-        surface is ``H c``, :class:`~stgpao.dm.DMFit`).
+        surface is ``H c``, :class:`~stgpao.dm.DMLeastSquares`).
     delay_frames : float or None
         Closed loop: the loop delay in frames.
     truth : dict or None

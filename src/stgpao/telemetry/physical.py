@@ -5,12 +5,12 @@ engine (:mod:`stgpao.telemetry.screens`; one seed gives both engines the
 same screens), evaluated at the HCIPy pupil pixels (and, for the truth,
 exactly at stgpao's nodes; without the node-lattice remainder of the
 ``"stgpao"`` engine, which lives on the nodes, not on the pupil pixels).  The sensor is
-HCIPy's diffractive Shack–Hartmann of :class:`stgpao.hcipy.optics.PhysicalAO`
+HCIPy's diffractive Shack–Hartmann of :class:`stgpao.endtoend.optics.PhysicalAO`
 (lenslets on stgpao's, Fresnel propagation at the WFS wavelength,
 centre-of-gravity centroids): slopes are calibrated by the interaction-matrix
-gain of :func:`stgpao.hcipy.calibration.calibrate` and carry Poisson photon
+gain of :func:`stgpao.endtoend.calibration.calibrate` and carry Poisson photon
 noise at the flux that gives the configured S/N
-(:func:`stgpao.hcipy.telemetry.record_telemetry`).  Photon noise is larger on
+(:func:`stgpao.endtoend.telemetry.record_telemetry`).  Photon noise is larger on
 partly lit lenslets; the file's ``truth.noise_variance`` is the measured mean.
 Open loop only.
 """
@@ -34,13 +34,13 @@ def simulate_physical_telemetry(
 ) -> Telemetry:
     """Open-loop telemetry of HCIPy's physical SH on exact translating screens (see the module docstring)."""
     from ..config import build_system
-    from ..hcipy.calibration import calibrate
-    from ..hcipy.optics import PhysicalAO
-    from ..hcipy.telemetry import record_telemetry
+    from ..endtoend.calibration import calibrate
+    from ..endtoend.optics import PhysicalAO
+    from ..endtoend.telemetry import record_telemetry
     from .simulate import simulate_phase, truth_section
 
     try:
-        from ..hcipy import require_hcipy
+        from ..endtoend import require_hcipy
 
         require_hcipy()
     except ImportError as exc:
@@ -79,5 +79,5 @@ def simulate_physical_telemetry(
         config={k: cfg[k] for k in SYSTEM_SECTIONS},
         loop="open",
         truth=truth,
-        truth_dm=system.dm_fit().fit_phase(phase_nodes),
+        truth_dm=system.dm_least_squares().project_phase(phase_nodes),
     )

@@ -23,10 +23,10 @@ def interaction_matrix(system: AOSystem) -> NDArray[np.float64]:
     """``D = A H`` (2M × n_actuators): slopes (rad/m) of each DM influence function (1 rad of command).
 
     ``A`` is the system's linear sensor (:meth:`AOSystem.wfs`) and ``H`` the
-    influence matrix on the same discretization's nodes (:meth:`AOSystem.dm_fit`).
+    influence matrix on the same discretization's nodes (:meth:`AOSystem.dm_least_squares`).
     """
     A = system.wfs().operator
-    H = system.dm_fit().H
+    H = system.dm_least_squares().H
     return np.asarray((A @ H).toarray(), dtype=np.float64)
 
 

@@ -248,7 +248,7 @@ def simulate_telemetry(
     sigma2 = float(system.noise_variance)
     # white noise, mean variance σ², spread over the slopes by the sensor's noise model (uniform or photon)
     noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[n_layers].standard_normal((frames, wfs.n_slopes))
-    dm_fit = system.dm_fit()
+    dm_ls = system.dm_least_squares()
     kw: dict[str, Any] = {}
     if loop == "open":
         slopes = wfs.slopes(sensed) + noise
@@ -262,7 +262,7 @@ def simulate_telemetry(
         config={k: cfg[k] for k in SYSTEM_SECTIONS},
         loop=loop,
         truth=truth,
-        truth_dm=dm_fit.fit_phase(phase),
+        truth_dm=dm_ls.project_phase(phase),
         **kw,
     )
 
@@ -274,7 +274,7 @@ def _closed_loop(
     from tqdm.auto import tqdm
 
     A = system.wfs().operator
-    H = system.dm_fit().H
+    H = system.dm_least_squares().H
     R = integrator_reconstructor(interaction_matrix(system))
     T = phase.shape[0]
     commands = np.zeros((T, H.shape[1]))

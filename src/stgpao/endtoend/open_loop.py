@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from ..atmosphere import Atmosphere, Layer
 from ..baseline import HoldBaseline
-from ..dm import DMFit
+from ..dm import DMLeastSquares
 from ..kernels import FrozenFlowKernel
 from ..posterior import Predictor
 from ..system import AOSystem
@@ -67,7 +67,7 @@ def dm_residual_variance(
     spec: PredictorSpec,
     slopes: NDArray[np.float64],
     truth_coefs: NDArray[np.float64],
-    fit: DMFit,
+    fit: DMLeastSquares,
     frames: NDArray[np.int64],
     delay: int,
     chunk: int = 500,
@@ -96,13 +96,13 @@ def truth_predictor(system: AOSystem, noise_variance: float, lags=5, delay: floa
     """FF-GP of the true atmosphere: its ``error_covariance_dm(R)`` is the true error of any ``R``."""
     return Predictor(
         system.wfs(), system.true_kernel, lags=lags, delay=delay, dt=system.atmosphere.dt,
-        noise_variance=noise_variance, dm=system.dm, dm_fit=system.dm_fit(), tables=system.tables("ff"),
+        noise_variance=noise_variance, dm=system.dm, dm_ls=system.dm_least_squares(), tables=system.tables("ff"),
     )
 
 
 def paper_predictors(system: AOSystem, noise_variance: float, p: int = 5, delay: float = 2.0) -> dict[str, PredictorSpec]:
     """S-GP + hold, WAFF-GP and FF-GP (``p`` latest frames, ``delay`` frames) at noise ``σ²`` (rad²/m²)."""
-    wfs, fit, dt = system.wfs(), system.dm_fit(), system.atmosphere.dt
+    wfs, fit, dt = system.wfs(), system.dm_least_squares(), system.atmosphere.dt
     hold = HoldBaseline(wfs, system.kernel("sgp"), system.true_kernel, delay=delay, dt=dt,
                         noise_variance=noise_variance, dm=system.dm)
     out = {
@@ -111,7 +111,7 @@ def paper_predictors(system: AOSystem, noise_variance: float, p: int = 5, delay:
     truth = truth_predictor(system, noise_variance, p, delay)
     for prior in ("waff", "ff"):
         pr = Predictor(wfs, system.kernel(prior), lags=p, delay=delay, dt=dt, noise_variance=noise_variance,
-                       dm=system.dm, dm_fit=fit, tables=system.tables(prior))
+                       dm=system.dm, dm_ls=fit, tables=system.tables(prior))
         R = pr.reconstructor_dm()
         tmap = fit.surface_variance(truth.error_covariance_dm(R)) if prior != "ff" else pr.posterior_variance_dm
         out[prior] = PredictorSpec(prior, R, pr.lags, pr.posterior_variance_dm, tmap)
@@ -140,9 +140,9 @@ def mismatched_ff(
 
     ``truth`` (from :func:`truth_predictor` at the same noise, lags and delay) is reused if given.
     """
-    wfs, fit = system.wfs(), system.dm_fit()
+    wfs, fit = system.wfs(), system.dm_least_squares()
     pr = Predictor(wfs, FrozenFlowKernel.from_atmosphere(wrong), lags=p, delay=delay, dt=system.atmosphere.dt,
-                   noise_variance=noise_variance, dm=system.dm, dm_fit=fit)
+                   noise_variance=noise_variance, dm=system.dm, dm_ls=fit)
     R = pr.reconstructor_dm()
     if truth is None:
         truth = truth_predictor(system, noise_variance, p, delay)

@@ -254,7 +254,7 @@ def calibrate(
         amplitudes = np.array([-1.5, -1.0, -0.75, -0.5, -0.25, -0.1, 0.1, 0.25, 0.5, 0.75, 1.0, 1.5])
     tilt = tilt_curve(psys, amplitudes)
     D = interaction_matrix(psys, poke, progress)
-    Dm = np.asarray((sysm.wfs().operator @ sysm.dm_fit().H).todense())
+    Dm = np.asarray((sysm.wfs().operator @ sysm.dm_least_squares().H).todense())
     M = sysm.telescope.n_valid
     li = sysm.telescope.lenslet_index
     interior = sysm.telescope.illuminated_fraction[li[:, 0], li[:, 1]] > 0.999
