@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stgpao.atmosphere import paper_atmosphere
-from stgpao.covariance import CovarianceTables, _fast_lattice
+from stgpao.atmosphere import paper_atmosphere, structure_function, von_karman_covariance
+from stgpao.covariance import CovarianceTables
 from stgpao.geometry import Telescope
+from stgpao import kernels
 from stgpao.kernels import FrozenFlowKernel
 from stgpao.system import AOSystem
 from stgpao.wfs import ShackHartmann
@@ -64,13 +65,53 @@ def test_slope_variance_is_the_mean_diagonal(two_layer_atm):
 
 
 # --- the fast paths of the core agree with the direct ones ----------------------------------------
+@pytest.mark.parametrize("L0", [20.0, 1e4])
+def test_tabulated_von_karman_equals_the_bessel_function(L0: float) -> None:
+    # from r = 0 through the whole table to beyond x = 2πr/L0 = 700, where the shape is below 1e-300
+    r = np.concatenate([[0.0], np.geomspace(1e-6, 200 * L0, 600)])
+    c0 = float(von_karman_covariance(0.0, 0.15, L0))
+    exact, tab = von_karman_covariance(r, 0.15, L0), von_karman_covariance(r, 0.15, L0, tabulated=True)
+    assert np.max(np.abs(tab - exact)) < 1e-13 * c0
+    D, Dt = structure_function(r, 0.15, L0), structure_function(r, 0.15, L0, tabulated=True)
+    assert np.max(np.abs(Dt - D)) < 2e-13 * c0
+    small = r < 0.3 * L0 / (2 * np.pi)  # the series region: the same evaluation
+    np.testing.assert_array_equal(Dt[small], D[small])
+
+
 @pytest.mark.parametrize("tau", [2e-3, -7e-3, 3.1e-2])
 def test_tabulated_von_karman_lattice_matches_direct(tau: float) -> None:
     s = AOSystem(telescope=Telescope(1.6, 0.14, 8), atmosphere=paper_atmosphere(), S=4)
     t = s.tables("mix")
     for k in (s.kernel("ff"), s.kernel("mix"), 2.0 * s.kernel("ff")):
-        fast, direct = _fast_lattice(k, t.grid.h, t.half, tau), k.lattice(t.grid.h, t.half, tau)
+        fast, direct = k.lattice_table(t.grid.h, t.half, tau), k.lattice(t.grid.h, t.half, tau)
         assert np.max(np.abs(fast - direct) / np.abs(direct)) < 1e-12
+        # the relative form (what the tables hold) against the exact structure function, scaled by the variance
+        fast, direct = k.lattice_table(t.grid.h, t.half, tau, relative=True), k.relative_lattice(t.grid.h, t.half, tau)
+        assert np.max(np.abs(fast - direct)) < 1e-12 * k.variance
+
+
+class _RenamedFrozenFlow(FrozenFlowKernel):
+    """A subclass that changes nothing: it must keep the frozen-flow kernel's fast lattice."""
+
+
+def test_a_frozen_flow_subclass_takes_the_fast_path_with_identical_tables(monkeypatch, two_layer_atm) -> None:
+    tel = Telescope(diameter=1.2, obstruction=0.1, n_lenslets=6)
+    wfs = stencil_sensor(tel, 4)
+    base = FrozenFlowKernel.from_atmosphere(two_layer_atm)
+    sub = _RenamedFrozenFlow(base.r0, base.L0s, base.weights, base.velocities)
+    taus = (2e-3, -6e-3)
+    ref = CovarianceTables(wfs, base + 0.5 * base)
+    ref_tables = [ref.kernel_table(tau) for tau in taus]
+
+    # the exact (slow) frozen-flow lattice is not called for the subclass, alone, summed or scaled
+    def slow(*args, **kwargs):
+        raise AssertionError("the exact frozen-flow lattice was called: the subclass lost the fast path")
+
+    monkeypatch.setattr(kernels.FrozenFlowKernel, "relative_lattice", slow)
+    monkeypatch.setattr(kernels.FrozenFlowKernel, "lattice", slow)
+    got = CovarianceTables(wfs, sub + 0.5 * sub)
+    for tau, K in zip(taus, ref_tables):
+        np.testing.assert_array_equal(got.kernel_table(tau), K)
 
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])

@@ -56,7 +56,62 @@ DT_RANGE: tuple[float, float] = (1e-7, 100.0)
 MAX_WIND_SPEED: float = 1000.0
 
 
-def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+#: Beyond ``x = 2πr/L0 = 700`` the shape ``x^(5/6) K_(5/6)(x) < 1e-300``: zero, not tabulated.
+_X_NEGLIGIBLE = 700.0
+#: Below ``x = 0.3`` the tabulated structure function takes the Bessel series (:func:`_xk_deficit`).
+_X_SERIES = 0.3
+
+
+class _VonKarmanShape:
+    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, s_max³]`` as piecewise polynomials in ``s = x^(1/3)``.
+
+    ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire, so ``f`` is an entire
+    function of ``s`` (``x² = s⁶``, ``x^(5/3) = s⁵``) and a degree-8
+    interpolant at Chebyshev points on ``s``-intervals of width 0.02
+    reproduces ``scipy.special.kv`` to ~1e-14 relative (tested), about ten
+    times faster than calling it on every lattice point.
+    """
+
+    def __init__(self, s_max: float, width: float = 0.02, degree: int = 8) -> None:
+        m = max(1, int(np.ceil(s_max / width)))
+        self.w = s_max / m
+        k = np.arange(degree + 1)
+        t = np.cos(np.pi * (k + 0.5) / (degree + 1))
+        x = ((np.arange(m)[:, None] + 0.5 + 0.5 * t[None, :]) * self.w) ** 3
+        vals = x ** (5 / 6) * kv(5 / 6, x)
+        V = np.vander(t, degree + 1, increasing=True)
+        self.coef = np.ascontiguousarray(np.linalg.solve(V, vals.T).T)  # (m, degree + 1), monomials in t ∈ [−1, 1]
+
+    def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        s = np.cbrt(x) / self.w
+        i = np.minimum(s.astype(np.intp), self.coef.shape[0] - 1)
+        t = 2.0 * (s - i) - 1.0
+        d = self.coef.shape[1] - 1
+        flat, base = self.coef.ravel(), i * (d + 1)
+        y = flat[base + d]
+        for k in range(d - 1, -1, -1):
+            y = y * t + flat[base + k]
+        y[x < 1e-10] = _XK_AT_ZERO
+        return y
+
+
+_SHAPES: dict[float, _VonKarmanShape] = {}
+
+
+def _xk_tabulated(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x^(5/6) K_(5/6)(x)`` through a cached :class:`_VonKarmanShape`; 0 from ``x = _X_NEGLIGIBLE`` on."""
+    out = np.zeros(x.shape)
+    near = x < _X_NEGLIGIBLE  # e.g. a huge delay: nothing to tabulate, the covariance is 0
+    xn = x[near]
+    s_need = float(np.cbrt(xn.max())) if xn.size else 0.0
+    s_max = max(1.0, np.ceil(s_need * 4.0 + 1e-9) / 4.0)  # quarter steps: few cached shapes
+    if s_max not in _SHAPES:
+        _SHAPES[s_max] = _VonKarmanShape(s_max)
+    out[near] = _SHAPES[s_max](xn)
+    return out
+
+
+def von_karman_covariance(r: ArrayLike, r0: float, L0: float, tabulated: bool = False) -> NDArray[np.float64]:
     """Von Kármán phase covariance ``c(r)``.
 
     Parameters
@@ -67,6 +122,11 @@ def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.floa
         Fried parameter in metres, at the wavelength the phase is expressed at.
     L0 : float
         Outer scale in metres.
+    tabulated : bool
+        Evaluate ``x^(5/6) K_(5/6)(x)`` from a cached piecewise-polynomial
+        table (~1e-14 relative to ``scipy.special.kv``, about ten times
+        faster; how the covariance tables evaluate frozen-flow layers on
+        their lattices) instead of calling ``kv`` at every point.
 
     Returns
     -------
@@ -82,12 +142,15 @@ def von_karman_covariance(r: ArrayLike, r0: float, L0: float) -> NDArray[np.floa
             "piston-free quantities (slopes, DM space) that stgpao builds from it"
         )
     r = np.asarray(r, dtype=np.float64)
-    x = 2 * math.pi * np.abs(r) / L0
-    out = np.empty_like(x)
-    small = x < 1e-10
-    xs = x[~small]
-    out[~small] = xs ** (5 / 6) * kv(5 / 6, xs)
-    out[small] = _XK_AT_ZERO
+    if tabulated:
+        out = _xk_tabulated((2 * np.pi / L0) * np.abs(r))
+    else:
+        x = 2 * math.pi * np.abs(r) / L0
+        out = np.empty_like(x)
+        small = x < 1e-10
+        xs = x[~small]
+        out[~small] = xs ** (5 / 6) * kv(5 / 6, xs)
+        out[small] = _XK_AT_ZERO
     return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * out
 
 
@@ -140,13 +203,16 @@ def _xk_deficit(x: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def structure_function(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+def structure_function(r: ArrayLike, r0: float, L0: float, tabulated: bool = False) -> NDArray[np.float64]:
     """Phase structure function ``D(r) = 2 (c(0) − c(r))`` in rad².
 
     Evaluated without cancellation (series of the Bessel functions at small
     ``r/L0``), so it is accurate even for ``L0 / r`` of 10⁹.  For ``r ≪ L0``
     it tends to Kolmogorov's ``6.88 (r / r0)^(5/3)``, which ``L0 = inf``
-    gives exactly (:data:`KOLMOGOROV_CONSTANT`).
+    gives exactly (:data:`KOLMOGOROV_CONSTANT`).  With ``tabulated`` the
+    series is kept below ``2πr/L0 = 0.3`` and ``x^(5/6) K_(5/6)(x)`` comes
+    from the table of :func:`von_karman_covariance` above it (where the
+    difference from its value at 0 is not small).
     """
     check_positive("r0", r0)
     L0 = check_outer_scale("L0", L0)
@@ -154,7 +220,13 @@ def structure_function(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64
     if L0 == math.inf:
         return KOLMOGOROV_CONSTANT * (r / r0) ** (5 / 3)
     x = 2 * math.pi * r / L0
-    return 2.0 * VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _xk_deficit(np.atleast_1d(x)).reshape(x.shape)
+    if not tabulated:
+        return 2.0 * VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * _xk_deficit(np.atleast_1d(x)).reshape(x.shape)
+    deficit = np.empty(x.shape)
+    small = x < _X_SERIES
+    deficit[small] = _xk_deficit(x[small])
+    deficit[~small] = _XK_AT_ZERO - _xk_tabulated((2 * np.pi / L0) * r[~small])
+    return 2.0 * VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * deficit
 
 
 def rad_to_nm(phase_rad: ArrayLike, wavelength: float) -> NDArray[np.float64]:

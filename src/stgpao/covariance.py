@@ -33,16 +33,16 @@ lattice), and only the edge rows and columns are replaced:
 from __future__ import annotations
 
 from functools import cached_property
+from typing import Callable
 
 import numpy as np
 import scipy.fft as sfft
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.special import gamma, kv
 
-from .atmosphere import KOLMOGOROV_CONSTANT, VK_COVARIANCE_CONSTANT, structure_function
+from .atmosphere import von_karman_covariance
 from .checks import check_nonnegative
-from .kernels import FrozenFlowKernel, Kernel, ScaledKernel, SumKernel
+from .kernels import Kernel
 from .wfs import ShackHartmann
 
 __all__ = ["CovarianceTables"]
@@ -52,115 +52,9 @@ def _key(t: float) -> float:
     return round(float(t), 12)
 
 
-_NU = 5.0 / 6.0
-_XK_AT_ZERO = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^ν K_ν(x)
-
-
-class _VonKarmanShape:
-    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, s_max³]`` as piecewise polynomials in ``s = x^(1/3)``.
-
-    ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire, so ``f`` is an entire
-    function of ``s`` (``x² = s⁶``, ``x^(5/3) = s⁵``) and a degree-8
-    interpolant at Chebyshev points on ``s``-intervals of width 0.02
-    reproduces ``scipy.special.kv`` to ~1e-14 relative (tested), about ten
-    times faster than calling it on every lattice point.
-    """
-
-    def __init__(self, s_max: float, width: float = 0.02, degree: int = 8) -> None:
-        m = max(1, int(np.ceil(s_max / width)))
-        self.w = s_max / m
-        self.x_max = s_max**3
-        k = np.arange(degree + 1)
-        t = np.cos(np.pi * (k + 0.5) / (degree + 1))
-        sn = (np.arange(m)[:, None] + 0.5 + 0.5 * t[None, :]) * self.w
-        x = sn**3
-        vals = x**_NU * kv(_NU, x)
-        V = np.vander(t, degree + 1, increasing=True)
-        self.coef = np.ascontiguousarray(np.linalg.solve(V, vals.T).T)  # (m, degree + 1), monomials in t ∈ [−1, 1]
-
-    def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        s = np.cbrt(x) / self.w
-        i = np.minimum(s.astype(np.intp), self.coef.shape[0] - 1)
-        t = 2.0 * (s - i) - 1.0
-        d = self.coef.shape[1] - 1
-        flat, base = self.coef.ravel(), i * (d + 1)
-        y = flat[base + d]
-        for k in range(d - 1, -1, -1):
-            y = y * t + flat[base + k]
-        y[x < 1e-10] = _XK_AT_ZERO
-        return y
-
-
-_SHAPES: dict[float, _VonKarmanShape] = {}
-
-
-#: Beyond ``x = 2πr/L0 = 700`` the shape ``x^(5/6) K_(5/6)(x) < 1e-300``: zero, not tabulated.
-_X_NEGLIGIBLE = 700.0
-#: Below ``x = 0.3`` the relative form ``c(r) − c(0)`` comes from the structure-function series.
-_X_SERIES = 0.3
-
-
-def _shape(x: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``x^(5/6) K_(5/6)(x)`` through the cached :class:`_VonKarmanShape` (``x < _X_NEGLIGIBLE``)."""
-    s_need = float(np.cbrt(x.max())) if x.size else 0.0
-    s_max = max(1.0, np.ceil(s_need * 4.0 + 1e-9) / 4.0)  # quarter steps: few cached shapes
-    if s_max not in _SHAPES:
-        _SHAPES[s_max] = _VonKarmanShape(s_max)
-    return _SHAPES[s_max](x)
-
-
 def _von_karman_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
-    """:func:`stgpao.atmosphere.von_karman_covariance` through :class:`_VonKarmanShape`."""
-    x = (2 * np.pi / L0) * np.abs(r)
-    out = np.zeros(x.shape)
-    far = x >= _X_NEGLIGIBLE  # e.g. a huge delay: nothing to tabulate, the covariance is 0
-    out[~far] = _shape(x[~far])
-    return VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3) * out
-
-
-def _von_karman_relative_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
-    """``c(r) − c(0) = −D(r)/2`` in rad², fast and without cancellation against ``c(0) ∝ (L0/r0)^(5/3)``.
-
-    The structure-function series (:func:`stgpao.atmosphere.structure_function`)
-    where ``x = 2πr/L0 < 0.3``, the tabulated shape above (where
-    ``f(0) − f(x)`` is not small), ``−c(0)`` beyond ``x = 700``; Kolmogorov's
-    ``−3.44 (r/r0)^(5/3)`` for ``L0 = inf``.
-    """
-    r = np.abs(r)
-    if L0 == np.inf:
-        return -0.5 * KOLMOGOROV_CONSTANT * (r / r0) ** (5 / 3)
-    x = (2 * np.pi / L0) * r
-    scale = VK_COVARIANCE_CONSTANT * (L0 / r0) ** (5 / 3)
-    out = np.full(x.shape, -scale * _XK_AT_ZERO)
-    small = x < _X_SERIES
-    mid = ~small & (x < _X_NEGLIGIBLE)
-    out[small] = -0.5 * structure_function(r[small], r0, L0)
-    out[mid] = scale * (_shape(x[mid]) - _XK_AT_ZERO)
-    return out
-
-
-def _fast_lattice(kernel: Kernel, h: float, half: int, tau: float, relative: bool = False) -> NDArray[np.float64]:
-    """``kernel.lattice(h, half, tau)`` (or ``relative_lattice``: the kernel less ``k(0, 0)``), frozen-flow layers fast.
-
-    Frozen-flow layers go through the tabulated von Kármán shape
-    (:func:`_von_karman_fast`, or :func:`_von_karman_relative_fast` for the
-    relative form); other kernels (and the radially symmetric zero lag) use
-    their own ``lattice`` / ``relative_lattice``.  Same sums in the same order
-    as :class:`FrozenFlowKernel`; differences are at the 1e-14 level.
-    """
-    if type(kernel) is SumKernel:
-        return sum(_fast_lattice(p, h, half, tau, relative) for p in kernel.parts)  # type: ignore[return-value]
-    if type(kernel) is ScaledKernel:
-        return kernel.scale * _fast_lattice(kernel.base, h, half, tau, relative)
-    if type(kernel) is FrozenFlowKernel and not (tau == 0.0 and np.all(kernel.L0s == kernel.L0s[0])):
-        radial = _von_karman_relative_fast if relative else _von_karman_fast
-        v = np.arange(-half, half + 1) * h
-        dx, dy = np.meshgrid(v, v, indexing="xy")
-        out = np.zeros(dx.shape)
-        for w, L0, vel in zip(kernel.weights, kernel.L0s, kernel.velocities):
-            out += w * radial(np.hypot(dx + tau * vel[0], dy + tau * vel[1]), kernel.r0, float(L0))
-        return out
-    return kernel.relative_lattice(h, half, tau) if relative else kernel.lattice(h, half, tau)
+    """Tabulated :func:`stgpao.atmosphere.von_karman_covariance` (the name :mod:`stgpao.estimation.model` imports)."""
+    return von_karman_covariance(r, r0, L0, tabulated=True)
 
 
 class CovarianceTables:
@@ -201,7 +95,9 @@ class CovarianceTables:
         piston-projected phase, DM space), hence unchanged by a constant, and
         leaving ``c(0) ∝ (L0/r0)^(5/3)`` out avoids the cancellation that made
         the DM-space prior indefinite for ``L0 ≳ 1e5 m``; ``L0 = inf``
-        (Kolmogorov) is then finite too.
+        (Kolmogorov) is then finite too.  Evaluated by the kernel itself
+        (:meth:`stgpao.kernels.Kernel.lattice_table`), which uses its fast
+        method where it has one.
         """
         if self.kernel.static:
             tau = 0.0
@@ -210,7 +106,7 @@ class CovarianceTables:
             if k < 0 and _key(-tau) in self._k:
                 self._k[k] = self._k[_key(-tau)][::-1, ::-1]
             else:
-                self._k[k] = _fast_lattice(self.kernel, self.grid.h, self.half, float(tau), relative=True)
+                self._k[k] = self.kernel.lattice_table(self.grid.h, self.half, float(tau), relative=True)
         return self._k[k]
 
     def _stencil_cross_correlations(self) -> dict[str, NDArray[np.float64]]:
@@ -309,9 +205,33 @@ class CovarianceTables:
         return (vy * width + vx).astype(np.int32)
 
     # ------------------------------------------------------------- assemblies
+    def _noise_per_slope(self, noise_variance: "float | NDArray[np.float64]") -> NDArray[np.float64]:
+        nv = np.asarray(noise_variance, dtype=float)
+        if nv.ndim == 0:
+            return check_nonnegative("noise_variance", float(nv)) * self.wfs.noise_weights
+        return self.wfs.slope_noise_variance(nv)
+
+    def _fill_frame_block(self, out: NDArray[np.floating], ta: float, tb: float) -> None:
+        """Write ``Cov(w(ta), w(tb))`` (``2M × 2M``, no noise) into ``out`` (cast to its dtype)."""
+        M = self.wfs.n_lenslets
+        idx = self._lenslet_pair_index
+        E = self.edge
+        T = self.slope_slope(ta - tb)
+        for i, al in enumerate("xy"):
+            for j, be in enumerate("xy"):
+                out[i * M : (i + 1) * M, j * M : (j + 1) * M] = T[al + be].ravel()[idx]
+        if E.size:
+            out[E, :] = self.edge_slope_covariance(ta - tb)
+            out[:, E] = self.edge_slope_covariance(tb - ta).T
+            out[np.ix_(E, E)] = self.edge_edge_covariance(ta - tb)
+
     def data_covariance(
-        self, times: NDArray[np.float64], noise_variance: "float | NDArray[np.float64]", lower_only: bool = True
-    ) -> NDArray[np.float64]:
+        self,
+        times: NDArray[np.float64],
+        noise_variance: "float | NDArray[np.float64]",
+        lower_only: bool = True,
+        dtype: "type | np.dtype" = np.float64,
+    ) -> NDArray[np.floating]:
         """``C_WW + C_n`` for frames at ``times`` (s), shape ``(2pM, 2pM)``.
 
         ``noise_variance`` is the mean slope-noise variance ``σ²`` (float,
@@ -319,35 +239,131 @@ class CovarianceTables:
         :attr:`ShackHartmann.noise_weights`), or one variance per slope of a
         frame (``2M``), the same in every frame.  With ``lower_only`` only the
         diagonal and lower blocks are filled (all a Cholesky factorisation
-        reads); the blocks above stay zero.
+        reads); the blocks above stay zero.  ``dtype`` (float64 or float32)
+        is the array's: the float32 matrix is written block by block from the
+        float64 tables, with no float64 copy of its size.
         """
         times = np.asarray(times, dtype=float)
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float64, np.float32):
+            raise ValueError(f"dtype must be float64 or float32, got {dtype}")
         M = self.wfs.n_lenslets
         n = 2 * M * len(times)
-        nv = np.asarray(noise_variance, dtype=float)
-        if nv.ndim == 0:
-            nv = check_nonnegative("noise_variance", float(nv)) * self.wfs.noise_weights
-        else:
-            nv = self.wfs.slope_noise_variance(nv)
-        C = np.zeros((n, n))
-        idx = self._lenslet_pair_index
-        E = self.edge
+        nv = self._noise_per_slope(noise_variance)
+        C = np.zeros((n, n), dtype=dtype)
         for a, ta in enumerate(times):
             for b, tb in enumerate(times):
                 if lower_only and b > a:
                     continue
+                self._fill_frame_block(C[2 * M * a : 2 * M * (a + 1), 2 * M * b : 2 * M * (b + 1)], ta, tb)
+        C[np.diag_indices(n)] += np.tile(nv, len(times)).astype(dtype)
+        return C
+
+    def data_covariance_operator(
+        self, times: NDArray[np.float64], noise_variance: "float | NDArray[np.float64]", chunk: int = 64
+    ) -> "Callable[[NDArray[np.float64]], NDArray[np.float64]]":
+        """``X ↦ (C_WW + C_n) X`` in float64, without storing the matrix.
+
+        The operator is the symmetric matrix whose lower triangle
+        :meth:`data_covariance` fills (its upper blocks are the transposes of
+        the lower ones).  Without edge lenslets every block
+        ``T_αβ(d_i − d_j)`` is a convolution over the lenslet lattice: the
+        columns are placed on the ``N × N`` lenslet grid and multiplied by the
+        tables' spectra (FFTs of size ``≥ 2N − 1``; one ``2p × 2p`` complex
+        product per frequency), ``O(p² N² log N)`` per column instead of the
+        ``(2pM)²`` of a dense product.  With edge lenslets (``model="lit"``)
+        the frame blocks are rebuilt in float64 one at a time (``2M × 2M``)
+        and applied densely.  ``X`` is ``(2pM, k)``; ``chunk`` columns are
+        transformed at once.
+        """
+        times = np.asarray(times, dtype=float)
+        p, M = len(times), self.wfs.n_lenslets
+        n = 2 * M * p
+        noise = np.tile(self._noise_per_slope(noise_variance), p)
+        if self.edge.size:
+            return self._dense_data_operator(times, noise)
+        N = self.wfs.telescope.n_lenslets
+        L = sfft.next_fast_len(2 * N - 1, real=True)
+        nb = 2 * p  # row/column blocks (frame, direction)
+        S = np.empty((L, L // 2 + 1, nb, nb), dtype=complex)
+        for a, ta in enumerate(times):
+            for b, tb in enumerate(times):
+                if b > a:
+                    continue
                 T = self.slope_slope(ta - tb)
-                r, c = 2 * M * a, 2 * M * b
                 for i, al in enumerate("xy"):
                     for j, be in enumerate("xy"):
-                        r0, c0 = r + i * M, c + j * M
-                        C[r0 : r0 + M, c0 : c0 + M] = T[al + be].ravel()[idx]
-                if E.size:
-                    C[r + E, c : c + 2 * M] = self.edge_slope_covariance(ta - tb)
-                    C[r : r + 2 * M, c + E] = self.edge_slope_covariance(tb - ta).T
-                    C[np.ix_(r + E, c + E)] = self.edge_edge_covariance(ta - tb)
-        C[np.diag_indices(n)] += np.tile(nv, len(times))
-        return C
+                        r, c = 2 * a + i, 2 * b + j
+                        if r < c:  # within a frame block, above its diagonal: (x, y) is filled below from (y, x)
+                            continue
+                        K = np.zeros((L, L))
+                        K[: 2 * N - 1, : 2 * N - 1] = T[al + be]
+                        K = np.roll(K, (-(N - 1), -(N - 1)), axis=(0, 1))  # K[Δ mod L] = T[N − 1 + Δ]
+                        F = sfft.rfft2(K)
+                        S[:, :, r, c] = F
+                        if r != c:  # C[c-block, r-block](Δ) = T(−Δ): conjugate spectrum of the real table
+                            S[:, :, c, r] = np.conj(F)
+        S = S.reshape(-1, nb, nb)
+        li = self.wfs.telescope.lenslet_index
+        iy, ix = li[:, 0], li[:, 1]
+
+        def matmul(X: NDArray[np.float64]) -> NDArray[np.float64]:
+            X = np.asarray(X, dtype=np.float64)
+            vec = X.ndim == 1
+            X2 = X[:, None] if vec else X
+            if X2.shape[0] != n:
+                raise ValueError(f"X must have {n} rows (2pM), got {X2.shape[0]}")
+            k = X2.shape[1]
+            Y = np.empty((n, k))
+            for c0 in range(0, k, chunk):
+                c1 = min(c0 + chunk, k)
+                img = np.zeros((L, L, nb, c1 - c0))
+                img[iy, ix] = X2[:, c0:c1].reshape(nb, M, c1 - c0).transpose(1, 0, 2)
+                F = sfft.rfft2(img, axes=(0, 1), workers=-1).reshape(-1, nb, c1 - c0)
+                del img
+                G = np.matmul(S, F)
+                del F
+                conv = sfft.irfft2(G.reshape(L, L // 2 + 1, nb, c1 - c0), s=(L, L), axes=(0, 1), workers=-1)
+                del G
+                Y[:, c0:c1] = conv[iy, ix].transpose(1, 0, 2).reshape(n, c1 - c0)
+                del conv
+            Y += noise[:, None] * X2
+            return Y[:, 0] if vec else Y
+
+        return matmul
+
+    def _dense_data_operator(
+        self, times: NDArray[np.float64], noise: NDArray[np.float64]
+    ) -> "Callable[[NDArray[np.float64]], NDArray[np.float64]]":
+        """``X ↦ (C_WW + C_n) X`` from float64 frame blocks rebuilt one at a time (edge lenslets)."""
+        M2 = 2 * self.wfs.n_lenslets
+        n = M2 * len(times)
+
+        def matmul(X: NDArray[np.float64]) -> NDArray[np.float64]:
+            X = np.asarray(X, dtype=np.float64)
+            vec = X.ndim == 1
+            X2 = X[:, None] if vec else X
+            if X2.shape[0] != n:
+                raise ValueError(f"X must have {n} rows (2pM), got {X2.shape[0]}")
+            Y = noise[:, None] * X2
+            blk = np.empty((M2, M2))
+            for a, ta in enumerate(times):
+                ra = slice(a * M2, (a + 1) * M2)
+                for b, tb in enumerate(times):
+                    if b > a:
+                        continue
+                    rb = slice(b * M2, (b + 1) * M2)
+                    self._fill_frame_block(blk, ta, tb)
+                    if a == b:  # the symmetric completion of the lower triangle the factorization reads
+                        low = np.tril(blk)
+                        Y[ra] += low @ X2[ra] + np.tril(blk, -1).T @ X2[ra]
+                        del low
+                    else:
+                        Y[ra] += blk @ X2[rb]
+                        Y[rb] += blk.T @ X2[ra]
+            return Y[:, 0] if vec else Y
+
+        return matmul
 
     # ------------------------------------------------------------ edge lenslets
     @cached_property

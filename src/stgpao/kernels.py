@@ -7,7 +7,11 @@ FF + WAFF mixture prior is ``FrozenFlowKernel(...) + WindAveragedKernel(...)``.
 
 Besides point evaluation every kernel gives its values on a regular
 displacement lattice (:meth:`Kernel.lattice`), which is how the covariance
-matrices are built (docs/method.md, "Stationarity").
+matrices are built (docs/method.md, "Stationarity").  The covariance tables
+ask a kernel for :meth:`Kernel.lattice_table`: the same lattice, evaluated by
+the kernel's own fast method where it has one (the frozen-flow kernel and
+its subclasses tabulate the von Kármán shape); sums and scaled kernels pass
+the call to their parts, so a prior composed of them stays fast.
 """
 
 from __future__ import annotations
@@ -43,6 +47,16 @@ def _lattice_offsets(h: float, half: int) -> tuple[NDArray[np.float64], NDArray[
 def _vk_relative(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
     """``c(r) − c(0) = −D(r)/2`` (rad²) without cancellation against ``c(0) ∝ (L0/r0)^(5/3)``; finite at L0 = inf."""
     return -0.5 * structure_function(r, r0, L0)
+
+
+def _vk_tabulated(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """:func:`stgpao.atmosphere.von_karman_covariance` from its tabulated shape."""
+    return von_karman_covariance(r, r0, L0, tabulated=True)
+
+
+def _vk_relative_tabulated(r: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
+    """:func:`_vk_relative` from the tabulated structure function."""
+    return -0.5 * structure_function(r, r0, L0, tabulated=True)
 
 
 def _radial_lattice(radial, h: float, half: int) -> NDArray[np.float64]:
@@ -174,6 +188,33 @@ class Kernel:
         """:meth:`relative` on the lattice of :meth:`lattice` (same layout)."""
         return self.lattice(h, half, tau) - self.variance
 
+    def lattice_table(self, h: float, half: int, tau: float, relative: bool = False) -> NDArray[np.float64]:
+        """:meth:`lattice` (or, with ``relative``, :meth:`relative_lattice`) as the covariance tables evaluate it.
+
+        Parameters
+        ----------
+        h : float
+            Lattice spacing (m).
+        half : int
+            Half extent: displacements ``h · (ix, iy)`` with ``|ix|, |iy| <= half``.
+        tau : float
+            Time lag ``t1 − t2`` (s).
+        relative : bool
+            The kernel less its point variance ``k(0, 0)``.
+
+        Returns
+        -------
+        ndarray
+            ``(2 half + 1, 2 half + 1)`` in rad², indexed ``[half + iy, half + ix]``.
+
+        Notes
+        -----
+        This generic version is the exact lattice.  A kernel with a faster
+        evaluation of the same values (agreeing to ~1e-13 relative) overrides
+        it; a subclass that changes :meth:`__call__` must override this too.
+        """
+        return self.relative_lattice(h, half, tau) if relative else self.lattice(h, half, tau)
+
     def spatial(self) -> "Kernel":
         """The kernel at zero lag as a static (purely spatial) kernel."""
         return _FrozenAtZeroLag(self)
@@ -215,6 +256,9 @@ class _FrozenAtZeroLag(Kernel):
 
     def relative_lattice(self, h, half, tau):
         return self.base.relative_lattice(h, half, 0.0)
+
+    def lattice_table(self, h, half, tau, relative=False):
+        return self.base.lattice_table(h, half, 0.0, relative)
 
     def to_dict(self):
         return {"type": "spatial_part", "of": self.base.to_dict()}
@@ -325,6 +369,19 @@ class FrozenFlowKernel(Kernel):
 
     def relative_lattice(self, h, half, tau):
         return self._layer_lattice(_vk_relative, h, half, tau)
+
+    def lattice_table(self, h, half, tau, relative=False):
+        """The lattice with the von Kármán shape tabulated (:func:`stgpao.atmosphere.von_karman_covariance`).
+
+        At zero lag with one outer scale the kernel is radially symmetric and
+        the exact :meth:`lattice` (one evaluation per distinct radius) is
+        used.  Same layer sum in the same order as :meth:`lattice`; the two
+        agree to ~1e-14 relative.
+        """
+        if tau == 0.0 and np.all(self.L0s == self.L0s[0]):
+            return super().lattice_table(h, half, tau, relative)
+        dx, dy = _lattice_offsets(h, half)
+        return self._layer_sum(_vk_relative_tabulated if relative else _vk_tabulated, dx, dy, tau)
 
     def to_dict(self):
         return {
@@ -509,6 +566,9 @@ class SumKernel(Kernel):
     def relative_lattice(self, h, half, tau):
         return sum(p.relative_lattice(h, half, tau) for p in self.parts)
 
+    def lattice_table(self, h, half, tau, relative=False):
+        return sum(p.lattice_table(h, half, tau, relative) for p in self.parts)
+
     def to_dict(self):
         return {"type": "sum", "parts": [p.to_dict() for p in self.parts]}
 
@@ -534,6 +594,9 @@ class ScaledKernel(Kernel):
 
     def relative_lattice(self, h, half, tau):
         return self.scale * self.base.relative_lattice(h, half, tau)
+
+    def lattice_table(self, h, half, tau, relative=False):
+        return self.scale * self.base.lattice_table(h, half, tau, relative)
 
     def to_dict(self):
         return {"type": "scaled", "scale": self.scale, "base": self.base.to_dict()}
