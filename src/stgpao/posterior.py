@@ -13,6 +13,14 @@ inverse is formed.  DM-space quantities are projected first
 
     Z = L⁻¹ Bᵀ,   C_post,DM = P_DM − ZᵀZ,   R_DM = (L⁻ᵀ Z)ᵀ.
 
+With ``precision="float32"`` (systems whose float64 data covariance does not
+fit in memory, e.g. an ELT-class sensor) the data covariance is built in
+float32 and factored in float32, and ``X = (C_WW + C_n)⁻¹ Bᵀ`` is solved in
+float64 by iterative refinement (:class:`stgpao.linalg.RefinedCholesky`), the
+residuals computed by a float64 operator that never stores the matrix
+(:meth:`CovarianceTables.data_covariance_operator`); then
+``C_post,DM = P_DM − B X`` and ``R_DM = Xᵀ``.
+
 Conventions: frame lags ``ℓ >= 0`` count frames back from the latest, which
 is at ``t = 0``; frame ``ℓ`` is at ``t = −ℓ Δt`` and the predicted frame at
 ``t = d Δt`` (``d``, the delay in frames, may be any real >= 0).  The data
@@ -31,7 +39,7 @@ from numpy.typing import NDArray
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMLeastSquares
 from .kernels import Kernel
-from .linalg import CholeskyFactor, factorize
+from .linalg import CholeskyFactor, RefinedCholesky, factorize, largest_eigenvalue
 from .projection import DMProjection
 from .checks import check_finite, check_nonnegative, check_positive, check_range
 from .wfs import ShackHartmann
@@ -40,6 +48,8 @@ __all__ = ["Predictor", "parse_lags"]
 
 #: Phase-space products are kept by default while n_nodes × n_data stays below this.
 PHASE_SPACE_LIMIT = 40_000_000
+#: Precisions of the data-covariance factorization (``Predictor(precision=...)``).
+PRECISIONS = ("float64", "float32")
 
 
 def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
@@ -69,7 +79,7 @@ def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
 
 #: The parameters a Predictor's factorization and cached results depend on: fixed after construction.
 _DEFINING = frozenset({"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "dm_ls", "tables",
-                       "phase_space"})
+                       "phase_space", "precision"})
 #: Largest delay accepted, in frames (the prediction horizon).
 MAX_DELAY_FRAMES = 1000.0
 #: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
@@ -110,6 +120,15 @@ class Predictor:
         Keep the phase-space (node) products too; default when small enough.
     tables : CovarianceTables, optional
         Shared table cache (must be for the same ``wfs`` and ``kernel``).
+    dm_ls : DMLeastSquares, optional
+        DM least-squares operator on the sensor's grid; default: ``dm.least_squares(wfs.grid)``.
+    precision : {"float64", "float32"}
+        Precision of the data covariance and its Cholesky factor.
+        ``"float32"`` halves the memory of the largest array (``4 (2pM)²``
+        bytes): the DM-space outputs are then solved in float64 by iterative
+        refinement against a float64 operator (:attr:`refinement` records
+        its convergence); DM space only (``phase_space`` must be False) and no
+        :attr:`whitened_cross_dm`.  Default ``"float64"``.
     """
 
     def __init__(
@@ -125,6 +144,7 @@ class Predictor:
         phase_space: bool | None = None,
         tables: CovarianceTables | None = None,
         dm_ls: DMLeastSquares | None = None,
+        precision: str = "float64",
     ) -> None:
         if not isinstance(wfs, ShackHartmann):
             raise ValueError(f"wfs must be a ShackHartmann, got {type(wfs).__name__}")
@@ -150,9 +170,14 @@ class Predictor:
         self.snr = snr
         self.dm = dm if dm is not None else DeformableMirror(wfs.telescope)
         self.dm_ls = dm_ls if dm_ls is not None else self.dm.least_squares(wfs.grid)
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.precision = precision
         n_data = 2 * wfs.n_lenslets * len(self.lags)
         if phase_space is None:
-            phase_space = wfs.grid.n_nodes * n_data <= PHASE_SPACE_LIMIT
+            phase_space = precision == "float64" and wfs.grid.n_nodes * n_data <= PHASE_SPACE_LIMIT
+        if phase_space and precision != "float64":
+            raise ValueError(f"phase_space=True needs precision='float64' (precision={precision!r} is DM space only)")
         self.phase_space = bool(phase_space)
         self._fitted = False
         self._initialised = True
@@ -192,6 +217,8 @@ class Predictor:
         if self._fitted:
             return self
         t = self.tables
+        if self.precision == "float32":
+            return self._factorize_float32()
         self.factor: CholeskyFactor = factorize(
             lambda: t.data_covariance(self.times, self.noise_variance), what="data covariance C_WW + C_n"
         )
@@ -213,6 +240,34 @@ class Predictor:
         self._fitted = True
         return self
 
+    def _factorize_float32(self) -> "Predictor":
+        """Float32 factor, float64 refined ``X = (C_WW + C_n)⁻¹ Bᵀ`` (n_data × n_act)."""
+        t = self.tables
+        self.cross_dm = self._project_cross_covariance()  # before the large matrix: its work arrays are freed first
+        self.factor = factorize(
+            lambda: t.data_covariance(self.times, self.noise_variance, dtype=np.float32),
+            what="data covariance C_WW + C_n (float32)",
+        )
+        self.data_operator = t.data_covariance_operator(self.times, self.noise_variance)
+        self._solver = RefinedCholesky(self.factor, self.data_operator)
+        self._Xdm, self.refinement = self._solver.solve(self.cross_dm.T, progress=self.n_data > 20_000)
+        self._fitted = True
+        return self
+
+    @cached_property
+    def condition_bound(self) -> float:
+        """Upper bound on the 2-norm condition number of ``C_WW + C_n``: ``λ_max / min σ²``.
+
+        ``C_WW`` is positive semi-definite, so ``λ_min >= min σ²`` (the
+        smallest slope-noise variance); ``λ_max`` by Lanczos on the float64
+        data operator.  Iterative refinement of a float32 factor converges
+        where ``κ ε₃₂ ≪ 1`` (:class:`stgpao.linalg.RefinedCholesky`).
+        """
+        op = self.data_operator if self.precision == "float32" else (
+            self.tables.data_covariance_operator(self.times, self.noise_variance))
+        lam = largest_eigenvalue(op, self.n_data)
+        return float(lam / np.min(self.slope_noise_variance))
+
     @cached_property
     def projection(self) -> DMProjection:
         """DM-space projections of this predictor's covariances (:mod:`stgpao.projection`)."""
@@ -225,7 +280,9 @@ class Predictor:
 
     @property
     def whitened_cross_dm(self) -> NDArray[np.float64]:
-        """``Z = L⁻¹ Bᵀ`` (2pM × n_act): DM-space cross-covariance whitened by the data factor."""
+        """``Z = L⁻¹ Bᵀ`` (2pM × n_act): DM-space cross-covariance whitened by the data factor (float64 precision)."""
+        if self.precision != "float64":
+            raise ValueError("whitened_cross_dm needs precision='float64' (a float32 factor whitens only to float32)")
         return self.factorize()._Zdm
 
     @property
@@ -249,7 +306,10 @@ class Predictor:
     def posterior_covariance_dm(self) -> NDArray[np.float64]:
         """Posterior covariance of the DM coefficients of the predicted frame, rad²."""
         self.factorize()
-        C = self.prior_covariance_dm - self._Zdm.T @ self._Zdm
+        if self.precision == "float32":
+            C = self.prior_covariance_dm - self.cross_dm @ self._Xdm
+        else:
+            C = self.prior_covariance_dm - self._Zdm.T @ self._Zdm
         return 0.5 * (C + C.T)
 
     @cached_property
@@ -265,6 +325,8 @@ class Predictor:
     def reconstructor_dm(self, dtype: type = np.float64) -> NDArray:
         """``R_DM`` (n_act × 2pM): stacked past slopes (rad/m) → DM coefficients (rad)."""
         self.factorize()
+        if self.precision == "float32":
+            return np.ascontiguousarray(self._Xdm.T, dtype=dtype)
         return np.ascontiguousarray(self.factor.solve_upper(self._Zdm).T, dtype=dtype)
 
     def a_optimality_dm(self) -> float:
@@ -339,6 +401,9 @@ class Predictor:
         R = np.asarray(R, dtype=float)
         if R.shape != (self.dm_ls.n_actuators, self.n_data):
             raise ValueError(f"R must be {(self.dm_ls.n_actuators, self.n_data)}, got {R.shape}")
+        if self.precision == "float32":
+            D = R - self.reconstructor_dm()
+            return self.posterior_covariance_dm + D @ self.data_operator(np.ascontiguousarray(D.T))
         D = self.factor.matmul_lower(R - self.reconstructor_dm())
         return self.posterior_covariance_dm + D @ D.T
 
@@ -364,4 +429,5 @@ class Predictor:
             "snr": self.snr,
             "n_data": self.n_data,
             "jitter": self.jitter,
+            "precision": self.precision,
         }
