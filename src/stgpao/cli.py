@@ -1,4 +1,4 @@
-"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate``."""
+"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate | fit | evaluate | bank | bank-select``."""
 
 from __future__ import annotations
 
@@ -183,6 +183,52 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bank(args: argparse.Namespace) -> int:
+    from .bank import build_bank, load_grid
+    from .config import load_config
+
+    cfg = load_config(args.config)
+    grid = load_grid(args.grid)
+    rep = build_bank(cfg, grid, args.out, scheduler=args.scheduler, workers=args.workers, blas_threads=args.blas_threads,
+                     progress=not args.no_progress, echo=print, command=" ".join(["stgpao", *args.argv]))
+    print(f"stgpao bank {args.config} --grid {args.grid} -> {args.out}: {rep.n_entries} entries, {rep.computed} computed, "
+          f"{rep.skipped} finished before ({rep.elapsed_s:.1f} s)")
+    return 0
+
+
+def _cmd_bank_select(args: argparse.Namespace) -> int:
+    from .bank import Bank, conditions_from_fit
+    from .files import check_output_file, software_version, write_json
+
+    if args.out:
+        check_output_file(args.out)
+    bank = Bank(args.bank)
+    fit_path = Path(args.fit)
+    try:
+        fit = json.loads(fit_path.read_text())
+    except OSError as exc:
+        raise ValueError(f"fit file (--fit) {str(fit_path)!r} cannot be read: {exc.strerror or exc}") from None
+    except ValueError:
+        raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not JSON; give the fit.json written by `stgpao fit`") from None
+    if not isinstance(fit, dict):
+        raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not a fit.json record")
+    query, missing = conditions_from_fit(bank, fit)
+    if not query:
+        raise ValueError(f"the fit measures none of the bank's axes {bank.grid.names}")
+    entry = bank.nearest(query)
+    dist = bank.distance(query, entry)
+    print(f"stgpao bank-select {args.bank} --fit {args.fit}: entry {entry.id} at distance {dist:.3f} (grid steps)")
+    for axis in bank.grid.names:
+        measured = f"{query[axis]:.4g}" if axis in query else "not measured by the fit"
+        print(f"  {axis:18s} entry {entry.conditions[axis]!s:>10}   fit {measured}")
+    if args.out:
+        write_json(args.out, {"bank": str(args.bank), "fit": str(args.fit), "entry": entry.id,
+                              "file": str(entry.path), "conditions": entry.conditions, "measured": query,
+                              "not_measured": missing, "distance": dist, "version": software_version()})
+        print(f"  -> {args.out}")
+    return 0
+
+
 _OVERWRITE_HELP = "replace an earlier run in --out (its files are removed first); without it such a folder is refused"
 
 
@@ -283,6 +329,22 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+    bk = sub.add_parser("bank", help="build a bank of reconstructors over a grid of conditions (Dask; resumable)")
+    bk.add_argument("config", help="TOML configuration: the system, priors, frames and delay of every entry")
+    bk.add_argument("--grid", required=True, help="TOML file with one [grid] table: axes r0, snr, speed_scale, direction_offset, dotted config keys")
+    bk.add_argument("--out", required=True, help="bank folder (a rerun skips the finished entries)")
+    bk.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
+    bk.add_argument("--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)")
+    bk.add_argument("--blas-threads", type=int, help="BLAS threads per task (default: cores // workers; 1 on a scheduler)")
+    bk.add_argument("--no-progress", action="store_true")
+    bk.set_defaults(func=_cmd_bank)
+
+    bs = sub.add_parser("bank-select", help="the bank entry nearest to the conditions of a telemetry fit (fit.json)")
+    bs.add_argument("bank", help="bank folder (stgpao bank)")
+    bs.add_argument("--fit", required=True, help="fit.json written by `stgpao fit`")
+    bs.add_argument("--out", help="also write the choice as JSON")
+    bs.set_defaults(func=_cmd_bank_select)
     return p
 
 
