@@ -23,6 +23,7 @@ from .posterior import Predictor  # noqa: E402
 from .system import AOSystem, paper_system  # noqa: E402
 from .wfs import ShackHartmann  # noqa: E402
 from .estimation import FitResult, fit_telemetry  # noqa: E402
+from .bank import Bank  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -46,5 +47,6 @@ __all__ = [
     "paper_system",
     "fit_telemetry",
     "FitResult",
+    "Bank",
     "__version__",
 ]
