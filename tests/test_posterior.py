@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 from stgpao.covariance import CovarianceTables
 from stgpao.kernels import FrozenFlowKernel, SpatialKernel, WindAveragedKernel
-from stgpao.posterior import Predictor, parse_lags
+from stgpao.lags import parse_lags
+from stgpao.posterior import Predictor
 from stgpao.wfs import ShackHartmann
 
 from oracles import dense_error_covariance, dense_prior, prior_kernel, state_space

@@ -42,6 +42,7 @@ API_MODULES = [
     ("stgpao.covariance", "covariance"),
     ("stgpao.projection", "projection"),
     ("stgpao.posterior", "posterior"),
+    ("stgpao.lags", "lags"),
     ("stgpao.baseline", "baseline"),
     ("stgpao.design", "design"),
     ("stgpao.simulate", "simulate"),

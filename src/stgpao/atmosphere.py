@@ -29,6 +29,7 @@ __all__ = [
     "Atmosphere",
     "paper_atmosphere",
     "rad_to_nm",
+    "rad2_to_nm2",
 ]
 
 #: Γ(11/6) / (2^(5/6) π^(8/3)) · (24/5 Γ(6/5))^(5/6)  (docs/method.md; the paper prints √2 for 2^(5/6))
@@ -234,6 +235,11 @@ def rad_to_nm(phase_rad: ArrayLike, wavelength: float) -> NDArray[np.float64]:
     return np.asarray(phase_rad, dtype=np.float64) * wavelength / (2 * math.pi) * 1e9
 
 
+def rad2_to_nm2(variance_rad2: ArrayLike, wavelength: float) -> NDArray[np.float64]:
+    """Convert a phase variance in rad² at ``wavelength`` (m) to an optical-path variance in nm²."""
+    return np.asarray(variance_rad2, dtype=np.float64) * (wavelength / (2 * math.pi) * 1e9) ** 2
+
+
 @dataclass(frozen=True)
 class Layer:
     """One frozen-flow turbulent layer.
@@ -371,6 +377,10 @@ class Atmosphere:
     def to_nm(self, phase_rad: ArrayLike) -> NDArray[np.float64]:
         """Phase in radians at this atmosphere's wavelength → nm of optical path."""
         return rad_to_nm(phase_rad, self.wavelength)
+
+    def to_nm2(self, variance_rad2: ArrayLike) -> NDArray[np.float64]:
+        """Phase variance in rad² at this atmosphere's wavelength → nm² of optical path."""
+        return rad2_to_nm2(variance_rad2, self.wavelength)
 
     def to_dict(self) -> dict:
         """Plain-dictionary form (for configuration files and HDF5 attributes)."""

@@ -29,7 +29,7 @@ from typing import Any
 from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
 from .geometry import Telescope, parse_discretization
 from .kernels import check_waff_speed
-from .posterior import parse_lags
+from .lags import parse_lags
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE
 

@@ -41,7 +41,7 @@ from threadpoolctl import threadpool_limits
 from .checks import check_int, check_nonnegative
 from .geometry import Discretization, parse_discretization
 from .linalg import factorize
-from .posterior import parse_lags
+from .lags import parse_lags
 from .projection import DMProjection
 
 if TYPE_CHECKING:  # pragma: no cover

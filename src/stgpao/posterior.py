@@ -42,39 +42,15 @@ from .kernels import Kernel
 from .linalg import CholeskyFactor, RefinedCholesky, factorize, largest_eigenvalue
 from .projection import DMProjection
 from .checks import check_finite, check_nonnegative, check_positive, check_range
+from .lags import parse_lags
 from .wfs import ShackHartmann
 
-__all__ = ["Predictor", "parse_lags"]
+__all__ = ["Predictor"]
 
 #: Phase-space products are kept by default while n_nodes × n_data stays below this.
 PHASE_SPACE_LIMIT = 40_000_000
 #: Precisions of the data-covariance factorization (``Predictor(precision=...)``).
 PRECISIONS = ("float64", "float32")
-
-
-def parse_lags(lags: Iterable[int] | int) -> tuple[int, ...]:
-    """Normalise a frame design: an int ``p`` means the ``p`` latest frames (lags 0..p−1).
-
-    Lags are integers >= 0 and distinct; an empty design raises ``ValueError``.
-    """
-    if isinstance(lags, (int, np.integer)) and not isinstance(lags, bool):
-        if lags < 1:
-            raise ValueError(f"history (number of past frames) must be >= 1, got {lags!r}")
-        return tuple(range(int(lags)))
-    try:
-        out = tuple(lags)  # type: ignore[arg-type]
-    except TypeError:
-        raise ValueError(f"lags must be an int or a sequence of ints >= 0, got {lags!r}") from None
-    if len(out) == 0:
-        raise ValueError("lags (the past frames to use) must not be empty; e.g. lags=[0] for the latest frame")
-    clean = []
-    for l in out:
-        if isinstance(l, bool) or not float(check_finite("lag", l)).is_integer() or l < 0:
-            raise ValueError(f"lags must be integers >= 0 (frames back from the latest), got {l!r}")
-        clean.append(int(l))
-    if len(set(clean)) != len(clean):
-        raise ValueError(f"lags must be distinct, got {list(out)!r}")
-    return tuple(clean)
 
 
 #: The parameters a Predictor's factorization and cached results depend on: fixed after construction.

@@ -12,7 +12,8 @@ from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMLeastSquares
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
-from .posterior import SNR_RANGE, Predictor, parse_lags
+from .lags import parse_lags
+from .posterior import SNR_RANGE, Predictor
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import WFS_MODELS, WFS_NOISE, ShackHartmann

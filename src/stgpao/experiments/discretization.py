@@ -26,12 +26,11 @@ from tqdm.auto import tqdm
 
 from ..files import save_figure
 from ..simulate import sample_data_and_target
-from .paper_setup import PAPER, make_system, nm2, s_key, waff_record
+from .paper_setup import MODELS, PAPER, make_system, s_key, waff_record
 
 __all__ = ["compute", "DISCRETIZATIONS"]
 
 DISCRETIZATIONS = (1, "2+1", 4, 6, 8)
-MODELS = ("ff", "waff")
 
 
 def compute(
@@ -65,8 +64,8 @@ def compute(
         "paper": PAPER["discretization"],
     }
     prior_ms = float(np.sum(truth.prior_covariance_dm * Q) / n_nodes)
-    res["rms_nm_prior"] = float(np.sqrt(nm2(system, prior_ms)))
-    res["rms_nm_optimal"] = float(np.sqrt(nm2(system, np.sum(truth.posterior_covariance_dm * Q) / n_nodes)))
+    res["rms_nm_prior"] = float(np.sqrt(system.atmosphere.to_nm2(prior_ms)))
+    res["rms_nm_optimal"] = float(np.sqrt(system.atmosphere.to_nm2(np.sum(truth.posterior_covariance_dm * Q) / n_nodes)))
     arrays: dict[str, Any] = {"error_map_mc_rad2": {}, "error_map_analytic_rad2": {}, "rms_per_draw_nm": {}}
     for prior in MODELS:
         for S in DISCRETIZATIONS:
@@ -75,7 +74,7 @@ def compute(
             R = p.reconstructor_dm()
             E = c - W @ R.T  # (n_draws, n_act)
             ms = np.sum((E @ Q) * E, axis=1) / n_nodes  # per-draw mean square over nodes, rad²
-            rms = np.sqrt(nm2(system, ms))
+            rms = np.sqrt(system.atmosphere.to_nm2(ms))
             Ce = truth.error_covariance_dm(R)
             ana_map = fit8.surface_variance(Ce)
             mc_map = np.zeros(n_nodes)
@@ -86,7 +85,7 @@ def compute(
             k = s_key(S)
             res["rms_nm"][prior][k] = float(np.mean(rms))
             res["rms_nm_std"][prior][k] = float(np.std(rms, ddof=1))
-            res["rms_nm_analytic"][prior][k] = float(np.sqrt(nm2(system, np.mean(ana_map))))
+            res["rms_nm_analytic"][prior][k] = float(np.sqrt(system.atmosphere.to_nm2(np.mean(ana_map))))
             res["mc_vs_analytic_rel_diff"][prior][k] = float(np.mean(mc_map) / np.mean(ana_map) - 1)
             arrays["error_map_mc_rad2"].setdefault(prior, {})[k] = mc_map
             arrays["error_map_analytic_rad2"].setdefault(prior, {})[k] = ana_map

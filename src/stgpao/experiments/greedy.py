@@ -27,11 +27,9 @@ from tqdm.auto import tqdm
 
 from ..design import DesignEvaluator, greedy_selection, history_sweep, latest_frames_equivalent
 from ..files import save_figure
-from .paper_setup import PAPER, make_system, waff_record
+from .paper_setup import MODELS, PAPER, make_system, waff_record
 
-__all__ = ["compute", "MODELS"]
-
-MODELS = ("ff", "waff")
+__all__ = ["compute"]
 
 
 def _one(system, prior: str, n_frames: int, K: int, delay: float, bar) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -19,12 +19,9 @@ from tqdm.auto import tqdm
 
 from ..design import DesignEvaluator, history_sweep
 from ..files import save_figure
-from .paper_setup import PAPER, make_system, waff_record
+from .paper_setup import MODELS, PAPER, SNRS, make_system, waff_record
 
-__all__ = ["compute", "SNRS", "MODELS"]
-
-SNRS = {"snr100": 100.0, "snr4": 4.0}
-MODELS = ("ff", "waff")
+__all__ = ["compute"]
 
 
 def compute(

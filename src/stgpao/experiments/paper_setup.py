@@ -5,7 +5,11 @@
   or in ``quick`` mode a reduced one with the same pitch (0.2 m), atmosphere
   and DM: 1.6 m, 8×8 lenslets.
 * :data:`PAPER`: the paper's numbers, stored beside ours in every result.
-* small helpers for units, statistics and timing.
+* :data:`SNRS`, :data:`MODELS`: the paper's noise levels and predictive priors.
+* :func:`s_key` and :class:`Timer` for result records.
+
+Units go through :meth:`stgpao.atmosphere.Atmosphere.to_nm2`, map statistics
+through :func:`stgpao.experiments.statistics.map_statistics`.
 """
 
 from __future__ import annotations
@@ -13,14 +17,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from ..atmosphere import paper_atmosphere
 from ..geometry import Discretization, Telescope, paper_telescope
 from ..system import AOSystem
 
-__all__ = ["PAPER", "QUICK_TELESCOPE", "make_system", "waff_record", "nm2", "stats", "s_key", "Timer"]
+__all__ = ["PAPER", "SNRS", "MODELS", "QUICK_TELESCOPE", "make_system", "waff_record", "s_key", "Timer"]
 
 #: The paper's reported values (sec. 5.2–5.4), stored beside ours.
 PAPER: dict[str, Any] = {
@@ -48,6 +49,12 @@ PAPER: dict[str, Any] = {
     },
 }
 
+#: Noise levels of the paper (slope S/N), by result key.
+SNRS: dict[str, float] = {"snr100": 100.0, "snr4": 4.0}
+
+#: The paper's predictive priors (FF-GP, WAFF-GP), compared with S-GP.
+MODELS: tuple[str, ...] = ("ff", "waff")
+
 #: Reduced telescope of quick mode: the paper's 0.2 m pitch, 8×8 lenslets.
 QUICK_TELESCOPE = dict(diameter=1.6, obstruction=0.14, n_lenslets=8)
 
@@ -72,24 +79,6 @@ def make_system(quick: bool, S: Discretization, snr: float, dt: float = 2e-3, **
 def waff_record(system: AOSystem) -> dict[str, Any]:
     """The WAFF-GP speed a system uses, for result records: ``waff_speed_m_s`` and ``waff_speed_reading``."""
     return {"waff_speed_m_s": system.waff_speed_m_s, "waff_speed_reading": system.kernel("waff").speed_reading}
-
-
-def nm2(system: AOSystem, var_rad2: NDArray[np.float64] | float) -> NDArray[np.float64]:
-    """Variance in rad² (at the atmosphere's wavelength) → nm²."""
-    f = float(system.atmosphere.to_nm(1.0))
-    return np.asarray(var_rad2, dtype=float) * f * f
-
-
-def stats(v: NDArray[np.float64]) -> dict[str, float]:
-    """min / max / median and 5th / 95th percentiles of a map."""
-    v = np.asarray(v, dtype=float)
-    return {
-        "min": float(np.min(v)),
-        "max": float(np.max(v)),
-        "median": float(np.median(v)),
-        "p05": float(np.percentile(v, 5)),
-        "p95": float(np.percentile(v, 95)),
-    }
 
 
 def s_key(S: Discretization) -> str:

@@ -23,12 +23,9 @@ from ..config import build_system, model_settings
 from ..files import run_folder, save_figure, software_version, write_fits, write_hdf5, write_json
 from ..resources import check_memory, estimate_prediction
 from ..plotting import LABELS, map_panels
+from .statistics import map_statistics
 
 __all__ = ["run_prediction"]
-
-
-def _stats(v: np.ndarray) -> dict[str, float]:
-    return {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v))}
 
 
 def run_prediction(
@@ -67,7 +64,6 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
     ms = model_settings(cfg)
     priors, lags, delay = ms["priors"], ms["lags"], ms["delay"]
     grid = sysm.wfs().grid
-    to_nm2 = lambda v: sysm.atmosphere.to_nm(1.0) ** 2 * np.asarray(v)  # noqa: E731
 
     var_dm: dict[str, np.ndarray] = {}
     recon: dict[str, np.ndarray] = {}
@@ -99,8 +95,8 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
                 continue
             gains[p] = var_dm["sgp"] / var_dm[p]
             gains[p + "_exact"] = var_dm["sgp_exact"] / var_dm[p]
-        summary["gain_dm"] = {p: _stats(g) for p, g in gains.items() if not p.endswith("_exact")}
-        summary["gain_dm_exact"] = {p[:-6]: _stats(g) for p, g in gains.items() if p.endswith("_exact")}
+        summary["gain_dm"] = {p: map_statistics(g, percentiles=()) for p, g in gains.items() if not p.endswith("_exact")}
+        summary["gain_dm_exact"] = {p[:-6]: map_statistics(g, percentiles=()) for p, g in gains.items() if p.endswith("_exact")}
     summary["rms_dm_nm"] = {p: float(sysm.atmosphere.to_nm(np.sqrt(np.mean(v)))) for p, v in var_dm.items()}
     summary["jitter"] = jitter
     summary["system"] = {
@@ -118,7 +114,7 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
 
     # ---- figures
     figs = []
-    main_maps = {p: to_nm2(var_dm[p]) for p in priors if p in var_dm}
+    main_maps = {p: sysm.atmosphere.to_nm2(var_dm[p]) for p in priors if p in var_dm}
     fig = map_panels(grid, main_maps, f"DM-space variance of the predicted frame (delay {delay:g}, lags {list(lags)})", "nm²")
     figs.append(save_figure(fig, out / "variance_dm.png").name)
     gmaps = {f"S-GP / {LABELS[p]}": gains[p] for p in priors if p in gains}

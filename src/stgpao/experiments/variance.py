@@ -29,13 +29,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..files import save_figure
-from .paper_setup import PAPER, make_system, nm2, stats, waff_record
+from .paper_setup import MODELS, PAPER, SNRS, make_system, waff_record
+from .statistics import map_statistics
 
-__all__ = ["compute", "SNRS"]
-
-#: Noise levels of the paper (slope S/N).
-SNRS = {"snr100": 100.0, "snr4": 4.0}
-MODELS = ("ff", "waff")
+__all__ = ["compute"]
 
 
 def _maps_for(system, delay: float, lags: int) -> dict[str, Any]:
@@ -113,7 +110,7 @@ def compute(
                 for prior in MODELS
             }
             res["gain_dm_vs_S"][f"S{S_}"][key]["sgp_spatial_dm_median_nm2"] = float(
-                np.median(nm2(system, m["sgp"]["spatial_dm"]))
+                np.median(system.atmosphere.to_nm2(m["sgp"]["spatial_dm"]))
             )
             continue
         grid = system.wfs().grid
@@ -126,25 +123,25 @@ def compute(
                 "gain_dm_exact": m["sgp"]["exact_dm"] / v,
             }
             for name, gm in g.items():
-                res[name][prior][key] = stats(gm) | {"paper": PAPER["variance"]["gain_dm"][prior][key]}
+                res[name][prior][key] = map_statistics(gm) | {"paper": PAPER["variance"]["gain_dm"][prior][key]}
                 arrays.setdefault(key, {}).setdefault(name, {})[prior] = gm
             if prior in m["phase"] and "sgp" in m["phase"]:
-                res["gain_phase"][prior][key] = stats(m["phase"]["sgp"] / m["phase"][prior])
+                res["gain_phase"][prior][key] = map_statistics(m["phase"]["sgp"] / m["phase"][prior])
         te = m["true_error_dm"]
-        res.setdefault("gain_dm_true_error", {"waff": {}})["waff"][key] = stats(te["sgp_hold"] / te["waff"])
+        res.setdefault("gain_dm_true_error", {"waff": {}})["waff"][key] = map_statistics(te["sgp_hold"] / te["waff"])
         res.setdefault("hold_exact_consistency_max_rel", {})[key] = float(
             np.max(np.abs(te["sgp_hold"] / m["sgp"]["exact_dm"] - 1))
         )
-        res["rms_dm_nm"][key] = {n: float(np.sqrt(np.mean(nm2(system, v)))) for n, v in m["dm"].items()}
-        res["rms_dm_nm"][key]["waff_true_error"] = float(np.sqrt(np.mean(nm2(system, te["waff"]))))
-        res["rms_dm_nm"][key]["sgp_exact"] = float(np.sqrt(np.mean(nm2(system, m["sgp"]["exact_dm"]))))
-        res["rms_dm_nm"][key]["sgp_scalar_temporal"] = float(np.sqrt(np.mean(nm2(system, m["sgp"]["scalar_budget_dm"]))))
-        res["rms_phase_nm"][key] = {n: float(np.sqrt(np.mean(nm2(system, v)))) for n, v in m["phase"].items()}
+        res["rms_dm_nm"][key] = {n: float(np.sqrt(np.mean(system.atmosphere.to_nm2(v)))) for n, v in m["dm"].items()}
+        res["rms_dm_nm"][key]["waff_true_error"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(te["waff"]))))
+        res["rms_dm_nm"][key]["sgp_exact"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(m["sgp"]["exact_dm"]))))
+        res["rms_dm_nm"][key]["sgp_scalar_temporal"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(m["sgp"]["scalar_budget_dm"]))))
+        res["rms_phase_nm"][key] = {n: float(np.sqrt(np.mean(system.atmosphere.to_nm2(v)))) for n, v in m["phase"].items()}
         res.setdefault("sgp_terms_median_nm2", {})[key] = {
-            "spatial_dm": float(np.median(nm2(system, m["sgp"]["spatial_dm"]))),
-            "temporal_dm": float(np.median(nm2(system, m["sgp"]["temporal_dm"]))),
-            "temporal_scalar": float(nm2(system, m["scalar_temporal_rad2"])),
-            "temporal_phase": float(np.median(nm2(system, m["sgp"].get("temporal_phase", np.nan)))),
+            "spatial_dm": float(np.median(system.atmosphere.to_nm2(m["sgp"]["spatial_dm"]))),
+            "temporal_dm": float(np.median(system.atmosphere.to_nm2(m["sgp"]["temporal_dm"]))),
+            "temporal_scalar": float(system.atmosphere.to_nm2(m["scalar_temporal_rad2"])),
+            "temporal_phase": float(np.median(system.atmosphere.to_nm2(m["sgp"].get("temporal_phase", np.nan)))),
         }
         res.setdefault("jitter", {})[key] = m["jitter"]
         arrays[key] = arrays.get(key, {}) | {
