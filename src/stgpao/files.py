@@ -18,6 +18,7 @@ checksums match.  A folder that holds another run's manifest is refused unless
 from __future__ import annotations
 
 import datetime as _dt
+import fnmatch
 import hashlib
 import json
 import math
@@ -36,6 +37,9 @@ __all__ = [
     "write_json",
     "write_hdf5",
     "read_hdf5",
+    "DatasetInfo",
+    "dataset_info",
+    "set_dataset_info",
     "save_figure",
     "write_fits",
     "jsonable",
@@ -111,11 +115,41 @@ def write_json(path: str | os.PathLike, data: Mapping[str, Any]) -> Path:
     return Path(path)
 
 
-def _write_group(group, data: Mapping[str, Any]) -> None:
+#: What an HDF5 dataset holds: ``(units, description)``; units ``"1"`` for a pure number,
+#: the description gives the layout (axes, order) and the meaning.
+DatasetInfo = tuple[str, str]
+
+
+def dataset_info(path: str, describe: Mapping[str, DatasetInfo]) -> DatasetInfo:
+    """``(units, description)`` of the dataset at slash-separated ``path``: the first ``describe`` pattern it matches.
+
+    Patterns are :func:`fnmatch.fnmatchcase` patterns on the whole path (``*`` also crosses ``/``).
+
+    Raises
+    ------
+    ValueError
+        If no pattern matches: every dataset the package writes carries its units and layout.
+    """
+    for pattern, info in describe.items():
+        if fnmatch.fnmatchcase(path, pattern):
+            units, description = info
+            return str(units), str(description)
+    raise ValueError(f"describe has no entry for the dataset {path!r}; accepted: a mapping of path patterns "
+                     f"to (units, description), e.g. {{{path!r}: ('rad^2', '(n_nodes,) variance map')}}")
+
+
+def set_dataset_info(dataset, units: str, description: str) -> None:
+    """Write the ``units`` and ``description`` attributes of an h5py dataset."""
+    dataset.attrs["units"] = units
+    dataset.attrs["description"] = description
+
+
+def _write_group(group, data: Mapping[str, Any], describe: Mapping[str, DatasetInfo] | None, prefix: str = "") -> None:
     for key, value in data.items():
         key = str(key)
+        path = f"{prefix}{key}"
         if isinstance(value, Mapping):
-            _write_group(group.create_group(key), value)
+            _write_group(group.create_group(key), value, describe, path + "/")
         elif value is None:
             group.attrs[key] = "None"
         elif isinstance(value, str):
@@ -129,14 +163,26 @@ def _write_group(group, data: Mapping[str, Any]) -> None:
             elif arr.ndim == 0:
                 group.attrs[key] = arr.item()
             else:
-                group.create_dataset(key, data=arr, compression="gzip" if arr.size > 4096 else None)
+                ds = group.create_dataset(key, data=arr, compression="gzip" if arr.size > 4096 else None)
+                if describe is not None:
+                    set_dataset_info(ds, *dataset_info(path, describe))
 
 
-def write_hdf5(path: str | os.PathLike, data: Mapping[str, Any], config: Mapping[str, Any]) -> Path:
+def write_hdf5(
+    path: str | os.PathLike,
+    data: Mapping[str, Any],
+    config: Mapping[str, Any],
+    *,
+    describe: Mapping[str, DatasetInfo] | None = None,
+) -> Path:
     """Atomically write nested ``data`` to HDF5 with ``config`` and the stgpao version.
 
     Mappings become groups, arrays datasets, scalars and strings attributes.
     The root holds attributes ``stgpao_version`` and ``config`` (JSON text).
+    Every dataset gets the attributes ``units`` and ``description`` (its layout
+    and meaning) from ``describe``, path patterns → ``(units, description)``
+    (:func:`dataset_info`); with ``describe`` given, a dataset that no pattern
+    describes raises ``ValueError`` before the file is renamed into place.
     """
     import h5py
 
@@ -144,7 +190,7 @@ def write_hdf5(path: str | os.PathLike, data: Mapping[str, Any], config: Mapping
         with h5py.File(tmp, "w") as f:
             f.attrs["stgpao_version"] = software_version()
             f.attrs["config"] = json.dumps(jsonable(config))
-            _write_group(f, data)
+            _write_group(f, data, describe)
     return Path(path)
 
 
