@@ -33,7 +33,7 @@ from .lags import parse_lags
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE
 
-__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "model_settings", "dumps_toml"]
+__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml"]
 
 #: The built-in default (the paper's system), read from the packaged ``default.toml``.
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
@@ -267,6 +267,16 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         ff_layers=tuple(ff_layers),
         waff_speed=m["speed"],
     )
+
+
+def resolved_config(cfg: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """A validated configuration with ``atmosphere.layers`` filled in: the preset's layers when it lists none.
+
+    What a result file records, so that the run reproduces without the installed preset: the
+    layers (``cn2`` fraction, ``speed`` m/s, ``direction`` deg) are those :func:`build_system` uses.
+    """
+    atm = build_system(cfg).atmosphere
+    return {**cfg, "atmosphere": {**cfg["atmosphere"], "layers": atm.to_dict()["layers"]}}
 
 
 def model_settings(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
