@@ -231,9 +231,11 @@ def condition_config(config: Mapping[str, Any], conditions: Mapping[str, Any]) -
             section, _, key = axis.partition(".")
             user[section][key] = v
     try:
-        return validate_config(user)
+        cfg = validate_config(user)
+        build_system(cfg)  # the values the parts check (e.g. L0 > 0): refused here, not on a worker
     except ValueError as exc:
         raise ValueError(f"grid entry {dict(conditions)}: {exc}") from None
+    return cfg
 
 
 def _normalised(grid: BankGrid, cfg_of: Callable[[dict[str, Any]], dict]) -> list[tuple[dict[str, Any], dict]]:
