@@ -112,6 +112,18 @@ def _layers_figure(res: FitResult, truth: list[dict[str, float]]):
     return fig
 
 
+_TABLE = ("(L, 4, 2N-1, 2N-1): frame lag (lags_frames order), slope pair (pairs attribute order: xx, xy, yx, yy), "
+          "lenslet displacement in rows and columns (2N-1 each, see stgpao.estimation.empirical)")
+
+#: ``(units, description)`` of the datasets of ``fit.h5``.
+FIT_DATASETS: dict[str, tuple[str, str]] = {
+    "lags_frames": ("frames", "(L,) frame lags of the tables"),
+    "measured_rad2_per_m2": ("rad^2/m^2", "measured slope covariance tables " + _TABLE),
+    "model_rad2_per_m2": ("rad^2/m^2", "fitted model tables (noise and constants included) " + _TABLE),
+    "counts": ("1", "(L, 2N-1, 2N-1) slope-pair counts behind each table entry (frame lag, row and column displacement)"),
+}
+
+
 def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = None) -> dict[str, Path]:
     """Write ``fit.json``, ``fitted.toml``, ``fit.h5`` and the figures into ``out``.
 
@@ -139,6 +151,7 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
             "fit_json": json.dumps(jsonable(res.to_json_dict())),
         },
         config=cfg,
+        describe=FIT_DATASETS,
     )
     paths["maps"] = save_figure(_maps_figure(res, len(res.layers) + 1), out / "fit_maps.png")
     paths["layers"] = save_figure(_layers_figure(res, _truth_layers(truth)), out / "fit_layers.png")
