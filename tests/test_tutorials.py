@@ -29,6 +29,24 @@ def test_paper_system_tutorial_quick(tmp_path: Path, capsys) -> None:
     assert "median gain over S-GP" in capsys.readouterr().out
 
 
+def test_telemetry_to_predictor_tutorial_quick(tmp_path: Path, capsys) -> None:
+    tut = _load(DOCS / "tutorials" / "telemetry_to_predictor.py", "tutorial_telemetry_to_predictor")
+    res = tut.main(["--quick", "--out", str(tmp_path)])
+    ev = res["evaluation"]
+    # on frames the fit never saw, FF-GP built from the fitted atmosphere predicts as well as FF-GP built
+    # from the true one (measured DM-space residual variances within 10 %) ...
+    assert abs(ev["fit"]["ff"]["measured_rad2"] / ev["truth"]["ff"]["measured_rad2"] - 1) < 0.10
+    # ... and better than S-GP reconstruct-and-hold from the same fit
+    assert res["gain"] > 1.15
+    # with the true atmosphere the model's own error is the measured one (200 frames: sampling ~ a few %)
+    assert abs(ev["truth"]["ff"]["predicted_rad2"] / ev["truth"]["ff"]["measured_rad2"] - 1) < 0.15
+    # the fit recovers the strong layer's wind (9 m/s towards 40 deg)
+    strong = max(res["fit"].layers, key=lambda l: l.cn2_fraction)
+    assert abs(strong.speed_ms - 9.0) < 1.5 and abs((strong.direction_deg - 40.0 + 180) % 360 - 180) < 10
+    assert Path(res["figure"]).is_file() and (tmp_path / "telemetry_to_predictor.json").is_file()
+    assert "held-out frames" in capsys.readouterr().out
+
+
 def test_cli_reference_lists_every_subcommand() -> None:
     pytest.importorskip("mkdocs")
     from stgpao.cli import build_parser
