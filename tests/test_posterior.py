@@ -13,7 +13,7 @@ from stgpao.lags import parse_lags
 from stgpao.posterior import Predictor
 from stgpao.wfs import ShackHartmann
 
-from oracles import dense_error_covariance, dense_prior, prior_kernel, state_space
+from oracles import dense_error_covariance, dense_prior, prior_function, prior_kernel, sensor_matrix, state_space, stencil_sensor
 
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])
@@ -35,14 +35,16 @@ def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
 
 
 def test_tables_equal_dense_slope_covariance_with_exposure_averaging(tiny_telescope, two_layer_atm):
-    wfs = ShackHartmann(tiny_telescope, 4, exposure_time=1.5e-3, exposure_substeps=3)
+    # the dense reference: hand-written frozen-flow kernel and S = 4 stencil (tests/oracles.py)
+    wfs = stencil_sensor(tiny_telescope, 4, exposure_time=1.5e-3, exposure_substeps=3)
     k = FrozenFlowKernel.from_atmosphere(two_layer_atm)
+    hand = prior_function(k)
     tables = CovarianceTables(wfs, k)
     times = np.array([0.0, -2e-3, -6e-3])
     C = tables.data_covariance(times, noise_variance=0.0, lower_only=False)
     sub = np.concatenate([t + wfs.exposure_offsets for t in times])
-    Cd = dense_prior(k, wfs, sub)
-    n, A = wfs.grid.n_nodes, wfs.operator.toarray()
+    Cd = dense_prior(hand, wfs, sub)
+    n, A = wfs.grid.n_nodes, sensor_matrix(wfs)
     ns = len(wfs.exposure_offsets)
     Aexp = np.zeros((len(times) * A.shape[0], len(sub) * n))
     for a in range(len(times)):
@@ -51,7 +53,7 @@ def test_tables_equal_dense_slope_covariance_with_exposure_averaging(tiny_telesc
     np.testing.assert_allclose(C, Aexp @ Cd @ Aexp.T, rtol=1e-10, atol=1e-10 * np.abs(C).max())
     # node–slope cross-covariance at the target time
     X = tables.cross_covariance_frame(4e-3 - times[1])
-    Cx = dense_prior(k, wfs, np.concatenate([[4e-3], times[1] + wfs.exposure_offsets]))
+    Cx = dense_prior(hand, wfs, np.concatenate([[4e-3], times[1] + wfs.exposure_offsets]))
     Xd = Cx[:n, n:] @ np.concatenate([A / ns] * ns, axis=1).T
     np.testing.assert_allclose(X, Xd, rtol=1e-10, atol=1e-10 * np.abs(Xd).max())
 
@@ -62,8 +64,10 @@ def test_node_products_equal_dense(tiny_telescope, two_layer_atm, rng):
     t = CovarianceTables(wfs, k)
     X = rng.normal(size=(wfs.grid.n_nodes, 5))
     xy = wfs.grid.xy
-    # the tables hold the kernel less its point variance k(0, 0) (a constant piston-free products remove)
-    C = k(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 3e-3) - k.variance
+    # the tables hold the kernel less its point variance k(0, 0) (a constant piston-free products remove);
+    # the reference is the hand-written frozen-flow kernel
+    hand = prior_function(k)
+    C = hand(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 3e-3) - hand(0.0, 0.0, 0.0)
     np.testing.assert_allclose(t.node_products(3e-3, X), C @ X, rtol=1e-9, atol=1e-9 * np.abs(C @ X).max())
 
 
@@ -168,8 +172,8 @@ def test_dm_projection_matches_direct_projection_with_exposure_averaging(tiny_te
         [pred.dm_ls.project(pred.tables.cross_covariance_frame(pred.target_time - t)) for t in pred.times], axis=1
     )
     np.testing.assert_allclose(pred.cross_dm, direct, rtol=1e-9, atol=1e-9 * np.abs(direct).max())
-    # and the DM prior equals the projection of the dense node covariance
+    # and the DM prior equals the projection of the dense node covariance (hand-written kernel)
     xy = wfs.grid.xy
-    C = k(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 0.0)
+    C = prior_function(k)(xy[:, 0][:, None] - xy[:, 0][None], xy[:, 1][:, None] - xy[:, 1][None], 0.0)
     G = pred.dm_ls.project(np.eye(wfs.grid.n_nodes))
     np.testing.assert_allclose(pred.prior_covariance_dm, G @ C @ G.T, rtol=1e-9, atol=1e-9 * np.abs(C).max())
