@@ -38,6 +38,7 @@ __all__ = [
     "write_hdf5",
     "read_hdf5",
     "DatasetInfo",
+    "COMMON_DATASETS",
     "dataset_info",
     "set_dataset_info",
     "save_figure",
@@ -136,6 +137,23 @@ def dataset_info(path: str, describe: Mapping[str, DatasetInfo]) -> DatasetInfo:
             return str(units), str(description)
     raise ValueError(f"describe has no entry for the dataset {path!r}; accepted: a mapping of path patterns "
                      f"to (units, description), e.g. {{{path!r}: ('rad^2', '(n_nodes,) variance map')}}")
+
+
+#: The arrays several of stgpao's result files share (prediction study, bank entries, experiments).
+COMMON_DATASETS: dict[str, DatasetInfo] = {
+    "variance_dm_rad2/*": ("rad^2", "(n_nodes,) DM-space variance of the predicted frame at the S-grid nodes, per "
+                                    "prior (sgp: the reconstruct-and-hold error budget, sgp_exact: its exact error)"),
+    "gain_dm/*": ("1", "(n_nodes,) per node, the S-GP error budget (or, *_exact, the exact hold error) / the "
+                       "prior's posterior variance"),
+    "reconstructor_dm/*": ("rad / (rad/m)", "(n_actuators, 2pM) DM reconstructor per prior: stacked slopes, "
+                                            "[lag in lags order][x slopes (M), y slopes (M)] -> DM coefficients"),
+    "sgp_terms_dm_rad2/*": ("rad^2", "(n_nodes,) S-GP budget terms at the nodes: temporal (hold) and spatial "
+                                     "(reconstruction) variance"),
+    "*grid/node_index": ("1", "(n_nodes, 2) (row y, column x) of each S-grid node on the n_side x n_side lattice"),
+    "*grid/node_xy_m": ("m", "(n_nodes, 2) x, y of each S-grid node in the pupil"),
+    "*dm/actuator_xy_m": ("m", "(n_actuators, 2) x, y of each DM actuator"),
+    "lags": ("frames", "(p,) lags of the slope frames in the data vector, in stacking order"),
+}
 
 
 def set_dataset_info(dataset, units: str, description: str) -> None:

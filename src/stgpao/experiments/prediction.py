@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..config import build_system, model_settings
-from ..files import run_folder, save_figure, software_version, write_fits, write_hdf5, write_json
+from ..config import build_system, model_settings, resolved_config
+from ..files import COMMON_DATASETS, run_folder, save_figure, software_version, write_fits, write_hdf5, write_json
 from ..resources import check_memory, estimate_prediction
 from ..plotting import LABELS, map_panels
 from .statistics import map_statistics
@@ -60,6 +60,7 @@ def run_prediction(
 
 
 def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, run_id: str) -> dict[str, Any]:
+    cfg = resolved_config(cfg)  # the preset's layers recorded: the result reproduces without the preset
     sysm = build_system(cfg)
     ms = model_settings(cfg)
     priors, lags, delay = ms["priors"], ms["lags"], ms["delay"]
@@ -145,6 +146,6 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
             hdr = {"prior": p, "lags": list(lags if p != "sgp" else [0]), "delay": delay if p != "sgp" else 0.0,
                    "units": "rad per (rad/m)", "layout": "rows actuators, columns [frame][x(M), y(M)]"}
             write_fits(out / f"reconstructor_dm_{p}.fits", R, hdr)
-    write_hdf5(out / "results.h5", data, cfg)
+    write_hdf5(out / "results.h5", data, cfg, describe=COMMON_DATASETS)
     write_json(out / "summary.json", summary)
     return summary

@@ -15,6 +15,8 @@ One HDF5 layout (documented in ``docs/telemetry.md``)::
         attrs noise_variance   slope-noise variance σ², rad²/m²
         /truth/dm_coefficients float64 (T, n_actuators) rad, DM fit G Π φ_t of each frame's true phase
 
+Every dataset carries the attributes ``units`` and ``description`` (:data:`TELEMETRY_DATASETS`).
+
 A frame (row of ``slopes``) holding any NaN is a dropout.
 """
 
@@ -32,10 +34,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..atmosphere import Atmosphere
-from ..files import atomic_path, jsonable, software_version
+from ..files import atomic_path, jsonable, set_dataset_info, software_version
 from ..system import AOSystem
 
 __all__ = ["Telemetry", "write_telemetry", "read_telemetry", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
+
+#: ``(units, description)`` attributes of the datasets of a telemetry file (the layout above).
+TELEMETRY_DATASETS: dict[str, tuple[str, str]] = {
+    "slopes": ("rad/m", "(T, 2M) frame t = k dt: [s_x of the M valid lenslets, s_y], phase gradient at the "
+                        "atmosphere's wavelength; a row holding NaN is a dropout"),
+    "dm_commands": ("rad", "(T, n_actuators) DM command in force at each frame (closed loop)"),
+    "truth/dm_coefficients": ("rad", "(T, n_actuators) DM least-squares fit G Pi phi_t of each frame's true phase"),
+}
 
 #: The configuration sections a telemetry file carries (the system, not the atmosphere).
 SYSTEM_SECTIONS: tuple[str, ...] = ("telescope", "wfs", "dm")
@@ -183,13 +193,14 @@ def write_telemetry(path: str | os.PathLike, tel: Telemetry) -> Path:
     big = {"compression": "gzip", "shuffle": True} if tel.slopes.size > 65536 else {}
     with atomic_path(path, suffix=".h5") as tmp:
         with h5py.File(tmp, "w") as f:
-            f.create_dataset("slopes", data=tel.slopes, **big)
+            set_dataset_info(f.create_dataset("slopes", data=tel.slopes, **big), *TELEMETRY_DATASETS["slopes"])
             f.attrs["dt_s"] = tel.dt
             f.attrs["config"] = json.dumps(jsonable(tel.config))
             f.attrs["loop"] = tel.loop
             f.attrs["stgpao_version"] = software_version()
             if tel.dm_commands is not None:
-                f.create_dataset("dm_commands", data=tel.dm_commands, **big)
+                ds = f.create_dataset("dm_commands", data=tel.dm_commands, **big)
+                set_dataset_info(ds, *TELEMETRY_DATASETS["dm_commands"])
             if tel.delay_frames is not None:
                 f.attrs["delay_frames"] = tel.delay_frames
             if tel.truth is not None:
@@ -198,7 +209,8 @@ def write_telemetry(path: str | os.PathLike, tel: Telemetry) -> Path:
                 g.attrs["wfs"] = json.dumps(jsonable(tel.truth["wfs"]))
                 g.attrs["noise_variance"] = float(tel.truth["noise_variance"])
                 if tel.truth_dm is not None:
-                    g.create_dataset("dm_coefficients", data=tel.truth_dm, **big)
+                    ds = g.create_dataset("dm_coefficients", data=tel.truth_dm, **big)
+                    set_dataset_info(ds, *TELEMETRY_DATASETS["truth/dm_coefficients"])
     return Path(path)
 
 
