@@ -80,17 +80,59 @@ def test_telemetry_noise_matches_the_requested_snr(quick_run):
     assert 0.7 < tel["slope_variance_measured"] / tel["slope_variance_model"] < 1.4
 
 
-def test_open_loop_prediction_beats_hold_and_matches_prediction_loosely(quick_run):
+#: Largest measured / expected variance ratio of the physical sensor on the full run (2000 frames,
+#: docs/VALIDATION.md: FF-GP at S/N 100, the edge lenslets' centroid departure from the linear model;
+#: its own sampling error there is about 0.08 / sqrt(10) = 0.03).
+PHYSICAL_SENSOR_EXCESS = 1.30
+
+
+def _sampling_spread(res: dict) -> float:
+    """Relative standard error of a measured residual variance of the quick run, from its two halves.
+
+    The measured variance is a mean over N = 200 frames, but the frames are not independent: the
+    strongest layer crosses the 3.2 m pupil in D / v = 0.38 s = 188 frames, so the low-order residual
+    decorrelates over the whole run.  The two halves h1, h2 are the closest to independent estimates
+    the run has; the full-run mean has relative variance Var(h) / (2 h^2), whose estimate is
+    ((h1 - h2) / (h1 + h2))^2, pooled over the three predictors and two S/N (rms).
+    """
+    rel = [(r["ratio_first_half"] - r["ratio_second_half"]) / (r["ratio_first_half"] + r["ratio_second_half"])
+           for by_model in res.values() for r in by_model.values()]
+    return math.sqrt(sum(x * x for x in rel) / len(rel))
+
+
+def test_open_loop_prediction_beats_hold_and_matches_prediction(quick_run):
+    """Measured against predicted DM-space variance, with bounds from the run's own sampling spread.
+
+    ``ratio`` = measured / the model's own prediction = ``ratio_to_true_atmosphere`` x (expected error
+    under the true atmosphere / own prediction).  The second factor is a property of the models: 1 for
+    FF-GP and S-GP + hold, whose models are the true atmosphere, and for WAFF-GP its known optimism.
+    The first is statistics (sigma: the relative standard error of a 200-frame variance estimate,
+    :func:`_sampling_spread`) times the physical sensor's departure from the linear model.  Hence:
+    the exact linear sensor, and the physical sensor with the edge lenslets' unexplained slope
+    variance counted as noise, must lie within 1 +- 3 sigma; the physical sensor within
+    1 - 3 sigma (the optimal predictor's error cannot be lower) and its full-run excess x (1 + 3 sigma).
+    """
     res = quick_run[1]["open_loop_by_snr"]
+    sigma = _sampling_spread(res)
+    assert sigma < 0.15  # else 200 frames cannot resolve the sensor's excess at all (0.08 on seed 0)
+    lo, hi = 1 - 3 * sigma, PHYSICAL_SENSOR_EXCESS * (1 + 3 * sigma)
     for snr in ("100", "4"):
         r = res[snr]
         # a frozen-flow sign slip would make FF-GP worse than holding the last frame
         assert r["ff"]["measured_nm"] < r["waff"]["measured_nm"] < r["sgp"]["measured_nm"]
+        # the predictions: FF-GP's posterior is the least error of any linear predictor under the true
+        # atmosphere; FF-GP and S-GP + hold predict their error under it exactly
+        ff_nm = r["ff"]["predicted_nm"]
+        for m in ("sgp", "waff"):
+            assert r[m]["expected_under_true_atmosphere_nm"] > ff_nm
+        for m in ("sgp", "ff"):
+            assert r[m]["expected_under_true_atmosphere_nm"] == pytest.approx(r[m]["predicted_nm"], rel=1e-9)
+            assert r[m]["ratio"] == pytest.approx(r[m]["ratio_to_true_atmosphere"], rel=1e-9)
         for m in ("sgp", "waff", "ff"):
-            assert 0.4 < r[m]["ratio"] < 3.0
-            assert 0.5 < r[m]["linear_sensor_ratio"] < 1.6
+            assert abs(r[m]["linear_sensor_ratio_to_true_atmosphere"] - 1) < 3 * sigma
+            assert abs(r[m]["edge_model_error_noise_ratio_to_true_atmosphere"] - 1) < 3 * sigma
+            assert lo < r[m]["ratio_to_true_atmosphere"] < hi
             # with the gain measured on the turbulence the model holds; the flat-wavefront gain overstates it
-            assert 0.6 < r[m]["ratio_to_true_atmosphere"] < 1.6
             assert r[m]["flat_gain_ratio_to_true_atmosphere"] > r[m]["ratio_to_true_atmosphere"]
 
 
