@@ -74,6 +74,7 @@ weighted mid-point sub-steps (frozen-flow motion inside the exposure).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -83,7 +84,7 @@ from numpy.typing import NDArray
 from .geometry import Discretization, PhaseGrid, Telescope
 from .checks import check_choice, check_int, check_nonnegative, check_positive
 
-__all__ = ["ShackHartmann", "slope_stencils", "WFS_MODELS", "WFS_NOISE"]
+__all__ = ["ShackHartmann", "EdgeRows", "slope_stencils", "WFS_MODELS", "WFS_NOISE"]
 
 #: Slope models: the paper's stencils, or the gradient averaged over each lenslet's lit area.
 WFS_MODELS = ("stencil", "lit")
@@ -178,6 +179,53 @@ def _lit_gradient_weights(
     return cat(0), cat(1), cat(2), cat(3), cat(4), moved
 
 
+@dataclass(frozen=True)
+class EdgeRows:
+    """Measured slope responses of some lenslets, replacing their rows of the sensor operator ``A``.
+
+    A partly lit lenslet's centroid is not the stencil's (nor the lit area's)
+    average gradient: its diffraction pattern is broader, the detector field
+    cuts it, and light from its lit neighbour reaches its pixels.  Its
+    response to the phase at the nodes around it is therefore *measured*
+    (e.g. :func:`stgpao.endtoend.edge_response.measure_edge_rows`: the
+    least-squares response of the physical sensor to the node phase on
+    calibration turbulence) and used as its row of ``A``.
+
+    Attributes
+    ----------
+    lenslets : (n_e,) int
+        Valid-lenslet indices (0 … M−1) whose rows are replaced, distinct.
+    rows : sparse (2 n_e, n_nodes)
+        Their x rows then their y rows, in the order of ``lenslets``:
+        slope (rad/m) per node phase (rad).  Absolute: the sensor's ``gain``
+        does not scale them (they were measured with their own gain).
+    source : str
+        How the rows were obtained (recorded in result files).
+    """
+
+    lenslets: NDArray[np.intp]
+    rows: sp.csr_matrix
+    source: str = "measured"
+
+
+def _check_edge_rows(e: EdgeRows, n_valid: int, n_nodes: int) -> EdgeRows:
+    if not isinstance(e, EdgeRows):
+        raise ValueError(f"edge_rows must be an EdgeRows (lenslets, rows) or None, got {type(e).__name__}")
+    lens = np.asarray(e.lenslets)
+    if lens.ndim != 1 or lens.size == 0 or not np.issubdtype(lens.dtype, np.integer):
+        raise ValueError(f"edge_rows.lenslets must be a non-empty 1-D integer array, got shape {lens.shape}")
+    if lens.min() < 0 or lens.max() >= n_valid or np.unique(lens).size != lens.size:
+        raise ValueError(f"edge_rows.lenslets must be distinct valid-lenslet indices in [0, {n_valid}), got {lens}")
+    rows = sp.csr_matrix(e.rows, dtype=float)
+    if rows.shape != (2 * lens.size, n_nodes):
+        raise ValueError(
+            f"edge_rows.rows must be (2 × {lens.size} lenslets, {n_nodes} nodes) = {(2 * lens.size, n_nodes)}, got {rows.shape}"
+        )
+    if not np.all(np.isfinite(rows.data)):
+        raise ValueError("edge_rows.rows must be finite")
+    return EdgeRows(lens.astype(np.intp), rows, str(e.source))
+
+
 class ShackHartmann:
     """Linear Shack–Hartmann sensor model on a discretization ``S``.
 
@@ -198,6 +246,10 @@ class ShackHartmann:
         equally, or in proportion to 1/lit fraction (photon noise).
     gain : float
         Optical gain (> 0): model slopes are ``gain ×`` the average gradient.
+    edge_rows : EdgeRows, optional
+        Measured responses that replace the rows of some lenslets (the partly
+        lit ones): they become edge lenslets with their own rows
+        (:class:`EdgeRows`); the others keep the model's stencil.
     """
 
     def __init__(
@@ -209,6 +261,7 @@ class ShackHartmann:
         model: str = "stencil",
         noise: str = "uniform",
         gain: float = 1.0,
+        edge_rows: "EdgeRows | None" = None,
     ) -> None:
         self.telescope = telescope
         self.grid = PhaseGrid(telescope, S)
@@ -225,6 +278,7 @@ class ShackHartmann:
             ax, ay = self._interior_lit_stencils()
         #: The stationary stencils ``(F', F')``: ``slope = Σ stencil[p] φ(origin − stencil_shift + p)`` (1/m, gain included).
         self.stencil_x, self.stencil_y = self.gain * ax, self.gain * ay
+        self.edge_rows = None if edge_rows is None else _check_edge_rows(edge_rows, self.telescope.n_valid, self.grid.n_nodes)
 
     # ---------------------------------------------------------------- lit model
     def _interior_lit_stencils(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -282,10 +336,11 @@ class ShackHartmann:
 
     @cached_property
     def edge_lenslets(self) -> NDArray[np.intp]:
-        """Lenslets whose row of ``A`` is not the stationary stencil (``model="lit"``; none for ``"stencil"``)."""
-        if self.model == "stencil":
-            return np.zeros(0, dtype=np.intp)
-        return np.nonzero(self._lit_rows[1])[0].astype(np.intp)
+        """Lenslets whose row of ``A`` is not the stationary stencil: ``model="lit"``'s edge lenslets and those of ``edge_rows``."""
+        e = np.zeros(0, dtype=np.intp) if self.model == "stencil" else np.nonzero(self._lit_rows[1])[0]
+        if self.edge_rows is not None:
+            e = np.union1d(e, self.edge_rows.lenslets)
+        return np.asarray(e, dtype=np.intp)
 
     @property
     def edge_slopes(self) -> NDArray[np.intp]:
@@ -335,6 +390,18 @@ class ShackHartmann:
     @cached_property
     def operator(self) -> sp.csr_matrix:
         """Sparse ``A`` (2M × n_nodes): instantaneous slopes (rad/m) from phase (rad) at the nodes."""
+        A = self._model_operator()
+        if self.edge_rows is None:
+            return A
+        M, lens = self.n_lenslets, self.edge_rows.lenslets
+        keep = np.ones(2 * M)
+        keep[np.concatenate([lens, lens + M])] = 0.0
+        put = sp.csr_matrix(
+            (np.ones(2 * lens.size), (np.concatenate([lens, lens + M]), np.arange(2 * lens.size))), shape=(2 * M, 2 * lens.size)
+        )
+        return (sp.diags(keep) @ A + put @ self.edge_rows.rows).tocsr()
+
+    def _model_operator(self) -> sp.csr_matrix:
         if self.model == "lit":
             return (self.gain * self._lit_rows[0]).tocsr()
         g = self.grid
@@ -373,4 +440,6 @@ class ShackHartmann:
             "model": self.model,
             "noise": self.noise,
             "gain": self.gain,
+            "edge_rows": None if self.edge_rows is None else {
+                "lenslets": self.edge_rows.lenslets.tolist(), "source": self.edge_rows.source},
         }
