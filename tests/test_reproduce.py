@@ -38,6 +38,12 @@ def test_files_and_keys(quick):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_every_dataset_carries_units_and_a_description(quick):
+    from test_result_files import datasets_without_units
+
+    assert datasets_without_units(quick[0] / "results.h5") == []
+
+
 def test_unknown_experiment_names_the_accepted_ones(tmp_path):
     with pytest.raises(ValueError, match="variance.*discretization.*history.*greedy.*all"):
         run("fig9", tmp_path)

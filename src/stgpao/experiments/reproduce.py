@@ -18,12 +18,38 @@ from typing import Any
 
 from threadpoolctl import threadpool_limits
 
-from ..files import run_folder, software_version, write_hdf5, write_json
+from ..files import COMMON_DATASETS, run_folder, software_version, write_hdf5, write_json
 from ..kernels import check_waff_speed
 from . import discretization, greedy, history, variance
 from .paper_setup import PAPER, QUICK_TELESCOPE, Timer
 
 __all__ = ["run", "EXPERIMENTS"]
+
+_NODES = "(n_nodes,) at the S-grid nodes"
+
+#: ``(units, description)`` of the datasets of ``results.h5`` (path patterns; the experiment is the first level).
+DATASETS: dict[str, tuple[str, str]] = {
+    "variance/*/gain_dm*/*": ("1", _NODES + ", S-GP (budget, scalar-temporal budget or exact hold error, as named) "
+                                           "/ the prior's DM-space posterior variance"),
+    "variance/*/variance_dm_rad2/*": ("rad^2", _NODES + ", DM-space variance of the predicted frame per prior "
+                                               "(sgp: the error budget)"),
+    "variance/*/variance_phase_rad2/*": ("rad^2", _NODES + ", piston-free phase-space variance per prior"),
+    "variance/*/sgp_terms_rad2/*": ("rad^2", _NODES + ", S-GP + hold terms (spatial, temporal, exact; _dm or _phase)"),
+    "variance/*/true_error_dm_rad2/*": ("rad^2", _NODES + ", DM-space error under the true (FF) atmosphere"),
+    "discretization/error_map_mc_rad2/*": ("rad^2", "(n_nodes,) Monte Carlo DM-space error map on the S = 8 "
+                                                    "nodes, per prior and model discretization"),
+    "discretization/error_map_analytic_rad2/*": ("rad^2", "(n_nodes,) analytic DM-space error map on the S = 8 "
+                                                          "nodes, per prior and model discretization"),
+    "discretization/rms_per_draw_nm/*": ("nm", "(n_draws,) RMS DM-space error over the nodes of each draw"),
+    "history/*/relative": ("1", "(n_frames,) expected error using the n latest frames / using the latest one"),
+    "history/*/target_rad": ("rad", "(n_frames,) sqrt of the DM-space A-optimality target with the n latest frames"),
+    "greedy/*history_relative": ("1", "(n_frames,) expected error using the n latest frames / the latest one"),
+    "greedy/*chosen": ("frames", "(K,) lags chosen by the greedy design, in the order chosen"),
+    "greedy/*exchanged": ("frames", "(K,) lags of the design after the exchange refinement"),
+    "greedy/*/candidates": ("frames", "(n_candidates,) lags tried at this greedy step"),
+    "greedy/*/target_rad": ("rad", "(n_candidates,) sqrt of the A-optimality target with each candidate added"),
+    **COMMON_DATASETS,
+}
 
 EXPERIMENTS = {
     "variance": variance.compute,
@@ -151,6 +177,6 @@ def _run(names: list[str], experiment: str, out: Path, quick: bool, progress: bo
         "peak_rss_mb": _peak_rss_mb(),
     }
     # the arrays first: a complete-looking results.json never stands without its results.h5
-    write_hdf5(out / "results.h5", arrays, config)
+    write_hdf5(out / "results.h5", arrays, config, describe=DATASETS)
     write_json(out / "results.json", results)
     return results
