@@ -107,3 +107,16 @@ def test_edge_rows_are_checked():
         ShackHartmann(tel, 4, edge_rows=(np.array([0]), sp.csr_matrix((2, n))))
     with pytest.raises(ValueError, match="slopes must be"):
         measure_edge_rows(wfs, np.zeros((10, 3)), np.zeros((10, n)))
+
+
+def test_system_carries_the_edge_rows_at_its_discretization():
+    from stgpao.system import AOSystem
+
+    tel = Telescope(diameter=1.6, obstruction=0.2, n_lenslets=6)
+    base = ShackHartmann(tel, 4)
+    E = _random_rows(base, partly_lit_lenslets(base), np.random.default_rng(5))
+    s = AOSystem(telescope=tel, S=4, wfs_edge_rows=E)
+    np.testing.assert_array_equal(s.wfs().edge_lenslets, E.lenslets)
+    assert s.wfs(8).edge_rows is None  # rows live on the grid of S only
+    assert s.to_dict()["wfs_edge_rows"]["lenslets"] == E.lenslets.tolist()
+    assert s.tables("ff").edge.size == 2 * E.lenslets.size

@@ -16,7 +16,7 @@ from .lags import parse_lags
 from .posterior import SNR_RANGE, Predictor
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
-from .wfs import WFS_MODELS, WFS_NOISE, ShackHartmann
+from .wfs import WFS_MODELS, WFS_NOISE, EdgeRows, ShackHartmann
 
 __all__ = ["AOSystem", "PRIORS", "paper_system"]
 
@@ -60,6 +60,10 @@ class AOSystem:
     wfs_gain : float
         Optical gain of the sensor: model slopes are ``wfs_gain ×`` the average
         gradient (calibrate it on the turbulence, e.g. with a small dither).
+    wfs_edge_rows : EdgeRows, optional
+        Measured slope responses that replace some lenslets' rows of the
+        sensor operator at ``S`` (:class:`stgpao.wfs.EdgeRows`; e.g. the partly
+        lit lenslets, :mod:`stgpao.endtoend.edge_response`).
     """
 
     telescope: Telescope = field(default_factory=paper_telescope)
@@ -79,6 +83,7 @@ class AOSystem:
     wfs_model: str = "stencil"
     wfs_noise: str = "uniform"
     wfs_gain: float = 1.0
+    wfs_edge_rows: EdgeRows | None = None
 
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
@@ -115,6 +120,7 @@ class AOSystem:
             self._wfs[S] = ShackHartmann(
                 self.telescope, S, self.exposure_time, self.exposure_substeps,
                 model=self.wfs_model, noise=self.wfs_noise, gain=self.wfs_gain,
+                edge_rows=self.wfs_edge_rows if S == self.S else None,
             )
         return self._wfs[S]
 
@@ -240,6 +246,8 @@ class AOSystem:
             "wfs_model": self.wfs_model,
             "wfs_noise": self.wfs_noise,
             "wfs_gain": self.wfs_gain,
+            "wfs_edge_rows": None if self.wfs_edge_rows is None else {
+                "lenslets": [int(i) for i in self.wfs_edge_rows.lenslets], "source": self.wfs_edge_rows.source},
         }
 
     @property
