@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 
 from .atmosphere import PAPER_LAYERS, Atmosphere, Layer
 from .config import DEFAULT_CONFIG, build_system, model_settings, validate_config
-from .files import config_hash, read_hdf5, software_version, stale_temporaries, write_hdf5, write_json
+from .files import COMMON_DATASETS, config_hash, read_hdf5, software_version, stale_temporaries, write_hdf5, write_json
 
 __all__ = [
     "NAMED_AXES",
@@ -623,7 +623,7 @@ def build_bank(
         task = result.pop("task")
         result["conditions"] = cond
         result["task"] = task
-        write_hdf5(entry_path[i], result, cfg)
+        write_hdf5(entry_path[i], result, cfg, describe=COMMON_DATASETS)
         done.add(i)
         _write_index(out, points, done)
         report.computed += 1
