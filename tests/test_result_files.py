@@ -71,3 +71,19 @@ def test_telemetry_file_datasets_carry_units(tmp_path):
     assert datasets_without_units(tmp_path / "t.h5") == []
     with h5py.File(tmp_path / "t.h5") as f:
         assert f["slopes"].attrs["units"] == "rad/m" and f["truth/dm_coefficients"].attrs["units"] == "rad"
+
+
+def test_every_hdf5_writer_in_the_package_describes_its_datasets():
+    """Each ``write_hdf5`` call in src/ passes ``describe`` (which then refuses an undescribed dataset)."""
+    import ast
+    from pathlib import Path
+
+    import stgpao
+
+    missing = []
+    for path in Path(stgpao.__file__).parent.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == "write_hdf5":
+                if "describe" not in {k.arg for k in node.keywords}:
+                    missing.append(f"{path.name}:{node.lineno}")
+    assert missing == []
