@@ -1,0 +1,419 @@
+"""``stgpao compare``: predictive controllers side by side on the same telemetry.
+
+On test telemetry with true DM coefficients (simulated, ``truth/dm_coefficients``)
+every controller is scored by the same measured DM-space residual: the
+frame and node average of ``(Π H (c* − ĉ))²`` over the same target frames
+(:func:`stgpao.endtoend.open_loop.dm_residual_variance`), open loop:
+
+* ``integrator``: the plain integrator at its best gain and leak on the
+  training telemetry, run on the test telemetry's pseudo-open-loop slopes
+  (:mod:`stgpao.controllers.integrator`: the linear-sensor closed loop);
+* ``modal_integrator``: per-KL-mode gains from the training spectra
+  (Gendron & Léna), the noise propagated from the fitted slope noise;
+* ``sgp``, ``waff_fit``, ``ff_fit``: S-GP reconstruct-and-hold, WAFF-GP and
+  FF-GP built from the fit of the training telemetry
+  (:func:`stgpao.estimation.fit_telemetry` on its first ``fit_seconds``);
+* ``ff_truth``: FF-GP of the true atmosphere and noise (the file's ``truth``);
+* ``eof``: the EOF predictor (:mod:`stgpao.controllers.eof`) trained on the
+  first ``T`` seconds of the training telemetry, for each ``T``.
+
+All controllers share the latest-frame reconstructor ``R₀`` (the fitted
+S-GP one) and the KL modes of the fitted S-GP prior; the GP predictors and
+EOF use the latest ``order`` frames and predict ``delay`` frames ahead.
+
+With ``window`` (seconds) the test telemetry is also cut into segments:
+before each segment, EOF is retrained and the GP refitted on the preceding
+``window`` seconds of the test telemetry itself (a sliding window), and both
+are scored on the segment beside the controllers trained once on the
+training file: the case of a wind that turns during the test.
+
+``closed_loop`` runs the best of each kind in the HCIPy closed loop
+(:func:`run_closed_loop_comparison`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..atmosphere import rad_to_nm
+from ..files import atomic_path, run_folder, save_figure, software_version, write_json
+
+__all__ = ["DEFAULT_TRAIN_SECONDS", "run_compare", "parse_seconds", "markdown_tables"]
+
+#: Training lengths (s) of the EOF curve.
+DEFAULT_TRAIN_SECONDS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
+_WARMUP = 50  # frames before the first scored target (the integrators' transient)
+_INTEGRATOR_TUNING_FRAMES = 5000  # at most this many training frames tune the plain integrator
+LABELS = {
+    "integrator": "integrator (best gain)", "modal_integrator": "modal-gain integrator", "sgp": "S-GP hold",
+    "waff_fit": "WAFF-GP (fit)", "ff_fit": "FF-GP (fit)", "ff_truth": "FF-GP (truth)", "eof": "EOF",
+    "reconstruction": "latest-frame reconstruction, no delay (reference)",
+}
+
+
+def parse_seconds(text: str) -> tuple[float, ...]:
+    """``"0.5,1,2"`` → (0.5, 1.0, 2.0); each a positive finite number of seconds."""
+    out = []
+    for part in str(text).split(","):
+        try:
+            v = float(part)
+        except ValueError:
+            raise ValueError(f"--train-seconds must be comma-separated positive seconds, e.g. 0.5,1,2; got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--train-seconds must be comma-separated positive seconds, e.g. 0.5,1,2; got {text!r}")
+        out.append(v)
+    return tuple(out)
+
+
+def _key(seconds: float) -> str:
+    return f"{seconds:g}"
+
+
+class _Scorer:
+    """The common target frames of the test telemetry and the DM-space residual of any controller on them."""
+
+    def __init__(self, system, slopes: NDArray[np.float64], truth_dm: NDArray[np.float64], order: int, delay: int,
+                 start: int = 0, stop: int | None = None) -> None:
+        from .evaluate import evaluable_frames
+
+        self.fit = system.dm_least_squares()
+        self.slopes, self.truth_dm, self.delay = slopes, truth_dm, delay
+        self.lam = system.atmosphere.wavelength
+        stop = slopes.shape[0] if stop is None else stop
+        ok = np.isfinite(slopes).all(axis=1)
+        self.frames = evaluable_frames(ok, tuple(range(order)), delay, max(start, _WARMUP - delay), stop)
+        if self.frames.size == 0:
+            raise ValueError(f"the test telemetry has no frame with {order + delay} valid frames around it after the warm-up")
+
+    def entry(self, var: float) -> dict[str, float]:
+        return {"residual_nm": float(rad_to_nm(math.sqrt(max(var, 0.0)), self.lam)), "residual_rad2": float(var),
+                "frames": int(self.frames.size)}
+
+    def predictor(self, R: NDArray[np.float64], lags: tuple[int, ...]) -> dict[str, float]:
+        from ..endtoend.open_loop import PredictorSpec, dm_residual_variance
+
+        spec = PredictorSpec("c", R, tuple(lags), np.zeros(0), np.zeros(0))
+        vmap, _ = dm_residual_variance(spec, self.slopes, self.truth_dm, self.fit, self.frames, self.delay)
+        return self.entry(float(np.mean(vmap)))
+
+    def commands(self, commands: NDArray[np.float64]) -> dict[str, float]:
+        """Score the commands in force (T, n_act): target frame ``k + d`` against ``commands[k + d]``."""
+        t = self.frames + self.delay
+        acc = 0.0
+        for a in range(0, t.size, 1000):
+            tt = t[a : a + 1000]
+            acc += float(np.sum(self.fit.surface(self.truth_dm[tt] - commands[tt]) ** 2))
+        return self.entry(acc / (t.size * self.fit.n))
+
+
+def _gp_reconstructors(system, order: int, delay: int) -> dict[str, tuple[NDArray[np.float64], tuple[int, ...]]]:
+    from .evaluate import predictor_specs
+
+    specs = predictor_specs(system, ["sgp", "waff", "ff"], tuple(range(order)), float(delay))
+    return {k: (v.R, v.lags) for k, v in specs.items()}
+
+
+def _fitted_system(tel, frames: slice, progress: bool):
+    from ..config import build_system
+    from ..estimation import fit_telemetry
+
+    t0 = time.time()
+    fit = fit_telemetry(tel, frames=frames, progress=progress)
+    system = build_system(fit.to_config())
+    record = {
+        "frames": [frames.start, frames.stop], "seconds": (frames.stop - frames.start) * tel.dt,
+        "layers": [l.to_dict() for l in fit.layers], "r0_m": fit.r0_m, "L0_m": fit.L0_m,
+        "noise_variance_rad2_per_m2": fit.noise_variance, "elapsed_s": time.time() - t0,
+    }
+    return system, record
+
+
+def _modal_noise(system, R0: NDArray[np.float64], basis) -> NDArray[np.float64]:
+    """Noise variance of each modal coefficient ``P R₀ n`` for the system's (fitted) slope noise (rad²)."""
+    w = system.wfs().slope_noise_variance(system.noise_variance)
+    PR = basis.projection @ R0
+    return (PR**2) @ w
+
+
+def _train_eofs(slopes, R0, basis, seconds, dt, order, delay, regressors, progress) -> dict[str, Any]:
+    from tqdm.auto import tqdm
+
+    from ..controllers.eof import train_eof
+
+    out: dict[str, Any] = {}
+    for sec in tqdm(seconds, desc="EOF training", disable=not progress, leave=False):
+        n = int(round(sec / dt))
+        if n > slopes.shape[0]:
+            out[_key(sec)] = None
+            continue
+        t0 = time.time()
+        eof = train_eof(slopes[:n], R0, basis, order=order, delay=delay, regressors=regressors)
+        out[_key(sec)] = (eof, time.time() - t0)
+    return out
+
+
+def run_compare(
+    train: str | Path,
+    test: str | Path,
+    out: str | Path,
+    train_seconds: tuple[float, ...] = DEFAULT_TRAIN_SECONDS,
+    order: int = 5,
+    delay: int = 2,
+    n_modes: int | None = None,
+    regressors: str = "modal",
+    fit_seconds: float = 2.0,
+    window: float | None = None,
+    closed_loop: bool = False,
+    closed_loop_frames: int = 400,
+    progress: bool = True,
+    overwrite: bool = False,
+    command: str = "stgpao compare",
+) -> dict[str, Any]:
+    """Run the comparison (module notes); write ``results.json``, ``results.md`` and figures into ``out``.
+
+    Parameters
+    ----------
+    train, test : path
+        Telemetry files of the same system (:func:`stgpao.telemetry.read_telemetry`);
+        the test file must hold ``truth/dm_coefficients``.
+    train_seconds : tuple of float
+        EOF training lengths (s); lengths beyond the training file are reported as skipped.
+    order, delay : int
+        Past frames ``p`` and frames ahead ``d`` of every predictor.
+    n_modes : int or None
+        KL modes of the EOF filter (default: all).
+    regressors : "modal" or "slopes"
+        What EOF regresses on (:func:`stgpao.controllers.eof.train_eof`).
+    fit_seconds : float
+        Seconds of training telemetry the GP fit uses (from the start).
+    window : float or None
+        Sliding-window retraining on the test telemetry (s), or none.
+    closed_loop : bool
+        Also run the HCIPy closed loop (needs ``stgpao[hcipy]``), ``closed_loop_frames`` scored frames.
+    """
+    from ..checks import check_int, check_positive
+    from ..controllers.eof import modal_series
+    from ..controllers.integrator import run_integrator, tune_integrator, tune_modal_integrator
+    from ..controllers.modes import kl_basis, surface_metric
+    from ..telemetry import interaction_matrix, pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
+
+    t_start = time.time()
+    order = check_int("order", order, 1)
+    delay = check_int("delay", delay, 1)
+    fit_seconds = check_positive("fit_seconds", fit_seconds)
+    if not train_seconds:
+        raise ValueError("train_seconds must list at least one training length (s)")
+    train_seconds = tuple(sorted(check_positive("train_seconds", s) for s in train_seconds))
+    if window is not None:
+        window = check_positive("window", window)
+    if n_modes is not None:
+        n_modes = check_int("n_modes", n_modes, 1)
+    if regressors not in ("modal", "slopes"):
+        raise ValueError(f"regressors must be 'modal' or 'slopes', got {regressors!r}")
+    tr, te = read_telemetry(train), read_telemetry(test)
+    if tr.n_slopes != te.n_slopes or not math.isclose(tr.dt, te.dt, rel_tol=1e-9) or tr.config != te.config:
+        raise ValueError(f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
+                         "(config, slopes per frame and frame period)")
+    if te.truth_dm is None or te.truth is None:
+        raise ValueError(f"test telemetry {str(test)!r} has no truth group with dm_coefficients: the DM-space residual "
+                         "cannot be measured (use simulated telemetry)")
+    dt = tr.dt
+    placeholder = system_from_telemetry(tr)
+    s_tr = pseudo_open_loop_slopes(tr, placeholder)
+    s_te = pseudo_open_loop_slopes(te, placeholder)
+    n_fit = min(int(round(fit_seconds / dt)), tr.n_frames)
+    settings = {
+        "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": dt,
+        "train_seconds": list(train_seconds), "order": order, "delay": delay, "n_modes": n_modes, "regressors": regressors,
+        "fit_seconds": n_fit * dt, "window_s": window, "closed_loop": closed_loop, "warmup_frames": _WARMUP,
+        "config": tr.config, "truth": te.truth,
+    }
+    with run_folder(out, settings, overwrite=overwrite, command=command):
+        steps = []
+        timings: dict[str, float] = {}
+        t0 = time.time()
+        fitted, fit_record = _fitted_system(tr, slice(0, n_fit), progress)
+        timings["gp_fit_s"] = time.time() - t0
+        truth_system = system_from_telemetry(te, atmosphere=te.truth["atmosphere"], snr=float(te.truth["wfs"]["snr"]))
+        scorer = _Scorer(fitted, s_te, te.truth_dm, order, delay)
+        hold = fitted.hold_baseline(delay=float(delay))
+        R0 = hold.spatial.reconstructor_dm()
+        basis_full = kl_basis(hold.spatial.prior_covariance_dm, fitted.dm_least_squares())
+        basis = basis_full if n_modes is None else basis_full.truncated(n_modes)
+        W = surface_metric(fitted.dm_least_squares())
+        D = interaction_matrix(placeholder)
+
+        open_loop: dict[str, Any] = {}
+        t0 = time.time()
+        n_int = min(tr.n_frames, _INTEGRATOR_TUNING_FRAMES)
+        integ = tune_integrator(s_tr[:n_int], R0, D, W, delay)
+        modal_tr = modal_series(s_tr[: max(n_int, n_fit)], R0, basis_full)
+        modal = tune_modal_integrator(modal_tr, basis_full, dt, delay, noise_variance=_modal_noise(fitted, R0, basis_full))
+        timings["integrator_tuning_s"] = time.time() - t0
+        for name, st in (("integrator", integ), ("modal_integrator", modal)):
+            c, _ = run_integrator(s_te, R0, D, st.gain_matrix, st.leak, delay)
+            open_loop[name] = {**scorer.commands(c), **({"gain": st.info["gain"], "leak": st.leak} if name == "integrator"
+                                                        else {"gain_median": float(np.median(st.info["gains"]))})}
+        gps = _gp_reconstructors(fitted, order, delay)
+        for name, key in (("sgp", "sgp"), ("waff_fit", "waff"), ("ff_fit", "ff")):
+            open_loop[name] = scorer.predictor(*gps[key])
+        # the latest frame's reconstruction error (delay 0, measured): what EOF, trained to predict the
+        # future reconstruction, cannot see below
+        t_now = scorer.frames + delay
+        rec = s_te[t_now] @ R0.T
+        open_loop["reconstruction"] = scorer.entry(float(np.mean(scorer.fit.surface(te.truth_dm[t_now] - rec) ** 2)))
+        truth_gps = _gp_reconstructors(truth_system, order, delay)
+        open_loop["ff_truth"] = scorer.predictor(*truth_gps["ff"])
+        t0 = time.time()
+        eofs = _train_eofs(s_tr, R0, basis, train_seconds, dt, order, delay, regressors, progress)
+        timings["eof_training_s"] = time.time() - t0
+        open_loop["eof"] = {}
+        for key, val in eofs.items():
+            if val is None:
+                open_loop["eof"][key] = {"residual_nm": None, "skipped": f"the training file holds {tr.n_frames * dt:g} s"}
+                continue
+            eof, t_train = val
+            open_loop["eof"][key] = {
+                **scorer.predictor(eof.reconstructor_dm(), eof.lags), "training_frames": eof.info["training_frames"],
+                "rho": eof.info["rho"], "train_s": t_train,
+            }
+        steps.append("open loop")
+
+        results: dict[str, Any] = {
+            "open_loop": open_loop,
+            "fit": fit_record,
+            "integrator": {"gain": integ.info["gain"], "leak": integ.leak, "scan": integ.info["scan"]},
+            "modal_integrator": {"gains": modal.info["gains"], "noise": modal.info["noise"]},
+            "n_modes": basis.n_modes,
+        }
+        trained = [(k, v[0]) for k, v in eofs.items() if v is not None]
+        best_eof = trained[-1][1]
+        if window is not None:
+            t0 = time.time()
+            results["sliding_window"] = _sliding(te, s_te, fitted, R0, basis, best_eof, gps, truth_gps, float(window),
+                                                 order, delay, regressors, progress)
+            timings["sliding_window_s"] = time.time() - t0
+        if closed_loop:
+            from .compare_closed_loop import run_closed_loop_comparison
+
+            t0 = time.time()
+            results["closed_loop"], cl_curves = run_closed_loop_comparison(
+                fitted, truth_system, R0, basis_full, integ, modal, best_eof, gps, truth_gps, closed_loop_frames,
+                progress=progress)
+            timings["closed_loop_s"] = time.time() - t0
+        else:
+            cl_curves = None
+        timings["total_s"] = time.time() - t_start
+        results.update({"settings": settings, "timings": timings, "version": software_version()})
+        write_json(Path(out) / "results.json", results)
+        md = markdown_tables(results)
+        with atomic_path(Path(out) / "results.md") as tmp:
+            tmp.write_text(md)
+        _figures(Path(out), results, cl_curves)
+    results["markdown"] = md
+    return results
+
+
+def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, order, delay, regressors, progress) -> dict[str, Any]:
+    """EOF retrained and GP refitted on the preceding ``window`` s of the test telemetry, scored segment by segment."""
+    from ..controllers.eof import train_eof
+
+    n_w = int(round(window / te.dt))
+    step = max(n_w // 2, order + delay + 1)
+    if n_w + step > te.n_frames:
+        raise ValueError(f"window = {window:g} s needs at least {(n_w + step) * te.dt:g} s of test telemetry, "
+                         f"the file holds {te.n_frames * te.dt:g} s")
+    rows = []
+    for a in range(0, te.n_frames - n_w - step + 1, step):
+        seg = (a + n_w, a + n_w + step)
+        sc = _Scorer(fitted, s_te, te.truth_dm, order, delay, start=seg[0], stop=seg[1])
+        refit, rec = _fitted_system(te, slice(a, a + n_w), progress)
+        hold = refit.hold_baseline(delay=float(delay))
+        eof = train_eof(s_te[a : a + n_w], R0, basis, order=order, delay=delay, regressors=regressors)
+        re_gps = _gp_reconstructors(refit, order, delay)
+        row = {
+            "train_frames": [a, a + n_w], "score_frames": list(seg),
+            "eof_window": sc.predictor(eof.reconstructor_dm(), eof.lags)["residual_nm"],
+            "ff_refit": sc.predictor(*re_gps["ff"])["residual_nm"],
+            "waff_refit": sc.predictor(*re_gps["waff"])["residual_nm"],
+            "sgp_refit": sc.predictor(hold.spatial.reconstructor_dm(), (0,))["residual_nm"],
+            "eof_static": sc.predictor(static_eof.reconstructor_dm(), static_eof.lags)["residual_nm"],
+            "ff_fit_static": sc.predictor(*gps["ff"])["residual_nm"],
+            "ff_truth_initial": sc.predictor(*truth_gps["ff"])["residual_nm"],
+            "refit_layers": rec["layers"],
+        }
+        rows.append(row)
+    keys = ["eof_window", "ff_refit", "waff_refit", "sgp_refit", "eof_static", "ff_fit_static", "ff_truth_initial"]
+    mean = {k: float(np.sqrt(np.mean([r[k] ** 2 for r in rows]))) for k in keys}
+    return {"window_s": window, "step_s": step * te.dt, "segments": rows, "rms_over_segments_nm": mean}
+
+
+def markdown_tables(results: dict[str, Any]) -> str:
+    """The tables of ``results.json`` in Markdown (open loop, EOF curve, sliding window, closed loop)."""
+    ol = results["open_loop"]
+    lines = ["| controller | residual (nm) |", "|---|---|"]
+    for name in ("integrator", "modal_integrator", "sgp", "waff_fit", "ff_fit", "ff_truth", "reconstruction"):
+        extra = ""
+        if name == "integrator":
+            extra = f" (g = {ol[name]['gain']:.2f}, leak {ol[name]['leak']:g})"
+        lines.append(f"| {LABELS[name]}{extra} | {ol[name]['residual_nm']:.1f} |")
+    lines += ["", "| EOF training (s) | frames | ρ (CV) | residual (nm) | training time (s) |", "|---|---|---|---|---|"]
+    for key, e in ol["eof"].items():
+        if e.get("residual_nm") is None:
+            lines.append(f"| {key} | – | – | skipped ({e['skipped']}) | – |")
+        else:
+            lines.append(f"| {key} | {e['training_frames']} | {e['rho']:.1e} | {e['residual_nm']:.1f} | {e['train_s']:.1f} |")
+    sw = results.get("sliding_window")
+    if sw:
+        keys = ["eof_window", "ff_refit", "waff_refit", "sgp_refit", "eof_static", "ff_fit_static", "ff_truth_initial"]
+        lines += ["", "| scored frames | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+        for r in sw["segments"]:
+            lines.append(f"| {r['score_frames'][0]}–{r['score_frames'][1] - 1} | " + " | ".join(f"{r[k]:.1f}" for k in keys) + " |")
+        lines.append("| rms over segments | " + " | ".join(f"{sw['rms_over_segments_nm'][k]:.1f}" for k in keys) + " |")
+    cl = results.get("closed_loop")
+    if cl:
+        lines += ["", "| closed loop (HCIPy) | RMS (nm) | Strehl H | contrast 2–10 λ/D | halo contrast |", "|---|---|---|---|---|"]
+        for name, e in cl.items():
+            if isinstance(e, dict) and "rms_nm" in e:
+                lines.append(f"| {LABELS.get(name, name)} | {e['rms_nm']:.1f} | {e['strehl_h']:.3f} | {e['contrast_2_10']:.2e} | "
+                             f"{e['halo_contrast']:.2e} |")
+    return "\n".join(lines) + "\n"
+
+
+def _figures(out: Path, results: dict[str, Any], cl_curves) -> None:
+    import matplotlib.pyplot as plt
+
+    ol = results["open_loop"]
+    pts = [(float(k), e["residual_nm"]) for k, e in ol["eof"].items() if e.get("residual_nm") is not None]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", color="k", label="EOF (trained on T s)")
+    styles = {"integrator": ("tab:gray", ":"), "modal_integrator": ("tab:brown", ":"), "sgp": ("tab:red", "--"),
+              "waff_fit": ("tab:orange", "--"), "ff_fit": ("tab:blue", "--"), "ff_truth": ("tab:green", "-"),
+              "reconstruction": ("tab:purple", "-.")}
+    for name, (col, ls) in styles.items():
+        ax.axhline(ol[name]["residual_nm"], color=col, ls=ls, label=LABELS[name])
+    ax.set_xscale("log")
+    ax.set_xlabel("EOF training telemetry T (s)")
+    ax.set_ylabel("DM-space residual on the test telemetry (nm)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, out / "residual_vs_training.png")
+    plt.close(fig)
+    if cl_curves is not None:
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        r = cl_curves["radius_lambda_over_d"]
+        for name, prof in cl_curves["profiles"].items():
+            ax.semilogy(r, prof, label=LABELS.get(name, name))
+        ax.set_xlabel("separation (λ/D, H band)")
+        ax.set_ylabel("azimuthally averaged raw contrast")
+        ax.axvspan(2, 10, color="0.9", zorder=0)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        save_figure(fig, out / "contrast_curves.png")
+        plt.close(fig)
