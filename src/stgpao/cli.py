@@ -183,6 +183,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .experiments.compare import DEFAULT_TRAIN_SECONDS, parse_seconds, run_compare
+
+    seconds = DEFAULT_TRAIN_SECONDS if args.train_seconds is None else parse_seconds(args.train_seconds)
+    res = run_compare(args.train, args.test, args.out, train_seconds=seconds, order=args.order, delay=args.delay,
+                      n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds, window=args.window,
+                      closed_loop=args.closed_loop, progress=not args.no_progress, overwrite=args.overwrite,
+                      command=" ".join(["stgpao", *args.argv]))
+    print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
+    print(res["markdown"], end="")
+    return 0
+
+
 def _cmd_bank(args: argparse.Namespace) -> int:
     from .bank import build_bank, load_grid
     from .config import load_config
@@ -329,6 +342,24 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+    cp = sub.add_parser("compare", help="EOF, integrators and the GP predictors side by side on the same test telemetry")
+    cp.add_argument("--train", required=True, help="training telemetry (HDF5): EOF, integrators and the GP fit learn from it")
+    cp.add_argument("--test", required=True, help="test telemetry of the same system, with truth/dm_coefficients")
+    cp.add_argument("--out", required=True, help="output folder: results.json, results.md, figures")
+    cp.add_argument("--train-seconds", metavar="T1,T2,...", help="EOF training lengths in s (default 0.5,1,2,5,10,20)")
+    cp.add_argument("--fit-seconds", type=float, default=2.0, help="training seconds the GP fit uses (default 2)")
+    cp.add_argument("--order", type=int, default=5, help="past frames of every predictor (default 5)")
+    cp.add_argument("--delay", type=int, default=2, help="frames predicted ahead (default 2)")
+    cp.add_argument("--modes", type=int, help="KL modes of the EOF filter (default all)")
+    cp.add_argument("--regressors", choices=["modal", "slopes"], default="modal", help="EOF regressors (default modal)")
+    cp.add_argument("--window", type=float, metavar="SECONDS",
+                    help="also retrain EOF and refit the GP on a sliding window of the test telemetry")
+    cp.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=False,
+                    help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])")
+    cp.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    cp.add_argument("--no-progress", action="store_true")
+    cp.set_defaults(func=_cmd_compare)
 
     bk = sub.add_parser("bank", help="build a bank of reconstructors over a grid of conditions (Dask; resumable)")
     bk.add_argument("config", help="TOML configuration: the system, priors, frames and delay of every entry")
