@@ -188,7 +188,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     seconds = DEFAULT_TRAIN_SECONDS if args.train_seconds is None else parse_seconds(args.train_seconds)
     res = run_compare(args.train, args.test, args.out, train_seconds=seconds, order=args.order, delay=args.delay,
-                      n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds, window=args.window,
+                      n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds,
+                      fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto", window=args.window,
                       closed_loop=args.closed_loop, progress=not args.no_progress, overwrite=args.overwrite,
                       command=" ".join(["stgpao", *args.argv]))
     print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
@@ -349,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, help="output folder: results.json, results.md, figures")
     cp.add_argument("--train-seconds", metavar="T1,T2,...", help="EOF training lengths in s (default 0.5,1,2,5,10,20)")
     cp.add_argument("--fit-seconds", type=float, default=2.0, help="training seconds the GP fit uses (default 2)")
+    cp.add_argument("--fit-layers", default="auto", help="layers of the GP fit: K or 'auto' (default)")
     cp.add_argument("--order", type=int, default=5, help="past frames of every predictor (default 5)")
     cp.add_argument("--delay", type=int, default=2, help="frames predicted ahead (default 2)")
     cp.add_argument("--modes", type=int, help="KL modes of the EOF filter (default all)")

@@ -119,12 +119,12 @@ def _gp_reconstructors(system, order: int, delay: int) -> dict[str, tuple[NDArra
     return {k: (v.R, v.lags) for k, v in specs.items()}
 
 
-def _fitted_system(tel, frames: slice, progress: bool):
+def _fitted_system(tel, frames: slice, progress: bool, layers: int | str = "auto"):
     from ..config import build_system
     from ..estimation import fit_telemetry
 
     t0 = time.time()
-    fit = fit_telemetry(tel, frames=frames, progress=progress)
+    fit = fit_telemetry(tel, layers=layers, frames=frames, progress=progress)
     system = build_system(fit.to_config())
     record = {
         "frames": [frames.start, frames.stop], "seconds": (frames.stop - frames.start) * tel.dt,
@@ -168,6 +168,7 @@ def run_compare(
     n_modes: int | None = None,
     regressors: str = "modal",
     fit_seconds: float = 2.0,
+    fit_layers: int | str = "auto",
     window: float | None = None,
     closed_loop: bool = False,
     closed_loop_frames: int = 400,
@@ -192,6 +193,8 @@ def run_compare(
         What EOF regresses on (:func:`stgpao.controllers.eof.train_eof`).
     fit_seconds : float
         Seconds of training telemetry the GP fit uses (from the start).
+    fit_layers : "auto" or int
+        Layers of the GP fit (:func:`stgpao.estimation.fit_telemetry`).
     window : float or None
         Sliding-window retraining on the test telemetry (s), or none.
     closed_loop : bool
@@ -231,14 +234,14 @@ def run_compare(
     settings = {
         "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": dt,
         "train_seconds": list(train_seconds), "order": order, "delay": delay, "n_modes": n_modes, "regressors": regressors,
-        "fit_seconds": n_fit * dt, "window_s": window, "closed_loop": closed_loop, "warmup_frames": _WARMUP,
+        "fit_seconds": n_fit * dt, "fit_layers": fit_layers, "window_s": window, "closed_loop": closed_loop, "warmup_frames": _WARMUP,
         "config": tr.config, "truth": te.truth,
     }
     with run_folder(out, settings, overwrite=overwrite, command=command):
         steps = []
         timings: dict[str, float] = {}
         t0 = time.time()
-        fitted, fit_record = _fitted_system(tr, slice(0, n_fit), progress)
+        fitted, fit_record = _fitted_system(tr, slice(0, n_fit), progress, fit_layers)
         timings["gp_fit_s"] = time.time() - t0
         truth_system = system_from_telemetry(te, atmosphere=te.truth["atmosphere"], snr=float(te.truth["wfs"]["snr"]))
         scorer = _Scorer(fitted, s_te, te.truth_dm, order, delay)
@@ -297,7 +300,7 @@ def run_compare(
         if window is not None:
             t0 = time.time()
             results["sliding_window"] = _sliding(te, s_te, fitted, R0, basis, best_eof, gps, truth_gps, float(window),
-                                                 order, delay, regressors, progress)
+                                                 order, delay, regressors, fit_layers, progress)
             timings["sliding_window_s"] = time.time() - t0
         if closed_loop:
             from .compare_closed_loop import run_closed_loop_comparison
@@ -320,7 +323,7 @@ def run_compare(
     return results
 
 
-def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, order, delay, regressors, progress) -> dict[str, Any]:
+def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, order, delay, regressors, fit_layers, progress) -> dict[str, Any]:
     """EOF retrained and GP refitted on the preceding ``window`` s of the test telemetry, scored segment by segment."""
     from ..controllers.eof import train_eof
 
@@ -333,7 +336,7 @@ def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, or
     for a in range(0, te.n_frames - n_w - step + 1, step):
         seg = (a + n_w, a + n_w + step)
         sc = _Scorer(fitted, s_te, te.truth_dm, order, delay, start=seg[0], stop=seg[1])
-        refit, rec = _fitted_system(te, slice(a, a + n_w), progress)
+        refit, rec = _fitted_system(te, slice(a, a + n_w), progress, fit_layers)
         hold = refit.hold_baseline(delay=float(delay))
         eof = train_eof(s_te[a : a + n_w], R0, basis, order=order, delay=delay, regressors=regressors)
         re_gps = _gp_reconstructors(refit, order, delay)
