@@ -185,11 +185,11 @@ class RefinementError(ValueError):
 
 
 #: Relative residual ``max_j ‖b_j − A x_j‖ / ‖b_j‖`` at which :meth:`RefinedCholesky.solve` stops.
-REFINEMENT_TOL = 1e-10
+REFINEMENT_TOL = 1e-8
 #: Refinement steps allowed before :class:`RefinementError`.
 REFINEMENT_MAX_ITER = 12
 #: Right-hand sides refined together (bounds the float64 work arrays to a few ``n × chunk``).
-REFINEMENT_CHUNK = 512
+REFINEMENT_CHUNK = 256
 
 
 @dataclass

@@ -30,6 +30,7 @@ vector stacks the frames in the order of ``lags``, each frame as
 
 from __future__ import annotations
 
+import time
 from functools import cached_property
 from typing import Iterable
 
@@ -219,14 +220,20 @@ class Predictor:
     def _factorize_float32(self) -> "Predictor":
         """Float32 factor, float64 refined ``X = (C_WW + C_n)⁻¹ Bᵀ`` (n_data × n_act)."""
         t = self.tables
+        t0 = time.perf_counter()
         self.cross_dm = self._project_cross_covariance()  # before the large matrix: its work arrays are freed first
+        t1 = time.perf_counter()
         self.factor = factorize(
             lambda: t.data_covariance(self.times, self.noise_variance, dtype=np.float32),
             what="data covariance C_WW + C_n (float32)",
         )
+        t2 = time.perf_counter()
         self.data_operator = t.data_covariance_operator(self.times, self.noise_variance)
         self._solver = RefinedCholesky(self.factor, self.data_operator)
-        self._Xdm, self.refinement = self._solver.solve(self.cross_dm.T, progress=self.n_data > 20_000)
+        self._Xdm, info = self._solver.solve(self.cross_dm.T, progress=self.n_data > 20_000)
+        info.update(cross_covariance_s=t1 - t0, data_covariance_cholesky_s=t2 - t1, refined_solve_s=time.perf_counter() - t2)
+        #: Convergence of the refinement and seconds per stage (:meth:`RefinedCholesky.solve`).
+        self.refinement: dict = info
         self._fitted = True
         return self
 

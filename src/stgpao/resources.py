@@ -21,6 +21,19 @@ The time is the Cholesky factorization and the two triangular solves
 (``n³/3 + 2 n² a`` flops) at :data:`FLOP_RATE`, plus the DM projections
 (``m a`` at :data:`PROJECTION_RATE`), as measured on the benchmarks' 2-core
 machine: a rough guide, not a promise.
+
+With ``precision="float32"`` (float32 factor, float64 iterative refinement:
+:class:`stgpao.posterior.Predictor`) the DM-space cross-covariance ``B`` is
+built first (its work arrays, about :data:`CROSS_BUILD_ARRAYS` of ``8 n a``,
+are freed before the data covariance exists); the peak is then the float32
+data covariance (``4 n²`` bytes), ``B`` and the refined solution ``X`` in
+float64 (2 arrays of ``8 n a``) and the larger of the refinement's work
+arrays (:data:`REFINE_WORK_ARRAYS` float64 arrays of ``n ×``
+:data:`stgpao.linalg.REFINEMENT_CHUNK`, and the FFT work of the float64 data
+operator) and the float32 reconstructor (``4 n a``).  The time counts the
+float32 Cholesky and :data:`REFINE_SOLVES` pairs of float32 triangular
+solves at :data:`FLOP_RATE_FLOAT32` and as many data-operator products at
+:data:`OPERATOR_RATE`.
 """
 
 from __future__ import annotations
@@ -38,6 +51,12 @@ __all__ = [
     "RUN_OVERHEAD_SECONDS",
     "RunEstimate",
     "estimate_sizes",
+    "FLOP_RATE_FLOAT32",
+    "REFINE_SOLVES",
+    "REFINE_WORK_ARRAYS",
+    "OPERATOR_WORK_PER_ROW",
+    "OPERATOR_RATE",
+    "CROSS_BUILD_ARRAYS",
     "estimate_prediction",
     "available_memory",
     "check_memory",
@@ -47,6 +66,19 @@ __all__ = [
 BASE_BYTES: int = 130_000_000
 #: Dense factorization and triangular-solve speed of the benchmarks' 2-core machine (flop/s).
 FLOP_RATE: float = 8.6e10
+#: Float32 factorization and triangular-solve speed of the same machine (flop/s).
+FLOP_RATE_FLOAT32: float = 1.7e11
+#: Pairs of float32 triangular solves of a refined solve (the first solve and one refinement step), and
+#: as many float64 data-operator products (the residuals).
+REFINE_SOLVES: int = 2
+#: Float64 data-operator (FFT) products per second, in data rows × columns, on the same machine.
+OPERATOR_RATE: float = 3.0e6
+#: Float64 ``n × chunk`` work arrays alive at once in a refined solve (right-hand sides, solution, residual, scaled copies).
+REFINE_WORK_ARRAYS: float = 6.0
+#: Bytes per data row of the float64 data operator's FFT work (64 columns on the zero-padded lenslet lattice, 4 arrays).
+OPERATOR_WORK_PER_ROW: int = 4 * 8 * 64 * 6
+#: Arrays of ``8 n a`` alive while ``B`` is built (per-lag products, their DM solves, the stacked ``B``).
+CROSS_BUILD_ARRAYS: float = 3.5
 #: Node × actuator projection entries per second (FFT products) on the same machine.
 PROJECTION_RATE: float = 3.2e6
 #: Node × actuator DM projections the S-GP reconstruct-and-hold baseline holds at once (measured, 24×24 and 32×32).
@@ -118,6 +150,7 @@ def estimate_sizes(
     n_priors: int = 1,
     phase_space: bool = False,
     projections: int = 1,
+    precision: str = "float64",
 ) -> RunEstimate:
     """Peak memory and time of ``n_priors`` predictors built in turn, from the sizes alone.
 
@@ -138,13 +171,36 @@ def estimate_sizes(
     projections : int
         Node × actuator DM projections alive at once (1 for a predictor; the
         S-GP hold baseline holds about :data:`HOLD_PROJECTIONS`).
+    precision : {"float64", "float32"}
+        Precision of the data covariance and its factor
+        (``Predictor(precision=...)``); float32 is DM space only.
     """
     for name, v in (("n_lenslets", n_lenslets), ("n_frames", n_frames), ("n_actuators", n_actuators),
                     ("n_nodes", n_nodes), ("n_priors", n_priors), ("projections", projections)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if precision not in ("float64", "float32"):
+        raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
     n = 2 * n_lenslets * n_frames
     a, m = n_actuators, n_nodes
+    if precision == "float32":
+        from .linalg import REFINEMENT_CHUNK
+
+        work = REFINE_WORK_ARRAYS * 8 * n * min(REFINEMENT_CHUNK, a) + OPERATOR_WORK_PER_ROW * n
+        solve_phase = 4 * n * n + 2 * 8 * n * a + max(work, 4 * n * a)
+        build_phase = CROSS_BUILD_ARRAYS * 8 * n * a
+        parts = {
+            "data covariance C_WW (2pM)^2 float32": 4 * n * n if solve_phase >= build_phase else 0,
+            "B, refined X (float64)": 2 * 8 * n * a if solve_phase >= build_phase else 0,
+            "refinement work or float32 R": int(max(work, 4 * n * a)) if solve_phase >= build_phase else 0,
+            "building B (before C_WW)": 0 if solve_phase >= build_phase else int(build_phase),
+            "kept float32 reconstructors": 4 * n * a * (n_priors - 1),
+            "interpreter and libraries": BASE_BYTES,
+        }
+        flops32 = n**3 / 3 + REFINE_SOLVES * 2 * n**2 * a
+        seconds = n_priors * (flops32 / FLOP_RATE_FLOAT32 + REFINE_SOLVES * n * a / OPERATOR_RATE
+                              + projections * m * a / PROJECTION_RATE)
+        return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
     parts = {
         "data covariance C_WW (2pM)^2 float64": 8 * n * n,
         "cross-covariances, reconstructor": int(3.5 * 8 * n * a),
