@@ -119,9 +119,13 @@ def run(size: str, p: int) -> dict:
         pred = predictor(sysm, p, "float32")
         est = estimate_sizes(pred.wfs.n_lenslets, p, pred.dm_ls.n_actuators, pred.wfs.grid.n_nodes, precision="float32")
         stages["setup_s"] = time.perf_counter() - t0
+        print(f"  {size}: 2pM = {pred.n_data}, {pred.dm_ls.n_actuators} actuators; estimated peak "
+              f"{est.peak_bytes / 1e9:.2f} GB, {est.seconds:.0f} s", flush=True)
         t0 = time.perf_counter()
         pred.factorize()
         stages["factorize_s"] = time.perf_counter() - t0
+        print(f"  factorized in {stages['factorize_s']:.1f} s (peak so far {C.peak_rss_gb():.2f} GB): "
+              f"{ {k: round(v, 1) if isinstance(v, float) else v for k, v in pred.refinement.items()} }", flush=True)
         t0 = time.perf_counter()
         R = pred.reconstructor_dm(np.float32)
         stages["reconstructor_s"] = time.perf_counter() - t0

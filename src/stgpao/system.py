@@ -189,15 +189,18 @@ class AOSystem:
         S: Discretization | None = None,
         phase_space: bool | None = None,
         force: bool = False,
+        precision: str = "float64",
     ) -> Predictor:
         """A predictor for ``prior`` with past frames ``lags`` and ``delay`` frames.
 
         Its peak memory is estimated first (:mod:`stgpao.resources`); one that
         would not fit in the memory available is refused with a ``ValueError``
-        unless ``force``.
+        unless ``force``.  ``precision="float32"`` factors the data covariance
+        in float32 with float64 refinement (:class:`Predictor`; DM space only).
         """
         S = self.S if S is None else parse_discretization(S)
-        est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes)
+        est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes,
+                             precision=precision)
         check_memory(est, force=force)
         return Predictor(
             self.wfs(S),
@@ -210,6 +213,7 @@ class AOSystem:
             dm_ls=self.dm_least_squares(S),
             tables=self.tables(prior, S),
             phase_space=phase_space,
+            precision=precision,
         )
 
     def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None) -> HoldBaseline:
