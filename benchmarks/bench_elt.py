@@ -175,7 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--p", type=int, default=5, help="history length (default 5)")
     ap.add_argument("--no-accuracy", action="store_true", help="skip the float32-vs-float64 accuracy check")
     ap.add_argument("--no-floor", action="store_true", help="skip the Cholesky floor")
+    ap.add_argument("--tiny", action="store_true", help="smoke test: --size tiny")
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.size = "tiny"
     C.header(f"bench_elt size={args.size} p={args.p} · {available_memory() / 1e9:.1f} GB available")
     results: dict = {"system": {"size": args.size, "diameter_m": SIZES[args.size][0], "obstruction": SIZES[args.size][1],
                                 "N": SIZES[args.size][2], "S": 4, "prior": "ff", "layers": 7, "delay": 2.0, "snr": 100.0,

@@ -52,3 +52,11 @@ def test_scaling_smoke(tmp_path: Path) -> None:
     assert len(r["N_sweep"]["points"]) == 3 and len(r["p_sweep"]["points"]) == 3
     assert Path(r["plot"]).is_file()
 
+
+
+def test_elt_smoke(tmp_path: Path) -> None:
+    r = _run("bench_elt", tmp_path)
+    assert r["accuracy"]["posterior_variance_max_rel"] < 1e-3 and r["accuracy"]["R_telemetry_max_rel"] < 1e-3
+    for k in ("total_s", "peak_gb", "estimate", "peak_over_estimate", "refinement", "condition_bound"):
+        assert k in r["run"]
+    assert r["floor"]["cholesky_s"] > 0
