@@ -528,15 +528,25 @@ def _write_index(out: Path, points: Sequence[tuple[dict[str, Any], dict]], done:
                                   "entries": entries})
 
 
+#: Dask settings of the local cluster's workers.  The environment replaces Dask's default one, which also sets
+#: ``MALLOC_TRIM_THRESHOLD_``: a fixed glibc threshold that returns every freed numpy temporary to the system
+#: and faults it in again (measured: tasks 1.5x slower); the statistical profiler, which samples the task's
+#: thread every 10 ms under the GIL, is off (measured: a further 1.2x).
+_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 def _local_cluster(workers: int, blas_threads: int):
+    """A LocalCluster of ``workers`` processes, one thread and ``blas_threads`` BLAS threads each."""
     import logging
 
+    import dask
     from distributed import LocalCluster
 
     env = {k: str(blas_threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     if os.environ.get("OPENBLAS_CORETYPE"):
         env["OPENBLAS_CORETYPE"] = os.environ["OPENBLAS_CORETYPE"]
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=env, silence_logs=logging.ERROR)
+    with dask.config.set({**_WORKER_CONFIG, "distributed.nanny.pre-spawn-environ": env}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=env, silence_logs=logging.ERROR)
 
 
 def build_bank(
