@@ -120,3 +120,26 @@ def test_system_carries_the_edge_rows_at_its_discretization():
     assert s.wfs(8).edge_rows is None  # rows live on the grid of S only
     assert s.to_dict()["wfs_edge_rows"]["lenslets"] == E.lenslets.tolist()
     assert s.tables("ff").edge.size == 2 * E.lenslets.size
+
+
+def test_config_key_wfs_edge_rows_loads_a_file_and_refuses_bad_ones(tmp_path):
+    from stgpao.config import build_system, validate_config
+    from stgpao.wfs import load_edge_rows, save_edge_rows
+
+    tel = {"diameter": 1.6, "obstruction": 0.2, "n_lenslets": 6}
+    base = build_system(validate_config({"telescope": tel})).wfs()
+    E = _random_rows(base, partly_lit_lenslets(base), np.random.default_rng(9))
+    path = tmp_path / "edge_rows.h5"
+    save_edge_rows(path, E, {"test": True})
+    back = load_edge_rows(path)
+    np.testing.assert_array_equal(back.lenslets, E.lenslets)
+    assert abs(back.rows - E.rows).max() == 0
+    s = build_system(validate_config({"telescope": tel, "wfs": {"edge_rows": str(path)}}))
+    np.testing.assert_array_equal(s.wfs().operator[E.lenslets].toarray(), E.rows[: E.lenslets.size].toarray())
+    assert build_system(validate_config({})).wfs_edge_rows is None  # the default: no measured rows
+    with pytest.raises(ValueError, match="wfs.edge_rows"):
+        validate_config({"wfs": {"edge_rows": 3}})
+    with pytest.raises(ValueError, match="wfs.edge_rows.*does not exist"):
+        build_system(validate_config({"wfs": {"edge_rows": str(tmp_path / "missing.h5")}}))
+    with pytest.raises(ValueError, match="wfs.edge_rows.*edge_rows.rows"):  # rows of another sensor
+        build_system(validate_config({"wfs": {"edge_rows": str(path)}}))

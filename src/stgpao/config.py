@@ -5,7 +5,8 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
 
     [telescope]   diameter (m), obstruction (fraction of D), n_lenslets, illumination_threshold
     [wfs]         S (1, "2+1", 4, 6, 8, ...), snr, exposure_time (s), exposure_substeps, wavelength (m),
-                  model ("stencil" or "lit"), noise ("uniform" or "photon"), gain (optical gain, > 0)
+                  model ("stencil" or "lit"), noise ("uniform" or "photon"), gain (optical gain, > 0),
+                  edge_rows ("" or an HDF5 file of measured edge-lenslet responses, stgpao.wfs.save_edge_rows)
     [dm]          coupling, cutoff (pitches)
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
@@ -31,7 +32,7 @@ from .geometry import Telescope, parse_discretization
 from .kernels import check_waff_speed
 from .lags import parse_lags
 from .system import PRIORS, SNR_RANGE, AOSystem
-from .wfs import WFS_MODELS, WFS_NOISE
+from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 
 __all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml"]
 
@@ -134,6 +135,9 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
             raise ValueError(f"config key 'wfs.{key}' must be one of {list(accepted)}, got {cfg['wfs'][key]!r}")
     if cfg["wfs"]["gain"] <= 0:
         raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {cfg['wfs']['gain']!r}")
+    if not isinstance(cfg["wfs"]["edge_rows"], str):
+        raise ValueError(f"config key 'wfs.edge_rows' must be \"\" (none) or the path of an edge-rows HDF5 file, "
+                         f"got {cfg['wfs']['edge_rows']!r}")
     preset = cfg["atmosphere"]["preset"]
     if preset not in ("paper", "none"):
         raise ValueError(f"config key 'atmosphere.preset' must be 'paper' or 'none', got {preset!r}")
@@ -247,7 +251,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
     ff_layers = m["ff_layers"]
     if not isinstance(ff_layers, list) or any(not isinstance(i, int) or i < 0 or i >= nlay for i in ff_layers):
         raise ValueError(f"config key 'model.ff_layers' must list layer indices in 0..{nlay - 1}, got {ff_layers!r}")
-    return _wrap(
+    system = _wrap(
         "wfs/dm/model",
         AOSystem,
         telescope=tel,
@@ -261,12 +265,16 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         wfs_model=w["model"],
         wfs_noise=w["noise"],
         wfs_gain=w["gain"],
+        wfs_edge_rows=_wrap("wfs.edge_rows", load_edge_rows, w["edge_rows"]) if w["edge_rows"] else None,
         n_angles=m["n_angles"],
         speed_spread=m["speed_spread"],
         n_speeds=m["n_speeds"],
         ff_layers=tuple(ff_layers),
         waff_speed=m["speed"],
     )
+    if system.wfs_edge_rows is not None:
+        _wrap("wfs.edge_rows", system.wfs)  # the rows must fit this sensor (lenslets, nodes)
+    return system
 
 
 def resolved_config(cfg: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -84,7 +84,7 @@ from numpy.typing import NDArray
 from .geometry import Discretization, PhaseGrid, Telescope
 from .checks import check_choice, check_int, check_nonnegative, check_positive
 
-__all__ = ["ShackHartmann", "EdgeRows", "slope_stencils", "WFS_MODELS", "WFS_NOISE"]
+__all__ = ["ShackHartmann", "EdgeRows", "save_edge_rows", "load_edge_rows", "slope_stencils", "WFS_MODELS", "WFS_NOISE"]
 
 #: Slope models: the paper's stencils, or the gradient averaged over each lenslet's lit area.
 WFS_MODELS = ("stencil", "lit")
@@ -224,6 +224,43 @@ def _check_edge_rows(e: EdgeRows, n_valid: int, n_nodes: int) -> EdgeRows:
     if not np.all(np.isfinite(rows.data)):
         raise ValueError("edge_rows.rows must be finite")
     return EdgeRows(lens.astype(np.intp), rows, str(e.source))
+
+
+#: ``(units, description)`` of the datasets of an edge-rows file (:func:`save_edge_rows`).
+EDGE_ROWS_DATASETS = {
+    "lenslets": ("1", "(n_e,) valid-lenslet indices whose rows of A are replaced"),
+    "row": ("1", "(nnz,) row of each weight: 0 … n_e − 1 the x slopes of `lenslets`, n_e … 2 n_e − 1 their y slopes"),
+    "node": ("1", "(nnz,) node of each weight, in the sensor grid's node order"),
+    "weight": ("(rad/m) / rad", "(nnz,) slope per node phase"),
+}
+
+
+def save_edge_rows(path, rows: EdgeRows, config: dict) -> None:
+    """Write ``rows`` to HDF5 (:data:`EDGE_ROWS_DATASETS`; ``n_nodes`` and ``source`` as attributes) with ``config``."""
+    from .files import write_hdf5
+
+    R = rows.rows.tocoo()
+    data = {"lenslets": rows.lenslets.astype(np.int64), "row": R.row.astype(np.int64), "node": R.col.astype(np.int64),
+            "weight": R.data, "n_nodes": int(R.shape[1]), "source": rows.source}
+    write_hdf5(path, data, config, describe=EDGE_ROWS_DATASETS)
+
+
+def load_edge_rows(path) -> EdgeRows:
+    """Read an :class:`EdgeRows` written by :func:`save_edge_rows` (checked against a sensor when it is used)."""
+    from pathlib import Path
+
+    from .files import read_hdf5
+
+    if not Path(path).is_file():
+        raise ValueError(f"edge_rows file {str(path)!r} does not exist (an HDF5 file written by save_edge_rows)")
+    try:
+        d = read_hdf5(path)
+        lens = np.asarray(d["lenslets"], dtype=np.intp)
+        R = sp.csr_matrix((np.asarray(d["weight"], dtype=float), (d["row"], d["node"])), shape=(2 * lens.size, int(d["n_nodes"])))
+        source = str(d.get("source", "file"))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"edge_rows file {str(path)!r} is not an edge-rows file: {exc}") from None
+    return EdgeRows(lens, R, f"{source} ({path})")
 
 
 class ShackHartmann:
