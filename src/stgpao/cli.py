@@ -190,7 +190,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     res = run_compare(args.train, args.test, args.out, train_seconds=seconds, order=args.order, delay=args.delay,
                       n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds,
                       fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto", window=args.window,
-                      closed_loop=args.closed_loop, progress=not args.no_progress, overwrite=args.overwrite,
+                      closed_loop=args.closed_loop, closed_loop_frames=args.closed_loop_frames, progress=not args.no_progress, overwrite=args.overwrite,
                       command=" ".join(["stgpao", *args.argv]))
     print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
     print(res["markdown"], end="")
@@ -359,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also retrain EOF and refit the GP on a sliding window of the test telemetry")
     cp.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=False,
                     help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])")
+    cp.add_argument("--closed-loop-frames", type=int, default=200, help="scored closed-loop frames (default 200)")
     cp.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     cp.add_argument("--no-progress", action="store_true")
     cp.set_defaults(func=_cmd_compare)

@@ -171,7 +171,7 @@ def run_compare(
     fit_layers: int | str = "auto",
     window: float | None = None,
     closed_loop: bool = False,
-    closed_loop_frames: int = 400,
+    closed_loop_frames: int = 200,
     progress: bool = True,
     overwrite: bool = False,
     command: str = "stgpao compare",
@@ -198,7 +198,9 @@ def run_compare(
     window : float or None
         Sliding-window retraining on the test telemetry (s), or none.
     closed_loop : bool
-        Also run the HCIPy closed loop (needs ``stgpao[hcipy]``), ``closed_loop_frames`` scored frames.
+        Also run the HCIPy closed loop (needs ``stgpao[hcipy]``), ``closed_loop_frames`` scored frames
+        after 50 of warm-up, for the best integrator (the better one in open loop), FF-GP fitted and of
+        the truth, and EOF trained on the longest length.
     """
     from ..checks import check_int, check_positive
     from ..controllers.eof import modal_series
@@ -217,6 +219,7 @@ def run_compare(
         window = check_positive("window", window)
     if n_modes is not None:
         n_modes = check_int("n_modes", n_modes, 1)
+    closed_loop_frames = check_int("closed_loop_frames", closed_loop_frames, 1)
     if regressors not in ("modal", "slopes"):
         raise ValueError(f"regressors must be 'modal' or 'slopes', got {regressors!r}")
     tr, te = read_telemetry(train), read_telemetry(test)
@@ -234,7 +237,8 @@ def run_compare(
     settings = {
         "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": dt,
         "train_seconds": list(train_seconds), "order": order, "delay": delay, "n_modes": n_modes, "regressors": regressors,
-        "fit_seconds": n_fit * dt, "fit_layers": fit_layers, "window_s": window, "closed_loop": closed_loop, "warmup_frames": _WARMUP,
+        "fit_seconds": n_fit * dt, "fit_layers": fit_layers, "window_s": window, "closed_loop": closed_loop,
+        "closed_loop_frames": closed_loop_frames, "warmup_frames": _WARMUP,
         "config": tr.config, "truth": te.truth,
     }
     with run_folder(out, settings, overwrite=overwrite, command=command):
@@ -306,9 +310,20 @@ def run_compare(
             from .compare_closed_loop import run_closed_loop_comparison
 
             t0 = time.time()
+            from ..controllers.integrator import IntegratorController
+            from ..endtoend.closed_loop import PseudoOpenLoop
+
+            # the best of each kind: the integrator that did better in open loop, FF-GP fitted, EOF trained longest
+            best_int = min(("integrator", "modal_integrator"), key=lambda k: open_loop[k]["residual_nm"])
+            controllers = {
+                best_int: IntegratorController(integ if best_int == "integrator" else modal, R0),
+                "ff_fit": PseudoOpenLoop(*gps["ff"]),
+                "ff_truth": PseudoOpenLoop(*truth_gps["ff"]),
+                "eof": PseudoOpenLoop(best_eof.reconstructor_dm(), best_eof.lags),
+            }
             results["closed_loop"], cl_curves = run_closed_loop_comparison(
-                fitted, truth_system, R0, basis_full, integ, modal, best_eof, gps, truth_gps, closed_loop_frames,
-                progress=progress)
+                truth_system, controllers, closed_loop_frames, delay=delay, progress=progress)
+            results["closed_loop"]["eof"]["training_seconds"] = float(trained[-1][0])
             timings["closed_loop_s"] = time.time() - t0
         else:
             cl_curves = None
