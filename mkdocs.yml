@@ -48,6 +48,7 @@ nav:
   - Command line: cli.md                # (generated) from stgpao.cli.build_parser()
   - Tutorials: []
   - Telemetry: []
+  - Reconstructor banks: bank.md
   - Reproduction of the paper: REPRODUCTION.md   # (generated) from REPRODUCTION.md
   - Validation: VALIDATION.md
   - Benchmarks: benchmarks.md           # (generated) from benchmarks/README.md

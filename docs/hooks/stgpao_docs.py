@@ -52,6 +52,7 @@ API_MODULES = [
     ("stgpao.blas", "blas"),
     ("stgpao.telemetry", "telemetry"),
     ("stgpao.estimation", "estimation"),
+    ("stgpao.bank", "bank"),
 ]
 
 #: Optional hand-written pages: (title, file under docs/).
