@@ -69,11 +69,11 @@ def test_refinement_contracts_by_the_factor_error_and_reaches_float64():
     assert cholesky_inplace(a) == 0
     solver = RefinedCholesky(CholeskyFactor(a), lambda X: A @ X)
     b = np.random.default_rng(3).standard_normal((n, 5))
-    x, info = solver.solve(b, tol=1e-12)
+    x, info = solver.solve(b, tol=1e-10)  # above the float64 floor of the residual (~κ ε₆₄ = 1e-12)
     rho = delta / (lam.min() + delta)
     assert info["contraction"] <= 1.5 * rho  # residual ratios are bounded by ρ (κ(A) ρ-norm effects aside)
-    assert info["residual_history"][-1] <= 1e-12
-    assert np.abs(x - np.linalg.solve(A, b)).max() <= 1e-8 * np.abs(x).max()
+    assert info["residual_history"][-1] <= 1e-10
+    assert np.abs(x - np.linalg.solve(A, b)).max() <= 1e-6 * np.abs(x).max()  # κ × residual
 
 
 def test_refinement_refuses_a_factor_that_does_not_contract():

@@ -236,8 +236,9 @@ class RefinedCholesky:
         Returns the solution and a record: ``residual_history`` (the largest
         relative residual ``‖b_j − A x_j‖ / ‖b_j‖`` over the columns after
         each step, the first being the plain float32 solve),
-        ``contraction`` (the largest ratio of successive residuals before
-        the last step), ``steps`` (refinement steps of the slowest chunk).
+        ``contraction`` (the largest ratio of successive residuals over the
+        contracting steps, i.e. not counting a last step that met the
+        float64 floor), ``steps`` (refinement steps of the slowest chunk).
         A chunk stops at ``tol`` or when its residual no longer halves
         (the float64 floor); :class:`RefinementError` is raised if the
         residual grows or ``tol`` is not met within ``max_iter`` steps while
@@ -272,10 +273,12 @@ class RefinedCholesky:
                     hist[it] = max(hist[it], rel)
                 else:
                     hist.append(rel)
+                if rel <= tol or (it and rel > 0.5 * prev and rel < np.sqrt(tol)):
+                    if it and rel <= 0.5 * prev:  # a contracting step (not the float64 floor)
+                        ratios.append(rel / prev)
+                    break
                 if it:
                     ratios.append(rel / prev)
-                if rel <= tol or (it and rel > 0.5 * prev and rel < np.sqrt(tol)):
-                    break
                 if (it and rel > prev) or it >= max_iter:
                     raise RefinementError(
                         f"iterative refinement of the float32 factorization did not converge (relative residual "
@@ -288,7 +291,7 @@ class RefinedCholesky:
             steps = max(steps, it)
             X[:, c0:c1] = x
             del x, r, bc
-        contraction = max(ratios[:-1], default=max(ratios, default=0.0)) if ratios else 0.0
+        contraction = max(ratios, default=0.0)
         info = {"residual_history": hist, "contraction": float(contraction), "steps": steps, "tol": tol}
         return (X[:, 0] if vec else X), info
 

@@ -52,6 +52,9 @@ __all__ = ["Predictor"]
 PHASE_SPACE_LIMIT = 40_000_000
 #: Precisions of the data-covariance factorization (``Predictor(precision=...)``).
 PRECISIONS = ("float64", "float32")
+#: Jitter steps (× mean diagonal) of the float32 factorization: smaller ones vanish in float32 rounding;
+#: the refinement removes the jitter's effect (it contracts by about jitter / (σ² + jitter)).
+FLOAT32_JITTER_STEPS = (0.0, 1e-6, 1e-5, 1e-4)
 
 
 #: The parameters a Predictor's factorization and cached results depend on: fixed after construction.
@@ -226,6 +229,7 @@ class Predictor:
         self.factor = factorize(
             lambda: t.data_covariance(self.times, self.noise_variance, dtype=np.float32),
             what="data covariance C_WW + C_n (float32)",
+            jitter_steps=FLOAT32_JITTER_STEPS,
         )
         t2 = time.perf_counter()
         self.data_operator = t.data_covariance_operator(self.times, self.noise_variance)
