@@ -47,7 +47,7 @@ from stgpao.atmosphere import paper_atmosphere  # noqa: E402
 from stgpao.geometry import Telescope  # noqa: E402
 from stgpao.linalg import cholesky_inplace  # noqa: E402
 from stgpao.posterior import Predictor  # noqa: E402
-from stgpao.resources import available_memory, estimate_sizes  # noqa: E402
+from stgpao.resources import available_memory, check_memory, estimate_sizes  # noqa: E402
 from stgpao.simulate import sample_data_and_target  # noqa: E402
 from stgpao.system import AOSystem  # noqa: E402
 
@@ -118,6 +118,7 @@ def run(size: str, p: int) -> dict:
         sysm = system(size)
         pred = predictor(sysm, p, "float32")
         est = estimate_sizes(pred.wfs.n_lenslets, p, pred.dm_ls.n_actuators, pred.wfs.grid.n_nodes, precision="float32")
+        check_memory(est)  # refused before anything large is allocated if it cannot fit
         stages["setup_s"] = time.perf_counter() - t0
         print(f"  {size}: 2pM = {pred.n_data}, {pred.dm_ls.n_actuators} actuators; estimated peak "
               f"{est.peak_bytes / 1e9:.2f} GB, {est.seconds:.0f} s", flush=True)
