@@ -52,9 +52,17 @@ plain one, because their nodes already lie on the lenslet edges.
 Which model to use: ``"lit"`` is right about an ideal lenslet (a sensor that
 averages the exact gradient over the lit area; at S/N 100 the phase below the
 node spacing still shows on large apertures), ``"stencil"`` is pessimistic
-about it.  On a physical centre-of-gravity sensor (spot truncation, pixels)
-the stencil with the gain measured on the turbulence matches the measured
-error, and ``"lit"`` is too optimistic (docs/VALIDATION.md).
+about it.  On a physical centre-of-gravity sensor (spot truncation, pixels),
+operated against its flat-wavefront reference slopes, the stencil with the
+gain measured on the turbulence matches the measured error, and ``"lit"`` is
+too optimistic (docs/VALIDATION.md).
+
+Measured edge rows (``edge_rows``, :class:`EdgeRows`): a partly lit lenslet's
+centroid is not a stencil of the node phase but a response of its own (a
+broader, truncated spot, light from its lit neighbour); measured on
+calibration turbulence (:mod:`stgpao.endtoend.edge_response`) it replaces
+those lenslets' rows of ``A``.  They stay edge rows of the covariance tables,
+exactly as the lit model's.
 
 Gain: the model slope is ``gain ×`` the average gradient (the sensor's optical
 gain; 1 for an ideal sensor); every stencil carries the factor.

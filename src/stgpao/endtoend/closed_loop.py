@@ -158,7 +158,7 @@ def run_closed_loop(
         c = commands[k]
         resid = phase[k].astype(np.float64) - psys.dm_phase(c)
         image = psys.sh_image(resid)
-        s_cl = psys.raw_slopes(rng.poisson(image * flux).astype(np.float64)) / slope_gain
+        s_cl = psys.slopes(rng.poisson(image * flux).astype(np.float64)) / slope_gain
         s_ol[k] = s_cl + interaction @ c
         commands[k + delay] = controller(k, s_cl, s_ol, commands[k + delay - 1])
         p = resid - resid[pupil].mean()

@@ -26,6 +26,14 @@ of phase at the atmosphere's wavelength ``λ0``) is ``(Δ / f) · 2π / λ0``.
 The calibrated slope divides it by the sensor gain measured in
 :mod:`.calibration`.
 
+Reference slopes: like any SH, the sensor is operated against the centroids
+it gives on a flat wavefront (:attr:`PhysicalAO.reference_slopes`), and its
+measured slopes are the centroids less those (:meth:`PhysicalAO.slopes`).
+They are zero on a fully lit lenslet but not on a partly lit one: the light
+its lit neighbour spreads onto its pixels has no counterpart from the dark
+side, a static offset toward the pupil inside of 0.29 of the turbulent
+slope RMS on average over the 52 partly lit lenslets of the paper's system.
+
 DM: HCIPy ``DeformableMirror`` with Gaussian influence functions of coupling
 ``κ`` at one pitch, at stgpao's used actuators (lenslet corners).  A stgpao
 coefficient ``c`` (rad of phase at ``λ0`` per unit influence) is a surface
@@ -200,6 +208,15 @@ class PhysicalAO:
         s = c.reshape(-1) * self.raw_slope_per_metre
         s[~np.isfinite(s)] = 0.0
         return s
+
+    @cached_property
+    def reference_slopes(self) -> NDArray[np.float64]:
+        """Raw slopes of a flat wavefront (2M,), rad/m at λ0: the SH's reference centroids (noise-free)."""
+        return self.raw_slopes(self.sh_image(np.zeros(self.grid.size)))
+
+    def slopes(self, image: NDArray) -> NDArray[np.float64]:
+        """Measured slopes of ``image``: raw centroids less :attr:`reference_slopes` (rad/m at λ0, gain 1 assumed)."""
+        return self.raw_slopes(image) - self.reference_slopes
 
     def _binned_centroids(self, image: NDArray) -> NDArray[np.float64]:
         """Centre-of-gravity slopes over ``b × b`` binned detector pixels, stgpao's lenslet order."""

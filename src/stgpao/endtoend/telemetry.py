@@ -39,7 +39,8 @@ class Telemetry:
         True phase (rad at λ0) at the stgpao S-grid nodes (from the HCIPy screens:
         exact where the nodes are pixel centres, bilinear otherwise).
     clean : (T, 2M)
-        Noise-free physical slopes, calibrated (raw / gain), rad/m.
+        Noise-free physical slopes, calibrated (centroids less the reference
+        slopes, :meth:`PhysicalAO.slopes`, divided by the gain), rad/m.
     model : (T, 2M)
         Linear-model slopes ``A φ`` of the same phase (``model_wfs``, by default
         the system's sensor model), rad/m.
@@ -77,7 +78,7 @@ class Telemetry:
 
 
 def _noisy_slopes(psys: PhysicalAO, image: NDArray, flux: float, gain: float, rng: np.random.Generator) -> NDArray:
-    return psys.raw_slopes(rng.poisson(image * flux).astype(np.float64)) / gain
+    return psys.slopes(rng.poisson(image * flux).astype(np.float64)) / gain
 
 
 def _flux_for(
@@ -128,7 +129,7 @@ def record_telemetry(
     for k in tqdm(range(T), desc="SH telemetry (noise-free)", disable=not progress, leave=False):
         im = psys.sh_image(phase[k])
         images.append(im.astype(np.float32))
-        clean[k] = psys.raw_slopes(im) / gain
+        clean[k] = psys.slopes(im) / gain
     nodes = psys.sample_nodes(phase)
     tel = Telemetry(phase_nodes=nodes, clean=clean, model=wfs.slopes(nodes), gain=gain)
     tel.slope_variance = float(np.mean(clean**2))

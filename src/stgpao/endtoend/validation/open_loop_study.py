@@ -1,9 +1,11 @@
 """Open-loop study: each predictor's measured DM-space residual against stgpao's predictions, per S/N.
 
-For every S/N of :data:`~.settings.SNRS` the three predictors are built five ways on the same
+For every S/N of :data:`~.settings.SNRS` the three predictors are built six ways on the same
 telemetry: with the on-turbulence gain (the headline), with the flat-wavefront gain only, with the
-other slope model, with the edge lenslets' unexplained slope variance as extra noise, and run on
-*linear-sensor* slopes (``g A φ`` of the same phase plus white noise).  Beside them, the table over
+other slope model, with the edge lenslets' unexplained slope variance as extra noise, with the
+partly lit lenslets' rows measured on calibration turbulence, and run on *linear-sensor* slopes
+(``g A φ`` of the same phase plus white noise).  The headline predictors also run on the slopes
+without the reference-slope subtraction (the flat-wavefront centroids added back).  Beside them, the table over
 detector designs repeats the comparison on shorter telemetry through other spot samplings and pixels.
 """
 
@@ -96,6 +98,8 @@ def _one_snr(setup: ValidationSetup, meas: OpenLoopTelemetry, snr: float, lin_rn
     w = setup.sys_turb.wfs().noise_weights
     specs_edge = paper_predictors(setup.sys_turb, nv * w + model_error_var, p, d)
     lin_slopes = setup.turb_gain * tel.model + np.sqrt(nv * w) * lin_rng.standard_normal(tel.model.shape)
+    specs_rows = {} if setup.sys_rows is None else paper_predictors(setup.sys_rows, nv, p, d)  # measured edge rows
+    no_reference = tel.noisy[snr] + setup.psys.reference_slopes / setup.cal.gain  # the offsets left in
 
     def residual(spec: PredictorSpec, slopes: NDArray) -> tuple[NDArray, NDArray]:
         return dm_residual_variance(spec, slopes, truth, dm_ls, frames, setup.delay)
@@ -110,6 +114,8 @@ def _one_snr(setup: ValidationSetup, meas: OpenLoopTelemetry, snr: float, lin_rn
         fmap, _ = residual(specs_flat[name], tel.noisy[snr])
         smap = None if not specs_alt else residual(specs_alt[name], tel.noisy[snr])[0]
         emap, _ = residual(specs_edge[name], tel.noisy[snr])
+        nmap, _ = residual(spec, no_reference)
+        rmap = None if not specs_rows else residual(specs_rows[name], tel.noisy[snr])[0]
         pred = float(spec.predicted_map.mean())
         r = _entry(setup, vmap, per, spec, interior)
         r.update({
@@ -121,6 +127,9 @@ def _one_snr(setup: ValidationSetup, meas: OpenLoopTelemetry, snr: float, lin_rn
             "edge_model_error_noise_ratio_to_true_atmosphere": ratio_to_true(specs_edge[name], emap),
             "alt_model_ratio_to_true_atmosphere": (
                 float("nan") if smap is None else ratio_to_true(specs_alt[name], smap)),
+            "no_reference_ratio_to_true_atmosphere": ratio_to_true(spec, nmap),
+            "edge_rows_ratio_to_true_atmosphere": (
+                float("nan") if rmap is None else ratio_to_true(specs_rows[name], rmap)),
             "measured_rad2": float(vmap.mean()),
             "predicted_rad2": pred,
         })

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from ...files import atomic_path, software_version, write_hdf5, write_json
+from ...wfs import save_edge_rows
 from .closed_loop_study import ClosedLoopStudy
 from .measurement import OpenLoopTelemetry
 from .open_loop_study import OpenLoopStudy
@@ -59,7 +60,11 @@ def results_dict(r: ValidationResult, timings: dict[str, float]) -> dict[str, An
         "telemetry": r.telemetry,
         "sensor_model": {"model": cfg["wfs_model"], "noise": cfg["wfs_noise"], "gain_on_turbulence": s.turb_gain,
                          "gain_flat": 1.0, "dither": s.dither,
-                         "note": "gains in units of the flat-calibrated slopes (raw / interaction-matrix gain)"},
+                         "reference_slopes_edge_rms_over_slope_rms": _reference_offset(r),
+                         "edge_rows": None if s.edge_rows is None else {
+                             "lenslets": int(s.edge_rows.lenslets.size), "source": s.edge_rows.source},
+                         "note": "gains in units of the flat-calibrated slopes (raw / interaction-matrix gain); "
+                                 "slopes are measured against the flat-wavefront reference centroids"},
         "detector_designs": r.detector_designs,
         "atmosphere_checks": r.atmosphere_checks,
         "open_loop": r.open_loop.by_snr["100"],
@@ -69,6 +74,13 @@ def results_dict(r: ValidationResult, timings: dict[str, float]) -> dict[str, An
         "model_error": r.model_error,
         "timings_s": timings,
     }
+
+
+def _reference_offset(r: ValidationResult) -> float:
+    """RMS of the reference slopes over the partly lit lenslets / RMS of the calibrated turbulent slopes."""
+    ref = r.setup.psys.reference_slopes / r.setup.cal.gain
+    edge = ~r.measurement.interior_slopes
+    return float(np.sqrt(np.mean(ref[edge] ** 2) / r.measurement.tel.slope_variance))
 
 
 _SLOPES = "(T, 2M) float32: frames t = k dt, then the x slopes of the M valid lenslets and their y slopes"
@@ -87,7 +99,10 @@ DATASETS: dict[str, tuple[str, str]] = {
     "calibration/linearity/bin_model": ("rad/m", "(n_bins,) mean model slope A phi in each bin"),
     "calibration/linearity/bin_ratio": ("1", "(n_bins,) mean calibrated slope / mean model slope in each bin"),
     "calibration/linearity/bin_count": ("1", "(n_bins,) slopes in each bin"),
-    "telemetry/clean": ("rad/m", "noise-free physical slopes, calibrated (raw / interaction-matrix gain); " + _SLOPES),
+    "calibration/reference_slopes": ("rad/m", "(2M,) raw centroids of a flat wavefront (the SH's reference), "
+                                              "x slopes then y; every slope below is measured against them"),
+    "telemetry/clean": ("rad/m", "noise-free physical slopes, calibrated ((raw - reference) / interaction-matrix "
+                                 "gain); " + _SLOPES),
     "telemetry/model": ("rad/m", "stgpao's linear-model slopes A phi of the same phase; " + _SLOPES),
     "telemetry/noisy_snr*": ("rad/m", "calibrated physical slopes with photon noise at the S/N in the name; " + _SLOPES),
     "telemetry/noise_map_snr*": ("rad^2/m^2", "(2M,) measured noise variance per slope (x slopes, then y)"),
@@ -110,6 +125,7 @@ def hdf5_payload(r: ValidationResult) -> dict[str, Any]:
     psys, cal = s.psys, s.cal
     return {
         "calibration": {"D_meas": cal.D_meas, "D_model": cal.D_model, "tilt": cal.tilt,
+                        "reference_slopes": psys.reference_slopes,
                         "linearity": dict(r.measurement.linearity_all)},
         "telemetry": {
             "clean": tel.clean.astype(np.float32),
@@ -140,6 +156,8 @@ def write_results(out: Path, r: ValidationResult, results: dict[str, Any]) -> No
     with atomic_path(out / "summary.md") as tmp:
         tmp.write_text(markdown_tables(results))
     write_hdf5(out / "results.h5", hdf5_payload(r), results["config"], describe=DATASETS)
+    if r.setup.edge_rows is not None:  # usable as [wfs] edge_rows = "…/edge_rows.h5" with this system
+        save_edge_rows(out / "edge_rows.h5", r.setup.edge_rows, results["config"])
 
 
 def _calibration_table(results: dict) -> list[str]:
@@ -161,6 +179,8 @@ def _calibration_table(results: dict) -> list[str]:
         lines += [
             f"| dither gain on turbulence (raw), x / y / flat wavefront | {dz['gain_x']:.3f} / {dz['gain_y']:.3f} / "
             f"{dz['gain_flat']:.3f} |",
+            f"| reference slopes (flat wavefront), RMS over the partly lit lenslets / turbulent slope RMS | "
+            f"{sm.get('reference_slopes_edge_rms_over_slope_rms', float('nan')):.2f} |",
             f"| model gain on turbulence (flat-calibrated units) | {sm['gain_on_turbulence']:.3f} |",
         ]
     return lines + [""]
@@ -168,16 +188,18 @@ def _calibration_table(results: dict) -> list[str]:
 
 def _open_loop_table(results: dict) -> list[str]:
     lines = ["| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | ratio to true atmosphere | "
-             "flat gain, ratio | lit model, ratio | edge model error as noise, ratio | linear sensor ratio | "
-             "interior nodes ratio | halves |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "flat gain, ratio | no reference slopes, ratio | lit model, ratio | measured edge rows, ratio | "
+             "edge model error as noise, ratio | linear sensor ratio | interior nodes ratio | halves |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for snr, res in results["open_loop_by_snr"].items():
         for m in NAMES:
             r = res[m]
             lines.append(
                 f"| {LABELS[m]} | {snr} | {r['measured_nm']:.1f} | {r['predicted_nm']:.1f} | {r['ratio']:.2f} | "
                 f"{r['ratio_to_true_atmosphere']:.2f} | {r.get('flat_gain_ratio_to_true_atmosphere', float('nan')):.2f} | "
+                f"{r.get('no_reference_ratio_to_true_atmosphere', float('nan')):.2f} | "
                 f"{r.get('alt_model_ratio_to_true_atmosphere', float('nan')):.2f} | "
+                f"{r.get('edge_rows_ratio_to_true_atmosphere', float('nan')):.2f} | "
                 f"{r.get('edge_model_error_noise_ratio_to_true_atmosphere', float('nan')):.2f} | "
                 f"{r.get('linear_sensor_ratio_to_true_atmosphere', r['linear_sensor_ratio']):.2f} | "
                 f"{r['ratio_interior_nodes']:.2f} | {r['ratio_first_half']:.2f} / {r['ratio_second_half']:.2f} |"

@@ -42,6 +42,9 @@ def settings(quick: bool = False) -> dict[str, Any]:
         "alt_wfs_model": None if quick else "lit",  # beside it: right about an ideal lenslet, not this centroid
         "dither_amplitude": 0.05,  # λ_wfs/d
         "dither_every": 20 if quick else 5,
+        # measured edge rows: calibration turbulence (another realisation), every 3rd of 3 × 200 frames
+        "edge_rows_frames": 0 if quick else 200,
+        "edge_rows_every": 3,
         "detector_designs": [] if quick else [  # besides the main design (12 pupil pixels per lenslet each)
             {"spot_sampling": 2.0, "detector_binning": 1},
             {"spot_sampling": 4.0, "detector_binning": 2},

@@ -10,7 +10,9 @@ from numpy.typing import NDArray
 
 from ...dm import DMLeastSquares
 from ...system import AOSystem, paper_system
+from ...wfs import EdgeRows
 from ..calibration import Calibration, calibrate, dither_gain
+from ..edge_response import measure_edge_rows
 from ..optics import PhysicalAO
 from ..turbulence import make_atmosphere, simulate_phase
 
@@ -45,6 +47,10 @@ class ValidationSetup:
         Sensor-model gain on the turbulence, in flat-calibrated slope units (``dither gain / cal.gain``).
     sys_turb : AOSystem
         The system with that gain; ``sys_alt`` the same with the other slope model (or ``None``).
+    edge_rows : EdgeRows or None
+        The partly lit lenslets' responses measured on calibration turbulence (``cfg["edge_rows_frames"]``
+        frames of another realisation, :func:`~stgpao.endtoend.edge_response.measure_edge_rows`);
+        ``sys_rows`` is ``sys_turb`` with them (``None`` when not measured).
     lin_seed : numpy.random.SeedSequence
         Seed of the linear-sensor white noise; ``tel_seed`` that of the photon noise.
     """
@@ -61,6 +67,8 @@ class ValidationSetup:
     turb_gain: float
     sys_turb: AOSystem
     sys_alt: AOSystem | None
+    edge_rows: EdgeRows | None
+    sys_rows: AOSystem | None
     tel_seed: np.random.SeedSequence
     lin_seed: np.random.SeedSequence
 
@@ -116,8 +124,29 @@ def prepare(cfg: dict[str, Any], seed: int, progress: bool = True, timings=None)
     turb_gain = dither["gain"] / cal.gain  # in the units of the flat-calibrated slopes (raw / interaction-matrix gain)
     sys_turb = _model_system(cfg, cfg["wfs_model"], wfs_gain=turb_gain)
     sys_alt = None if cfg["alt_wfs_model"] is None else _model_system(cfg, cfg["alt_wfs_model"], wfs_gain=turb_gain)
+    edge_rows = sys_rows = None
+    if cfg["edge_rows_frames"] > 0:
+        edge_rows = _calibrated_edge_rows(cfg, psys, cal, sys_turb, seed, progress)
+        sys_rows = _model_system(cfg, cfg["wfs_model"], wfs_gain=turb_gain, wfs_edge_rows=edge_rows)
     if timings is not None:
         timings("turbulence")
     return ValidationSetup(cfg=cfg, seed=int(seed), sysm=sysm, psys=psys, dm_ls=dm_ls, cal=cal, phase=phase,
                            n_open_loop_frames=T_ol, dither=dither, turb_gain=turb_gain, sys_turb=sys_turb,
-                           sys_alt=sys_alt, tel_seed=ss_tel, lin_seed=ss_lin)
+                           sys_alt=sys_alt, edge_rows=edge_rows, sys_rows=sys_rows, tel_seed=ss_tel,
+                           lin_seed=ss_lin)
+
+
+def _calibrated_edge_rows(cfg: dict[str, Any], psys: PhysicalAO, cal: Calibration, sys_turb: AOSystem, seed: int,
+                          progress: bool) -> EdgeRows:
+    """The partly lit lenslets' responses on calibration turbulence: another realisation of the same atmosphere.
+
+    Noise-free calibrated slopes of every ``edge_rows_every``-th of ``edge_rows_frames × edge_rows_every`` frames
+    regressed on the node phase; none of the telemetry's phase is used.
+    """
+    atm = sys_turb.atmosphere
+    n, every = int(cfg["edge_rows_frames"]), int(cfg["edge_rows_every"])
+    layers = make_atmosphere(atm, psys.grid, np.random.SeedSequence([int(seed), 91]))
+    phase = simulate_phase(layers, n * every, atm.dt, atm.wavelength, progress)[::every]
+    psys.set_dm(None)
+    slopes = np.array([psys.slopes(psys.sh_image(ph)) for ph in phase]) / cal.gain
+    return measure_edge_rows(sys_turb.wfs(), slopes, psys.sample_nodes(phase))
