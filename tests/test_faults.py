@@ -501,6 +501,7 @@ def test_ok_reproduce_writes_the_hdf5_before_the_json(tmp_path, monkeypatch):
     from stgpao.experiments import reproduce
 
     monkeypatch.setitem(reproduce.EXPERIMENTS, "fake", lambda out, **kw: ({"setup": {}}, {"x": np.arange(3.0)}))
+    monkeypatch.setitem(reproduce.DATASETS, "fake/x", ("1", "(3,) a test array"))  # every dataset is described
 
     def killed(*args, **kwargs):
         raise KeyboardInterrupt  # the process is stopped between the two writes
