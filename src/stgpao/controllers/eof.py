@@ -54,7 +54,7 @@ from .modes import ModalBasis
 __all__ = ["EOFPredictor", "RecursiveEOF", "modal_series", "regression_data", "ridge_cv", "train_eof", "DEFAULT_RHO_GRID", "REGRESSORS"]
 
 #: Relative Tikhonov strengths ``ρ`` tried by the cross-validation (``α = ρ tr(XᵀX)/q``).
-DEFAULT_RHO_GRID: tuple[float, ...] = tuple(float(x) for x in np.logspace(-7, 0, 15))
+DEFAULT_RHO_GRID: tuple[float, ...] = tuple(float(x) for x in np.logspace(-6, 3, 19))
 
 
 #: What the filter regresses on: the modal coefficients of each frame's reconstruction, or the slopes themselves.
