@@ -409,7 +409,7 @@ def _figures(out: Path, results: dict[str, Any], cl_curves) -> None:
 
     ol = results["open_loop"]
     pts = [(float(k), e["residual_nm"]) for k, e in ol["eof"].items() if e.get("residual_nm") is not None]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(8.6, 4.2))
     ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", color="k", label="EOF (trained on T s)")
     styles = {"integrator": ("tab:gray", ":"), "modal_integrator": ("tab:brown", ":"), "sgp": ("tab:red", "--"),
               "waff_fit": ("tab:orange", "--"), "ff_fit": ("tab:blue", "--"), "ff_truth": ("tab:green", "-"),
@@ -419,7 +419,8 @@ def _figures(out: Path, results: dict[str, Any], cl_curves) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("EOF training telemetry T (s)")
     ax.set_ylabel("DM-space residual on the test telemetry (nm)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.tight_layout()
     ax.grid(alpha=0.3)
     save_figure(fig, out / "residual_vs_training.png")
     plt.close(fig)
