@@ -233,22 +233,60 @@ class FitResult:
 
 
 # --------------------------------------------------------------------------- the least-squares problem
+#: Width (lenslets) of the Gaussian whose smoothing is subtracted from measured and model tables alike: the
+#: smooth large-scale part of a few seconds of tables is dominated by the sampling error of the few
+#: large-scale modes they hold; the winds are in the sharp peaks. ``None``: no high-pass.
+HIGHPASS_LENSLETS: float | None = 3.0
+
+
+class _HighPass:
+    """The linear high-pass applied to measured and model tables alike (``HIGHPASS_LENSLETS``).
+
+    Each table (lag, pair) minus its normalised Gaussian smoothing over the entries with enough pairs;
+    the zero-lag, zero-displacement ``xx`` and ``yy`` entries (where the white noise is) are first replaced
+    by the mean of their four neighbours, so no noise enters the filtered tables.
+    """
+
+    def __init__(self, ok: NDArray[np.bool_], i0: int | None, sigma: float | None) -> None:
+        from scipy.ndimage import gaussian_filter
+
+        self.ok, self.i0, self.sigma = ok.astype(float), i0, sigma
+        self._g = lambda a: gaussian_filter(a, sigma, axes=(-2, -1), mode="constant", truncate=3.0)
+        if sigma is not None:
+            self.norm = np.maximum(self._g(self.ok), 1e-12)
+
+    def __call__(self, tab: NDArray[np.float64]) -> NDArray[np.float64]:
+        if self.sigma is None:
+            return tab
+        t = tab.copy()
+        W = t.shape[-1]
+        c = (W - 1) // 2
+        if self.i0 is not None and W >= 3:
+            for p in (0, 3):
+                t[self.i0, p, c, c] = 0.25 * (t[self.i0, p, c - 1, c] + t[self.i0, p, c + 1, c]
+                                              + t[self.i0, p, c, c - 1] + t[self.i0, p, c, c + 1])
+        m = self.ok[:, None]
+        return t - self._g(t * m) / self.norm[:, None]
+
+
 class _Problem:
-    """Weighted variable-projection least squares on one set of measured tables."""
+    """Weighted variable-projection least squares on one set of measured tables (high-passed, :class:`_HighPass`)."""
 
     def __init__(self, model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64], min_pairs: float) -> None:
         self.model = model
         L, _, W, _ = measured.shape
         N = (W + 1) // 2
-        use = np.broadcast_to((counts >= min_pairs)[:, None], measured.shape).copy()
+        ok = counts >= min_pairs
+        use = np.broadcast_to(ok[:, None], measured.shape).copy()
         i0 = int(np.nonzero(model.lags == 0)[0][0]) if np.any(model.lags == 0) else None
         if i0 is not None:  # the noise lives only here: leave it to the noise estimate
             use[i0, 0, N - 1, N - 1] = False
             use[i0, 3, N - 1, N - 1] = False
         self.use = use
+        self.filt = _HighPass(ok, i0, HIGHPASS_LENSLETS)
         w = np.sqrt(np.broadcast_to(counts[:, None], measured.shape))[use]
         self.w = w
-        self.y = measured[use] * w
+        self.y = self.filt(measured)[use] * w
         # block id (lag, pair) of each residual, for the constants
         blk = np.broadcast_to(np.arange(L * 4).reshape(L, 4)[:, :, None, None], measured.shape)[use]
         self.blk = blk
@@ -265,7 +303,7 @@ class _Problem:
         if key not in self._cache:
             if len(self._cache) > 256:
                 self._cache.clear()
-            col = self.model.tables(v, L0)[self.use] * self.w
+            col = self.filt(self.model.tables(v, L0))[self.use] * self.w
             self._cache[key] = (col, self._project(col[:, None])[:, 0])
         return self._cache[key]
 
@@ -292,6 +330,17 @@ class _Problem:
 
     def cost(self, vel: NDArray[np.float64], L0: float) -> float:
         return float(np.sum(self.solve(vel, L0)[1] ** 2))
+
+    def residual_maps(self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float,
+                      measured: NDArray[np.float64]) -> NDArray[np.float64]:
+        """High-passed measured minus model tables on the whole grid (what the fit sees)."""
+        turb = np.zeros(measured.shape)
+        for v, ak in zip(vel, a):
+            turb += ak * self.model.tables(v, L0)
+        r = self.filt(measured) - self.filt(turb)
+        diff = r[self.use] * self.w
+        coef = np.bincount(self.blk, weights=diff * self.w, minlength=self.nblk) / np.maximum(self.w2sum, 1e-300)
+        return r - coef.reshape(measured.shape[0], 4)[:, :, None, None]
 
     def full_model(self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float, measured: NDArray[np.float64]) -> NDArray[np.float64]:
         """Model tables on the whole grid: layers plus the fitted per-block constants (noise not included)."""
@@ -339,7 +388,7 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
     """
     from scipy.ndimage import maximum_filter
 
-    resid = measured - prob.full_model(vel, a, L0, measured)
+    resid = prob.residual_maps(vel, a, L0, measured)
     L, _, W, _ = measured.shape
     N = (W + 1) // 2
     out = []
@@ -473,6 +522,67 @@ def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, sl
     return float(np.mean(err**2)) if err.size else math.inf
 
 
+#: Past frames and delay of the DM-space selection predictor (the configuration default: p = 5, delay 2).
+_DM_LAGS = (0, 1, 2, 3, 4)
+_DM_DELAY = 2
+
+
+class _DMScore:
+    """Held-out DM-space prediction error of the FF-GP built from a fit: what the fit is for.
+
+    The FF-GP (past frames :data:`_DM_LAGS`, delay :data:`_DM_DELAY`, the system's DM) of a candidate fit
+    predicts the DM coefficients of frame ``k + d``; the reference is the least-squares reconstruction of
+    that frame's own slopes (:func:`stgpao.telemetry.simulate.integrator_reconstructor` of the interaction
+    matrix), which telemetry without a truth has.  The mean squared piston-free DM surface of the difference
+    (rad²) adds to the FF-GP's true error the reconstruction's own error, the same for every candidate (its
+    noise is independent of the past frames).  In slope space the error is dominated by the slope content
+    the DM does not represent, which hides the differences between candidate fits.
+    """
+
+    def __init__(self, system, slopes: NDArray[np.float64]) -> None:
+        from ..telemetry import interaction_matrix
+        from ..telemetry.simulate import integrator_reconstructor
+
+        self.system = system
+        self.ok = ~np.isnan(slopes).any(axis=1)
+        self.slopes = np.where(self.ok[:, None], slopes, 0.0)
+        R = integrator_reconstructor(interaction_matrix(system))
+        self.ref = self.slopes @ R.T
+        dm_ls = system.dm_least_squares()
+        n_act = system.dm.n_actuators
+        Hs = dm_ls.surface(np.eye(n_act))  # (n_act, n_nodes): the piston-free surface of each actuator
+        w, U = np.linalg.eigh(Hs @ Hs.T / Hs.shape[1])
+        self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
+
+    def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> NDArray[np.float64]:
+        """Metric-weighted coefficient errors ``(frames, n_act)`` on the frames ``k + d`` in ``[start, stop)``."""
+        from ..endtoend.open_loop import stack_history
+        from ..experiments.evaluate import evaluable_frames
+        from ..kernels import FrozenFlowKernel
+        from ..posterior import Predictor
+
+        r0, frac, vel = _summarise(sol)
+        keep = frac > 0
+        kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
+        wfs = self.system.wfs()
+        pr = Predictor(wfs, kern, lags=_DM_LAGS, delay=_DM_DELAY, dt=self.system.atmosphere.dt,
+                       noise_variance=1.0, dm=self.system.dm, dm_ls=self.system.dm_least_squares())
+        floor = _HELDOUT_MIN_NOISE * pr.tables.slope_variance()
+        pr = Predictor(wfs, kern, lags=_DM_LAGS, delay=_DM_DELAY, dt=self.system.atmosphere.dt,
+                       noise_variance=max(noise_variance, floor), dm=self.system.dm, dm_ls=self.system.dm_least_squares(),
+                       tables=pr.tables)
+        frames = evaluable_frames(self.ok, _DM_LAGS, _DM_DELAY, start, stop)
+        if frames.size == 0:
+            return np.zeros((0, self.metric.shape[1]))
+        est = stack_history(self.slopes, _DM_LAGS, frames) @ pr.reconstructor_dm().T
+        return (self.ref[frames + _DM_DELAY] - est) @ self.metric
+
+    def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> float:
+        """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)``."""
+        e = self.errors(sol, noise_variance, start, stop)
+        return float(np.sum(e**2) / max(e.shape[0], 1)) if e.size else math.inf
+
+
 #: Layers slower than this many pitches per predictor horizon keep their table velocity in the refinement.
 _SLOW_PITCHES = 0.05
 #: Iterations of the prediction-error refinement of the velocities (each costs 2K + 1 predictor builds).
@@ -540,6 +650,35 @@ def _noise(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], lags: NDArra
     return float(sol[0])  # may come out <= 0 where the noise is not resolved (the caller decides)
 
 
+#: Largest lenslet displacement component of the zero-lag structure function that sets r0.
+_R0_DISPLACEMENT = 2
+
+
+def _r0_scale(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], counts: NDArray[np.float64],
+              lags: NDArray[np.int64]) -> float:
+    """Factor on the layer amplitudes that fits the zero-lag slope structure function at small displacements.
+
+    ``D_αα(Δ) = E_αα(0, 0) − E_αα(0, Δ)`` for ``xx`` and ``yy`` and ``0 < max(|Δi|, |Δj|) <= _R0_DISPLACEMENT``
+    (the differential slope variance of lenslet pairs, as a DIMM measures it), fitted as ``κ D_model(Δ)``
+    with weights ``sqrt(pairs)``.  It depends on r0 and the sensor model only, not on the winds or the noise,
+    and it is set by the many small-scale samples of the turbulence rather than by the few large-scale modes a
+    few seconds of telemetry hold, whose sampling error dominates the table fit's overall amplitude.
+    """
+    W = emp_tab.shape[-1]
+    c = (W - 1) // 2
+    i0 = int(np.nonzero(np.asarray(lags) == 0)[0][0])
+    R = min(_R0_DISPLACEMENT, c)
+    win = slice(c - R, c + R + 1)
+    num = den = 0.0
+    for p in (0, 3):
+        e = emp_tab[i0, p, c, c] - emp_tab[i0, p, win, win]
+        m = turb[i0, p, c, c] - turb[i0, p, win, win]
+        w = counts[i0, win, win]
+        num += float(np.sum(w * e * m))
+        den += float(np.sum(w * m * m))
+    return num / den if den > 0 else 1.0
+
+
 def _noise_per_slope(slopes: NDArray[np.float64], sigma2: float) -> NDArray[np.float64]:
     """Per-slope σ²_i: the slope's own lag-0 − lag-1 autocovariance difference minus the turbulence part shared by all."""
     ok = ~np.isnan(slopes).any(axis=1)
@@ -582,6 +721,7 @@ def _jackknife(model, emp, crop, best, fit_L0: bool, noise_scale: float, blocks:
         ab, _, _ = pb.solve(vb, L0b)
         tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
         nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
+        ab = ab * _r0_scale(crop(emp.tables(sel)), tb, crop(emp.counts(sel)), emp.lags)
         tot = float(np.maximum(ab, 0).sum())
         jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
         if bar is not None:
@@ -596,7 +736,8 @@ def _jackknife_sigma(vals, blocks: int) -> float:
 
 
 def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, split: int, k_max: int, L0: float,
-                        fit_L0: bool, noise_scale: float, selection: list, bar) -> tuple[list, list[float]]:
+                        fit_L0: bool, noise_scale: float, selection: list, bar,
+                        dm_score: "_DMScore | None" = None) -> tuple[list, list[float]]:
     """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors.
 
     Appends one record per K to ``selection``; stops two steps past the best.
@@ -614,10 +755,16 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
         sols.append(sol)
         turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
         nv = noise_scale * _noise(train_meas, turb, half_emp.lags)
-        scores.append(_heldout_error(wfs, sol, nv, slopes, split, dt))
+        kappa = _r0_scale(train_meas, turb, train_counts, half_emp.lags)
+        sol = _Solution(sol.vel, sol.a * kappa, sol.L0, sol.cost)
+        if dm_score is not None:
+            scores.append(dm_score.error(sol, nv, split, slopes.shape[0]))
+        else:
+            scores.append(_heldout_error(wfs, sol, nv, slopes, split, dt))
         r0k, fr, _ = _summarise(sol)
         selection.append({
-            "K": K, "heldout_prediction_error_rad2_per_m2": scores[-1], "train_table_residual": sol.cost, "r0_m": r0k,
+            "K": K, ("heldout_dm_prediction_error_rad2" if dm_score is not None else "heldout_prediction_error_rad2_per_m2"): scores[-1],
+            "train_table_residual": sol.cost, "r0_m": r0k,
             "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": _angle(v)}
                        for f, v in zip(fr, sol.vel)],
         })
@@ -711,8 +858,15 @@ def fit_slopes(
     progress: bool = True,
     max_displacement: int | None = 15,
     refine_prediction: bool = True,
+    system=None,
 ) -> FitResult:
-    """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters."""
+    """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters.
+
+    ``system`` (an :class:`~stgpao.system.AOSystem` with the telemetry's sensor and DM): when given, ``"auto"``
+    chooses K on the held-out DM-space prediction error (:class:`_DMScore`) and the velocities stay those of
+    the table fit; without it, on the slope-space prediction error, refined by :func:`_refine_prediction`
+    when ``refine_prediction``.
+    """
     t0 = time.perf_counter()
     slopes = np.asarray(slopes, dtype=np.float64)
     if slopes.ndim != 2 or slopes.shape[1] != wfs.n_slopes:
@@ -745,8 +899,9 @@ def fit_slopes(
     selection: list[dict[str, Any]] = []
     if layers == "auto":
         split = T // 2
+        dm_score = _DMScore(system, slopes) if system is not None else None
         sols, scores = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
-                                           noise_scale, selection, bar)
+                                           noise_scale, selection, bar, dm_score)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
         criterion = (
@@ -755,9 +910,14 @@ def fit_slopes(
             f"over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
         )
         full = _Problem(model, measured, counts, min_pairs)
-        vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
-        a, r, _ = full.solve(vel, L0f)
-        best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+        if dm_score is not None:
+            # the layers the held-out DM-space error validated (velocities, L0 and Cn² fractions of the fit on the
+            # first half); r0 from all frames below
+            best = sols[K - 1]
+        else:
+            vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
+            a, r, _ = full.solve(vel, L0f)
+            best = _Solution(vel, a, L0f, float(np.sum(r**2)))
         if bar is not None:
             bar.update(2 * (k_max - len(scores)))
     else:
@@ -774,12 +934,14 @@ def fit_slopes(
     best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
     turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
     sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
-    if refine_prediction:
+    if refine_prediction and system is None:
         best = _refine_prediction(full, wfs, best, sigma2, slopes, dt)
         keep = best.a > 0
         best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
         turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
         sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
+    # r0 from the zero-lag structure function at small displacements (the Cn² fractions stay the table fit's)
+    best = _Solution(best.vel, best.a * _r0_scale(measured, turb_full, counts, emp.lags), best.L0, best.cost)
     r0, frac, vel = _summarise(best)
     jk = _jackknife(model, emp, crop, best, fit_L0, noise_scale, blocks, bar)
     if bar is not None:
@@ -884,5 +1046,5 @@ def fit_telemetry(
     return fit_slopes(
         slopes, system.wfs(), tel.dt, layers=layers, fix=fix, lags=lags, blocks=blocks, max_layers=max_layers,
         wavelength=wavelength, per_slope_noise=per_slope_noise, config=tel.config, progress=progress,
-        max_displacement=max_displacement,
+        max_displacement=max_displacement, system=system,
     )
