@@ -52,7 +52,10 @@ API_MODULES = [
     ("stgpao.blas", "blas"),
     ("stgpao.telemetry", "telemetry"),
     ("stgpao.estimation", "estimation"),
+    ("stgpao.controllers", "controllers"),
     ("stgpao.bank", "bank"),
+    ("stgpao.endtoend", "endtoend"),
+    ("stgpao.endtoend.validation", "endtoend.validation"),
 ]
 
 #: Optional hand-written pages: (title, file under docs/).
