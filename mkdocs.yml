@@ -51,5 +51,6 @@ nav:
   - Reconstructor banks: bank.md
   - Reproduction of the paper: REPRODUCTION.md   # (generated) from REPRODUCTION.md
   - Validation: VALIDATION.md
+  - Predictive controllers compared: COMPARISON.md
   - Benchmarks: benchmarks.md           # (generated) from benchmarks/README.md
   - API reference: []
