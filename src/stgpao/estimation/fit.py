@@ -655,14 +655,15 @@ _R0_DISPLACEMENT = 2
 
 
 def _r0_scale(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], counts: NDArray[np.float64],
-              lags: NDArray[np.int64]) -> float:
+              lags: NDArray[np.int64], noise: float = 0.0) -> float:
     """Factor on the layer amplitudes that fits the zero-lag slope structure function at small displacements.
 
-    ``D_αα(Δ) = E_αα(0, 0) − E_αα(0, Δ)`` for ``xx`` and ``yy`` and ``0 < max(|Δi|, |Δj|) <= _R0_DISPLACEMENT``
-    (the differential slope variance of lenslet pairs, as a DIMM measures it), fitted as ``κ D_model(Δ)``
-    with weights ``sqrt(pairs)``.  It depends on r0 and the sensor model only, not on the winds or the noise,
-    and it is set by the many small-scale samples of the turbulence rather than by the few large-scale modes a
-    few seconds of telemetry hold, whose sampling error dominates the table fit's overall amplitude.
+    ``D_αα(Δ) = E_αα(0, 0) − σ² − E_αα(0, Δ)`` for ``xx`` and ``yy`` and
+    ``0 < max(|Δi|, |Δj|) <= _R0_DISPLACEMENT`` (the differential slope variance of lenslet pairs, as a DIMM
+    measures it, less the white noise ``noise`` = σ² in table units), fitted as ``κ D_model(Δ)`` with
+    weights ``sqrt(pairs)``.  It depends on r0 and the sensor model only, not on the winds, and it is set by
+    the many small-scale samples of the turbulence rather than by the few large-scale modes a few seconds of
+    telemetry hold, whose sampling error dominates the table fit's overall amplitude.
     """
     W = emp_tab.shape[-1]
     c = (W - 1) // 2
@@ -671,12 +672,13 @@ def _r0_scale(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], counts: N
     win = slice(c - R, c + R + 1)
     num = den = 0.0
     for p in (0, 3):
-        e = emp_tab[i0, p, c, c] - emp_tab[i0, p, win, win]
+        e = emp_tab[i0, p, c, c] - max(float(noise), 0.0) - emp_tab[i0, p, win, win]
         m = turb[i0, p, c, c] - turb[i0, p, win, win]
         w = counts[i0, win, win]
+        e[R, R] = m[R, R] = 0.0
         num += float(np.sum(w * e * m))
         den += float(np.sum(w * m * m))
-    return num / den if den > 0 else 1.0
+    return num / den if den > 0 and num > 0 else 1.0
 
 
 def _noise_per_slope(slopes: NDArray[np.float64], sigma2: float) -> NDArray[np.float64]:
@@ -721,7 +723,7 @@ def _jackknife(model, emp, crop, best, fit_L0: bool, noise_scale: float, blocks:
         ab, _, _ = pb.solve(vb, L0b)
         tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
         nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
-        ab = ab * _r0_scale(crop(emp.tables(sel)), tb, crop(emp.counts(sel)), emp.lags)
+        ab = ab * _r0_scale(crop(emp.tables(sel)), tb, crop(emp.counts(sel)), emp.lags, nb / noise_scale)
         tot = float(np.maximum(ab, 0).sum())
         jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
         if bar is not None:
@@ -755,7 +757,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
         sols.append(sol)
         turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
         nv = noise_scale * _noise(train_meas, turb, half_emp.lags)
-        kappa = _r0_scale(train_meas, turb, train_counts, half_emp.lags)
+        kappa = _r0_scale(train_meas, turb, train_counts, half_emp.lags, nv / noise_scale)
         sol = _Solution(sol.vel, sol.a * kappa, sol.L0, sol.cost)
         if dm_score is not None:
             scores.append(dm_score.error(sol, nv, split, slopes.shape[0]))
@@ -941,7 +943,8 @@ def fit_slopes(
         turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
         sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
     # r0 from the zero-lag structure function at small displacements (the Cn² fractions stay the table fit's)
-    best = _Solution(best.vel, best.a * _r0_scale(measured, turb_full, counts, emp.lags), best.L0, best.cost)
+    best = _Solution(best.vel, best.a * _r0_scale(measured, turb_full, counts, emp.lags, sigma2 / noise_scale), best.L0,
+                     best.cost)
     r0, frac, vel = _summarise(best)
     jk = _jackknife(model, emp, crop, best, fit_L0, noise_scale, blocks, bar)
     if bar is not None:

@@ -1,0 +1,93 @@
+"""The telemetry fit's r0 from the zero-lag structure function, its high-pass, and its DM-space criterion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stgpao.config import validate_config
+from stgpao.estimation import LayerTables, empirical_tables
+from stgpao.estimation.fit import _DMScore, _HighPass, _r0_scale, _Solution, _summarise
+from stgpao.telemetry import simulate_telemetry, system_from_telemetry
+
+SMALL = {"telescope": {"diameter": 1.6, "n_lenslets": 8}}
+
+
+def _velocity(speed, direction):
+    th = np.radians(direction)
+    return np.array([speed * np.cos(th), speed * np.sin(th)])
+
+
+@pytest.fixture(scope="module")
+def two_layers():
+    cfg = validate_config({
+        **SMALL, "wfs": {"snr": 30.0},
+        "atmosphere": {"preset": "none", "layers": [{"cn2": 0.7, "speed": 8.0, "direction": 30.0},
+                                                    {"cn2": 0.3, "speed": 15.0, "direction": 200.0}]},
+    })
+    tel = simulate_telemetry(cfg, 800, seed=7, progress=False)
+    return cfg, tel
+
+
+def test_r0_scale_ignores_constants_noise_and_velocities(two_layers):
+    """κ fits D(Δ) = E(0) − σ² − E(Δ) at lag 0: a constant per table (sampled tip/tilt) does not change it, the
+    white noise at Δ = 0 is taken out, and any velocity gives the same lag-0 model (instantaneous frames)."""
+    cfg, tel = two_layers
+    wfs = system_from_telemetry(tel).wfs()
+    lags = [0, 1, 2, 3, 6]
+    lt = LayerTables(wfs, lags, tel.dt)
+    turb = 0.7 * lt.tables(_velocity(8.0, 30.0), 20.0) + 0.3 * lt.tables(_velocity(15.0, 200.0), 20.0)
+    counts = np.ones(turb.shape[:1] + turb.shape[2:])
+    meas = 1.37 * turb + np.arange(turb.shape[0] * 4).reshape(turb.shape[0], 4, 1, 1)  # constants per (lag, pair)
+    c = (turb.shape[-1] - 1) // 2
+    meas[0, 0, c, c] += 5.0  # noise
+    meas[0, 3, c, c] += 5.0
+    assert _r0_scale(meas, turb, counts, np.array(lags), noise=5.0) == pytest.approx(1.37, rel=1e-12)
+    assert _r0_scale(meas, turb, counts, np.array(lags)) > 1.37  # the noise left in reads as turbulence
+    other = lt.tables(_velocity(3.0, 100.0), 20.0)
+    assert _r0_scale(1.37 * other, turb, counts, np.array(lags)) == pytest.approx(1.37, rel=1e-9)
+
+
+def test_r0_from_the_structure_function_on_simulated_telemetry(two_layers):
+    """On 800 frames of an 8x8 system, the zero-lag structure function gives r0 within 5 % from the true
+    layers' tables in each half of the record."""
+    cfg, tel = two_layers
+    wfs = system_from_telemetry(tel).wfs()
+    lags = [0, 1, 2, 3]
+    lt = LayerTables(wfs, lags, tel.dt)
+    unit = 0.7 * lt.tables(_velocity(8.0, 30.0), 20.0) + 0.3 * lt.tables(_velocity(15.0, 200.0), 20.0)
+    for part in (slice(0, 400), slice(400, 800)):
+        emp = empirical_tables(tel.slopes[part], wfs.telescope, lags, tel.dt)
+        # amplitude r0^(-5/3) for the r0 = 1 m tables, the true noise taken out
+        kappa = _r0_scale(emp.tables(), unit, emp.counts(), emp.lags, tel.truth["noise_variance"])
+        assert kappa ** (-3 / 5) == pytest.approx(tel.truth["atmosphere"]["r0"], rel=0.05)
+
+
+def test_high_pass_removes_constants_and_keeps_the_noise_out():
+    rng = np.random.default_rng(0)
+    t = rng.standard_normal((3, 4, 11, 11))
+    ok = np.ones((3, 11, 11), dtype=bool)
+    hp = _HighPass(ok, 0, 2.0)
+    shifted = t + np.arange(12).reshape(3, 4, 1, 1)
+    assert np.allclose(hp(shifted), hp(t), atol=1e-10)
+    noisy = t.copy()
+    noisy[0, 0, 5, 5] += 100.0
+    noisy[0, 3, 5, 5] += 100.0
+    assert np.allclose(hp(noisy), hp(t))
+    assert np.abs(hp(t)).max() > 0.1  # not the zero map
+    assert np.array_equal(_HighPass(ok, 0, None)(t), t)
+
+
+def test_dm_score_prefers_the_true_layers(two_layers):
+    """The held-out DM-space prediction error of the FF-GP of the true layers is below that of a wrong wind."""
+    cfg, tel = two_layers
+    system = system_from_telemetry(tel)
+    score = _DMScore(system, tel.slopes)
+    a = np.array([0.7, 0.3]) * 0.15 ** (-5 / 3)
+    true = _Solution(np.array([_velocity(8.0, 30.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
+    wrong = _Solution(np.array([_velocity(8.0, 120.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
+    assert _summarise(true)[0] == pytest.approx(0.15)
+    nv = tel.truth["noise_variance"]
+    e_true = score.error(true, nv, 400, 800)
+    e_wrong = score.error(wrong, nv, 400, 800)
+    assert np.isfinite(e_true) and e_true < 0.8 * e_wrong
