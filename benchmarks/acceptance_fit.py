@@ -192,7 +192,7 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", required=True, help="results file (JSON)")
     ap.add_argument("--md", help="also write the per-profile markdown tables here")
@@ -202,7 +202,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--fit-frames", type=int, default=1000)
     ap.add_argument("--tiny", action="store_true", help="smoke test: 8×8 system, 400 frames, profile A")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     telescope = None
     if args.tiny:
         args.profiles, args.frames, args.fit_frames, telescope = ["A"], 400, 200, {"diameter": 1.6, "n_lenslets": 8}
@@ -236,7 +236,8 @@ def main() -> None:
 
         with atomic_path(args.md) as tmp:
             tmp.write_text("\n\n".join(md) + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -86,7 +86,7 @@ def run_case(name: str, seed: int = 0) -> dict:
         "r0_m": res.r0_m,
         "r0_truth_m": truth["r0"],
         "criterion": res.criterion,
-        "project_phase": ph_f.record(),
+        "fit_phase": ph_f.record(),
     }
 
 

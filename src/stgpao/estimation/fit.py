@@ -15,7 +15,10 @@ Method (see ``docs/telemetry-fit.md``):
    ``a_l = w_l r0^(-5/3) >= 0`` and the constants are a non-negative linear
    least-squares problem; :func:`scipy.optimize.least_squares` adjusts the
    velocities (and ``L0`` unless fixed) on the residual weighted by
-   ``sqrt(pairs)``.
+   ``sqrt(pairs)``.  Measured and model tables are high-passed alike first
+   (each minus its Gaussian smoothing over ``HIGHPASS_LENSLETS``): their smooth
+   part is dominated by the sampling error of the few large-scale modes of a
+   few seconds of telemetry, the winds are in the sharp peaks.
 4. Layers are added one at a time (matching pursuit): the starting velocity
    of a new layer is read off the peak of the ``xx + yy`` residual map at
    one of the lags (``v = −Δ_peak d / τ``, the pattern moving toward ``−v``),
@@ -23,17 +26,21 @@ Method (see ``docs/telemetry-fit.md``):
    refitted.  Each fitted layer is also tried split into two along its
    direction (a merged slower + faster group).
 5. ``layers="auto"``: the greedy sequence is fitted on the first half of the
-   frames; for each ``K`` the FF-GP built from that fit predicts, in
-   slope space, frame ``t + 2`` from frames ``t, t − 1`` of the second half,
-   and ``K`` is the one with the smallest mean squared prediction error
-   (held-out prediction error: it measures what the fit is for, a predictor,
-   and needs no count of effective samples as BIC would — the table entries
-   are strongly correlated).  The sequence stops two steps past the best;
-   ``K`` is then refitted on all frames.
-   The velocities of that fit are refined on the FF-GP slope-prediction
-   error (first half of the frames; kept only if the second half improves;
-   slow layers keep the table velocity), the amplitudes staying the table
-   fit's (:func:`_refine_prediction`).
+   frames; for each ``K`` the FF-GP built from that fit (p = 5, delay 2, the
+   telemetry's DM) predicts the DM coefficients of each frame of the second
+   half, against the least-squares reconstruction of that frame's own slopes
+   (:class:`_DMScore`: what the fit is for, measured where the DM acts; in
+   slope space the slope content the DM does not represent hides the
+   differences).  ``K`` is the smallest within 0.1 % of the smallest error,
+   and its layers (velocities, Cn² fractions) are the ones kept.  Without the
+   system (:func:`fit_slopes` called with ``system=None``) the criterion is
+   the slope-space prediction error, and the chosen K is refitted on all
+   frames and refined on it (:func:`_refine_prediction`).
+   r0 comes from the zero-lag slope structure function at small
+   displacements (:func:`_r0_scale`, the differential slope variance of
+   lenslet pairs as a DIMM reads it), which many small-scale samples fix,
+   instead of the table amplitude, which the large-scale sampling error
+   sways by ±20 % in 2 s.
 6. Noise: the temporal structure function at zero displacement,
    ``d(τ) = E(0, 0) − E(0, τ) = σ² + D_turb(τ)`` for ``τ = 1, 2, 3`` frames,
    fitted as ``σ² + β D_model(τ)`` with the fitted turbulence's shape
@@ -906,11 +913,15 @@ def fit_slopes(
                                            noise_scale, selection, bar, dm_score)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
-        criterion = (
-            f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
-            f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames t..t-{_HELDOUT_PAST - 1} "
-            f"over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
-        )
+        if dm_score is not None:
+            what = (f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) "
+                    f"minimising the mean squared DM surface of the FF-GP prediction of frame t+{_DM_DELAY} from frames "
+                    f"t..t-{len(_DM_LAGS) - 1} against the least-squares reconstruction of frame t+{_DM_DELAY}")
+        else:
+            what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
+                    f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames "
+                    f"t..t-{_HELDOUT_PAST - 1}")
+        criterion = f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
         full = _Problem(model, measured, counts, min_pairs)
         if dm_score is not None:
             # the layers the held-out DM-space error validated (velocities, L0 and Cn² fractions of the fit on the
@@ -1005,8 +1016,9 @@ def fit_telemetry(
         pseudo-open-loop slopes (:func:`stgpao.telemetry.pseudo_open_loop_slopes`).
         The ``truth`` group, if any, is never read.
     layers : "auto" or int
-        Number of layers ``K``, or ``"auto"``: chosen by the held-out table
-        residual (module notes) among ``1..max_layers``.
+        Number of layers ``K``, or ``"auto"``: chosen among ``1..max_layers``
+        by the held-out DM-space prediction error of the FF-GP built from
+        each (module notes).
     fix : dict
         Parameters held fixed; default ``{"L0": 20.0}`` (m).  ``{}`` fits ``L0`` too.
     frames : slice, optional
