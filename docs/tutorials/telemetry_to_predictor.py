@@ -15,11 +15,11 @@ What to look for (the full run, seed 1): FF-GP built from the fit leaves
 the same residual on the held-out frames as FF-GP built from the true
 atmosphere (55 and 54 nm RMS, against 63 nm for S-GP hold), and its own
 predicted error is the measured one. The fit finds both winds, r0 to 1 %,
-and a slope noise about 25 % low; a weak third layer it adds changes
-nothing. WAFF-GP shows a model that is wrong in a way its posterior cannot
+and a slope noise about 25 % low; the weak third layer it adds (8 % of
+the Cn²) changes little. WAFF-GP shows a model that is wrong in a way its posterior cannot
 see: one averaged speed in place of two layers blowing in opposite
 directions, so its predicted error (43 nm) is far below its measured one
-(70 nm), with the fit and with the truth alike.
+(68–69 nm), with the fit and with the truth alike.
 
 Run it with `python docs/tutorials/telemetry_to_predictor.py --out DIR`
 (an 8 × 8-lenslet system, 2000 frames: a few minutes on two cores), or
