@@ -108,7 +108,7 @@ def main() -> None:
         ["N", "frames", "modes x p", "train (CV) s", "train (fixed rho) s", "RLS ms/frame", "FF-GP build s", "target s", "ok"],
         [[r["n_lenslets"], r["training_frames"], r["regressors"], r["train_cv_s"], r["train_fixed_s"], r["rls_ms_per_frame"],
           r["ff_gp_s"], r["target_s"], r["within_target"]]],
-        title="EOF training (5-fold CV over 15 strengths), this machine",
+        title="EOF training (5-fold CV over 19 strengths), this machine",
     )
 
 
