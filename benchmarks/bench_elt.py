@@ -198,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     info = run(args.size, args.p)
     results["run"] = info
     st, rf = info["stages"], info["refinement"]
+    print(f"  run: {info['total_s']:.1f} s, peak {info['peak_gb']:.2f} GB (estimate {info['estimate']['peak_gb']:.2f} GB), "
+          f"stages {st}", flush=True)
     gc.collect()
     if not args.no_floor:
         fl = cholesky_floor(info["n_data"])
