@@ -268,6 +268,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="show the Python traceback of an error (default: one line)")
     sub = p.add_subparsers(dest="command", required=True)
 
+    _add_study_commands(sub)
+    _add_telemetry_commands(sub)
+    _add_controller_commands(sub)
+    return p
+
+
+def _add_study_commands(sub: argparse._SubParsersAction) -> None:
+    """Subcommands of the prediction study: demo, run, config, reproduce, validate."""
     d = sub.add_parser("demo", help="run the built-in default: the paper's system at S=4, S/N=100, p=5, delay 2")
     d.add_argument("--out", default="stgpao-demo", help="output folder (default ./stgpao-demo)")
     d.add_argument("--quick", action="store_true", help="a reduced 8x8-lenslet system (seconds)")
@@ -309,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     v.set_defaults(func=_cmd_validate)
 
+
+def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
+    """Subcommands on telemetry: simulate, fit, evaluate."""
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
     sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
@@ -344,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
 
+
+def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
+    """Subcommands that compare and bank controllers: compare, bank, bank-select."""
     cp = sub.add_parser("compare", help="EOF, integrators and the GP predictors side by side on the same test telemetry")
     cp.add_argument("--train", required=True, help="training telemetry (HDF5): EOF, integrators and the GP fit learn from it")
     cp.add_argument("--test", required=True, help="test telemetry of the same system, with truth/dm_coefficients")
@@ -379,7 +393,6 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--fit", required=True, help="fit.json written by `stgpao fit`")
     bs.add_argument("--out", help="also write the choice as JSON")
     bs.set_defaults(func=_cmd_bank_select)
-    return p
 
 
 def _error_line(exc: BaseException) -> str:

@@ -202,26 +202,12 @@ def run_compare(
         after 50 of warm-up, for the best integrator (the better one in open loop), FF-GP fitted and of
         the truth, and EOF trained on the longest length.
     """
-    from ..checks import check_int, check_positive
-    from ..controllers.eof import modal_series
-    from ..controllers.integrator import run_integrator, tune_integrator, tune_modal_integrator
     from ..controllers.modes import kl_basis, surface_metric
     from ..telemetry import interaction_matrix, pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
 
     t_start = time.time()
-    order = check_int("order", order, 1)
-    delay = check_int("delay", delay, 1)
-    fit_seconds = check_positive("fit_seconds", fit_seconds)
-    if not train_seconds:
-        raise ValueError("train_seconds must list at least one training length (s)")
-    train_seconds = tuple(sorted(check_positive("train_seconds", s) for s in train_seconds))
-    if window is not None:
-        window = check_positive("window", window)
-    if n_modes is not None:
-        n_modes = check_int("n_modes", n_modes, 1)
-    closed_loop_frames = check_int("closed_loop_frames", closed_loop_frames, 1)
-    if regressors not in ("modal", "slopes"):
-        raise ValueError(f"regressors must be 'modal' or 'slopes', got {regressors!r}")
+    order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames = _checked(
+        order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames, regressors)
     tr, te = read_telemetry(train), read_telemetry(test)
     if tr.n_slopes != te.n_slopes or not math.isclose(tr.dt, te.dt, rel_tol=1e-9) or tr.config != te.config:
         raise ValueError(f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
@@ -256,40 +242,9 @@ def run_compare(
         W = surface_metric(fitted.dm_least_squares())
         D = interaction_matrix(placeholder)
 
-        open_loop: dict[str, Any] = {}
-        t0 = time.time()
-        n_int = min(tr.n_frames, _INTEGRATOR_TUNING_FRAMES)
-        integ = tune_integrator(s_tr[:n_int], R0, D, W, delay)
-        modal_tr = modal_series(s_tr[: max(n_int, n_fit)], R0, basis_full)
-        modal = tune_modal_integrator(modal_tr, basis_full, dt, delay, noise_variance=_modal_noise(fitted, R0, basis_full))
-        timings["integrator_tuning_s"] = time.time() - t0
-        for name, st in (("integrator", integ), ("modal_integrator", modal)):
-            c, _ = run_integrator(s_te, R0, D, st.gain_matrix, st.leak, delay)
-            open_loop[name] = {**scorer.commands(c), **({"gain": st.info["gain"], "leak": st.leak} if name == "integrator"
-                                                        else {"gain_median": float(np.median(st.info["gains"]))})}
-        gps = _gp_reconstructors(fitted, order, delay)
-        for name, key in (("sgp", "sgp"), ("waff_fit", "waff"), ("ff_fit", "ff")):
-            open_loop[name] = scorer.predictor(*gps[key])
-        # the latest frame's reconstruction error (delay 0, measured): what EOF, trained to predict the
-        # future reconstruction, cannot see below
-        t_now = scorer.frames + delay
-        rec = s_te[t_now] @ R0.T
-        open_loop["reconstruction"] = scorer.entry(float(np.mean(scorer.fit.surface(te.truth_dm[t_now] - rec) ** 2)))
-        truth_gps = _gp_reconstructors(truth_system, order, delay)
-        open_loop["ff_truth"] = scorer.predictor(*truth_gps["ff"])
-        t0 = time.time()
-        eofs = _train_eofs(s_tr, R0, basis, train_seconds, dt, order, delay, regressors, progress)
-        timings["eof_training_s"] = time.time() - t0
-        open_loop["eof"] = {}
-        for key, val in eofs.items():
-            if val is None:
-                open_loop["eof"][key] = {"residual_nm": None, "skipped": f"the training file holds {tr.n_frames * dt:g} s"}
-                continue
-            eof, t_train = val
-            open_loop["eof"][key] = {
-                **scorer.predictor(eof.reconstructor_dm(), eof.lags), "training_frames": eof.info["training_frames"],
-                "rho": eof.info["rho"], "train_s": t_train,
-            }
+        open_loop, integ, modal, gps, truth_gps, eofs = _open_loop(
+            tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis, basis_full, n_fit, dt, order, delay,
+            train_seconds, regressors, progress, timings)
         steps.append("open loop")
 
         results: dict[str, Any] = {
@@ -306,27 +261,12 @@ def run_compare(
             results["sliding_window"] = _sliding(te, s_te, fitted, R0, basis, best_eof, gps, truth_gps, float(window),
                                                  order, delay, regressors, fit_layers, progress)
             timings["sliding_window_s"] = time.time() - t0
+        cl_curves = None
         if closed_loop:
-            from .compare_closed_loop import run_closed_loop_comparison
-
             t0 = time.time()
-            from ..controllers.integrator import IntegratorController
-            from ..endtoend.closed_loop import PseudoOpenLoop
-
-            # the best of each kind: the integrator that did better in open loop, FF-GP fitted, EOF trained longest
-            best_int = min(("integrator", "modal_integrator"), key=lambda k: open_loop[k]["residual_nm"])
-            controllers = {
-                best_int: IntegratorController(integ if best_int == "integrator" else modal, R0),
-                "ff_fit": PseudoOpenLoop(*gps["ff"]),
-                "ff_truth": PseudoOpenLoop(*truth_gps["ff"]),
-                "eof": PseudoOpenLoop(best_eof.reconstructor_dm(), best_eof.lags),
-            }
-            results["closed_loop"], cl_curves = run_closed_loop_comparison(
-                truth_system, controllers, closed_loop_frames, delay=delay, progress=progress)
-            results["closed_loop"]["eof"]["training_seconds"] = float(trained[-1][0])
+            results["closed_loop"], cl_curves = _closed_loop(open_loop, integ, modal, R0, gps, truth_gps, trained,
+                                                            truth_system, closed_loop_frames, delay, progress)
             timings["closed_loop_s"] = time.time() - t0
-        else:
-            cl_curves = None
         timings["total_s"] = time.time() - t_start
         results.update({"settings": settings, "timings": timings, "version": software_version()})
         write_json(Path(out) / "results.json", results)
@@ -336,6 +276,89 @@ def run_compare(
         _figures(Path(out), results, cl_curves)
     results["markdown"] = md
     return results
+
+
+def _open_loop(tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis, basis_full, n_fit, dt, order, delay,
+               train_seconds, regressors, progress, timings):
+    """Open-loop scores on the test telemetry of every controller; ``timings`` gains the training times."""
+    from ..controllers.eof import modal_series
+    from ..controllers.integrator import run_integrator, tune_integrator, tune_modal_integrator
+
+    open_loop: dict[str, Any] = {}
+    t0 = time.time()
+    n_int = min(tr.n_frames, _INTEGRATOR_TUNING_FRAMES)
+    integ = tune_integrator(s_tr[:n_int], R0, D, W, delay)
+    modal_tr = modal_series(s_tr[: max(n_int, n_fit)], R0, basis_full)
+    modal = tune_modal_integrator(modal_tr, basis_full, dt, delay, noise_variance=_modal_noise(fitted, R0, basis_full))
+    timings["integrator_tuning_s"] = time.time() - t0
+    for name, st in (("integrator", integ), ("modal_integrator", modal)):
+        c, _ = run_integrator(s_te, R0, D, st.gain_matrix, st.leak, delay)
+        open_loop[name] = {**scorer.commands(c), **({"gain": st.info["gain"], "leak": st.leak} if name == "integrator"
+                                                    else {"gain_median": float(np.median(st.info["gains"]))})}
+    gps = _gp_reconstructors(fitted, order, delay)
+    for name, key in (("sgp", "sgp"), ("waff_fit", "waff"), ("ff_fit", "ff")):
+        open_loop[name] = scorer.predictor(*gps[key])
+    # the latest frame's reconstruction error (delay 0, measured): what EOF, trained to predict the
+    # future reconstruction, cannot see below
+    t_now = scorer.frames + delay
+    rec = s_te[t_now] @ R0.T
+    open_loop["reconstruction"] = scorer.entry(float(np.mean(scorer.fit.surface(te.truth_dm[t_now] - rec) ** 2)))
+    truth_gps = _gp_reconstructors(truth_system, order, delay)
+    open_loop["ff_truth"] = scorer.predictor(*truth_gps["ff"])
+    t0 = time.time()
+    eofs = _train_eofs(s_tr, R0, basis, train_seconds, dt, order, delay, regressors, progress)
+    timings["eof_training_s"] = time.time() - t0
+    open_loop["eof"] = {}
+    for key, val in eofs.items():
+        if val is None:
+            open_loop["eof"][key] = {"residual_nm": None, "skipped": f"the training file holds {tr.n_frames * dt:g} s"}
+            continue
+        eof, t_train = val
+        open_loop["eof"][key] = {
+            **scorer.predictor(eof.reconstructor_dm(), eof.lags), "training_frames": eof.info["training_frames"],
+            "rho": eof.info["rho"], "train_s": t_train,
+        }
+    return open_loop, integ, modal, gps, truth_gps, eofs
+
+
+def _checked(order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames, regressors):
+    """The comparison's scalar settings, checked (ValueError naming the parameter)."""
+    from ..checks import check_int, check_positive
+
+    order = check_int("order", order, 1)
+    delay = check_int("delay", delay, 1)
+    fit_seconds = check_positive("fit_seconds", fit_seconds)
+    if not train_seconds:
+        raise ValueError("train_seconds must list at least one training length (s)")
+    train_seconds = tuple(sorted(check_positive("train_seconds", s) for s in train_seconds))
+    if window is not None:
+        window = check_positive("window", window)
+    if n_modes is not None:
+        n_modes = check_int("n_modes", n_modes, 1)
+    closed_loop_frames = check_int("closed_loop_frames", closed_loop_frames, 1)
+    if regressors not in ("modal", "slopes"):
+        raise ValueError(f"regressors must be 'modal' or 'slopes', got {regressors!r}")
+    return order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames
+
+
+def _closed_loop(open_loop, integ, modal, R0, gps, truth_gps, trained, truth_system, frames, delay, progress):
+    """The best of each kind in the HCIPy closed loop: the integrator that did better in open loop,
+    FF-GP fitted and of the truth, and EOF trained on the longest length."""
+    from ..controllers.integrator import IntegratorController
+    from ..endtoend.closed_loop import PseudoOpenLoop
+    from .compare_closed_loop import run_closed_loop_comparison
+
+    best_int = min(("integrator", "modal_integrator"), key=lambda k: open_loop[k]["residual_nm"])
+    best_eof = trained[-1][1]
+    controllers = {
+        best_int: IntegratorController(integ if best_int == "integrator" else modal, R0),
+        "ff_fit": PseudoOpenLoop(*gps["ff"]),
+        "ff_truth": PseudoOpenLoop(*truth_gps["ff"]),
+        "eof": PseudoOpenLoop(best_eof.reconstructor_dm(), best_eof.lags),
+    }
+    record, curves = run_closed_loop_comparison(truth_system, controllers, frames, delay=delay, progress=progress)
+    record["eof"]["training_seconds"] = float(trained[-1][0])
+    return record, curves
 
 
 def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, order, delay, regressors, fit_layers, progress) -> dict[str, Any]:
