@@ -134,6 +134,22 @@ def test_open_loop_prediction_beats_hold_and_matches_prediction(quick_run):
             assert lo < r[m]["ratio_to_true_atmosphere"] < hi
             # with the gain measured on the turbulence the model holds; the flat-wavefront gain overstates it
             assert r[m]["flat_gain_ratio_to_true_atmosphere"] > r[m]["ratio_to_true_atmosphere"]
+        # the partly lit lenslets' flat-wavefront offsets, left in the slopes, cost FF-GP most
+        assert r["ff"]["no_reference_ratio_to_true_atmosphere"] > r["ff"]["ratio_to_true_atmosphere"]
+
+
+def test_reference_slopes_are_the_partly_lit_lenslets_offsets(quick_run):
+    """A flat wavefront's centroids: zero on fully lit lenslets by symmetry, not on the partly lit ones."""
+    h5py = pytest.importorskip("h5py")
+    from stgpao.system import paper_system
+
+    out, res = quick_run
+    with h5py.File(out / "results.h5", "r") as f:
+        ref = np.asarray(f["calibration/reference_slopes"])
+    lit = np.tile(paper_system().wfs().lit_fraction, 2)
+    edge, interior = ref[lit < 0.999], ref[lit >= 0.999]
+    assert np.sqrt(np.mean(interior**2)) < 0.1 * np.sqrt(np.mean(edge**2))
+    assert 0.15 < res["sensor_model"]["reference_slopes_edge_rms_over_slope_rms"] < 0.5
 
 
 def test_dither_gain_on_turbulence_is_below_the_flat_gain(quick_run):
