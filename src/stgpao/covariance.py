@@ -40,7 +40,6 @@ import scipy.fft as sfft
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .atmosphere import von_karman_covariance
 from .checks import check_nonnegative
 from .kernels import Kernel
 from .wfs import ShackHartmann
@@ -50,11 +49,6 @@ __all__ = ["CovarianceTables"]
 
 def _key(t: float) -> float:
     return round(float(t), 12)
-
-
-def _von_karman_fast(r: NDArray[np.float64], r0: float, L0: float) -> NDArray[np.float64]:
-    """Tabulated :func:`stgpao.atmosphere.von_karman_covariance` (the name :mod:`stgpao.estimation.model` imports)."""
-    return von_karman_covariance(r, r0, L0, tabulated=True)
 
 
 class CovarianceTables:

@@ -852,6 +852,48 @@ def _fit_settings(fix, layers, max_layers, blocks, lags, T: int, pitch: float, d
     return fix, fit_L0, L0, k_max, blocks, lag_list
 
 
+def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0,
+                   noise_scale, pitch, system, selection, bar):
+    """The layers of the fit: K chosen on held-out frames (``layers == "auto"``) or K fixed; returns the solution,
+    the full-data problem and the criterion text.  ``selection`` gains one record per candidate K."""
+    T = slopes.shape[0]
+    if layers == "auto":
+        split = T // 2
+        dm_score = _DMScore(system, slopes) if system is not None else None
+        sols, scores = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
+                                           noise_scale, selection, bar, dm_score)
+        # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
+        K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
+        if dm_score is not None:
+            what = (f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) "
+                    f"minimising the mean squared DM surface of the FF-GP prediction of frame t+{_DM_DELAY} from frames "
+                    f"t..t-{len(_DM_LAGS) - 1} against the least-squares reconstruction of frame t+{_DM_DELAY}")
+        else:
+            what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
+                    f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames "
+                    f"t..t-{_HELDOUT_PAST - 1}")
+        criterion = f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
+        full = _Problem(model, measured, counts, min_pairs)
+        if dm_score is not None:
+            # the layers the held-out DM-space error validated (velocities, L0 and Cn² fractions of the fit on the
+            # first half); r0 from all frames below
+            best = sols[K - 1]
+        else:
+            vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
+            a, r, _ = full.solve(vel, L0f)
+            best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+        if bar is not None:
+            bar.update(2 * (k_max - len(scores)))
+    else:
+        full = _Problem(model, measured, counts, min_pairs)
+        sols = _greedy(full, measured, counts, k_max, L0, fit_L0, pitch, dt, _GREEDY_NFEV, bar)
+        vel, L0f = _refine(full, sols[-1].vel, sols[-1].L0, fit_L0, _FINAL_NFEV)
+        a, r, _ = full.solve(vel, L0f)
+        best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+        criterion = f"fixed: K = {k_max} layers as requested"
+    return best, full, criterion
+
+
 def fit_slopes(
     slopes: NDArray[np.float64],
     wfs: ShackHartmann,
@@ -906,40 +948,8 @@ def fit_slopes(
 
     bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + blocks, desc="stgpao fit", unit="step") if progress else None
     selection: list[dict[str, Any]] = []
-    if layers == "auto":
-        split = T // 2
-        dm_score = _DMScore(system, slopes) if system is not None else None
-        sols, scores = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
-                                           noise_scale, selection, bar, dm_score)
-        # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
-        K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
-        if dm_score is not None:
-            what = (f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) "
-                    f"minimising the mean squared DM surface of the FF-GP prediction of frame t+{_DM_DELAY} from frames "
-                    f"t..t-{len(_DM_LAGS) - 1} against the least-squares reconstruction of frame t+{_DM_DELAY}")
-        else:
-            what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
-                    f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames "
-                    f"t..t-{_HELDOUT_PAST - 1}")
-        criterion = f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
-        full = _Problem(model, measured, counts, min_pairs)
-        if dm_score is not None:
-            # the layers the held-out DM-space error validated (velocities, L0 and Cn² fractions of the fit on the
-            # first half); r0 from all frames below
-            best = sols[K - 1]
-        else:
-            vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
-            a, r, _ = full.solve(vel, L0f)
-            best = _Solution(vel, a, L0f, float(np.sum(r**2)))
-        if bar is not None:
-            bar.update(2 * (k_max - len(scores)))
-    else:
-        full = _Problem(model, measured, counts, min_pairs)
-        sols = _greedy(full, measured, counts, k_max, L0, fit_L0, pitch, dt, _GREEDY_NFEV, bar)
-        vel, L0f = _refine(full, sols[-1].vel, sols[-1].L0, fit_L0, _FINAL_NFEV)
-        a, r, _ = full.solve(vel, L0f)
-        best = _Solution(vel, a, L0f, float(np.sum(r**2)))
-        criterion = f"fixed: K = {k_max} layers as requested"
+    best, full, criterion = _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop,
+                                           layers, k_max, L0, fit_L0, noise_scale, pitch, system, selection, bar)
     # drop layers the NNLS switched off
     keep = best.a > 0
     if not keep.any():

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import correlate2d
 
-from ..covariance import _von_karman_fast
+from ..atmosphere import von_karman_covariance
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
@@ -90,7 +90,7 @@ class LayerTables:
             taus = self.lags * self.dt + de
             for k, tau in enumerate(taus):
                 r = np.hypot(self._dx + tau * vx, self._dy + tau * vy)
-                K = _von_karman_fast(r, 1.0, float(L0))
+                K = von_karman_covariance(r, 1.0, float(L0), tabulated=True)
                 # windows K[s Δ + q] for every displacement Δ (W × W) and stencil offset q (Q × Q): a strided view
                 st = K.strides
                 win = np.lib.stride_tricks.as_strided(K, shape=(W, W, Q, Q), strides=(s * st[0], s * st[1], st[0], st[1]))
