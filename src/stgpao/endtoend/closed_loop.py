@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
+from ..atmosphere import rad_to_nm
 from .optics import PhysicalAO
 
 __all__ = ["Controller", "Integrator", "PseudoOpenLoop", "ClosedLoopRun", "run_closed_loop", "halo_region"]
@@ -162,7 +163,7 @@ def run_closed_loop(
         s_ol[k] = s_cl + interaction @ c
         commands[k + delay] = controller(k, s_cl, s_ol, commands[k + delay - 1])
         p = resid - resid[pupil].mean()
-        rms[k] = math.sqrt(float(np.mean(p[pupil] ** 2))) * lam0 / (2 * math.pi) * 1e9
+        rms[k] = float(rad_to_nm(math.sqrt(float(np.mean(p[pupil] ** 2))), lam0))
         if k >= n_warmup:
             psf += psys.psf(resid)
             s1 += p

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...atmosphere import rad_to_nm
 from ...files import save_figure
 from .report import ValidationResult
 from .settings import LABELS, NAMES
@@ -139,7 +140,7 @@ def residual_maps_figure(r: ValidationResult, snr: str, out: Path) -> str:
     psys, runs, cl = r.setup.psys, r.closed_loop.runs[snr], r.closed_loop.by_snr[snr]
     fig, ax = plt.subplots(2, 4, figsize=(11, 5.2), constrained_layout=True)
     ext_p = [-psys.D / 2, psys.D / 2, -psys.D / 2, psys.D / 2]
-    to_nm = psys.wavelength0 / (2 * math.pi) * 1e9
+    to_nm = float(rad_to_nm(1.0, psys.wavelength0))
     vmax = np.nanmax([np.sqrt(np.nanmax(runs[k].variance_map)) for k in _ORDER]) * to_nm
     for j, k in enumerate(_ORDER):
         run = runs[k]
