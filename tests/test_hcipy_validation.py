@@ -81,9 +81,10 @@ def test_telemetry_noise_matches_the_requested_snr(quick_run):
 
 
 #: Largest measured / expected variance ratio of the physical sensor on the full run (2000 frames,
-#: docs/VALIDATION.md: FF-GP at S/N 100, the edge lenslets' centroid departure from the linear model;
-#: its own sampling error there is about 0.08 / sqrt(10) = 0.03).
-PHYSICAL_SENSOR_EXCESS = 1.30
+#: slopes against the reference slopes, docs/VALIDATION.md: FF-GP at S/N 100, 0.98; its own sampling
+#: error there is about 0.08 / sqrt(10) = 0.03).  The slight pessimism of the stencil model (0.91-0.98)
+#: is inside the lower bound 1 - 3 sigma.
+PHYSICAL_SENSOR_EXCESS = 0.98
 
 
 def _sampling_spread(res: dict) -> float:
