@@ -11,8 +11,8 @@ from stgpao.atmosphere import Atmosphere, Layer, structure_function, von_karman_
 from stgpao.config import validate_config
 from stgpao.kernels import FrozenFlowKernel
 from stgpao.telemetry import pseudo_open_loop_slopes, simulate_telemetry, system_from_telemetry
-from stgpao.telemetry.screens import NodeRemainder, PeriodicScreen, layer_translation
-from stgpao.telemetry.simulate import node_remainder, simulate_phase
+from stgpao.telemetry.screens import FrozenRemainder, NodeRemainder, PeriodicScreen, layer_translation, remainder_variance
+from stgpao.telemetry.simulate import node_remainder, screen_band, simulate_phase
 from stgpao.wfs import slope_stencils
 from stgpao.geometry import PhaseGrid, Telescope
 
@@ -77,8 +77,8 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
     ``D(δ, τ) = E[(φ(x + δ, t + τ) − φ(x, t))²] = 2 (k(0, 0) − k(δ, τ))`` with
     ``k(δ, τ) = c(|δ + τ v|)``, at separations 1..10 nodes and lags 0..3
     frames (0.4 node per frame, at 30°), over 80 seeded runs of a 0.8 m
-    pupil with L0 = 1 m (statistical precision ~10 %), screens and remainder
-    as ``simulate_telemetry`` draws them.  The opposite convention,
+    pupil with L0 = 1 m (statistical precision ~10 %), screens and the white
+    node remainder (independent per frame).  The opposite convention,
     ``k(δ, −τ)``, is refused.
     """
     from stgpao.config import build_system
@@ -94,7 +94,7 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
     runs = 80
     for seed in range(runs):
         rngs = [np.random.default_rng(seed), np.random.default_rng(10_000 + seed)]
-        img = grid.to_image(simulate_phase(system, lags * dt, rngs[:1], remainder_rng=rngs[1], progress=False))
+        img = grid.to_image(simulate_phase(system, lags * dt, rngs[:1], remainder="white", remainder_rngs=rngs[1:], progress=False))
         for i, (dy, dx) in enumerate(offsets):
             ys, xs = slice(max(0, -dy), n - max(0, dy)), slice(max(0, -dx), n - max(0, dx))
             ys2, xs2 = slice(max(0, dy), n + min(0, dy)), slice(max(0, dx), n + min(0, dx))
@@ -108,7 +108,7 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
             opposite = 2 * (c0 - kern(dx * grid.h, dy * grid.h, -k * dt))
             # 80 small pupils give ~10 % statistical precision (the construction's accuracy is
             # checked exactly in test_screens_plus_remainder_have_the_von_karman_covariance).
-            # Below one node at lag >= 1 the remainder's missing frozen-flow correlation shows.
+            # Below one node at lag >= 1 the white remainder's missing frozen-flow correlation shows.
             r = math.hypot(dx * grid.h + k * dt * kern.velocities[0][0], dy * grid.h + k * dt * kern.velocities[0][1])
             if k > 0 and r < grid.h:
                 assert 0.75 * model < est[i, k] < 1.25 * model + 2 * rest_var
@@ -230,12 +230,13 @@ def test_noise_has_the_configured_snr(noise):
 
 def test_default_telemetry_is_frozen_at_every_scale():
     """One lenslet pitch per frame toward −x: each frame's slopes are the previous frame's one
-    lenslet over (no white-in-time sub-band part); the optional remainder breaks that."""
+    lenslet over, with the frozen remainder (default) and without one; the white remainder breaks that."""
     dt, pitch = 2e-3, 0.2
     cfg = _small_system_cfg(dt=dt, layers=[{"cn2": 1.0, "speed": pitch / dt, "direction": 0.0}])
     cfg["wfs"]["snr"] = 1e6  # noise ~1e-6 of the slopes
-    for remainder, bound in ((False, 1e-4), (True, None)):
-        tel = simulate_telemetry(cfg, 12, seed=4, progress=False, remainder=remainder)
+    for remainder, bound in (("frozen", 1e-4), ("none", 1e-4), ("white", None)):
+        kw = {} if remainder == "frozen" else {"remainder": remainder}
+        tel = simulate_telemetry(cfg, 12, seed=4, progress=False, **kw)
         telescope = system_from_telemetry(tel).telescope
         li, N, M = telescope.lenslet_index, telescope.n_lenslets, tel.n_slopes // 2
         img = np.full((12, 2, N, N), np.nan)
@@ -248,3 +249,140 @@ def test_default_telemetry_is_frozen_at_every_scale():
             assert ok.sum() > 100 and err < bound
         else:
             assert err > 1e-2
+
+
+def test_frozen_remainder_variance_is_the_node_remainders():
+    """``V = ∫ ρ P (1 − T T) d²f`` by quadrature equals the node remainder's variance (the same
+    spectrum aliased onto the lattice and summed over the zone), at two bands, outer scales and weights."""
+    grid = PhaseGrid(Telescope(), 4)
+    for L0, band, w in ((20.0, 0.5 / (H / 2), 1.0), (1.0, 0.5 / (H / 3), 0.3)):
+        V = remainder_variance(R0, L0, w, band)
+        rest = NodeRemainder(R0, [L0], [w], H, band, grid.n_side, np.random.default_rng(0))
+        assert V == pytest.approx(rest.variance, rel=1e-5)
+        assert FrozenRemainder(R0, L0, w, band, np.random.default_rng(1), n_features=8).variance == V
+    assert remainder_variance(R0, 20.0, 1.0, 20.0) == pytest.approx(0.01473, rel=1e-3)  # h = 5 cm, pixel h/2
+
+
+def test_frozen_remainder_features_have_the_remainder_covariance():
+    """Over many features, ``V mean_j cos(2π f_j·r)`` at lattice offsets ``|m|, |n| ≤ 3`` is the node
+    remainder's covariance: within 4.5 Monte Carlo σ at each offset, and a χ² over all of them."""
+    L0, band = 20.0, 0.5 / (H / 2)
+    grid = PhaseGrid(Telescope(), 4)
+    rest = NodeRemainder(R0, [L0], [1.0], H, band, grid.n_side, np.random.default_rng(0))
+    feat = FrozenRemainder(R0, L0, 1.0, band, np.random.default_rng(5), n_features=200_000)
+    m = np.arange(-3, 4)
+    my, mx = (a.ravel() for a in np.meshgrid(m, m, indexing="ij"))
+    r = np.stack([mx * H, my * H], -1)
+    c = np.cos(2 * np.pi * (r @ feat.frequencies.T))  # (49, M)
+    mc = feat.variance * c.mean(axis=1)
+    sigma = feat.variance * c.std(axis=1) / math.sqrt(feat.n_features)
+    exact = rest.covariance(my, mx)
+    np.testing.assert_allclose(feat.covariance(r), mc, rtol=0, atol=1e-12)
+    off = (my != 0) | (mx != 0)
+    z = (mc[off] - exact[off]) / sigma[off]
+    assert np.abs(z).max() < 4.5, z
+    assert np.mean(z**2) < 2.0
+    assert mc[~off] == pytest.approx(rest.variance, rel=1e-5)
+    assert np.abs(exact[off]).max() > 50 * sigma[off].max()  # the covariances tested are resolved
+    # the frequencies lie beyond the screens' flat band, and reach far beyond its edge
+    f = np.abs(feat.frequencies)
+    assert np.all(f.max(axis=1) > 0.75 * band) and np.hypot(f[:, 0], f[:, 1]).max() > 20 * band
+
+
+def test_frozen_remainder_translates_with_its_layer():
+    """``simulate_phase(remainder="frozen")`` adds, per layer, the same FrozenRemainder evaluated
+    directly at ``x + s(t)``: for a turning layer, at times far down the run (large translations)."""
+    from stgpao.config import build_system
+
+    dt = 2e-3
+    layers = [{"cn2": 0.7, "speed": 11.0, "direction": 30.0, "direction_rate": 40.0},
+              {"cn2": 0.3, "speed": 20.0, "direction": 200.0}]
+    system = build_system(_small_system_cfg(dt=dt, L0=1.0, layers=layers))
+    grid, atm = system.wfs().grid, system.atmosphere
+    times = np.array([0.0, 0.7, 2.5])
+    screens = [np.random.default_rng(1), np.random.default_rng(2)]
+    kw = dict(progress=False, max_memory_gb=8.0)
+    none = simulate_phase(system, times, [np.random.default_rng(1), np.random.default_rng(2)], **kw)
+    frozen = simulate_phase(system, times, screens, remainder="frozen",
+                            remainder_rngs=[np.random.default_rng(11), np.random.default_rng(12)], **kw)
+    direct = np.zeros_like(none)
+    for l, (layer, seed) in enumerate(zip(atm.layers, (11, 12))):
+        rest = FrozenRemainder(atm.r0, float(atm.outer_scales[l]), float(atm.weights[l]), screen_band(grid.h / 2),
+                               np.random.default_rng(seed))
+        direct += rest(grid.xy[None, :, :] + layer_translation(layer, times)[:, None, :])
+    np.testing.assert_allclose(frozen - none, direct, rtol=0, atol=2e-6 * np.std(direct))
+    assert np.std(direct) == pytest.approx(math.sqrt(sum(
+        remainder_variance(atm.r0, float(L0), float(w), screen_band(grid.h / 2))
+        for L0, w in zip(atm.outer_scales, atm.weights))), rel=0.2)
+
+
+def test_frozen_remainder_closes_the_screens_short_lag_structure_function():
+    """``E[(φ(x, t + τ) − φ(x, t))²]`` at the nodes for a layer moving 0.3 node per frame, against the
+    continuous model ``2 [c(0) − c(|v τ|)]``: the screens alone are ~35 % short at one frame (the
+    power beyond their band), screens plus frozen remainder match within ~3 % (3 seeds x 300 frames)."""
+    from stgpao.atmosphere import structure_function
+    from stgpao.config import build_system
+
+    dt, L0 = 2e-3, 1.0
+    system = build_system(_small_system_cfg(dt=dt, L0=L0, layers=[{"cn2": 1.0, "speed": 0.3 * H / dt, "direction": 30.0}]))
+    lags = np.array([1, 2, 4])
+    model = structure_function(lags * 0.3 * H, system.atmosphere.r0, L0)
+    est = {"none": np.zeros(3), "frozen": np.zeros(3)}
+    seeds = range(3)
+    for seed in seeds:
+        for rem in est:
+            ph = simulate_phase(system, np.arange(300) * dt, [np.random.default_rng(seed)], remainder=rem,
+                                remainder_rngs=[np.random.default_rng(100 + seed)], progress=False)
+            est[rem] += np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]) / len(seeds)
+    np.testing.assert_allclose(est["frozen"] / model, 1.0, atol=0.08)
+    assert est["none"][0] < 0.8 * model[0]
+    assert abs(est["frozen"][0] / model[0] - 1) < 0.25 * abs(est["none"][0] / model[0] - 1)
+
+
+def test_bad_remainder_is_refused():
+    cfg = _small_system_cfg()
+    for bad in (True, False, "Frozen", None):
+        with pytest.raises(ValueError, match=r"remainder must be one of \['frozen', 'white', 'none'\]"):
+            simulate_telemetry(cfg, 5, progress=False, remainder=bad)
+    from stgpao.config import build_system
+
+    system = build_system(cfg)
+    with pytest.raises(ValueError, match="remainder"):
+        simulate_phase(system, [0.0], [np.random.default_rng(0)], remainder="frozen", progress=False)  # no generators
+    with pytest.raises(ValueError, match="points=None"):
+        simulate_phase(system, [0.0], [np.random.default_rng(0)], remainder="white",
+                       remainder_rngs=[np.random.default_rng(1)], points=np.zeros((3, 2)), progress=False)
+
+
+def test_the_remainder_choice_leaves_screens_and_noise_unchanged():
+    """``"none"``, ``"white"`` and ``"frozen"`` with one seed share the screens and the noise: the
+    frozen file minus the screens-only file is exactly the slopes of the frozen remainder alone,
+    drawn from its own generator (spawned from the remainder's seed)."""
+    from stgpao.config import build_system
+
+    cfg = _small_system_cfg(layers=[{"cn2": 1.0, "speed": 10.0, "direction": 30.0}])
+    T, seed = 20, 3
+    none = simulate_telemetry(cfg, T, seed=seed, progress=False, remainder="none")
+    frozen = simulate_telemetry(cfg, T, seed=seed, progress=False)
+    white = simulate_telemetry(cfg, T, seed=seed, progress=False, remainder="white")
+    system = build_system(cfg)
+    wfs, atm = system.wfs(), system.atmosphere
+    child = np.random.SeedSequence(seed).spawn(len(atm.layers) + 2)[-1].spawn(len(atm.layers))[0]
+    rest = FrozenRemainder(atm.r0, float(atm.outer_scales[0]), 1.0, screen_band(wfs.grid.h / 2), np.random.default_rng(child))
+    s = layer_translation(atm.layers[0], np.arange(T) * atm.dt)
+    expected = wfs.slopes(rest(wfs.grid.xy[None, :, :] + s[:, None, :]))
+    d = frozen.slopes - none.slopes
+    np.testing.assert_allclose(d, expected, rtol=0, atol=1e-5 * np.std(expected))
+    assert np.std(expected) > 1e-3 * np.std(none.slopes)
+    dw = white.slopes - none.slopes
+    assert 1e-3 * np.std(none.slopes) < np.std(dw) < 0.2 * np.std(none.slopes)
+
+
+def test_cli_simulate_takes_the_remainder():
+    from stgpao.cli import build_parser
+
+    base = ["simulate", "c.toml", "--frames", "3", "--out", "t.h5"]
+    assert build_parser().parse_args(base).remainder == "frozen"
+    assert build_parser().parse_args(base + ["--remainder", "none"]).remainder == "none"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(base + ["--remainder", "True"])

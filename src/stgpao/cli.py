@@ -135,7 +135,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     tel = simulate_telemetry(
         cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
-        progress=not args.no_progress,
+        progress=not args.no_progress, remainder=args.remainder,
     )
     path = write_telemetry(args.out, tel)
     print(
@@ -330,6 +330,9 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--loop", choices=["open", "closed"], default="open", help="open loop, or an integrator driving the DM")
     sm.add_argument("--gain", type=float, default=0.5, help="closed-loop integrator gain (default 0.5)")
     sm.add_argument("--delay", type=int, default=2, help="closed-loop delay in frames (default 2)")
+    sm.add_argument("--remainder", choices=["frozen", "white", "none"], default="frozen",
+                    help="the power beyond the screens' band: frozen with each layer (default), "
+                         "an independent draw per frame (white), or left out (none); stgpao engine only")
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.add_argument("--no-progress", action="store_true")
     sm.set_defaults(func=_cmd_simulate)

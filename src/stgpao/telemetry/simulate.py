@@ -3,8 +3,11 @@
 Engines:
 
 * ``"stgpao"``: the package's linear sensor :meth:`~stgpao.wfs.ShackHartmann.slopes`
-  on the phase of exact translating screens (:mod:`stgpao.telemetry.screens`)
-  at the nodes of the configured discretization, plus white noise of mean
+  on the phase (rad) of exact translating screens (:mod:`stgpao.telemetry.screens`)
+  at the nodes of the configured discretization, by default with each layer's
+  power beyond the screens' band as a frozen remainder that translates with it
+  (``remainder="frozen"``; ``"white"``: an independent draw per frame;
+  ``"none"``: screens only), plus white noise of mean
   variance :attr:`~stgpao.system.AOSystem.noise_variance` spread over the
   slopes by the sensor's noise model (:meth:`~stgpao.wfs.ShackHartmann.slope_noise_variance`);
 * ``"hcipy"``: the physical Shack–Hartmann of ``stgpao validate hcipy``
@@ -22,6 +25,9 @@ least-squares reconstructor of the interaction matrix ``D = A H``
 before the loop runs, so open and closed loop with one seed see the same
 turbulence and noise: closed-loop pseudo-open-loop slopes ``s_t + D c_t`` are
 then the open-loop slopes.
+
+Units: slopes in rad/m (phase gradient), noise variances in rad²/m², phase
+in rad, times in s.
 """
 
 from __future__ import annotations
@@ -36,12 +42,22 @@ from ..checks import check_choice, check_int, check_positive
 from ..system import AOSystem
 from .files import SYSTEM_SECTIONS, Telemetry
 from .pseudo_open_loop import interaction_matrix
-from .screens import NodeRemainder, PeriodicScreen, layer_translation, screen_memory_bytes, screen_size
+from .screens import (
+    N_FEATURES,
+    FrozenRemainder,
+    NodeRemainder,
+    PeriodicScreen,
+    layer_translation,
+    screen_memory_bytes,
+    screen_size,
+)
 
-__all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "ENGINES"]
+__all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "ENGINES", "REMAINDERS"]
 
 #: Telemetry engines.
 ENGINES = ("stgpao", "hcipy")
+#: What the phase carries of the power beyond the screens' band (:func:`simulate_telemetry`).
+REMAINDERS = ("frozen", "white", "none")
 _POINTS_PER_CALL = 10_000_000  # non-uniform FFT targets per call (memory ~ 60 B per point)
 
 
@@ -76,7 +92,9 @@ def simulate_phase(
     progress: bool = True,
     points: NDArray[np.float64] | None = None,
     spacing: float | None = None,
-    remainder_rng: np.random.Generator | None = None,
+    remainder: str = "none",
+    remainder_rngs: list[np.random.Generator] | None = None,
+    n_features: int = N_FEATURES,
 ) -> NDArray[np.float64]:
     """Phase (rad) at the system's nodes at ``times`` (s), shape ``(len(times), n_nodes)``.
 
@@ -86,16 +104,25 @@ def simulate_phase(
     Screen pixel ``spacing / oversample`` (``spacing`` defaults to the node
     spacing ``h``); torus margin ``margin · L0``.  ``points`` (m, ``(n, 2)``)
     replaces the nodes (e.g. a physical simulation's pupil pixels).  Refuses
-    (``ValueError``) when a screen would need more than ``max_memory_gb``.
-    With ``remainder_rng`` (nodes only), each time also gets an independent
-    :class:`~stgpao.telemetry.screens.NodeRemainder` draw: the power beyond
-    the screens' band, so that the phase at one time has exactly the von
-    Kármán covariance.
+    (``ValueError``) when a layer would need more than ``max_memory_gb``.
+
+    ``remainder``, the power beyond the screens' band (one of :data:`REMAINDERS`):
+
+    * ``"none"`` (default here): screens only;
+    * ``"frozen"``: each layer also gets a
+      :class:`~stgpao.telemetry.screens.FrozenRemainder` of ``n_features``
+      features (``remainder_rngs[l]`` draws it), translated with the layer's
+      screen and evaluated at the same points and times: frozen flow with the
+      continuous von Kármán covariance at every separation and lag;
+    * ``"white"`` (nodes only): each time gets an independent
+      :class:`~stgpao.telemetry.screens.NodeRemainder` draw
+      (``remainder_rngs[0]``): exact within a time, white between times.
     """
     from tqdm.auto import tqdm
 
     check_positive("oversample", oversample)
     check_positive("margin", margin)
+    check_choice("remainder", remainder, REMAINDERS)
     grid = system.wfs().grid
     xy = grid.xy if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 2)
     atm = system.atmosphere
@@ -103,7 +130,14 @@ def simulate_phase(
     times = np.asarray(times, dtype=np.float64)
     if len(rngs) < len(atm.layers):
         raise ValueError(f"rngs must hold one generator per layer ({len(atm.layers)}), got {len(rngs)}")
+    n_rem = {"none": 0, "frozen": len(atm.layers), "white": 1}[remainder]
+    if len(remainder_rngs or []) < n_rem:
+        raise ValueError(f"remainder={remainder!r} needs remainder_rngs with {n_rem} generator(s), got {len(remainder_rngs or [])}")
+    if remainder == "white" and points is not None:
+        raise ValueError("the white remainder is drawn on the node lattice: remainder='white' needs points=None")
     chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
+    # the frozen remainder's working memory (its features themselves are a few kB)
+    rem_bytes = FrozenRemainder.blocks(xy.shape[0], times.size, n_features)[2] if remainder == "frozen" else 0
     plan = []
     for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
         s = layer_translation(layer, times)
@@ -112,7 +146,7 @@ def simulate_phase(
         lo, hi = np.minimum(xy.min(0), -half), np.maximum(xy.max(0), half)
         size = screen_size(lo + s.min(0), hi + s.max(0), L0, margin)
         # the screen, the phase array and one call's points (coordinates, angles, complex values)
-        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0] + 64 * chunk * xy.shape[0]
+        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0] + 64 * chunk * xy.shape[0] + rem_bytes
         if need > max_memory_gb * 2**30:
             raise ValueError(
                 f"layer {l}'s screen needs about {need / 2**30:.1f} GB ({size[0]:.0f} m x {size[1]:.0f} m at "
@@ -123,18 +157,24 @@ def simulate_phase(
     phase = np.zeros((times.size, xy.shape[0]))
     n_calls = sum(math.ceil(times.size / chunk) for _ in plan)
     with tqdm(total=n_calls, desc="screens", unit="call", disable=not progress, leave=False) as bar:
-        for (s, size, L0, w), rng in zip(plan, rngs):
+        for l, ((s, size, L0, w), rng) in enumerate(zip(plan, rngs)):
             screen = PeriodicScreen(atm.r0, float(L0), float(w), (float(size[0]), float(size[1])), pixel, rng, eps)
             for a in range(0, times.size, chunk):
                 b = min(a + chunk, times.size)
                 phase[a:b] += screen(xy[None, :, :] + s[a:b, None, :])
                 bar.update(1)
             del screen
-    if remainder_rng is not None:
-        if points is not None:
-            raise ValueError("the band remainder is drawn on the node lattice: remainder_rng needs points=None")
-        node_remainder(system, oversample, remainder_rng).draw(grid.node_index, phase)
+            if remainder == "frozen":
+                rest = FrozenRemainder(atm.r0, float(L0), float(w), screen_band(pixel), remainder_rngs[l], n_features)
+                rest.add(xy, s, phase)
+    if remainder == "white":
+        node_remainder(system, oversample, remainder_rngs[0]).draw(grid.node_index, phase)
     return phase
+
+
+def screen_band(pixel: float) -> float:
+    """The screens' band edge ``1/(2p)`` (cycles/m) at screen pixel ``p`` (m)."""
+    return 0.5 / pixel
 
 
 def node_remainder(system: AOSystem, oversample: float, rng: np.random.Generator) -> NodeRemainder:
@@ -162,7 +202,7 @@ def simulate_telemetry(
     progress: bool = True,
     oversample: float = 2.0,
     max_memory_gb: float = 4.0,
-    remainder: bool = False,
+    remainder: str = "frozen",
 ) -> Telemetry:
     """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
 
@@ -179,7 +219,8 @@ def simulate_telemetry(
         The linear sensor on exact translating screens, or HCIPy's physical
         Shack–Hartmann (open loop only).
     seed : int
-        Seed of every random draw (screens, noise).
+        Seed of every random draw (screens, noise, remainder; the screens and
+        the noise draw the same for every ``remainder``).
     loop : "open" or "closed"
     gain, delay :
         Closed loop: integrator gain and delay in whole frames (>= 1).
@@ -188,15 +229,22 @@ def simulate_telemetry(
     oversample, max_memory_gb :
         Screen pixel ``h / oversample``; refuse screens above this memory
         (:func:`simulate_phase`).
-    remainder : bool
-        ``False`` (default): screens only, frozen at every scale, band-limited
-        (at ``oversample = 2`` and h = 5 cm about 0.1 % short in slope
-        variance, a deficit spread over all lags alike).  ``True``: add the
-        power beyond the screens' band at the nodes, one independent draw per
-        frame (:class:`~stgpao.telemetry.screens.NodeRemainder`): exact
-        covariance within a frame, but white in time, so the lag-0 covariance
-        exceeds the lagged ones by the remainder's slope variance (about 9 σ²
-        at S/N 100), which a noise estimate reads as slope noise.
+    remainder : "frozen", "white" or "none"
+        The power beyond the screens' band (at ``oversample = 2`` and
+        h = 5 cm about 0.1 % of the lit-area model's slope variance, 0.2 % of
+        the stencil model's).  ``"frozen"`` (default): per layer a
+        :class:`~stgpao.telemetry.screens.FrozenRemainder` that translates
+        with the layer's screen, so the phase is frozen flow with the
+        continuous von Kármán covariance at every separation and lag.
+        ``"white"``: an independent draw per frame on the node lattice
+        (:class:`~stgpao.telemetry.screens.NodeRemainder`), exact within a
+        frame but white in time, so the lag-0 covariance exceeds the lagged
+        ones by the remainder's slope variance (about 9 σ² at S/N 100), which
+        a noise estimate reads as slope noise.  ``"none"``: screens only,
+        band-limited, short of that variance at every lag; the slopes'
+        one-frame decorrelation is then smaller than the model's, which a noise
+        estimate reads as less noise.  The ``"hcipy"`` engine takes the
+        screens only.
 
     Returns
     -------
@@ -206,6 +254,7 @@ def simulate_telemetry(
     frames = check_int("frames", frames, 1)
     check_choice("engine", engine, ENGINES)
     check_choice("loop", loop, ("open", "closed"))
+    check_choice("remainder", remainder, REMAINDERS)
     seed = check_int("seed", seed, 0)
     if engine == "hcipy":
         if loop != "open":
@@ -221,6 +270,10 @@ def simulate_telemetry(
     dt = system.atmosphere.dt
     seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 2)  # layers, noise, remainder
     rngs = [np.random.default_rng(s) for s in seeds]
+    n_layers = len(system.atmosphere.layers)
+    # the frozen remainder: one generator per layer, spawned from the remainder's seed (the
+    # white remainder draws from that seed itself): screens and noise are the same for every choice
+    frozen_rngs = [np.random.default_rng(s) for s in seeds[-1].spawn(n_layers)] if remainder == "frozen" else None
     t = np.arange(frames) * dt
     offsets = wfs.exposure_offsets
     if wfs.exposure_time > 0:  # the sensor integrates the moving phase over the exposure
@@ -228,23 +281,21 @@ def simulate_telemetry(
         times = np.concatenate([t, times])
     else:
         times = t
-    n_layers = len(system.atmosphere.layers)
     phase_all = simulate_phase(
-        system, times, rngs[:n_layers], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress
+        system, times, rngs[:n_layers], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress,
+        remainder="frozen" if remainder == "frozen" else "none", remainder_rngs=frozen_rngs,
     )
     phase = phase_all[:frames]
     sensed = phase if wfs.exposure_time == 0 else phase_all[frames:].reshape(frames, offsets.size, -1).mean(axis=1)
-    # the power beyond the screens' band, one draw per frame (NodeRemainder): lag-0 statistics exact
-    grid = wfs.grid
-    rest = node_remainder(system, oversample, rngs[-1])
-    if not remainder:
-        pass
-    elif sensed is phase:
-        rest.draw(grid.node_index, phase)
-    else:  # the same draw for the frame's instant and its exposure
-        r = rest.draw(grid.node_index, np.zeros_like(phase))
-        phase += r
-        sensed += r
+    if remainder == "white":  # one NodeRemainder draw per frame, the same for the frame's instant and its exposure
+        grid = wfs.grid
+        rest = node_remainder(system, oversample, rngs[-1])
+        if sensed is phase:
+            rest.draw(grid.node_index, phase)
+        else:
+            r = rest.draw(grid.node_index, np.zeros_like(phase))
+            phase += r
+            sensed += r
     sigma2 = float(system.noise_variance)
     # white noise, mean variance σ², spread over the slopes by the sensor's noise model (uniform or photon)
     noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[n_layers].standard_normal((frames, wfs.n_slopes))
