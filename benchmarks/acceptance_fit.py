@@ -201,18 +201,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wfs-model", choices=["stencil", "lit"], default=None, help="sensor model (default: the configuration's)")
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--fit-frames", type=int, default=1000)
+    ap.add_argument("--uncertainty", choices=["jackknife", "bootstrap"], default="bootstrap",
+                    help="the fit's 1-sigma: parametric bootstrap (default here) or block jackknife")
+    ap.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ap.add_argument("--tiny", action="store_true", help="smoke test: 8×8 system, 400 frames, profile A")
     args = ap.parse_args(argv)
+    fit_kw = {"uncertainty": args.uncertainty, "replicas": args.replicas}
     telescope = None
     if args.tiny:
         args.profiles, args.frames, args.fit_frames, telescope = ["A"], 400, 200, {"diameter": 1.6, "n_lenslets": 8}
+        fit_kw["replicas"] = 2
     C.header("acceptance_fit")
     results: dict[str, Any] = {}
     rows, md = [], []
     cov_tot = [0, 0]
     for off in args.seeds:
         for name in args.profiles:
-            r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope)
+            r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw)
             results[f"{name}/seed{r['seed']}"] = r
             c, e = r["compare"], r["evaluate"]["ratio_fit_over_truth"]
             big = [g for g in c["groups"] if g.get("within_tolerance") is not None]

@@ -8,6 +8,8 @@ then fitted with ``layers="auto"`` and the default ``L0 = 20 m``:
 * ``fit_s``: the whole fit (tables, greedy layers with the held-out
   selection, the final fit, the block jackknife), against the targets
   (16×16 with 1000 frames: < 30 s; 40×40 with 2000 frames: < 5 min);
+* ``fit_bootstrap_s`` (16×16, ``--replicas 10``): the same fit with parametric-bootstrap
+  uncertainties (``uncertainty="bootstrap"``; the estimates are the same, the replicas add);
 * baseline, in the same process: one set of single-layer model tables at the
   fit's lags from :class:`stgpao.estimation.LayerTables` (what the fit
   evaluates) against the general :class:`stgpao.covariance.CovarianceTables`
@@ -37,7 +39,7 @@ CASES = {
 }
 
 
-def run_case(name: str, seed: int = 0) -> dict:
+def run_case(name: str, seed: int = 0, replicas: int = 0) -> dict:
     from stgpao.config import validate_config
     from stgpao.covariance import CovarianceTables
     from stgpao.estimation import LayerTables, empirical_tables, fit_telemetry
@@ -57,6 +59,12 @@ def run_case(name: str, seed: int = 0) -> dict:
         empirical_tables(tel.slopes, wfs.telescope, lags, tel.dt, blocks=5)
     with C.Phase("fit") as ph_f:
         res = fit_telemetry(tel, layers="auto", progress=False)
+    boot = None
+    if replicas:
+        # the same fit with parametric-bootstrap uncertainties (the estimates are the same; the replicas add)
+        with C.Phase("fit (bootstrap)") as boot:
+            rb = fit_telemetry(tel, layers="auto", progress=False, uncertainty="bootstrap", replicas=replicas)
+        assert rb.r0_m == res.r0_m
     v = np.array([8.5 * np.cos(np.radians(80.2)), 8.5 * np.sin(np.radians(80.2))])
     lt = LayerTables(wfs, lags, tel.dt)
     t0 = time.perf_counter()
@@ -87,6 +95,9 @@ def run_case(name: str, seed: int = 0) -> dict:
         "r0_truth_m": truth["r0"],
         "criterion": res.criterion,
         "fit_phase": ph_f.record(),
+        "bootstrap_replicas": replicas,
+        "fit_bootstrap_s": boot.seconds if boot is not None else None,
+        "fit_bootstrap_phase": boot.record() if boot is not None else None,
     }
 
 
@@ -97,18 +108,22 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=["paper16", "xao40"], choices=sorted(CASES))
     ap.add_argument("--tiny", action="store_true", help="smoke test: the 8x8 case only")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--replicas", type=int, default=10,
+                    help="also time the fit with this many bootstrap replicas on the 16x16 case (0: skip)")
     args = ap.parse_args()
     cases = ["tiny"] if args.tiny else args.cases
     C.header("bench_fit")
     rows, results = [], {}
     for name in cases:
-        r = run_case(name, args.seed)
+        r = run_case(name, args.seed, args.replicas if name in ("paper16", "tiny") and not args.tiny else 0)
         results[name] = r
         rows.append([name, r["n_lenslets"], r["frames"], r["lags"], r["simulate_s"], r["tables_s"], r["fit_s"], r["target_s"],
-                     r["within_target"], r["layers_fitted"], r["model_tables_s"], r["covariance_tables_s"]])
+                     r["within_target"], r["layers_fitted"], r["fit_bootstrap_s"] if r["fit_bootstrap_s"] else "-",
+                     r["model_tables_s"], r["covariance_tables_s"]])
         C.write_results(args.json, results, vars(args))  # after each case, so a long run leaves its part
     text = C.print_table(
-        ["case", "N", "frames", "lags", "simulate s", "tables s", "fit s", "target s", "ok", "K", "model tables s", "CovarianceTables s"],
+        ["case", "N", "frames", "lags", "simulate s", "tables s", "fit s", "target s", "ok", "K",
+         f"fit with {args.replicas} bootstrap replicas s", "model tables s", "CovarianceTables s"],
         rows, title="telemetry fit (layers='auto', L0 fixed at 20 m), this machine",
     )
     if args.txt:

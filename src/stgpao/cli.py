@@ -152,7 +152,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     layers = args.layers if args.layers == "auto" else _layers_arg(args.layers)
     res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
                   progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,
-                  command=" ".join(["stgpao", *args.argv]))
+                  command=" ".join(["stgpao", *args.argv]), uncertainty=args.uncertainty, replicas=args.replicas,
+                  seed=args.seed)
     print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
     print(f"  r0 {res.r0_m:.4f} ± {res.r0_sigma_m:.4f} m, L0 {res.L0_m:g} m, noise {res.noise_variance:.4g} rad^2/m^2")
     for l in res.layers:
@@ -345,6 +346,11 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
                     help="hold a parameter fixed (default L0=20; 'none' fits L0 too)")
     ft.add_argument("--frames", metavar="A:B", help="use frames A..B-1 only (either side may be empty)")
     ft.add_argument("--per-slope-noise", action="store_true", help="also estimate a noise variance per slope")
+    ft.add_argument("--uncertainty", choices=["jackknife", "bootstrap"], default="jackknife",
+                    help="1-sigma from a block jackknife (fast, a lower bound; default) or a parametric bootstrap "
+                         "(replicas simulated from the fit: the whole sampling error, one simulation and refit each)")
+    ft.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
+    ft.add_argument("--seed", type=int, default=0, help="seed of the bootstrap replicas (default 0)")
     ft.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ft.add_argument("--no-progress", action="store_true")
     ft.set_defaults(func=_cmd_fit)

@@ -32,7 +32,8 @@ Method (see ``docs/telemetry-fit.md``):
    (:class:`_DMScore`: what the fit is for, measured where the DM acts; in
    slope space the slope content the DM does not represent hides the
    differences).  ``K`` is the smallest within 0.1 % of the smallest error,
-   and its layers (velocities, Cn² fractions) are the ones kept.  Without the
+   and its layers (velocities, Cn² fractions) are the ones kept, less any
+   under ``MIN_AUTO_SHARE`` of the Cn².  Without the
    system (:func:`fit_slopes` called with ``system=None``) the criterion is
    the slope-space prediction error, and the chosen K is refitted on all
    frames and refined on it (:func:`_refine_prediction`).
@@ -45,8 +46,9 @@ Method (see ``docs/telemetry-fit.md``):
    ``d(τ) = E(0, 0) − E(0, τ) = σ² + D_turb(τ)`` for ``τ = 1, 2, 3`` frames,
    fitted as ``σ² + β D_model(τ)`` with the fitted turbulence's shape
    (``β`` absorbs its amplitude error).  Per-slope variances on request.
-7. Uncertainties: block jackknife over the time blocks (each leave-one-out
-   fit warm-started from the full fit), reported as 1-σ.
+7. Uncertainties (:mod:`stgpao.estimation.uncertainty`): block jackknife over
+   the time blocks (a lower bound) or a parametric bootstrap (replicas
+   simulated from the fit), each refit warm-started from the fit; 1-σ.
 """
 
 from __future__ import annotations
@@ -62,10 +64,12 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares, nnls
 
 from ..atmosphere import Atmosphere, Layer
+from ..checks import check_choice, check_int
 from ..files import software_version
 from ..wfs import ShackHartmann
 from .empirical import PAIRS, EmpiricalTables, empirical_tables
 from .model import LayerTables
+from .uncertainty import UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, spread
 
 __all__ = ["FittedLayer", "FitResult", "fit_telemetry", "fit_slopes", "default_lags"]
 
@@ -170,6 +174,7 @@ class FitResult:
     selection: list[dict[str, Any]] = field(default_factory=list)
     noise_per_slope: NDArray[np.float64] | None = None
     noise_note: str = "estimated"
+    uncertainty: str = "jackknife"
     version: str = field(default_factory=software_version)
 
     @property
@@ -231,6 +236,7 @@ class FitResult:
             "L0_sigma_m": self.L0_sigma_m,
             "noise_variance_sigma_rad2_per_m2": self.noise_sigma_rad2_per_m2,
             "noise_note": self.noise_note,
+            "uncertainty": self.uncertainty,
             "wavelength_m": self.wavelength_m,
             "dt_s": self.dt,
             "lags_frames": [int(t) for t in self.lags],
@@ -428,13 +434,24 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
 _SPLIT_FACTORS = ((0.55, 1.3), (0.8, 1.6), (0.3, 1.1))
 
 
+#: A neighbour of a fitted layer: (speed factor, turn in degrees). A group that holds a strong layer and a
+#: weaker one close to it in velocity (the paper's 8.5 m/s layer and its three 6.6 m/s layers 10-20 deg away)
+#: is separated by adding the weaker one next to the group, which neither a residual peak (hidden in the strong
+#: layer's) nor a split along the direction proposes.
+_NEIGHBOURS = ((0.8, 15.0), (0.8, -15.0), (1.25, 15.0), (1.25, -15.0))
+
+
 def _split_trials(vel: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-    """Trial velocity sets with one fitted layer replaced by two along its direction (``_SPLIT_FACTORS``)."""
+    """Trial velocity sets: one fitted layer replaced by two along its direction (``_SPLIT_FACTORS``), or a
+    neighbour added next to it (``_NEIGHBOURS``)."""
     out = []
     for j in range(len(vel)):
         rest = np.delete(vel, j, axis=0)
         for lo, hi in _SPLIT_FACTORS:
             out.append(np.vstack([rest, lo * vel[j], hi * vel[j]]))
+        for f, turn in _NEIGHBOURS:
+            c, s_ = math.cos(math.radians(turn)), math.sin(math.radians(turn))
+            out.append(np.vstack([vel, f * np.array([c * vel[j, 0] - s_ * vel[j, 1], s_ * vel[j, 0] + c * vel[j, 1]])]))
     return out
 
 
@@ -719,34 +736,9 @@ def _angle(v: NDArray[np.float64]) -> float:
     return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
 
 
-def _jackknife(model, emp, crop, best, fit_L0: bool, noise_scale: float, blocks: int, bar) -> list[tuple]:
-    """Leave-one-block-out refits from ``best``: ``(r0 scale, Cn² fractions, velocities, L0, σ²)`` per block."""
-    jk = []
-    for b in range(blocks):
-        sel = np.ones(blocks, dtype=bool)
-        sel[b] = False
-        pb = _Problem(model, crop(emp.tables(sel)), crop(emp.counts(sel)), 0.25 * float(emp.counts(sel).max()))
-        vb, L0b = _refine(pb, best.vel, best.L0, fit_L0, _GREEDY_NFEV)
-        ab, _, _ = pb.solve(vb, L0b)
-        tb = sum(ak * model.tables(v, L0b) for v, ak in zip(vb, ab))
-        nb = noise_scale * _noise(crop(emp.tables(sel)), tb, emp.lags)
-        ab = ab * _r0_scale(crop(emp.tables(sel)), tb, crop(emp.counts(sel)), emp.lags, nb / noise_scale)
-        tot = float(np.maximum(ab, 0).sum())
-        jk.append((tot ** (-3 / 5) if tot > 0 else math.nan, ab / tot if tot > 0 else ab * math.nan, vb, L0b, nb))
-        if bar is not None:
-            bar.update(1)
-    return jk
-
-
-def _jackknife_sigma(vals, blocks: int) -> float:
-    """Block-jackknife 1-σ: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``."""
-    vals = np.asarray(vals, dtype=float)
-    return float(math.sqrt((blocks - 1) / blocks * np.sum((vals - vals.mean()) ** 2)))
-
-
 def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, split: int, k_max: int, L0: float,
                         fit_L0: bool, noise_scale: float, selection: list, bar,
-                        dm_score: "_DMScore | None" = None) -> tuple[list, list[float]]:
+                        dm_score: "_DMScore | None" = None) -> tuple[list, list[float], "_Problem"]:
     """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors.
 
     Appends one record per K to ``selection``; stops two steps past the best.
@@ -781,25 +773,16 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
             bar.update(2)
         if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
             break  # two steps past the best: stop
-    return sols, scores
+    return sols, scores, train
 
 
-def _fitted_layers(frac, vel, jk: list[tuple], blocks: int) -> list["FittedLayer"]:
-    """The fitted layers, strongest first, with their block-jackknife 1-σ."""
-    out_layers = []
-    for l in range(len(frac)):
-        spd = float(np.hypot(*vel[l]))
-        ang = _angle(vel[l])
-        out_layers.append(FittedLayer(
-            cn2_fraction=float(frac[l]),
-            speed_ms=spd,
-            direction_deg=ang,
-            cn2_fraction_sigma=_jackknife_sigma([j[1][l] for j in jk], blocks),
-            speed_sigma_ms=_jackknife_sigma([np.hypot(*j[2][l]) for j in jk], blocks),
-            direction_sigma_deg=_jackknife_sigma(
-                (np.asarray([_angle(j[2][l]) for j in jk]) - ang + 180.0) % 360.0 - 180.0, blocks
-            ),
-        ))
+def _fitted_layers(frac, vel, sigmas: list[tuple[float, float, float]]) -> list["FittedLayer"]:
+    """The fitted layers, strongest first, with their 1-σ (:func:`~stgpao.estimation.uncertainty.layer_sigmas`)."""
+    out_layers = [
+        FittedLayer(cn2_fraction=float(frac[l]), speed_ms=float(np.hypot(*vel[l])), direction_deg=_angle(vel[l]),
+                    cn2_fraction_sigma=sigmas[l][0], speed_sigma_ms=sigmas[l][1], direction_sigma_deg=sigmas[l][2])
+        for l in range(len(frac))
+    ]
     out_layers.sort(key=lambda x: -x.cn2_fraction)
     return out_layers
 
@@ -852,15 +835,29 @@ def _fit_settings(fix, layers, max_layers, blocks, lags, T: int, pitch: float, d
     return fix, fit_L0, L0, k_max, blocks, lag_list
 
 
+def _prune(prob: _Problem, vel: NDArray[np.float64], L0: float) -> _Solution:
+    """The amplitudes for ``vel``, with the layers under ``MIN_AUTO_SHARE`` of the Cn² dropped (the rest re-solved)."""
+    a, r, _ = prob.solve(vel, L0)
+    share = np.maximum(a, 0) / max(float(np.maximum(a, 0).sum()), 1e-300)
+    if np.any(share < MIN_AUTO_SHARE) and np.any(share >= MIN_AUTO_SHARE):
+        vel = vel[share >= MIN_AUTO_SHARE]
+        a, r, _ = prob.solve(vel, L0)
+    return _Solution(vel, a, L0, float(np.sum(r**2)))
+
+
+#: With ``layers="auto"``, velocity groups below this share of the Cn² are dropped from the chosen fit.
+MIN_AUTO_SHARE = 0.02
+
+
 def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0,
                    noise_scale, pitch, system, selection, bar):
     """The layers of the fit: K chosen on held-out frames (``layers == "auto"``) or K fixed; returns the solution,
-    the full-data problem and the criterion text.  ``selection`` gains one record per candidate K."""
+    the full-data problem, the criterion text and the frames the velocities and Cn² fractions were fitted on.  ``selection`` gains one record per candidate K."""
     T = slopes.shape[0]
     if layers == "auto":
         split = T // 2
         dm_score = _DMScore(system, slopes) if system is not None else None
-        sols, scores = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
+        sols, scores, train = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
                                            noise_scale, selection, bar, dm_score)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
@@ -872,16 +869,21 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
             what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
                     f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames "
                     f"t..t-{_HELDOUT_PAST - 1}")
-        criterion = f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best (K = {K})"
+        criterion = (f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best "
+                     f"(K = {K}), less layers under {100 * MIN_AUTO_SHARE:g} % of the Cn²")
         full = _Problem(model, measured, counts, min_pairs)
+        start = sols[K - 1]
         if dm_score is not None:
-            # the layers the held-out DM-space error validated (velocities, L0 and Cn² fractions of the fit on the
-            # first half); r0 from all frames below
-            best = sols[K - 1]
+            # the layers the held-out DM-space error validated: velocities, L0 and Cn² fractions of the fit on the
+            # first half (a refit to all frames moved the paper's merged groups and cost the predictor up to 8 %),
+            # less any group under MIN_AUTO_SHARE of the Cn² (a by-product of the greedy search more often than
+            # turbulence; a spurious fast one costs the predictor); r0 and the noise from all frames below
+            best = _prune(train, start.vel, start.L0)
+            velocity_frames = slice(0, split)
         else:
-            vel, L0f = _refine(full, sols[K - 1].vel, sols[K - 1].L0, fit_L0, _FINAL_NFEV)
-            a, r, _ = full.solve(vel, L0f)
-            best = _Solution(vel, a, L0f, float(np.sum(r**2)))
+            vel, L0f = _refine(full, start.vel, start.L0, fit_L0, _FINAL_NFEV)
+            best = _prune(full, vel, L0f)
+            velocity_frames = slice(None)
         if bar is not None:
             bar.update(2 * (k_max - len(scores)))
     else:
@@ -891,7 +893,25 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
         a, r, _ = full.solve(vel, L0f)
         best = _Solution(vel, a, L0f, float(np.sum(r**2)))
         criterion = f"fixed: K = {k_max} layers as requested"
-    return best, full, criterion
+        velocity_frames = slice(None)
+    return best, full, criterion, velocity_frames
+
+
+def _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale, config, valid, use,
+                          r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar) -> tuple[list[Replica], str]:
+    """The jackknife blocks or the bootstrap replicas of the fit (:mod:`stgpao.estimation.uncertainty`)."""
+    if uncertainty == "jackknife":
+        return jackknife(model, emp, crop, best, fit_L0, noise_scale, bar), "jackknife"
+    # the replicas' truth: the fit (its noise floored at 0 where it is not resolved)
+    provisional = FitResult(
+        layers=[FittedLayer(float(f), float(np.hypot(*v)), _angle(v)) for f, v in zip(frac, vel)], r0_m=float(r0),
+        r0_sigma_m=math.nan, L0_m=float(best.L0), L0_sigma_m=math.nan, noise_variance_rad2_per_m2=max(sigma2, 1e-12),
+        noise_sigma_rad2_per_m2=math.nan, frames_used=emp.frames_used, dropouts=emp.dropouts, criterion="",
+        elapsed_s=0.0, dt=float(dt), wavelength_m=float(wavelength), config={k: dict(v) for k, v in config.items()},
+        lags=emp.lags, measured=np.zeros(0), model=np.zeros(0), counts=np.zeros(0),
+    )
+    return bootstrap(model, crop, best, fit_L0, noise_scale, provisional.to_config(), valid, emp.lags, use, replicas,
+                     seed, velocity_frames, bar), "bootstrap"
 
 
 def fit_slopes(
@@ -910,6 +930,9 @@ def fit_slopes(
     max_displacement: int | None = 15,
     refine_prediction: bool = True,
     system=None,
+    uncertainty: str = "jackknife",
+    replicas: int = 10,
+    seed: int = 0,
 ) -> FitResult:
     """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters.
 
@@ -928,6 +951,13 @@ def fit_slopes(
     T = slopes.shape[0]
     pitch = wfs.telescope.pitch
     fix, fit_L0, L0, k_max, blocks, lag_list = _fit_settings(fix, layers, max_layers, blocks, lags, T, pitch, dt)
+    check_choice("uncertainty", uncertainty, UNCERTAINTY_METHODS)
+    if uncertainty == "bootstrap":
+        replicas = check_int("replicas", replicas, 2)
+        seed = check_int("seed", seed, 0)
+        if not config:
+            raise ValueError("uncertainty='bootstrap' simulates replicas of the telemetry: it needs config (the "
+                             "telemetry's telescope, wfs and dm sections)")
     # only lenslets with the sensor's stationary stencil enter the tables (edge lenslets of the lit model
     # have their own); the noise weights of those lenslets convert their σ² to the mean over all slopes
     use = np.ones(wfs.n_lenslets, dtype=bool)
@@ -946,9 +976,10 @@ def fit_slopes(
     counts = crop(emp.counts())
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + blocks, desc="stgpao fit", unit="step") if progress else None
+    n_unc = blocks if uncertainty == "jackknife" else replicas
+    bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + n_unc, desc="stgpao fit", unit="step") if progress else None
     selection: list[dict[str, Any]] = []
-    best, full, criterion = _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop,
+    best, full, criterion, velocity_frames = _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop,
                                            layers, k_max, L0, fit_L0, noise_scale, pitch, system, selection, bar)
     # drop layers the NNLS switched off
     keep = best.a > 0
@@ -967,11 +998,12 @@ def fit_slopes(
     best = _Solution(best.vel, best.a * _r0_scale(measured, turb_full, counts, emp.lags, sigma2 / noise_scale), best.L0,
                      best.cost)
     r0, frac, vel = _summarise(best)
-    jk = _jackknife(model, emp, crop, best, fit_L0, noise_scale, blocks, bar)
+    reps, method = _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale,
+                                         config, ok, use, r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar)
     if bar is not None:
         bar.close()
-    out_layers = _fitted_layers(frac, vel, jk, blocks)
-    noise_sigma = _jackknife_sigma([j[4] for j in jk], blocks)
+    out_layers = _fitted_layers(frac, vel, layer_sigmas(frac, vel, reps, method))
+    noise_sigma = spread([r.noise_variance for r in reps], method)
     noise_note = "estimated"
     if sigma2 <= noise_sigma:
         # not resolved: the white noise is below what these frames can separate from the turbulence's own
@@ -982,9 +1014,9 @@ def fit_slopes(
     return FitResult(
         layers=out_layers,
         r0_m=float(r0),
-        r0_sigma_m=_jackknife_sigma([j[0] for j in jk], blocks),
+        r0_sigma_m=spread([r.r0_m for r in reps], method),
         L0_m=float(best.L0),
-        L0_sigma_m=_jackknife_sigma([j[3] for j in jk], blocks) if fit_L0 else math.nan,
+        L0_sigma_m=spread([r.L0_m for r in reps], method) if fit_L0 else math.nan,
         noise_variance_rad2_per_m2=sigma2,
         noise_sigma_rad2_per_m2=noise_sigma,
         noise_note=noise_note,
@@ -1001,6 +1033,7 @@ def fit_slopes(
         counts=counts,
         selection=selection,
         noise_per_slope=_noise_per_slope(slopes, sigma2) if per_slope_noise else None,
+        uncertainty=method,
     )
 
 
@@ -1016,6 +1049,9 @@ def fit_telemetry(
     per_slope_noise: bool = False,
     progress: bool = True,
     max_displacement: int | None = 15,
+    uncertainty: str = "jackknife",
+    replicas: int = 10,
+    seed: int = 0,
 ) -> FitResult:
     """Estimate r0, L0, the slope noise and frozen-flow layers from WFS telemetry.
 
@@ -1051,10 +1087,19 @@ def fit_telemetry(
         Fit the tables out to this lenslet displacement (default 15; ``None``:
         all). Larger displacements hold few pairs and little of the wind; the
         cost of the model tables goes as its square.
+    uncertainty : "jackknife" or "bootstrap"
+        How the 1-σ are found (:mod:`stgpao.estimation.uncertainty`): the
+        block jackknife (default; fast, a lower bound: the blocks share the
+        slow layers' large-scale modes) or a parametric bootstrap of
+        ``replicas`` telemetry records simulated from the fit (the whole
+        sampling error; one simulation and one table fit per replica).
+    replicas, seed : int
+        Bootstrap replicas (>= 2) and the seed of their simulations.
 
     Returns
     -------
     FitResult
+        The estimates do not depend on ``uncertainty``; ``FitResult.uncertainty`` records the method.
     """
     from ..telemetry import Telemetry, pseudo_open_loop_slopes, system_from_telemetry
 
@@ -1071,5 +1116,5 @@ def fit_telemetry(
     return fit_slopes(
         slopes, system.wfs(), tel.dt, layers=layers, fix=fix, lags=lags, blocks=blocks, max_layers=max_layers,
         wavelength=wavelength, per_slope_noise=per_slope_noise, config=tel.config, progress=progress,
-        max_displacement=max_displacement, system=system,
+        max_displacement=max_displacement, system=system, uncertainty=uncertainty, replicas=replicas, seed=seed,
     )

@@ -160,7 +160,8 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
 
 def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
             frames: slice | None = None, progress: bool = True, per_slope_noise: bool = False,
-            overwrite: bool = False, command: str = "stgpao fit") -> FitResult:
+            overwrite: bool = False, command: str = "stgpao fit", uncertainty: str = "jackknife",
+            replicas: int = 10, seed: int = 0) -> FitResult:
     """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
 
     The folder is owned by this run (:func:`stgpao.files.run_folder`: a manifest
@@ -171,9 +172,11 @@ def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix
     from ..telemetry import read_telemetry
 
     tel = read_telemetry(path)
-    res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, progress=progress, per_slope_noise=per_slope_noise)
+    res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, progress=progress, per_slope_noise=per_slope_noise,
+                        uncertainty=uncertainty, replicas=replicas, seed=seed)
     record = {"telemetry": str(path), "layers": layers, "fix": fix or {}, "frames": str(frames),
-              "per_slope_noise": per_slope_noise}
+              "per_slope_noise": per_slope_noise, "uncertainty": uncertainty,
+              **({"replicas": replicas, "seed": seed} if uncertainty == "bootstrap" else {})}
     with run_folder(out, record, overwrite=overwrite, command=command):
         write_fit(res, out, truth=tel.truth)
     return res

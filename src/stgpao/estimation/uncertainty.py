@@ -1,0 +1,165 @@
+"""Uncertainties of the telemetry fit: block jackknife and parametric bootstrap.
+
+Both repeat the last stage of the fit — the table fit of the velocities and
+amplitudes started from the chosen layers, the noise from the temporal
+structure function, r0 from the zero-lag structure function — on other
+tables, and report the spread of the estimates as 1-σ:
+
+* **jackknife** (``uncertainty="jackknife"``): the tables of the telemetry
+  with one of ``B`` contiguous time blocks left out;
+  ``σ = sqrt((B − 1)/B Σ_b (θ_b − θ̄)²)``.  Cheap (``B`` refits, no
+  simulation), but the blocks of a few seconds of frozen flow share the
+  large-scale modes of the slow layers, so it sees only part of the sampling
+  error: a lower bound.
+* **bootstrap** (``uncertainty="bootstrap"``, parametric): ``n`` replicas
+  of the telemetry simulated from the fitted atmosphere and noise (the same
+  sensor, frame count and dropout frames; exact translating screens, a seed
+  per replica from ``seed``), each fitted the same way;
+  ``σ`` = the replicas' standard deviation.  It holds the whole sampling
+  error of a record of that length (the realisation of every layer's
+  screen), at one simulation and one table fit per replica.  Conditional on
+  the fitted number of layers: velocity groups the fit has merged are not
+  split in the replicas.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .empirical import EmpiricalTables, empirical_tables
+from .model import LayerTables
+
+__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "layer_sigmas"]
+
+#: The uncertainty methods of :func:`stgpao.fit_telemetry`.
+UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
+
+
+class Replica(NamedTuple):
+    """The estimates of one jackknife block or bootstrap replica."""
+
+    r0_m: float
+    fractions: NDArray[np.float64]
+    velocities: NDArray[np.float64]
+    L0_m: float
+    noise_variance: float
+
+
+def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
+                 lags: NDArray[np.int64], start: Any, fit_L0: bool, noise_scale: float,
+                 velocity_tables: "tuple[NDArray[np.float64], NDArray[np.float64]] | None" = None) -> Replica:
+    """The last stage of the fit on other tables, started from the solution ``start`` (velocities, L0).
+
+    ``measured`` / ``counts`` are cropped tables ``(L, 4, 2D+1, 2D+1)`` / ``(L, 2D+1, 2D+1)`` at ``lags``: the
+    noise and r0 come from them, and the velocities and amplitudes too unless ``velocity_tables`` (measured,
+    counts) gives the tables of the frames the fit took them from (the first half, with ``layers="auto"``).
+    ``noise_scale`` converts the noise of the tabulated lenslets to the mean over all slopes.
+    """
+    from .fit import _GREEDY_NFEV, _noise, _Problem, _r0_scale, _refine
+
+    vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
+    prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
+    vel, L0 = _refine(prob, start.vel, start.L0, fit_L0, _GREEDY_NFEV)
+    a, _, _ = prob.solve(vel, L0)
+    turb = sum(ak * model.tables(v, L0) for v, ak in zip(vel, a))
+    noise = noise_scale * _noise(measured, turb, lags)
+    a = a * _r0_scale(measured, turb, counts, lags, noise / noise_scale)
+    tot = float(np.maximum(a, 0).sum())
+    if tot <= 0:
+        return Replica(math.nan, a * math.nan, vel, L0, noise)
+    return Replica(tot ** (-3 / 5), a / tot, vel, L0, noise)
+
+
+def jackknife(model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0: bool, noise_scale: float,
+              bar=None) -> list[Replica]:
+    """Leave-one-block-out refits of :func:`refit_tables`, one per time block of ``emp``."""
+    out = []
+    for b in range(emp.n_blocks):
+        sel = np.ones(emp.n_blocks, dtype=bool)
+        sel[b] = False
+        out.append(refit_tables(model, crop(emp.tables(sel)), crop(emp.counts(sel)), emp.lags, start, fit_L0, noise_scale))
+        if bar is not None:
+            bar.update(1)
+    return out
+
+
+def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: float, config: dict[str, Any],
+              valid: NDArray[np.bool_], lags: NDArray[np.int64], use: NDArray[np.bool_], replicas: int, seed: int,
+              velocity_frames: slice = slice(None), bar=None) -> list[Replica]:
+    """Parametric-bootstrap refits: telemetry simulated from the fitted configuration ``config``.
+
+    Parameters
+    ----------
+    config : dict
+        The validated configuration of the fit (:meth:`FitResult.to_config`): the telemetry's sensor and DM, the
+        fitted atmosphere, and the S/N of the fitted noise.
+    valid : ndarray of bool, (T,)
+        The telemetry's valid frames; the replicas have the same frames and dropouts.
+    lags, use :
+        The fit's frame lags and the lenslets its tables use.
+    replicas, seed :
+        Number of replicas (>= 2) and the seed of their simulations (replica ``i`` uses the ``i``-th child of
+        ``numpy.random.SeedSequence(seed)``).
+    velocity_frames : slice
+        The frames the fit took the velocities and Cn² fractions from; the replicas do the same.
+    """
+    from ..telemetry import simulate_telemetry, system_from_telemetry  # telemetry builds on estimation: import here
+
+    out = []
+    children = np.random.SeedSequence(seed).spawn(replicas)
+    T = int(valid.size)
+    whole = velocity_frames == slice(None)
+    for child in children:
+        tel = simulate_telemetry(config, T, seed=int(child.generate_state(1)[0]), progress=False)
+        slopes = tel.slopes.copy()
+        slopes[~valid] = np.nan
+        telescope = system_from_telemetry(tel).wfs().telescope
+        emp = empirical_tables(slopes, telescope, lags, tel.dt, blocks=1, use=use)
+        vt = None
+        if not whole:
+            part = empirical_tables(slopes[velocity_frames], telescope, lags, tel.dt, blocks=1, use=use)
+            vt = (crop(part.tables()), crop(part.counts()))
+        out.append(refit_tables(model, crop(emp.tables()), crop(emp.counts()), emp.lags, start, fit_L0, noise_scale, vt))
+        if bar is not None:
+            bar.update(1)
+    return out
+
+
+def _angle(v: NDArray[np.float64]) -> float:
+    return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
+
+
+def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
+           circular: bool = False) -> float:
+    """1-σ of jackknife or bootstrap values.
+
+    ``jackknife``: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``; ``bootstrap``: the sample standard deviation.  With
+    ``circular`` (degrees) the values are first unwrapped to within ±180° of ``centre``.
+    """
+    v = np.asarray(values, dtype=float)
+    if circular:
+        v = (v - float(centre) + 180.0) % 360.0 - 180.0
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return math.nan
+    if method == "jackknife":
+        return float(math.sqrt((v.size - 1) / v.size * np.sum((v - v.mean()) ** 2)))
+    return float(np.std(v, ddof=1))
+
+
+def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica],
+                 method: str) -> list[tuple[float, float, float]]:
+    """Per fitted layer ``(σ Cn² fraction, σ speed m/s, σ direction deg)``."""
+    out = []
+    for l in range(len(fractions)):
+        ang = _angle(velocities[l])
+        out.append((
+            spread([r.fractions[l] for r in reps], method),
+            spread([np.hypot(*r.velocities[l]) for r in reps], method),
+            spread([_angle(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
+        ))
+    return out

@@ -1,0 +1,76 @@
+"""Uncertainties of the telemetry fit (stgpao.estimation.uncertainty): jackknife formula, bootstrap replicas."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from stgpao.cli import main
+from stgpao.config import validate_config
+from stgpao.estimation import fit_telemetry
+from stgpao.estimation.fit import fit_slopes
+from stgpao.estimation.uncertainty import spread
+from stgpao.telemetry import simulate_telemetry, system_from_telemetry, write_telemetry
+
+
+@pytest.fixture(scope="module")
+def small():
+    """400 frames of an 8x8 system, one 10 m/s layer towards 40 deg, S/N 10."""
+    cfg = validate_config({
+        "telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"snr": 10.0},
+        "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
+    })
+    return cfg, simulate_telemetry(cfg, 400, seed=7, progress=False)
+
+
+def test_jackknife_spread_of_leave_one_out_means_is_the_standard_error():
+    """For the mean, the delete-one jackknife variance is exactly s² / n (s the sample standard deviation)."""
+    x = np.random.default_rng(1).normal(3.0, 2.0, 9)
+    loo = [(x.sum() - xi) / (x.size - 1) for xi in x]
+    assert spread(loo, "jackknife") == pytest.approx(np.std(x, ddof=1) / math.sqrt(x.size), rel=1e-12)
+    assert spread(x, "bootstrap") == pytest.approx(np.std(x, ddof=1), rel=1e-12)
+
+
+def test_spread_of_directions_unwraps_around_the_estimate():
+    a = spread([359.0, 1.0, 0.5, 358.0], "bootstrap", centre=0.0, circular=True)
+    assert a == pytest.approx(np.std([-1.0, 1.0, 0.5, -2.0], ddof=1), rel=1e-12)
+    assert a < 2.0  # not the ~200 deg of the raw numbers
+    assert math.isnan(spread([1.0], "bootstrap"))
+
+
+def test_bootstrap_replicas_are_seeded_and_the_cli_passes_them_through(small, tmp_path, capsys):
+    cfg, tel = small
+    a = fit_telemetry(tel, layers=1, uncertainty="bootstrap", replicas=3, seed=5, progress=False)
+    (la,) = a.layers
+    assert a.uncertainty == "bootstrap" and a.to_json_dict()["uncertainty"] == "bootstrap"
+    assert 0 < la.speed_sigma_ms < 2.0 and 0 < la.direction_sigma_deg < 20.0 and 0 < a.r0_sigma_m < 0.05
+    # the estimates are the fit's, whatever the uncertainty method
+    j = fit_telemetry(tel, layers=1, progress=False)
+    assert j.uncertainty == "jackknife"
+    assert la.speed_ms == j.layers[0].speed_ms and a.r0_m == j.r0_m and a.noise_variance == j.noise_variance
+    assert la.speed_sigma_ms != j.layers[0].speed_sigma_ms
+    # the CLI passes method, replicas and seed through: the same seed gives the same replicas
+    path = write_telemetry(tmp_path / "tel.h5", tel)
+    rc = main(["fit", str(path), "--out", str(tmp_path / "fit"), "--layers", "1", "--uncertainty", "bootstrap",
+               "--replicas", "3", "--seed", "5", "--no-progress"])
+    assert rc == 0
+    rec = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert rec["uncertainty"] == "bootstrap"
+    assert rec["layers"][0]["speed_sigma_ms"] == la.speed_sigma_ms and rec["r0_sigma_m"] == a.r0_sigma_m
+    assert main(["fit", str(path), "--out", str(tmp_path / "fit1"), "--uncertainty", "bootstrap", "--replicas", "1"]) == 2
+    assert not (tmp_path / "fit1").exists()
+    capsys.readouterr()
+
+
+def test_uncertainty_settings_are_checked(small):
+    cfg, tel = small
+    with pytest.raises(ValueError, match="uncertainty"):
+        fit_telemetry(tel, layers=1, uncertainty="bayes", progress=False)
+    with pytest.raises(ValueError, match="replicas"):
+        fit_telemetry(tel, layers=1, uncertainty="bootstrap", replicas=1, progress=False)
+    wfs = system_from_telemetry(tel).wfs()
+    with pytest.raises(ValueError, match="config"):
+        fit_slopes(tel.slopes, wfs, tel.dt, layers=1, uncertainty="bootstrap", progress=False)
