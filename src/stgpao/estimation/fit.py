@@ -434,24 +434,13 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
 _SPLIT_FACTORS = ((0.55, 1.3), (0.8, 1.6), (0.3, 1.1))
 
 
-#: A neighbour of a fitted layer: (speed factor, turn in degrees). A group that holds a strong layer and a
-#: weaker one close to it in velocity (the paper's 8.5 m/s layer and its three 6.6 m/s layers 10-20 deg away)
-#: is separated by adding the weaker one next to the group, which neither a residual peak (hidden in the strong
-#: layer's) nor a split along the direction proposes.
-_NEIGHBOURS = ((0.8, 15.0), (0.8, -15.0), (1.25, 15.0), (1.25, -15.0))
-
-
 def _split_trials(vel: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-    """Trial velocity sets: one fitted layer replaced by two along its direction (``_SPLIT_FACTORS``), or a
-    neighbour added next to it (``_NEIGHBOURS``)."""
+    """Trial velocity sets with one fitted layer replaced by two along its direction (``_SPLIT_FACTORS``)."""
     out = []
     for j in range(len(vel)):
         rest = np.delete(vel, j, axis=0)
         for lo, hi in _SPLIT_FACTORS:
             out.append(np.vstack([rest, lo * vel[j], hi * vel[j]]))
-        for f, turn in _NEIGHBOURS:
-            c, s_ = math.cos(math.radians(turn)), math.sin(math.radians(turn))
-            out.append(np.vstack([vel, f * np.array([c * vel[j, 0] - s_ * vel[j, 1], s_ * vel[j, 0] + c * vel[j, 1]])]))
     return out
 
 
