@@ -31,14 +31,22 @@ def test_jackknife_spread_of_leave_one_out_means_is_the_standard_error():
     x = np.random.default_rng(1).normal(3.0, 2.0, 9)
     loo = [(x.sum() - xi) / (x.size - 1) for xi in x]
     assert spread(loo, "jackknife") == pytest.approx(np.std(x, ddof=1) / math.sqrt(x.size), rel=1e-12)
-    assert spread(x, "bootstrap") == pytest.approx(np.std(x, ddof=1), rel=1e-12)
+
+
+
+def test_bootstrap_spread_is_a_normal_sigma_that_one_outlier_does_not_inflate():
+    x = np.random.default_rng(2).normal(0.0, 2.0, 4000)
+    assert spread(x, "bootstrap") == pytest.approx(2.0, rel=0.05)
+    y = np.array([0.1, -0.3, 0.2, 0.0, -0.1, 0.25, -0.2, 0.05, 0.15, 40.0])  # one replica wandered off
+    assert spread(y, "bootstrap") < 0.5 < np.std(y, ddof=1)
 
 
 def test_spread_of_directions_unwraps_around_the_estimate():
-    a = spread([359.0, 1.0, 0.5, 358.0], "bootstrap", centre=0.0, circular=True)
-    assert a == pytest.approx(np.std([-1.0, 1.0, 0.5, -2.0], ddof=1), rel=1e-12)
-    assert a < 2.0  # not the ~200 deg of the raw numbers
+    a = spread([359.0, 1.0, 0.5, 358.0], "jackknife", centre=0.0, circular=True)
+    assert a == pytest.approx(spread([-1.0, 1.0, 0.5, -2.0], "jackknife"), rel=1e-12)
+    assert a < 3.0  # not the ~200 deg of the raw numbers
     assert math.isnan(spread([1.0], "bootstrap"))
+    assert spread([359.0, 1.0, 0.5, 358.0], "bootstrap", centre=0.0, circular=True) < 3.0
 
 
 def test_bootstrap_replicas_are_seeded_and_the_cli_passes_them_through(small, tmp_path, capsys):

@@ -15,7 +15,7 @@ tables, and report the spread of the estimates as 1-σ:
   of the telemetry simulated from the fitted atmosphere and noise (the same
   sensor, frame count and dropout frames; exact translating screens, a seed
   per replica from ``seed``), each fitted the same way;
-  ``σ`` = the replicas' standard deviation.  It holds the whole sampling
+  ``σ`` = half the replicas' central 68 % range.  It holds the whole sampling
   error of a record of that length (the realisation of every layer's
   screen), at one simulation and one table fit per replica.  Conditional on
   the fitted number of layers: velocity groups the fit has merged are not
@@ -137,7 +137,9 @@ def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: flo
            circular: bool = False) -> float:
     """1-σ of jackknife or bootstrap values.
 
-    ``jackknife``: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``; ``bootstrap``: the sample standard deviation.  With
+    ``jackknife``: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``; ``bootstrap``: half the central 68 % range of the
+    replicas (linear interpolation between order statistics), the standard deviation of a normal spread that
+    one wandering replica does not inflate.  With
     ``circular`` (degrees) the values are first unwrapped to within ±180° of ``centre``.
     """
     v = np.asarray(values, dtype=float)
@@ -148,7 +150,10 @@ def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: flo
         return math.nan
     if method == "jackknife":
         return float(math.sqrt((v.size - 1) / v.size * np.sum((v - v.mean()) ** 2)))
-    return float(np.std(v, ddof=1))
+    # half the central 68 % range: the standard deviation of a normal spread, but not swayed by a replica
+    # whose refit let one of two close velocity groups wander off to the other
+    q16, q84 = np.percentile(v, [15.865525393145708, 84.13447460685429])
+    return float(0.5 * (q84 - q16))
 
 
 def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica],
