@@ -841,13 +841,14 @@ MIN_AUTO_SHARE = 0.02
 def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0,
                    noise_scale, pitch, system, selection, bar):
     """The layers of the fit: K chosen on held-out frames (``layers == "auto"``) or K fixed; returns the solution,
-    the full-data problem, the criterion text and the frames the velocities and Cn² fractions were fitted on.  ``selection`` gains one record per candidate K."""
+    the full-data problem, the criterion text and the frames the velocities and Cn² fractions were fitted on.
+    ``selection`` gains one record per candidate K."""
     T = slopes.shape[0]
     if layers == "auto":
         split = T // 2
         dm_score = _DMScore(system, slopes) if system is not None else None
         sols, scores, train = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
-                                           noise_scale, selection, bar, dm_score)
+                                                  noise_scale, selection, bar, dm_score)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
         if dm_score is not None:
@@ -968,8 +969,9 @@ def fit_slopes(
     n_unc = blocks if uncertainty == "jackknife" else replicas
     bar = tqdm(total=(k_max if layers != "auto" else 2 * k_max) + n_unc, desc="stgpao fit", unit="step") if progress else None
     selection: list[dict[str, Any]] = []
-    best, full, criterion, velocity_frames = _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop,
-                                           layers, k_max, L0, fit_L0, noise_scale, pitch, system, selection, bar)
+    best, full, criterion, velocity_frames = _choose_layers(
+        model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0, noise_scale,
+        pitch, system, selection, bar)
     # drop layers the NNLS switched off
     keep = best.a > 0
     if not keep.any():
