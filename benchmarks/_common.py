@@ -90,12 +90,21 @@ class Phase:
         }
 
 
-def git_commit() -> dict[str, Any]:
-    """``git rev-parse HEAD`` of the checkout and whether the tree has local changes.
+_COMMIT_AT_START: dict[str, Any] | None = None
 
-    Changes under ``benchmarks/results/`` (where the committed results are
-    written) do not count: they are the output, not the code that ran.
+
+def git_commit() -> dict[str, Any]:
+    """``git rev-parse HEAD`` of the checkout when the run started, and whether the tree had local changes then.
+
+    Read once, at the first call (:func:`header`), so that commits made while a
+    long run goes on do not relabel its results.  Changes under
+    ``benchmarks/results/`` (where the committed results are written) do not
+    count: they are the output, not the code that ran.
     """
+    global _COMMIT_AT_START
+    if _COMMIT_AT_START is not None:
+        return _COMMIT_AT_START
+
     def run(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=20).stdout.strip()
@@ -104,7 +113,8 @@ def git_commit() -> dict[str, Any]:
 
     head = run("rev-parse", "HEAD")
     dirty = bool(run("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)benchmarks/results"))
-    return {"sha": head or None, "dirty": dirty}
+    _COMMIT_AT_START = {"sha": head or None, "dirty": dirty}
+    return _COMMIT_AT_START
 
 
 def machine_info() -> dict[str, Any]:
@@ -220,5 +230,6 @@ def fit_power_law(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]
 
 
 def header(name: str) -> None:
-    """Print a one-line banner with the load average."""
+    """Print a one-line banner with the load average, and note the commit the run starts from (:func:`git_commit`)."""
+    git_commit()
     print(f"== {name} · load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} · {os.cpu_count()} cores", flush=True)
