@@ -107,17 +107,17 @@ def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: f
     velocity_frames : slice
         The frames the fit took the velocities and Cn² fractions from; the replicas do the same.
     """
-    from ..telemetry import simulate_telemetry, system_from_telemetry  # telemetry builds on estimation: import here
+    from ..telemetry import simulate_telemetry  # telemetry builds on estimation: import here
 
     out = []
     children = np.random.SeedSequence(seed).spawn(replicas)
     T = int(valid.size)
     whole = velocity_frames == slice(None)
+    telescope = model.wfs.telescope
     for child in children:
         tel = simulate_telemetry(config, T, seed=int(child.generate_state(1)[0]), progress=False)
         slopes = tel.slopes.copy()
         slopes[~valid] = np.nan
-        telescope = system_from_telemetry(tel).wfs().telescope
         emp = empirical_tables(slopes, telescope, lags, tel.dt, blocks=1, use=use)
         vt = None
         if not whole:
