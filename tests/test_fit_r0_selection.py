@@ -91,3 +91,36 @@ def test_dm_score_prefers_the_true_layers(two_layers):
     e_true = score.error(true, nv, 400, 800)
     e_wrong = score.error(wrong, nv, 400, 800)
     assert np.isfinite(e_true) and e_true < 0.8 * e_wrong
+
+
+def test_dm_score_is_proper_against_spurious_layers():
+    """One frozen layer on the paper's 16x16 system (1000 frames, S/N 100): the DM-space score ranks the true
+    layer above a fit with two spurious small layers (which the table fit produced on this record), as the
+    error against the true DM coefficients does.  Scoring the FF-GP's DM-coefficient prediction against the
+    least-squares reconstruction of the frame's slopes instead ranked the spurious fit 18 % better (the
+    reconstruction's aliasing is frozen flow too); the conditional-mean slope prediction reconstructed alike
+    cannot be beaten by a wrong model in expectation."""
+    from stgpao.experiments.evaluate import evaluate_predictors
+
+    cfg = validate_config({"wfs": {"snr": 100.0},
+                           "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.5, "direction": 80.2}]}})
+    tel = simulate_telemetry(cfg, 1000, seed=101, progress=False)
+    system = system_from_telemetry(tel)
+    score = _DMScore(system, tel.slopes)
+    r0 = 0.15
+    true = _Solution(np.array([_velocity(8.5, 80.2)]), np.array([1.0]) * r0 ** (-5 / 3), 20.0, 0.0)
+    fr = np.array([0.89, 0.055, 0.055])
+    spurious = _Solution(np.array([_velocity(8.47, 80.3), _velocity(6.22, 356.1), _velocity(45.1, 305.9)]),
+                         fr * r0 ** (-5 / 3), 20.0, 0.0)
+    nv = tel.truth["noise_variance"]
+    e_true, e_spur = score.error(true, nv, 500, 1000), score.error(spurious, nv, 500, 1000)
+    assert e_true < 0.9 * e_spur
+    # the ranking of the error against the true DM coefficients (the acceptance's measure)
+    ms_true = evaluate_predictors(system_from_telemetry(tel, atmosphere=tel.truth["atmosphere"], snr=100.0),
+                                  tel.slopes, tel.truth_dm, ["ff"], (0, 1, 2, 3, 4), 2, 500, 1000, progress=False)
+    atm = {"preset": "none", "r0": r0, "layers": [{"cn2": float(f), "speed": float(np.hypot(*v)),
+                                                    "direction": float(np.degrees(np.arctan2(v[1], v[0])))}
+                                                   for f, v in zip(fr, spurious.vel)]}
+    ms_spur = evaluate_predictors(system_from_telemetry(tel, atmosphere=atm, snr=100.0), tel.slopes, tel.truth_dm,
+                                  ["ff"], (0, 1, 2, 3, 4), 2, 500, 1000, progress=False)
+    assert ms_true["ff"]["measured_rad2"] < ms_spur["ff"]["measured_rad2"]

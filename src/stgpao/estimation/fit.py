@@ -495,11 +495,11 @@ _HELDOUT_PAST = 2
 
 
 def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float) -> NDArray[np.float64]:
+                       start: int, dt: float, past: int = 2, delay: int = 2) -> NDArray[np.float64]:
     """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
 
-    The prediction is ``E[s(t + 2) | s(t), s(t − 1)]`` under the fitted frozen-flow layers and noise; frames whose
-    window holds a dropout are skipped.
+    The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
+    noise; frames whose window holds a dropout are skipped.
     """
     from scipy.linalg import cho_factor, cho_solve
 
@@ -510,7 +510,7 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     keep = frac > 0
     kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
     tabs = CovarianceTables(wfs, kern)
-    times = np.array([_HELDOUT_DELAY] + [-l for l in range(_HELDOUT_PAST)], dtype=float) * dt
+    times = np.array([delay] + [-l for l in range(past)], dtype=float) * dt
     # the selection predictor never assumes S/N > 100: a noise estimate near zero (unresolved at high S/N) would
     # make it interpolate the noise
     C = tabs.data_covariance(times, max(noise_variance, _HELDOUT_MIN_NOISE * tabs.slope_variance()), lower_only=False)
@@ -519,19 +519,19 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
     ok = ~np.isnan(slopes).any(axis=1)
     T = slopes.shape[0]
-    t = np.arange(max(start, _HELDOUT_PAST - 1), T - _HELDOUT_DELAY)
-    good = ok[t + _HELDOUT_DELAY] & np.all([ok[t - l] for l in range(_HELDOUT_PAST)], axis=0)
+    t = np.arange(max(start, past - 1), T - delay)
+    good = ok[t + delay] & np.all([ok[t - l] for l in range(past)], axis=0)
     t = t[good]
     if t.size == 0:
         return np.zeros((0, n))
-    W = np.concatenate([slopes[t - l] for l in range(_HELDOUT_PAST)], axis=1)
-    return slopes[t + _HELDOUT_DELAY] - W @ R.T
+    W = np.concatenate([slopes[t - l] for l in range(past)], axis=1)
+    return slopes[t + delay] - W @ R.T
 
 
 def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
                    split: int, dt: float) -> float:
     """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
-    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
+    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt, _HELDOUT_PAST, _HELDOUT_DELAY)
     return float(np.mean(err**2)) if err.size else math.inf
 
 
@@ -543,12 +543,16 @@ _DM_DELAY = 2
 class _DMScore:
     """Held-out DM-space prediction error of the FF-GP built from a fit: what the fit is for.
 
-    The FF-GP (past frames :data:`_DM_LAGS`, delay :data:`_DM_DELAY`, the system's DM) of a candidate fit
-    predicts the DM coefficients of frame ``k + d``; the reference is the least-squares reconstruction of
-    that frame's own slopes (:func:`stgpao.telemetry.simulate.integrator_reconstructor` of the interaction
-    matrix), which telemetry without a truth has.  The mean squared piston-free DM surface of the difference
-    (rad²) adds to the FF-GP's true error the reconstruction's own error, the same for every candidate (its
-    noise is independent of the past frames).  In slope space the error is dominated by the slope content
+    A candidate fit's FF-GP predicts the slopes of frame ``k + d`` from frames ``k, …, k − p + 1``
+    (:data:`_DM_LAGS`, delay :data:`_DM_DELAY`: the configuration default) as their conditional mean under
+    the fitted layers and noise; the score is the mean squared piston-free DM surface of the least-squares
+    reconstruction (:func:`stgpao.telemetry.simulate.integrator_reconstructor` of the interaction matrix) of
+    the prediction error.  The target — the reconstruction of frame ``k + d``'s own slopes — is predicted by
+    its conditional mean, so the true atmosphere and noise minimise the expected score: a proper criterion
+    in the space the DM represents.  (Comparing the FF-GP's *DM-coefficient* prediction with that
+    reconstruction is not: the reconstruction's aliasing of the unrepresented slope content is frozen flow
+    too, and spurious layers that help predict it scored up to 18 % better than the truth while doubling
+    the error against the true coefficients.)  In slope space the error is dominated by the slope content
     the DM does not represent, which hides the differences between candidate fits.
     """
 
@@ -557,38 +561,21 @@ class _DMScore:
         from ..telemetry.simulate import integrator_reconstructor
 
         self.system = system
-        self.ok = ~np.isnan(slopes).any(axis=1)
-        self.slopes = np.where(self.ok[:, None], slopes, 0.0)
-        R = integrator_reconstructor(interaction_matrix(system))
-        self.ref = self.slopes @ R.T
+        self.slopes = np.asarray(slopes, dtype=float)
+        self.R = integrator_reconstructor(interaction_matrix(system))
         dm_ls = system.dm_least_squares()
         n_act = system.dm.n_actuators
         Hs = dm_ls.surface(np.eye(n_act))  # (n_act, n_nodes): the piston-free surface of each actuator
         w, U = np.linalg.eigh(Hs @ Hs.T / Hs.shape[1])
         self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
+        self.wfs = system.wfs()
 
     def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> NDArray[np.float64]:
-        """Metric-weighted coefficient errors ``(frames, n_act)`` on the frames ``k + d`` in ``[start, stop)``."""
-        from ..endtoend.open_loop import stack_history
-        from ..experiments.evaluate import evaluable_frames
-        from ..kernels import FrozenFlowKernel
-        from ..posterior import Predictor
-
-        r0, frac, vel = _summarise(sol)
-        keep = frac > 0
-        kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
-        wfs = self.system.wfs()
-        pr = Predictor(wfs, kern, lags=_DM_LAGS, delay=_DM_DELAY, dt=self.system.atmosphere.dt,
-                       noise_variance=1.0, dm=self.system.dm, dm_ls=self.system.dm_least_squares())
-        floor = _HELDOUT_MIN_NOISE * pr.tables.slope_variance()
-        pr = Predictor(wfs, kern, lags=_DM_LAGS, delay=_DM_DELAY, dt=self.system.atmosphere.dt,
-                       noise_variance=max(noise_variance, floor), dm=self.system.dm, dm_ls=self.system.dm_least_squares(),
-                       tables=pr.tables)
-        frames = evaluable_frames(self.ok, _DM_LAGS, _DM_DELAY, start, stop)
-        if frames.size == 0:
-            return np.zeros((0, self.metric.shape[1]))
-        est = stack_history(self.slopes, _DM_LAGS, frames) @ pr.reconstructor_dm().T
-        return (self.ref[frames + _DM_DELAY] - est) @ self.metric
+        """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` whose past frames and
+        target lie in ``[start, stop)`` (as :func:`stgpao.experiments.evaluate.evaluable_frames`)."""
+        e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + max(_DM_LAGS),
+                               self.system.atmosphere.dt, len(_DM_LAGS), _DM_DELAY)
+        return (e @ self.R.T) @ self.metric
 
     def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> float:
         """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)``."""
@@ -631,7 +618,8 @@ def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise
         a, _, _ = prob.solve(v, sol.L0)
         if not np.any(a > 0):
             return np.full(slopes.shape[1], 1e6)
-        err = _prediction_errors(wfs, _Solution(v, a, sol.L0, 0.0), noise_variance, slopes[part], start, dt)
+        err = _prediction_errors(wfs, _Solution(v, a, sol.L0, 0.0), noise_variance, slopes[part], start, dt,
+                                 _HELDOUT_PAST, _HELDOUT_DELAY)
         return err.ravel() / math.sqrt(max(err.size, 1))
 
     x0 = np.clip(sol.vel[free].ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED)
