@@ -841,8 +841,8 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
         if dm_score is not None:
             what = (f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) "
-                    f"minimising the mean squared DM surface of the FF-GP prediction of frame t+{_DM_DELAY} from frames "
-                    f"t..t-{len(_DM_LAGS) - 1} against the least-squares reconstruction of frame t+{_DM_DELAY}")
+                    f"minimising the mean squared DM surface of the least-squares reconstruction of the error of the FF-GP "
+                    f"slope prediction of frame t+{_DM_DELAY} from frames t..t-{len(_DM_LAGS) - 1}")
         else:
             what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{len(scores)}) minimising "
                     f"the mean squared error of the FF-GP prediction of frame t+{_HELDOUT_DELAY} from frames "
