@@ -27,11 +27,12 @@ Method (see ``docs/telemetry-fit.md``):
    direction (a merged slower + faster group).
 5. ``layers="auto"``: the greedy sequence is fitted on the first half of the
    frames; for each ``K`` the FF-GP built from that fit (p = 5, delay 2, the
-   telemetry's DM) predicts the DM coefficients of each frame of the second
-   half, against the least-squares reconstruction of that frame's own slopes
-   (:class:`_DMScore`: what the fit is for, measured where the DM acts; in
-   slope space the slope content the DM does not represent hides the
-   differences).  ``K`` is the smallest within 0.1 % of the smallest error,
+   telemetry's DM) predicts the slopes of each frame of the second half (its
+   conditional mean), scored by the least-squares reconstruction of the
+   prediction error on the DM (:class:`_DMScore`: what the fit is for,
+   measured where the DM acts, and proper: the truth minimises its expected
+   value; in slope space the slope content the DM does not represent hides
+   the differences).  ``K`` is the smallest within 0.1 % of the smallest error,
    and its layers (velocities, Cn² fractions) are the ones kept, less any
    under ``MIN_AUTO_SHARE`` of the Cn².  Without the
    system (:func:`fit_slopes` called with ``system=None``) the criterion is
