@@ -496,7 +496,7 @@ _HELDOUT_PAST = 2
 
 
 def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float, past: int = 2, delay: int = 2) -> NDArray[np.float64]:
+                       start: int, dt: float, past: int = _HELDOUT_PAST, delay: int = _HELDOUT_DELAY) -> NDArray[np.float64]:
     """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
 
     The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
@@ -532,7 +532,7 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
 def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
                    split: int, dt: float) -> float:
     """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
-    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt, _HELDOUT_PAST, _HELDOUT_DELAY)
+    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
     return float(np.mean(err**2)) if err.size else math.inf
 
 
@@ -619,8 +619,7 @@ def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise
         a, _, _ = prob.solve(v, sol.L0)
         if not np.any(a > 0):
             return np.full(slopes.shape[1], 1e6)
-        err = _prediction_errors(wfs, _Solution(v, a, sol.L0, 0.0), noise_variance, slopes[part], start, dt,
-                                 _HELDOUT_PAST, _HELDOUT_DELAY)
+        err = _prediction_errors(wfs, _Solution(v, a, sol.L0, 0.0), noise_variance, slopes[part], start, dt)
         return err.ravel() / math.sqrt(max(err.size, 1))
 
     x0 = np.clip(sol.vel[free].ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED)
