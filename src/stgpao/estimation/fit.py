@@ -68,8 +68,8 @@ from ..atmosphere import Atmosphere, Layer
 from ..checks import check_choice, check_int
 from ..files import software_version
 from ..wfs import ShackHartmann
-from .empirical import PAIRS, EmpiricalTables, empirical_tables
-from .model import LayerTables
+from .empirical import EmpiricalTables, empirical_tables
+from .model import LayerTables, direction_deg
 from .uncertainty import UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, spread
 
 __all__ = ["FittedLayer", "FitResult", "fit_telemetry", "fit_slopes", "default_lags"]
@@ -709,9 +709,6 @@ def _cropper(N: int, D: int):
     return lambda t: t[..., c - D : c + D + 1, c - D : c + D + 1]
 
 
-def _angle(v: NDArray[np.float64]) -> float:
-    return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
-
 
 def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, split: int, k_max: int, L0: float,
                         fit_L0: bool, noise_scale: float, selection: list, bar,
@@ -743,7 +740,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
         selection.append({
             "K": K, ("heldout_dm_prediction_error_rad2" if dm_score is not None else "heldout_prediction_error_rad2_per_m2"): scores[-1],
             "train_table_residual": sol.cost, "r0_m": r0k,
-            "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": _angle(v)}
+            "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": direction_deg(v)}
                        for f, v in zip(fr, sol.vel)],
         })
         if bar is not None:
@@ -756,7 +753,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
 def _fitted_layers(frac, vel, sigmas: list[tuple[float, float, float]]) -> list["FittedLayer"]:
     """The fitted layers, strongest first, with their 1-σ (:func:`~stgpao.estimation.uncertainty.layer_sigmas`)."""
     out_layers = [
-        FittedLayer(cn2_fraction=float(frac[l]), speed_ms=float(np.hypot(*vel[l])), direction_deg=_angle(vel[l]),
+        FittedLayer(cn2_fraction=float(frac[l]), speed_ms=float(np.hypot(*vel[l])), direction_deg=direction_deg(vel[l]),
                     cn2_fraction_sigma=sigmas[l][0], speed_sigma_ms=sigmas[l][1], direction_sigma_deg=sigmas[l][2])
         for l in range(len(frac))
     ]
@@ -882,7 +879,7 @@ def _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, f
         return jackknife(model, emp, crop, best, fit_L0, noise_scale, bar), "jackknife"
     # the replicas' truth: the fit (its noise floored at 0 where it is not resolved)
     provisional = FitResult(
-        layers=[FittedLayer(float(f), float(np.hypot(*v)), _angle(v)) for f, v in zip(frac, vel)], r0_m=float(r0),
+        layers=[FittedLayer(float(f), float(np.hypot(*v)), direction_deg(v)) for f, v in zip(frac, vel)], r0_m=float(r0),
         r0_sigma_m=math.nan, L0_m=float(best.L0), L0_sigma_m=math.nan, noise_variance_rad2_per_m2=max(sigma2, 1e-12),
         noise_sigma_rad2_per_m2=math.nan, frames_used=emp.frames_used, dropouts=emp.dropouts, criterion="",
         elapsed_s=0.0, dt=float(dt), wavelength_m=float(wavelength), config={k: dict(v) for k, v in config.items()},

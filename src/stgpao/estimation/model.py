@@ -29,7 +29,12 @@ from ..atmosphere import von_karman_covariance
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
-__all__ = ["LayerTables"]
+__all__ = ["LayerTables", "direction_deg"]
+
+
+def direction_deg(v: NDArray[np.float64]) -> float:
+    """Direction (deg, in [0, 360)) of a wind vector ``v = (v_x, v_y)`` (m/s), in the configuration's convention."""
+    return float(np.degrees(np.arctan2(v[1], v[0])) % 360.0)
 
 
 class LayerTables:

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .empirical import EmpiricalTables, empirical_tables
-from .model import LayerTables
+from .model import LayerTables, direction_deg
 
 __all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "layer_sigmas"]
 
@@ -129,9 +129,6 @@ def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: f
     return out
 
 
-def _angle(v: NDArray[np.float64]) -> float:
-    return float(math.degrees(math.atan2(v[1], v[0])) % 360.0)
-
 
 def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
            circular: bool = False) -> float:
@@ -161,10 +158,10 @@ def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64]
     """Per fitted layer ``(σ Cn² fraction, σ speed m/s, σ direction deg)``."""
     out = []
     for l in range(len(fractions)):
-        ang = _angle(velocities[l])
+        ang = direction_deg(velocities[l])
         out.append((
             spread([r.fractions[l] for r in reps], method),
             spread([np.hypot(*r.velocities[l]) for r in reps], method),
-            spread([_angle(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
+            spread([direction_deg(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
         ))
     return out
