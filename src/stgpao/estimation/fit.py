@@ -38,6 +38,10 @@ Method (see ``docs/telemetry-fit.md``):
    system (:func:`fit_slopes` called with ``system=None``) the criterion is
    the slope-space prediction error, and the chosen K is refitted on all
    frames and refined on it (:func:`_refine_prediction`).
+   Then weak fast layers, which the table residual hides under the slow
+   layers' sampling error, are searched by the DM-space prediction error of
+   the fitted frames and kept where the held-out error falls by more than
+   1 % (:func:`_fast_layer_search`).
    r0 comes from the zero-lag slope structure function at small
    displacements (:func:`_r0_scale`, the differential slope variance of
    lenslet pairs as a DIMM reads it), which many small-scale samples fix,
@@ -151,7 +155,8 @@ class FitResult:
         Measured and model tables ``(L, 4, 2N−1, 2N−1)`` (rad²/m², model
         including noise and constants) and pair counts ``(L, 2N−1, 2N−1)``.
     selection : list of dict
-        Per candidate ``K``: held-out residual, and the layers of that fit.
+        Per candidate ``K``: held-out residual, and the layers of that fit; then one record per round of
+        the fast-layer search (velocity, Cn² share, held-out error before and after, whether it was kept).
     """
 
     layers: list[FittedLayer]
@@ -495,15 +500,9 @@ _HELDOUT_MIN_NOISE = 1e-4
 _HELDOUT_PAST = 2
 
 
-def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float, past: int = _HELDOUT_PAST, delay: int = _HELDOUT_DELAY) -> NDArray[np.float64]:
-    """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
-
-    The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
-    noise; frames whose window holds a dropout are skipped.
-    """
-    from scipy.linalg import cho_factor, cho_solve
-
+def _turbulence_covariance(wfs: ShackHartmann, sol: _Solution, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """The fitted layers' slope covariance of frames at ``times`` (s), ``(2pM, 2pM)`` without noise, and the
+    mean slope variance (rad²/m²)."""
     from ..covariance import CovarianceTables
     from ..kernels import FrozenFlowKernel
 
@@ -511,10 +510,37 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     keep = frac > 0
     kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
     tabs = CovarianceTables(wfs, kern)
-    times = np.array([delay] + [-l for l in range(past)], dtype=float) * dt
-    # the selection predictor never assumes S/N > 100: a noise estimate near zero (unresolved at high S/N) would
-    # make it interpolate the noise
-    C = tabs.data_covariance(times, max(noise_variance, _HELDOUT_MIN_NOISE * tabs.slope_variance()), lower_only=False)
+    return tabs.data_covariance(times, 0.0, lower_only=False), tabs.slope_variance()
+
+
+def _noise_covariance(wfs: ShackHartmann, noise_variance: float, slope_variance: float, frames: int) -> NDArray[np.float64]:
+    """Diagonal of the selection predictor's noise over ``frames`` frames: the sensor's noise model at
+    ``noise_variance``, never below :data:`_HELDOUT_MIN_NOISE` of ``slope_variance`` (a noise estimate near zero,
+    unresolved at high S/N, would make it interpolate the noise)."""
+    nv = max(noise_variance, _HELDOUT_MIN_NOISE * slope_variance)
+    return np.tile(nv * np.asarray(wfs.noise_weights, dtype=float), frames)
+
+
+def _prediction_times(past: int, delay: int, dt: float) -> NDArray[np.float64]:
+    return np.array([delay] + [-l for l in range(past)], dtype=float) * dt
+
+
+def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
+                       start: int, dt: float, past: int = _HELDOUT_PAST, delay: int = _HELDOUT_DELAY,
+                       covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
+
+    The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
+    noise; frames whose window holds a dropout are skipped.  ``covariance``: the data covariance of frames
+    ``t + delay, t, …, t − past + 1`` (with noise) to use instead of the one of ``sol`` and ``noise_variance``.
+    """
+    from scipy.linalg import cho_factor, cho_solve
+
+    if covariance is None:
+        C, sv = _turbulence_covariance(wfs, sol, _prediction_times(past, delay, dt))
+        C[np.diag_indices_from(C)] += _noise_covariance(wfs, noise_variance, sv, past + 1)
+    else:
+        C = covariance
     n = wfs.n_slopes
     cho = cho_factor(C[n:, n:], lower=True)
     R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
@@ -571,16 +597,19 @@ class _DMScore:
         self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
         self.wfs = system.wfs()
 
-    def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> NDArray[np.float64]:
-        """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` whose past frames and
-        target lie in ``[start, stop)`` (as :func:`stgpao.experiments.evaluate.evaluable_frames`)."""
-        e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + max(_DM_LAGS),
-                               self.system.atmosphere.dt, len(_DM_LAGS), _DM_DELAY)
+    def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int,
+               past: int = len(_DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` from ``past`` frames
+        whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.experiments.evaluate.evaluable_frames`);
+        ``covariance`` as in :func:`_prediction_errors`."""
+        e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
+                               self.system.atmosphere.dt, past, _DM_DELAY, covariance)
         return (e @ self.R.T) @ self.metric
 
-    def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int) -> float:
-        """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)``."""
-        e = self.errors(sol, noise_variance, start, stop)
+    def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int, past: int = len(_DM_LAGS),
+              covariance: NDArray[np.float64] | None = None) -> float:
+        """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)`` (``past`` frames per prediction)."""
+        e = self.errors(sol, noise_variance, start, stop, past, covariance)
         return float(np.sum(e**2) / max(e.shape[0], 1)) if e.size else math.inf
 
 
@@ -710,10 +739,26 @@ def _cropper(N: int, D: int):
 
 
 
+class _Calibration:
+    """r0 and noise of a table fit, as the fit sets them: the layer amplitudes scaled by :func:`_r0_scale` and the
+    noise variance (rad²/m², mean over all slopes) from :func:`_noise`, both on the given tables."""
+
+    def __init__(self, model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
+                 lags: NDArray[np.int64], noise_scale: float) -> None:
+        self.model, self.measured, self.counts, self.lags, self.noise_scale = model, measured, counts, lags, noise_scale
+
+    def __call__(self, sol: "_Solution") -> tuple["_Solution", float]:
+        turb = sum(ak * self.model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
+        nv = self.noise_scale * _noise(self.measured, turb, self.lags)
+        kappa = _r0_scale(self.measured, turb, self.counts, self.lags, nv / self.noise_scale)
+        return _Solution(sol.vel, sol.a * kappa, sol.L0, sol.cost), nv
+
+
 def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, split: int, k_max: int, L0: float,
                         fit_L0: bool, noise_scale: float, selection: list, bar,
-                        dm_score: "_DMScore | None" = None) -> tuple[list, list[float], "_Problem"]:
-    """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors.
+                        dm_score: "_DMScore | None" = None) -> tuple[list, list[float], "_Problem", "_Calibration"]:
+    """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors; also the
+    training problem and its :class:`_Calibration`.
 
     Appends one record per K to ``selection``; stops two steps past the best.
     """
@@ -721,6 +766,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
     half_emp = empirical_tables(slopes[:split], wfs.telescope, lag_list, dt, blocks=1, use=use)
     train_meas, train_counts = crop(half_emp.tables()), crop(half_emp.counts())
     train = _Problem(model, train_meas, train_counts, 0.25 * float(train_counts.max()))
+    calibrate = _Calibration(model, train_meas, train_counts, half_emp.lags, noise_scale)
     scores: list[float] = []
     sols: list[_Solution] = []
     vel0, a0, L0k = np.zeros((0, 2)), np.zeros(0), L0
@@ -728,10 +774,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
         sol = _greedy_step(train, train_meas, train_counts, vel0, a0, L0k, fit_L0, pitch, dt, _GREEDY_NFEV)
         vel0, a0, L0k = sol.vel, sol.a, sol.L0
         sols.append(sol)
-        turb = sum(ak * model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
-        nv = noise_scale * _noise(train_meas, turb, half_emp.lags)
-        kappa = _r0_scale(train_meas, turb, train_counts, half_emp.lags, nv / noise_scale)
-        sol = _Solution(sol.vel, sol.a * kappa, sol.L0, sol.cost)
+        sol, nv = calibrate(sol)
         if dm_score is not None:
             scores.append(dm_score.error(sol, nv, split, slopes.shape[0]))
         else:
@@ -747,7 +790,7 @@ def _heldout_candidates(model, slopes, wfs, lag_list, dt: float, use, crop, spli
             bar.update(2)
         if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
             break  # two steps past the best: stop
-    return sols, scores, train
+    return sols, scores, train, calibrate
 
 
 def _fitted_layers(frac, vel, sigmas: list[tuple[float, float, float]]) -> list["FittedLayer"]:
@@ -822,6 +865,98 @@ def _prune(prob: _Problem, vel: NDArray[np.float64], L0: float) -> _Solution:
 #: With ``layers="auto"``, velocity groups below this share of the Cn² are dropped from the chosen fit.
 MIN_AUTO_SHARE = 0.02
 
+#: Rounds of the fast-layer search after the choice of K (each adds at most one layer).
+_FAST_ROUNDS = 2
+#: Directions screened by the fast-layer search, and the speed (m/s) they are screened at.
+_FAST_DIRECTIONS = 12
+_FAST_SPEED = 20.0
+#: Cn² share given to a screened velocity (the other layers keep their proportions).
+_FAST_SHARE = 0.05
+#: Speeds (m/s) searched along the screened direction.
+_FAST_SPEED_RANGE = (10.0, 45.0)
+#: Directions (deg) either side of the screened one searched at that speed.
+_FAST_DIRECTION_RANGE = 20.0
+#: Largest Cn² share of a layer the fast-layer search adds.
+_FAST_MAX_SHARE = 0.4
+#: Past frames of the screening predictor (the criterion's delay; fewer frames than its five, for speed; with
+#: two the error hardly depends on a fast layer's speed).
+_FAST_PAST = 3
+#: The search runs where the screening predictor's history covariance has at most this many rows
+#: (``_FAST_PAST`` × slopes: 1200 on the paper's 16×16 system; 7200 on a 40×40 one, where one screening
+#: evaluation would cost seconds).
+_FAST_MAX_ROWS = 4000
+#: Relative fall of the held-out criterion a layer of the fast-layer search must bring to be kept (it was chosen
+#: out of a grid on the fitted frames: a stricter test than the choice of K's).
+_FAST_GAIN = 0.01
+
+
+def _fast_layer_search(train: _Problem, calibrate: _Calibration, best: _Solution, dm_score: _DMScore, split: int,
+                       T: int, selection: list) -> _Solution:
+    """Add weak fast layers that the table residual does not propose, where the held-out criterion improves.
+
+    The table residual of a few seconds of telemetry is dominated by the sampling error of the strong slow
+    layers (their few large eddies, frozen and moving): a fast layer with a few per cent of the Cn² changes
+    it by less than that error — the table fit often gives it no amplitude at all — though it dominates
+    what an FF-GP mispredicts.  Each round screens, by the DM-space prediction error on the fitted frames
+    ``0..split-1`` (a :data:`_FAST_PAST`-frame predictor, delay 2), a new layer with :data:`_FAST_SHARE` of
+    the Cn² (the other layers keep their proportions): first at :data:`_FAST_SPEED` in
+    :data:`_FAST_DIRECTIONS` directions, then along the best direction in speed
+    (:data:`_FAST_SPEED_RANGE`), then in direction (± :data:`_FAST_DIRECTION_RANGE`), then its share (up
+    to :data:`_FAST_MAX_SHARE`).  The layer is kept only if the held-out criterion (frames ``split..T-1``,
+    the one K was chosen on) falls by more than :data:`_FAST_GAIN` and its share is at least
+    :data:`MIN_AUTO_SHARE`.  Skipped (``best`` returned) on systems whose screening covariance would exceed
+    :data:`_FAST_MAX_ROWS` rows.  ``selection`` gains one record per round.
+    """
+    from scipy.optimize import minimize_scalar
+
+    wfs = dm_score.wfs
+    if _FAST_PAST * wfs.n_slopes > _FAST_MAX_ROWS:
+        return best
+    times = _prediction_times(_FAST_PAST, _DM_DELAY, dm_score.system.atmosphere.dt)
+    cur = best
+    scaled, nv = calibrate(cur)
+    h_cur = dm_score.error(scaled, nv, split, T)
+    for _ in range(_FAST_ROUNDS):
+        scaled, nv = calibrate(cur)
+        total = float(scaled.a.sum())
+        turb, sv = _turbulence_covariance(wfs, scaled, times)
+        noise = _noise_covariance(wfs, nv, sv, _FAST_PAST + 1)
+
+        def layer(theta: float, speed: float) -> NDArray[np.float64]:
+            """Covariance of one layer at ``speed`` toward ``theta`` (rad) with all of the Cn²."""
+            v = speed * np.array([[math.cos(theta), math.sin(theta)]])
+            return _turbulence_covariance(wfs, _Solution(v, np.array([total]), cur.L0, 0.0), times)[0]
+
+        def screen(one: NDArray[np.float64], share: float = _FAST_SHARE) -> float:
+            C = (1 - share) * turb + share * one
+            C[np.diag_indices_from(C)] += noise
+            return dm_score.error(scaled, nv, 0, split, _FAST_PAST, C)
+
+        thetas = np.arange(_FAST_DIRECTIONS) * 2 * math.pi / _FAST_DIRECTIONS
+        theta = float(thetas[int(np.argmin([screen(layer(th, _FAST_SPEED)) for th in thetas]))])
+        speed = float(minimize_scalar(lambda sp: screen(layer(theta, sp)), bounds=_FAST_SPEED_RANGE, method="bounded",
+                                      options={"xatol": 0.3}).x)
+        half = math.radians(_FAST_DIRECTION_RANGE)
+        theta = float(minimize_scalar(lambda th: screen(layer(th, speed)), bounds=(theta - half, theta + half),
+                                      method="bounded", options={"xatol": math.radians(1.0)}).x)
+        one = layer(theta, speed)
+        share = float(minimize_scalar(lambda f: screen(one, f), bounds=(0.0, _FAST_MAX_SHARE), method="bounded",
+                                      options={"xatol": 0.003}).x)
+        v_new = speed * np.array([math.cos(theta), math.sin(theta)])
+        record = {"fast_layer_search": len(selection), "speed_ms": speed, "direction_deg": direction_deg(v_new),
+                  "cn2_fraction": share, "heldout_before": h_cur}
+        selection.append(record)
+        trial = _Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
+                          cur.L0, cur.cost)
+        if share >= MIN_AUTO_SHARE:
+            t_scaled, t_nv = calibrate(trial)
+            record["heldout_after"] = dm_score.error(t_scaled, t_nv, split, T)
+        record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - _FAST_GAIN))
+        if not record["kept"]:
+            break
+        cur, h_cur = trial, record["heldout_after"]
+    return cur
+
 
 def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0,
                    noise_scale, pitch, system, selection, bar):
@@ -832,7 +967,7 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
     if layers == "auto":
         split = T // 2
         dm_score = _DMScore(system, slopes) if system is not None else None
-        sols, scores, train = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
+        sols, scores, train, calibrate = _heldout_candidates(model, slopes, wfs, lag_list, dt, use, crop, split, k_max, L0, fit_L0,
                                                   noise_scale, selection, bar, dm_score)
         # the smallest K within 0.1 % of the best held-out error (smaller differences are not resolved)
         K = int(np.nonzero(np.asarray(scores) <= min(scores) * (1 + _HELDOUT_TOLERANCE))[0][0]) + 1
@@ -846,6 +981,9 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
                     f"t..t-{_HELDOUT_PAST - 1}")
         criterion = (f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best "
                      f"(K = {K}), less layers under {100 * MIN_AUTO_SHARE:g} % of the Cn²")
+        if dm_score is not None:
+            criterion += (f"; then up to {_FAST_ROUNDS} weak fast layers, each kept where it lowers that held-out error "
+                          f"by more than {100 * _FAST_GAIN:g} % (fast-layer search)")
         full = _Problem(model, measured, counts, min_pairs)
         start = sols[K - 1]
         if dm_score is not None:
@@ -853,7 +991,7 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
             # first half (a refit to all frames moved the paper's merged groups and cost the predictor up to 8 %),
             # less any group under MIN_AUTO_SHARE of the Cn² (a by-product of the greedy search more often than
             # turbulence; a spurious fast one costs the predictor); r0 and the noise from all frames below
-            best = _prune(train, start.vel, start.L0)
+            best = _fast_layer_search(train, calibrate, _prune(train, start.vel, start.L0), dm_score, split, T, selection)
             velocity_frames = slice(0, split)
         else:
             vel, L0f = _refine(full, start.vel, start.L0, fit_L0, _FINAL_NFEV)
