@@ -432,7 +432,16 @@ def _candidates(prob: _Problem, measured: NDArray[np.float64], vel: NDArray[np.f
                 out.append(v)
     if not out:
         out.append(np.zeros(2))
-    return out
+    # peaks of different lags often give the same velocity: keep one of those within _CANDIDATE_MERGE m/s
+    kept: list[NDArray[np.float64]] = []
+    for v in out:
+        if all(np.hypot(*(v - u)) > _CANDIDATE_MERGE for u in kept):
+            kept.append(v)
+    return kept
+
+
+#: Candidate velocities closer than this (m/s) are one candidate.
+_CANDIDATE_MERGE = 0.1
 
 
 #: Speed factors of the two halves of a split layer (same direction): a velocity group that has merged a
@@ -935,13 +944,13 @@ def _fast_layer_search(train: _Problem, calibrate: _Calibration, best: _Solution
         thetas = np.arange(_FAST_DIRECTIONS) * 2 * math.pi / _FAST_DIRECTIONS
         theta = float(thetas[int(np.argmin([screen(layer(th, _FAST_SPEED)) for th in thetas]))])
         speed = float(minimize_scalar(lambda sp: screen(layer(theta, sp)), bounds=_FAST_SPEED_RANGE, method="bounded",
-                                      options={"xatol": 0.3}).x)
+                                      options={"xatol": 0.5}).x)
         half = math.radians(_FAST_DIRECTION_RANGE)
         theta = float(minimize_scalar(lambda th: screen(layer(th, speed)), bounds=(theta - half, theta + half),
-                                      method="bounded", options={"xatol": math.radians(1.0)}).x)
+                                      method="bounded", options={"xatol": math.radians(2.0)}).x)
         one = layer(theta, speed)
         share = float(minimize_scalar(lambda f: screen(one, f), bounds=(0.0, _FAST_MAX_SHARE), method="bounded",
-                                      options={"xatol": 0.003}).x)
+                                      options={"xatol": 0.005}).x)
         v_new = speed * np.array([math.cos(theta), math.sin(theta)])
         record = {"fast_layer_search": len(selection), "speed_ms": speed, "direction_deg": direction_deg(v_new),
                   "cn2_fraction": share, "heldout_before": h_cur}
