@@ -1109,17 +1109,14 @@ def fit_slopes(
     if not keep.any():
         raise ValueError("the fit found no turbulence in the telemetry (all layer amplitudes are zero)")
     best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
-    turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
-    sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
+    calibrate = _Calibration(model, measured, counts, emp.lags, noise_scale)
     if refine_prediction and system is None:
-        best = _refine_prediction(full, wfs, best, sigma2, slopes, dt)
+        best = _refine_prediction(full, wfs, best, calibrate(best)[1], slopes, dt)
         keep = best.a > 0
         best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
-        turb_full = sum(ak * model.tables(v, best.L0) for v, ak in zip(best.vel, best.a))
-        sigma2 = noise_scale * _noise(measured, turb_full, emp.lags)
-    # r0 from the zero-lag structure function at small displacements (the Cn² fractions stay the table fit's)
-    best = _Solution(best.vel, best.a * _r0_scale(measured, turb_full, counts, emp.lags, sigma2 / noise_scale), best.L0,
-                     best.cost)
+    # the noise, and r0 from the zero-lag structure function at small displacements (the Cn² fractions stay the
+    # table fit's)
+    best, sigma2 = calibrate(best)
     r0, frac, vel = _summarise(best)
     reps, method = _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale,
                                          config, ok, use, r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar)

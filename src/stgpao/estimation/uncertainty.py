@@ -59,15 +59,14 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
     counts) gives the tables of the frames the fit took them from (the first half, with ``layers="auto"``).
     ``noise_scale`` converts the noise of the tabulated lenslets to the mean over all slopes.
     """
-    from .fit import _GREEDY_NFEV, _noise, _Problem, _r0_scale, _refine
+    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine, _Solution
 
     vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
     prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
     vel, L0 = _refine(prob, start.vel, start.L0, fit_L0, _GREEDY_NFEV)
     a, _, _ = prob.solve(vel, L0)
-    turb = sum(ak * model.tables(v, L0) for v, ak in zip(vel, a))
-    noise = noise_scale * _noise(measured, turb, lags)
-    a = a * _r0_scale(measured, turb, counts, lags, noise / noise_scale)
+    scaled, noise = _Calibration(model, measured, counts, lags, noise_scale)(_Solution(vel, a, L0, 0.0))
+    a = scaled.a
     tot = float(np.maximum(a, 0).sum())
     if tot <= 0:
         return Replica(math.nan, a * math.nan, vel, L0, noise)
