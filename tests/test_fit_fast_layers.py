@@ -7,16 +7,9 @@ import numpy as np
 
 from stgpao.config import validate_config
 from stgpao.estimation import LayerTables, empirical_tables
-from stgpao.estimation.fit import (
-    MIN_AUTO_SHARE,
-    _Calibration,
-    _cropper,
-    _DMScore,
-    _fast_layer_search,
-    _Problem,
-    _Solution,
-    default_lags,
-)
+from stgpao.estimation.criterion import MIN_AUTO_SHARE, _DMScore, _fast_layer_search
+from stgpao.estimation.fit import _Calibration, _cropper, _Problem, default_lags
+from stgpao.estimation.model import _Solution
 from stgpao.telemetry import simulate_telemetry, system_from_telemetry
 
 
@@ -47,7 +40,7 @@ def _search_from(layers, start, seed):
     vel = np.array([_velocity(s, d) for s, d in start])
     a, r, _ = train.solve(vel, 20.0)
     selection: list = []
-    out = _fast_layer_search(train, _Calibration(model, meas, counts, half.lags, noise_scale), _Solution(vel, a, 20.0, 0.0),
+    out = _fast_layer_search(_Calibration(model, meas, counts, half.lags, noise_scale), _Solution(vel, a, 20.0, 0.0),
                              _DMScore(system, tel.slopes), 500, 1000, selection)
     return out, selection
 

@@ -29,7 +29,7 @@ Method (see ``docs/telemetry-fit.md``):
    frames; for each ``K`` the FF-GP built from that fit (p = 5, delay 2, the
    telemetry's DM) predicts the slopes of each frame of the second half (its
    conditional mean), scored by the least-squares reconstruction of the
-   prediction error on the DM (:class:`_DMScore`: what the fit is for,
+   prediction error on the DM (:class:`~.criterion._DMScore`: what the fit is for,
    measured where the DM acts, and proper: the truth minimises its expected
    value; in slope space the slope content the DM does not represent hides
    the differences).  ``K`` is the smallest within 0.1 % of the smallest error,
@@ -41,7 +41,7 @@ Method (see ``docs/telemetry-fit.md``):
    Then weak fast layers, which the table residual hides under the slow
    layers' sampling error, are searched by the DM-space prediction error of
    the fitted frames and kept where the held-out error falls by more than
-   1 % (:func:`_fast_layer_search`).
+   1 % (:func:`~.criterion._fast_layer_search`).
    r0 comes from the zero-lag slope structure function at small
    displacements (:func:`_r0_scale`, the differential slope variance of
    lenslet pairs as a DIMM reads it), which many small-scale samples fix,
@@ -73,7 +73,20 @@ from ..checks import check_choice, check_int
 from ..files import software_version
 from ..wfs import ShackHartmann
 from .empirical import EmpiricalTables, empirical_tables
-from .model import LayerTables, direction_deg
+from .criterion import (
+    _HELDOUT_DELAY,
+    _HELDOUT_PAST,
+    _DM_DELAY,
+    _DM_LAGS,
+    _FAST_GAIN,
+    _FAST_ROUNDS,
+    MIN_AUTO_SHARE,
+    _DMScore,
+    _fast_layer_search,
+    _heldout_error,
+    _prediction_errors,
+)
+from .model import LayerTables, _Solution, _summarise, direction_deg
 from .uncertainty import UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, spread
 
 __all__ = ["FittedLayer", "FitResult", "fit_telemetry", "fit_slopes", "default_lags"]
@@ -459,14 +472,6 @@ def _split_trials(vel: NDArray[np.float64]) -> list[NDArray[np.float64]]:
     return out
 
 
-@dataclass
-class _Solution:
-    vel: NDArray[np.float64]
-    a: NDArray[np.float64]
-    L0: float
-    cost: float
-
-
 def _greedy_step(prob: _Problem, measured, counts, vel, a, L0: float, fit_L0: bool, pitch: float, dt: float,
                  max_nfev: int) -> _Solution:
     """Add one layer at the best residual-peak candidate, then refit all layers."""
@@ -502,126 +507,6 @@ _GREEDY_NFEV = 8
 _FINAL_NFEV = 25
 #: Held-out errors closer than this (relative) to the best count as equal; the smallest such K wins.
 _HELDOUT_TOLERANCE = 1e-3
-#: Held-out criterion: predict frame t + 2 from frames t, t−1 (the FF-GP in slope space).
-_HELDOUT_DELAY = 2
-#: Smallest noise variance of the selection predictor, relative to the slope variance (S/N 100).
-_HELDOUT_MIN_NOISE = 1e-4
-_HELDOUT_PAST = 2
-
-
-def _turbulence_covariance(wfs: ShackHartmann, sol: _Solution, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
-    """The fitted layers' slope covariance of frames at ``times`` (s), ``(2pM, 2pM)`` without noise, and the
-    mean slope variance (rad²/m²)."""
-    from ..covariance import CovarianceTables
-    from ..kernels import FrozenFlowKernel
-
-    r0, frac, vel = _summarise(sol)
-    keep = frac > 0
-    kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
-    tabs = CovarianceTables(wfs, kern)
-    return tabs.data_covariance(times, 0.0, lower_only=False), tabs.slope_variance()
-
-
-def _noise_covariance(wfs: ShackHartmann, noise_variance: float, slope_variance: float, frames: int) -> NDArray[np.float64]:
-    """Diagonal of the selection predictor's noise over ``frames`` frames: the sensor's noise model at
-    ``noise_variance``, never below :data:`_HELDOUT_MIN_NOISE` of ``slope_variance`` (a noise estimate near zero,
-    unresolved at high S/N, would make it interpolate the noise)."""
-    nv = max(noise_variance, _HELDOUT_MIN_NOISE * slope_variance)
-    return np.tile(nv * np.asarray(wfs.noise_weights, dtype=float), frames)
-
-
-def _prediction_times(past: int, delay: int, dt: float) -> NDArray[np.float64]:
-    return np.array([delay] + [-l for l in range(past)], dtype=float) * dt
-
-
-def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float, past: int = _HELDOUT_PAST, delay: int = _HELDOUT_DELAY,
-                       covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-    """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
-
-    The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
-    noise; frames whose window holds a dropout are skipped.  ``covariance``: the data covariance of frames
-    ``t + delay, t, …, t − past + 1`` (with noise) to use instead of the one of ``sol`` and ``noise_variance``.
-    """
-    from scipy.linalg import cho_factor, cho_solve
-
-    if covariance is None:
-        C, sv = _turbulence_covariance(wfs, sol, _prediction_times(past, delay, dt))
-        C[np.diag_indices_from(C)] += _noise_covariance(wfs, noise_variance, sv, past + 1)
-    else:
-        C = covariance
-    n = wfs.n_slopes
-    cho = cho_factor(C[n:, n:], lower=True)
-    R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
-    ok = ~np.isnan(slopes).any(axis=1)
-    T = slopes.shape[0]
-    t = np.arange(max(start, past - 1), T - delay)
-    good = ok[t + delay] & np.all([ok[t - l] for l in range(past)], axis=0)
-    t = t[good]
-    if t.size == 0:
-        return np.zeros((0, n))
-    W = np.concatenate([slopes[t - l] for l in range(past)], axis=1)
-    return slopes[t + delay] - W @ R.T
-
-
-def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                   split: int, dt: float) -> float:
-    """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
-    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
-    return float(np.mean(err**2)) if err.size else math.inf
-
-
-#: Past frames and delay of the DM-space selection predictor (the configuration default: p = 5, delay 2).
-_DM_LAGS = (0, 1, 2, 3, 4)
-_DM_DELAY = 2
-
-
-class _DMScore:
-    """Held-out DM-space prediction error of the FF-GP built from a fit: what the fit is for.
-
-    A candidate fit's FF-GP predicts the slopes of frame ``k + d`` from frames ``k, …, k − p + 1``
-    (:data:`_DM_LAGS`, delay :data:`_DM_DELAY`: the configuration default) as their conditional mean under
-    the fitted layers and noise; the score is the mean squared piston-free DM surface of the least-squares
-    reconstruction (:func:`stgpao.telemetry.simulate.integrator_reconstructor` of the interaction matrix) of
-    the prediction error.  The target — the reconstruction of frame ``k + d``'s own slopes — is predicted by
-    its conditional mean, so the true atmosphere and noise minimise the expected score: a proper criterion
-    in the space the DM represents.  (Comparing the FF-GP's *DM-coefficient* prediction with that
-    reconstruction is not: the reconstruction's aliasing of the unrepresented slope content is frozen flow
-    too, and spurious layers that help predict it scored up to 18 % better than the truth while doubling
-    the error against the true coefficients.)  In slope space the error is dominated by the slope content
-    the DM does not represent, which hides the differences between candidate fits.
-    """
-
-    def __init__(self, system, slopes: NDArray[np.float64]) -> None:
-        from ..telemetry import interaction_matrix
-        from ..telemetry.simulate import integrator_reconstructor
-
-        self.system = system
-        self.slopes = np.asarray(slopes, dtype=float)
-        self.R = integrator_reconstructor(interaction_matrix(system))
-        dm_ls = system.dm_least_squares()
-        n_act = system.dm.n_actuators
-        Hs = dm_ls.surface(np.eye(n_act))  # (n_act, n_nodes): the piston-free surface of each actuator
-        w, U = np.linalg.eigh(Hs @ Hs.T / Hs.shape[1])
-        self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
-        self.wfs = system.wfs()
-
-    def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int,
-               past: int = len(_DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` from ``past`` frames
-        whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.experiments.evaluate.evaluable_frames`);
-        ``covariance`` as in :func:`_prediction_errors`."""
-        e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
-                               self.system.atmosphere.dt, past, _DM_DELAY, covariance)
-        return (e @ self.R.T) @ self.metric
-
-    def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int, past: int = len(_DM_LAGS),
-              covariance: NDArray[np.float64] | None = None) -> float:
-        """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)`` (``past`` frames per prediction)."""
-        e = self.errors(sol, noise_variance, start, stop, past, covariance)
-        return float(np.sum(e**2) / max(e.shape[0], 1)) if e.size else math.inf
-
-
 #: Layers slower than this many pitches per predictor horizon keep their table velocity in the refinement.
 _SLOW_PITCHES = 0.05
 #: Iterations of the prediction-error refinement of the velocities (each costs 2K + 1 predictor builds).
@@ -732,15 +617,6 @@ def _noise_per_slope(slopes: NDArray[np.float64], sigma2: float) -> NDArray[np.f
 
 
 # --------------------------------------------------------------------------- the fit
-def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
-    """(r0, fractions, velocities) of a solution, layers with zero amplitude dropped."""
-    a = np.maximum(sol.a, 0.0)
-    total = float(a.sum())
-    if total <= 0:
-        raise ValueError("the fit found no turbulence in the telemetry (all layer amplitudes are zero)")
-    return total ** (-3 / 5), a / total, sol.vel
-
-
 def _cropper(N: int, D: int):
     """Cut tables ``(..., 2N−1, 2N−1)`` to their centre ``(..., 2D+1, 2D+1)``."""
     c = N - 1
@@ -871,102 +747,6 @@ def _prune(prob: _Problem, vel: NDArray[np.float64], L0: float) -> _Solution:
     return _Solution(vel, a, L0, float(np.sum(r**2)))
 
 
-#: With ``layers="auto"``, velocity groups below this share of the Cn² are dropped from the chosen fit.
-MIN_AUTO_SHARE = 0.02
-
-#: Rounds of the fast-layer search after the choice of K (each adds at most one layer).
-_FAST_ROUNDS = 2
-#: Directions screened by the fast-layer search, and the speed (m/s) they are screened at.
-_FAST_DIRECTIONS = 12
-_FAST_SPEED = 20.0
-#: Cn² share given to a screened velocity (the other layers keep their proportions).
-_FAST_SHARE = 0.05
-#: Speeds (m/s) searched along the screened direction.
-_FAST_SPEED_RANGE = (10.0, 45.0)
-#: Directions (deg) either side of the screened one searched at that speed.
-_FAST_DIRECTION_RANGE = 20.0
-#: Largest Cn² share of a layer the fast-layer search adds.
-_FAST_MAX_SHARE = 0.4
-#: Past frames of the screening predictor (the criterion's delay; fewer frames than its five, for speed; with
-#: two the error hardly depends on a fast layer's speed).
-_FAST_PAST = 3
-#: The search runs where the screening predictor's history covariance has at most this many rows
-#: (``_FAST_PAST`` × slopes: 1200 on the paper's 16×16 system; 7200 on a 40×40 one, where one screening
-#: evaluation would cost seconds).
-_FAST_MAX_ROWS = 4000
-#: Relative fall of the held-out criterion a layer of the fast-layer search must bring to be kept (it was chosen
-#: out of a grid on the fitted frames: a stricter test than the choice of K's).
-_FAST_GAIN = 0.01
-
-
-def _fast_layer_search(train: _Problem, calibrate: _Calibration, best: _Solution, dm_score: _DMScore, split: int,
-                       T: int, selection: list) -> _Solution:
-    """Add weak fast layers that the table residual does not propose, where the held-out criterion improves.
-
-    The table residual of a few seconds of telemetry is dominated by the sampling error of the strong slow
-    layers (their few large eddies, frozen and moving): a fast layer with a few per cent of the Cn² changes
-    it by less than that error — the table fit often gives it no amplitude at all — though it dominates
-    what an FF-GP mispredicts.  Each round screens, by the DM-space prediction error on the fitted frames
-    ``0..split-1`` (a :data:`_FAST_PAST`-frame predictor, delay 2), a new layer with :data:`_FAST_SHARE` of
-    the Cn² (the other layers keep their proportions): first at :data:`_FAST_SPEED` in
-    :data:`_FAST_DIRECTIONS` directions, then along the best direction in speed
-    (:data:`_FAST_SPEED_RANGE`), then in direction (± :data:`_FAST_DIRECTION_RANGE`), then its share (up
-    to :data:`_FAST_MAX_SHARE`).  The layer is kept only if the held-out criterion (frames ``split..T-1``,
-    the one K was chosen on) falls by more than :data:`_FAST_GAIN` and its share is at least
-    :data:`MIN_AUTO_SHARE`.  Skipped (``best`` returned) on systems whose screening covariance would exceed
-    :data:`_FAST_MAX_ROWS` rows.  ``selection`` gains one record per round.
-    """
-    from scipy.optimize import minimize_scalar
-
-    wfs = dm_score.wfs
-    if _FAST_PAST * wfs.n_slopes > _FAST_MAX_ROWS:
-        return best
-    times = _prediction_times(_FAST_PAST, _DM_DELAY, dm_score.system.atmosphere.dt)
-    cur = best
-    scaled, nv = calibrate(cur)
-    h_cur = dm_score.error(scaled, nv, split, T)
-    for _ in range(_FAST_ROUNDS):
-        scaled, nv = calibrate(cur)
-        total = float(scaled.a.sum())
-        turb, sv = _turbulence_covariance(wfs, scaled, times)
-        noise = _noise_covariance(wfs, nv, sv, _FAST_PAST + 1)
-
-        def layer(theta: float, speed: float) -> NDArray[np.float64]:
-            """Covariance of one layer at ``speed`` toward ``theta`` (rad) with all of the Cn²."""
-            v = speed * np.array([[math.cos(theta), math.sin(theta)]])
-            return _turbulence_covariance(wfs, _Solution(v, np.array([total]), cur.L0, 0.0), times)[0]
-
-        def screen(one: NDArray[np.float64], share: float = _FAST_SHARE) -> float:
-            C = (1 - share) * turb + share * one
-            C[np.diag_indices_from(C)] += noise
-            return dm_score.error(scaled, nv, 0, split, _FAST_PAST, C)
-
-        thetas = np.arange(_FAST_DIRECTIONS) * 2 * math.pi / _FAST_DIRECTIONS
-        theta = float(thetas[int(np.argmin([screen(layer(th, _FAST_SPEED)) for th in thetas]))])
-        speed = float(minimize_scalar(lambda sp: screen(layer(theta, sp)), bounds=_FAST_SPEED_RANGE, method="bounded",
-                                      options={"xatol": 0.5}).x)
-        half = math.radians(_FAST_DIRECTION_RANGE)
-        theta = float(minimize_scalar(lambda th: screen(layer(th, speed)), bounds=(theta - half, theta + half),
-                                      method="bounded", options={"xatol": math.radians(2.0)}).x)
-        one = layer(theta, speed)
-        share = float(minimize_scalar(lambda f: screen(one, f), bounds=(0.0, _FAST_MAX_SHARE), method="bounded",
-                                      options={"xatol": 0.005}).x)
-        v_new = speed * np.array([math.cos(theta), math.sin(theta)])
-        record = {"fast_layer_search": len(selection), "speed_ms": speed, "direction_deg": direction_deg(v_new),
-                  "cn2_fraction": share, "heldout_before": h_cur}
-        selection.append(record)
-        trial = _Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
-                          cur.L0, cur.cost)
-        if share >= MIN_AUTO_SHARE:
-            t_scaled, t_nv = calibrate(trial)
-            record["heldout_after"] = dm_score.error(t_scaled, t_nv, split, T)
-        record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - _FAST_GAIN))
-        if not record["kept"]:
-            break
-        cur, h_cur = trial, record["heldout_after"]
-    return cur
-
-
 def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt, use, crop, layers, k_max, L0, fit_L0,
                    noise_scale, pitch, system, selection, bar):
     """The layers of the fit: K chosen on held-out frames (``layers == "auto"``) or K fixed; returns the solution,
@@ -1000,7 +780,7 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
             # first half (a refit to all frames moved the paper's merged groups and cost the predictor up to 8 %),
             # less any group under MIN_AUTO_SHARE of the Cn² (a by-product of the greedy search more often than
             # turbulence; a spurious fast one costs the predictor); r0 and the noise from all frames below
-            best = _fast_layer_search(train, calibrate, _prune(train, start.vel, start.L0), dm_score, split, T, selection)
+            best = _fast_layer_search(calibrate, _prune(train, start.vel, start.L0), dm_score, split, T, selection)
             velocity_frames = slice(0, split)
         else:
             vel, L0f = _refine(full, start.vel, start.L0, fit_L0, _FINAL_NFEV)
@@ -1059,7 +839,7 @@ def fit_slopes(
     """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters.
 
     ``system`` (an :class:`~stgpao.system.AOSystem` with the telemetry's sensor and DM): when given, ``"auto"``
-    chooses K on the held-out DM-space prediction error (:class:`_DMScore`) and the velocities stay those of
+    chooses K on the held-out DM-space prediction error (:class:`~.criterion._DMScore`) and the velocities stay those of
     the table fit; without it, on the slope-space prediction error, refined by :func:`_refine_prediction`
     when ``refine_prediction``.
     """

@@ -21,6 +21,8 @@ velocities (and ``L0``), which is what the fit exploits.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import correlate2d
@@ -30,6 +32,26 @@ from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
 __all__ = ["LayerTables", "direction_deg"]
+
+
+@dataclass
+class _Solution:
+    """A set of fitted layers: velocities ``vel`` (K, 2) m/s, table amplitudes ``a`` (``w_l r0^(-5/3)``, r0 in m),
+    the outer scale ``L0`` (m) and the weighted table residual ``cost`` of the fit that gave them."""
+
+    vel: NDArray[np.float64]
+    a: NDArray[np.float64]
+    L0: float
+    cost: float
+
+
+def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+    """(r0, fractions, velocities) of a solution, layers with zero amplitude dropped."""
+    a = np.maximum(sol.a, 0.0)
+    total = float(a.sum())
+    if total <= 0:
+        raise ValueError("the fit found no turbulence in the telemetry (all layer amplitudes are zero)")
+    return total ** (-3 / 5), a / total, sol.vel
 
 
 def direction_deg(v: NDArray[np.float64]) -> float:
