@@ -62,6 +62,9 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     """
     from scipy.linalg import cho_factor, cho_solve
 
+    from ..endtoend.open_loop import stack_history
+    from ..experiments.evaluate import evaluable_frames
+
     if covariance is None:
         C, sv = _turbulence_covariance(wfs, sol, _prediction_times(past, delay, dt))
         C[np.diag_indices_from(C)] += _noise_covariance(wfs, noise_variance, sv, past + 1)
@@ -70,15 +73,12 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     n = wfs.n_slopes
     cho = cho_factor(C[n:, n:], lower=True)
     R = cho_solve(cho, C[n:, :n]).T  # (n, pn): E[w(t+d) | w(t), w(t−1), …]
-    ok = ~np.isnan(slopes).any(axis=1)
-    T = slopes.shape[0]
-    t = np.arange(max(start, past - 1), T - delay)
-    good = ok[t + delay] & np.all([ok[t - l] for l in range(past)], axis=0)
-    t = t[good]
+    lags = tuple(range(past))
+    # latest frames t >= start (their past frames may reach back before it)
+    t = evaluable_frames(~np.isnan(slopes).any(axis=1), lags, delay, max(start - past + 1, 0), slopes.shape[0])
     if t.size == 0:
         return np.zeros((0, n))
-    W = np.concatenate([slopes[t - l] for l in range(past)], axis=1)
-    return slopes[t + delay] - W @ R.T
+    return slopes[t + delay] - stack_history(slopes, lags, t) @ R.T
 
 
 def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],

@@ -72,7 +72,6 @@ from ..atmosphere import Atmosphere, Layer
 from ..checks import check_choice, check_int
 from ..files import software_version
 from ..wfs import ShackHartmann
-from .empirical import EmpiricalTables, empirical_tables
 from .criterion import (
     _HELDOUT_DELAY,
     _HELDOUT_PAST,
@@ -86,6 +85,7 @@ from .criterion import (
     _heldout_error,
     _prediction_errors,
 )
+from .empirical import EmpiricalTables, empirical_tables
 from .model import LayerTables, _Solution, _summarise, direction_deg
 from .uncertainty import UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, spread
 
@@ -621,7 +621,6 @@ def _cropper(N: int, D: int):
     """Cut tables ``(..., 2N−1, 2N−1)`` to their centre ``(..., 2D+1, 2D+1)``."""
     c = N - 1
     return lambda t: t[..., c - D : c + D + 1, c - D : c + D + 1]
-
 
 
 class _Calibration:

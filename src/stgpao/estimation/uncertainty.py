@@ -59,7 +59,8 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
     counts) gives the tables of the frames the fit took them from (the first half, with ``layers="auto"``).
     ``noise_scale`` converts the noise of the tabulated lenslets to the mean over all slopes.
     """
-    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine, _Solution
+    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine
+    from .model import _Solution
 
     vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
     prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
@@ -126,7 +127,6 @@ def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: f
         if bar is not None:
             bar.update(1)
     return out
-
 
 
 def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
