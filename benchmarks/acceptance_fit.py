@@ -50,6 +50,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     "C": {"layers": [(0.4, 6.0, 300.0), (0.25, 15.0, 60.0), (0.2, 1.8, 150.0), (0.15, 26.0, 210.0)], "snr": 100.0, "seed": 13},
     "paper100cl": {"layers": None, "snr": 100.0, "seed": 14, "loop": "closed", "gain": 0.5, "delay": 2},
     "hcipy100": {"layers": None, "snr": 100.0, "seed": 21, "engine": "hcipy"},
+    "hcipy100cl": {"layers": None, "snr": 100.0, "seed": 22, "engine": "hcipy", "loop": "closed", "gain": 0.5, "delay": 2},
 }
 #: Tolerances of the acceptance.
 SPEED_TOL, DIRECTION_TOL, REL_TOL, MIN_SHARE = 0.5, 5.0, 0.05, 0.10

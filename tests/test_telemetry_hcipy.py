@@ -36,6 +36,25 @@ def test_physical_sensor_sees_the_same_turbulence_as_the_linear_one():
     assert phys.truth["wfs"]["achieved_snr"] == pytest.approx(cfg["wfs"]["snr"], rel=0.2)
 
 
-def test_physical_engine_is_open_loop_only():
-    with pytest.raises(ValueError, match="open-loop"):
-        simulate_telemetry(validate_config(CFG), 5, engine="hcipy", loop="closed", progress=False)
+def test_physical_closed_loop_pseudo_open_loop_slopes_follow_the_open_loop_ones():
+    from stgpao.telemetry import pseudo_open_loop_slopes
+
+    cfg = validate_config(CFG)
+    T = 60
+    op = simulate_telemetry(cfg, T, engine="hcipy", seed=1, progress=False)
+    cl = simulate_telemetry(cfg, T, engine="hcipy", seed=1, loop="closed", gain=0.5, delay=2, progress=False)
+    assert cl.loop == "closed" and cl.delay_frames == 2.0 and cl.dm_commands is not None
+    assert cl.dm_commands.shape == (T, build_system(cfg).dm_least_squares().H.shape[1])
+    np.testing.assert_array_equal(cl.dm_commands[:2], 0.0)  # nothing in force before the first delayed update
+    # the integrator closes the loop: the residual slopes are far below the open-loop ones
+    assert np.var(cl.slopes[20:]) < 0.3 * np.var(op.slopes[20:])
+    # same seed, same screens: residual + stgpao's model of the DM's slopes is the open-loop signal, up to the
+    # physical sensor's departure from the linear model (centroid gain, interaction mismatch) and noise
+    pol = pseudo_open_loop_slopes(cl, build_system(cfg))
+    assert np.std(pol - op.slopes) < 0.2 * np.std(op.slopes)
+    assert 0.3 < cl.truth["noise_variance"] / op.truth["noise_variance"] < 3.0
+
+
+def test_physical_engine_checks_the_loop_gain():
+    with pytest.raises(ValueError, match="gain"):
+        simulate_telemetry(validate_config(CFG), 5, engine="hcipy", loop="closed", gain=-0.5, progress=False)

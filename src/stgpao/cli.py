@@ -326,7 +326,7 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
     sm.add_argument("--out", required=True, help="telemetry file to write (HDF5)")
     sm.add_argument("--engine", choices=["stgpao", "hcipy"], default="stgpao",
-                    help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open loop)")
+                    help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open or closed loop; needs stgpao[hcipy])")
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sm.add_argument("--loop", choices=["open", "closed"], default="open", help="open loop, or an integrator driving the DM")
     sm.add_argument("--gain", type=float, default=0.5, help="closed-loop integrator gain (default 0.5)")

@@ -127,6 +127,8 @@ def run_closed_loop(
     n_warmup: int = 50,
     progress: bool = True,
     label: str = "closed loop",
+    science: bool = True,
+    record: bool = False,
 ) -> ClosedLoopRun:
     """Run the loop over the frames of ``phase`` (T, n_pixels², rad at λ0).
 
@@ -141,6 +143,13 @@ def run_closed_loop(
         Sensor gain: calibrated slopes are raw / ``slope_gain``.
     interaction : (2M, n_act)
         Calibrated interaction matrix for the pseudo-open-loop slopes.
+    science : bool
+        Form the long-exposure PSF, the Maréchal Strehl and the variance map (``False``: only the residual
+        RMS, for telemetry, where the PSF is most of the cost).
+    record : bool
+        Keep the loop's telemetry in ``info``: ``"slopes"`` (T, 2M) the calibrated closed-loop slopes (rad/m),
+        ``"commands"`` (T, n_act) the command in force at each frame (rad) and ``"noise"`` (T, 2M) their
+        photon noise (the slopes less the noise-free centroids of the same image).
     """
     T = phase.shape[0]
     n_act = interaction.shape[1]
@@ -155,16 +164,21 @@ def run_closed_loop(
     marechal, n_scored = 0.0, 0
     pupil = psys.pupil
     resid = np.zeros(psys.grid.size)
+    kept = np.empty_like(s_ol) if record else None
+    noise = np.empty_like(s_ol) if record else None
     for k in tqdm(range(T), desc=label, disable=not progress, leave=False):
         c = commands[k]
         resid = phase[k].astype(np.float64) - psys.dm_phase(c)
         image = psys.sh_image(resid)
         s_cl = psys.slopes(rng.poisson(image * flux).astype(np.float64)) / slope_gain
+        if kept is not None and noise is not None:
+            kept[k] = s_cl
+            noise[k] = s_cl - psys.slopes(image) / slope_gain
         s_ol[k] = s_cl + interaction @ c
         commands[k + delay] = controller(k, s_cl, s_ol, commands[k + delay - 1])
         p = resid - resid[pupil].mean()
         rms[k] = float(rad_to_nm(math.sqrt(float(np.mean(p[pupil] ** 2))), lam0))
-        if k >= n_warmup:
+        if science and k >= n_warmup:
             psf += psys.psf(resid)
             s1 += p
             s2 += p * p
@@ -176,7 +190,10 @@ def run_closed_loop(
     snap = resid - resid[pupil].mean()
     snap[~pupil] = np.nan
     psys.set_dm(None)
-    return ClosedLoopRun(rms, psf / n, var_map, snap, marechal / n, n_warmup)
+    info = {}
+    if record:
+        info = {"slopes": kept, "commands": commands[:T].copy(), "noise": noise}
+    return ClosedLoopRun(rms, psf / n, var_map, snap, marechal / n, n_warmup, info)
 
 
 def halo_region(psys: PhysicalAO, direction_deg: float, r_in: float = 2.0, r_out: float = 7.0,

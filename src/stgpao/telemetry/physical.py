@@ -12,7 +12,14 @@ gain of :func:`stgpao.endtoend.calibration.calibrate` and carry Poisson photon
 noise at the flux that gives the configured S/N
 (:func:`stgpao.endtoend.telemetry.record_telemetry`).  Photon noise is larger on
 partly lit lenslets; the file's ``truth.noise_variance`` is the measured mean.
-Open loop only.
+
+Closed loop: the DM of :class:`~stgpao.endtoend.optics.PhysicalAO` is driven
+by an integrator (gain ``g``, delay ``d`` frames: ``c_t = c_{t−1} + g R s_{t−d}``
+with ``R`` the regularised least-squares inverse of the *measured* interaction
+matrix, as on a real bench); the sensor sees ``φ_t − H c_t``.  The photon flux
+is the one that gives the configured S/N on open-loop spots (a subset of
+frames); the closed-loop spots are sharper, so the measured noise variance in
+``truth.noise_variance`` is that of the closed-loop frames.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .files import SYSTEM_SECTIONS, Telemetry
 
@@ -30,9 +38,13 @@ PHYSICAL_SETTINGS: dict[str, Any] = {"pixels_per_lenslet": 8, "spot_sampling": 2
 
 
 def simulate_physical_telemetry(
-    cfg: dict, frames: int, seed: int = 0, progress: bool = True, max_memory_gb: float = 4.0
+    cfg: dict, frames: int, seed: int = 0, progress: bool = True, max_memory_gb: float = 4.0, loop: str = "open",
+    gain: float = 0.5, delay: int = 2,
 ) -> Telemetry:
-    """Open-loop telemetry of HCIPy's physical SH on exact translating screens (see the module docstring)."""
+    """Open- or closed-loop telemetry of HCIPy's physical SH on exact translating screens (module docstring).
+
+    ``gain`` and ``delay`` (frames) are the closed-loop integrator's; the caller has checked them.
+    """
     from ..config import build_system
     from ..endtoend.calibration import calibrate
     from ..endtoend.optics import PhysicalAO
@@ -66,18 +78,43 @@ def simulate_physical_telemetry(
     phase_pixels, phase_nodes = both[:, : len(pixels)].astype(np.float32), both[:, len(pixels) :]
     del both
     snr = float(system.snr)
-    rec = record_telemetry(psys, phase_pixels, (snr,), cal.gain, rngs[-1], progress=progress)
-    truth = {
-        "atmosphere": truth_section(system),
-        "wfs": {"snr": snr, "achieved_snr": rec.achieved_snr(snr), "sensor": "hcipy", "gain": float(cal.gain),
-                **PHYSICAL_SETTINGS},
-        "noise_variance": float(rec.noise_variance[snr]),
-    }
+    sensor = {"snr": snr, "sensor": "hcipy", "gain": float(cal.gain), **PHYSICAL_SETTINGS}
+    kw: dict[str, Any] = {}
+    if loop == "open":
+        rec = record_telemetry(psys, phase_pixels, (snr,), cal.gain, rngs[-1], progress=progress)
+        slopes, noise_variance = rec.noisy[snr], float(rec.noise_variance[snr])
+        sensor["achieved_snr"] = rec.achieved_snr(snr)
+    else:
+        slopes, commands, noise_variance = _closed_loop(psys, cal, phase_pixels, snr, gain, delay, rngs[-1], progress)
+        kw = {"dm_commands": commands, "delay_frames": float(delay)}
+        sensor |= {"loop_gain": float(gain), "integrator": "measured interaction matrix"}
+    truth = {"atmosphere": truth_section(system), "wfs": sensor, "noise_variance": noise_variance}
     return Telemetry(
-        slopes=rec.noisy[snr],
+        slopes=slopes,
         dt=system.atmosphere.dt,
         config={k: cfg[k] for k in SYSTEM_SECTIONS},
-        loop="open",
+        loop=loop,
         truth=truth,
         truth_dm=system.dm_least_squares().project_phase(phase_nodes),
+        **kw,
     )
+
+
+def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float, delay: int, rng: np.random.Generator,
+                 progress: bool, n_flux_frames: int = 200) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Closed-loop slopes (T, 2M), commands in force (T, n_act) and measured noise variance of the integrator loop."""
+    from ..endtoend.closed_loop import Integrator, run_closed_loop
+    from ..endtoend.telemetry import _flux_for
+    from .simulate import integrator_reconstructor
+
+    # the flux of the configured S/N, on the open-loop spots of a subset of frames
+    psys.set_dm(None)
+    sub = np.unique(np.linspace(0, phase.shape[0] - 1, min(n_flux_frames, phase.shape[0])).astype(int))
+    images = [psys.sh_image(phase[k].astype(np.float64)) for k in sub]
+    clean = np.array([psys.slopes(im) / cal.gain for im in images])
+    flux = _flux_for(psys, images[:40], clean[:40], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
+    D = cal.D_calibrated
+    run = run_closed_loop(psys, phase, Integrator(integrator_reconstructor(D), gain), flux, cal.gain, D, rng,
+                          delay=delay, n_warmup=0, progress=progress, label="SH telemetry (closed loop)",
+                          science=False, record=True)
+    return run.info["slopes"], run.info["commands"], float(np.mean(run.info["noise"] ** 2))

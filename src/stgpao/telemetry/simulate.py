@@ -24,7 +24,10 @@ least-squares reconstructor of the interaction matrix ``D = A H``
 (:func:`integrator_reconstructor`).  The atmosphere and the noise are drawn
 before the loop runs, so open and closed loop with one seed see the same
 turbulence and noise: closed-loop pseudo-open-loop slopes ``s_t + D c_t`` are
-then the open-loop slopes.
+then the open-loop slopes.  With the ``"hcipy"`` engine the integrator drives
+the physical system's DM from its measured interaction matrix
+(:mod:`stgpao.telemetry.physical`); the pseudo-open-loop slopes then differ
+from the open-loop ones by the sensor's nonlinearity.
 
 Units: slopes in rad/m (phase gradient), noise variances in rad²/m², phase
 in rad, times in s.
@@ -217,7 +220,7 @@ def simulate_telemetry(
         Number of frames ``T`` (frame period ``atmosphere.dt``).
     engine : "stgpao" or "hcipy"
         The linear sensor on exact translating screens, or HCIPy's physical
-        Shack–Hartmann (open loop only).
+        Shack–Hartmann (needs the ``hcipy`` extra).
     seed : int
         Seed of every random draw (screens, noise, remainder; the screens and
         the noise draw the same for every ``remainder``).
@@ -256,15 +259,13 @@ def simulate_telemetry(
     check_choice("loop", loop, ("open", "closed"))
     check_choice("remainder", remainder, REMAINDERS)
     seed = check_int("seed", seed, 0)
-    if engine == "hcipy":
-        if loop != "open":
-            raise ValueError("engine 'hcipy' simulates open-loop telemetry only; use loop='open' or engine='stgpao'")
-        from .physical import simulate_physical_telemetry
-
-        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress)
     if loop == "closed":
         gain = check_positive("gain", gain)
         delay = check_int("delay", delay, 1)
+    if engine == "hcipy":
+        from .physical import simulate_physical_telemetry
+
+        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay)
     system = _config_system(cfg)
     wfs = system.wfs()
     dt = system.atmosphere.dt
