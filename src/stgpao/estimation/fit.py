@@ -48,9 +48,10 @@ Method (see ``docs/telemetry-fit.md``):
    instead of the table amplitude, which the large-scale sampling error
    sways by ±20 % in 2 s.
 6. Noise: the temporal structure function at zero displacement,
-   ``d(τ) = E(0, 0) − E(0, τ) = σ² + D_turb(τ)`` for ``τ = 1, 2, 3`` frames,
-   fitted as ``σ² + β D_model(τ)`` with the fitted turbulence's shape
-   (``β`` absorbs its amplitude error).  Per-slope variances on request.
+   ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ) = σ² + D_turb,α(τ)`` for ``α = x, y`` and
+   ``τ = 1, 2, 3`` frames, fitted by NNLS as ``σ² + Σ_l β_l D_l,α(τ)`` with
+   the fitted layers' shapes and a free amplitude per layer (:func:`_noise`).
+   Per-slope variances on request.
 7. Uncertainties (:mod:`stgpao.estimation.uncertainty`): block jackknife over
    the time blocks (a lower bound) or a parametric bootstrap (replicas
    simulated from the fit), each refit warm-started from the fit; 1-σ.
@@ -560,18 +561,44 @@ def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise
 
 
 # --------------------------------------------------------------------------- noise
-def _noise(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], lags: NDArray[np.int64]) -> float:
-    """σ² from the zero-displacement temporal structure function at lags 1–3 (see the module notes)."""
+#: Frame lags of the temporal structure function that sets the noise.
+_NOISE_LAGS = (1, 2, 3)
+
+
+def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64]], lags: NDArray[np.int64],
+           per_layer: bool = True) -> float:
+    """σ² (table units) from the zero-displacement temporal structure function at lags 1–3 (module notes).
+
+    ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ)`` at ``τ`` in ``_NOISE_LAGS``, with ``D_l`` the structure function of
+    fitted layer ``l`` (``layer_tabs``):
+
+    * ``per_layer`` (the chosen layers): ``α = x, y`` apart (6 values), fitted by non-negative least squares
+      as ``σ² + Σ_l β_l D_l,α(τ)``: each layer's amplitude is free, so an error in the fitted Cn² split does
+      not bend the turbulence's shape, and ``x`` and ``y`` apart keep the layers' directions;
+    * otherwise (layer sets still being chosen): the mean of ``x`` and ``y`` fitted as ``σ² + β Σ_l D_l(τ)``,
+      which a missing layer biases less (a layer set without a fast layer along ``x`` would put that layer's
+      ``x`` decorrelation into σ² in the per-layer fit).
+
+    At or below 0 where the noise is not resolved (the caller decides).
+    """
     W = emp_tab.shape[-1]
     c = (W - 1) // 2
     where = {int(t): k for k, t in enumerate(lags)}
-    e = {t: 0.5 * (emp_tab[where[t], 0, c, c] + emp_tab[where[t], 3, c, c]) for t in (0, 1, 2, 3)}
-    m = {t: 0.5 * (turb[where[t], 0, c, c] + turb[where[t], 3, c, c]) for t in (0, 1, 2, 3)}
-    d_e = np.array([e[0] - e[t] for t in (1, 2, 3)])
-    d_m = np.array([m[0] - m[t] for t in (1, 2, 3)])
-    A = np.stack([np.ones(3), d_m], axis=1)
-    sol, *_ = np.linalg.lstsq(A, d_e, rcond=None)
-    return float(sol[0])  # may come out <= 0 where the noise is not resolved (the caller decides)
+
+    def d(tab: NDArray[np.float64], t: int, p: int) -> float:
+        return float(tab[where[0], p, c, c] - tab[where[t], p, c, c])
+
+    if per_layer:
+        rows = [(t, p) for t in _NOISE_LAGS for p in (0, 3)]
+        d_e = np.array([d(emp_tab, t, p) for t, p in rows])
+        d_m = np.array([[d(tab, t, p) for tab in layer_tabs] for t, p in rows])
+        sol, _ = nnls(np.column_stack([np.ones(len(rows)), d_m]), d_e)
+        return float(sol[0])
+    turb = sum(layer_tabs)
+    d_e = np.array([0.5 * (d(emp_tab, t, 0) + d(emp_tab, t, 3)) for t in _NOISE_LAGS])
+    d_m = np.array([0.5 * (d(turb, t, 0) + d(turb, t, 3)) for t in _NOISE_LAGS])
+    sol, *_ = np.linalg.lstsq(np.stack([np.ones(d_e.size), d_m], axis=1), d_e, rcond=None)
+    return float(sol[0])
 
 
 #: Largest lenslet displacement component of the zero-lag structure function that sets r0.
@@ -625,15 +652,18 @@ def _cropper(N: int, D: int):
 
 class _Calibration:
     """r0 and noise of a table fit, as the fit sets them: the layer amplitudes scaled by :func:`_r0_scale` and the
-    noise variance (rad²/m², mean over all slopes) from :func:`_noise`, both on the given tables."""
+    noise variance (rad²/m², mean over all slopes) from :func:`_noise`, both on the given tables.
+    ``chosen``: the layers are the fit's final set (the per-layer noise fit of :func:`_noise`)."""
 
     def __init__(self, model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
-                 lags: NDArray[np.int64], noise_scale: float) -> None:
+                 lags: NDArray[np.int64], noise_scale: float, chosen: bool = False) -> None:
         self.model, self.measured, self.counts, self.lags, self.noise_scale = model, measured, counts, lags, noise_scale
+        self.chosen = chosen
 
     def __call__(self, sol: "_Solution") -> tuple["_Solution", float]:
-        turb = sum(ak * self.model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a))
-        nv = self.noise_scale * _noise(self.measured, turb, self.lags)
+        layer_tabs = [ak * self.model.tables(v, sol.L0) for v, ak in zip(sol.vel, sol.a)]
+        turb = sum(layer_tabs)
+        nv = self.noise_scale * _noise(self.measured, layer_tabs, self.lags, per_layer=self.chosen)
         kappa = _r0_scale(self.measured, turb, self.counts, self.lags, nv / self.noise_scale)
         return _Solution(sol.vel, sol.a * kappa, sol.L0, sol.cost), nv
 
@@ -893,9 +923,9 @@ def fit_slopes(
         best = _refine_prediction(full, wfs, best, calibrate(best)[1], slopes, dt)
         keep = best.a > 0
         best = _Solution(best.vel[keep], best.a[keep], best.L0, best.cost)
-    # the noise, and r0 from the zero-lag structure function at small displacements (the Cn² fractions stay the
-    # table fit's)
-    best, sigma2 = calibrate(best)
+    # the noise of the chosen layers, and r0 from the zero-lag structure function at small displacements (the
+    # Cn² fractions stay the table fit's)
+    best, sigma2 = _Calibration(model, measured, counts, emp.lags, noise_scale, chosen=True)(best)
     r0, frac, vel = _summarise(best)
     reps, method = _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale,
                                          config, ok, use, r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar)
