@@ -120,6 +120,24 @@ def test_layer_tables_scale_as_r0_power_and_move_with_the_wind():
     np.testing.assert_allclose(cut, tab[..., 15 - 6 : 15 + 7, 15 - 6 : 15 + 7], rtol=1e-12, atol=1e-12)
 
 
+def test_noise_fit_per_layer_is_exact_on_model_tables_with_another_cn2_split():
+    """Tables made of σ² (zero lag and displacement, xx and yy) plus two layers at a Cn² split the fitted
+    amplitudes do not share: the per-layer, per-axis fit returns σ² exactly; one shared turbulence shape does not."""
+    from stgpao.estimation.fit import _noise
+
+    wfs = ShackHartmann(Telescope(3.2, 0.0, 16), 4, **({"model": "stencil"} if LIT else {}))
+    lags = np.array([0, 1, 2, 3])
+    lt = LayerTables(wfs, lags, 2e-3, max_displacement=3)
+    slow, fast = lt.tables(np.array([0.0, 6.0]), 20.0), lt.tables(np.array([-25.0, 0.0]), 20.0)
+    sigma2 = 0.01 * float(slow[0, 0, 3, 3])
+    measured = 0.8 * slow + 0.2 * fast
+    measured[0, 0, 3, 3] += sigma2
+    measured[0, 3, 3, 3] += sigma2
+    fitted = [0.5 * slow, 0.5 * fast]  # a wrong split: the per-layer fit frees each amplitude
+    assert _noise(measured, fitted, lags) == pytest.approx(sigma2, rel=1e-9)
+    assert abs(_noise(measured, fitted, lags, per_layer=False) / sigma2 - 1) > 0.05
+
+
 # ------------------------------------------------------------------ the fit
 def test_fit_recovers_one_layer_r0_and_noise(one_layer):
     cfg, tel = one_layer

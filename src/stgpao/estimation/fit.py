@@ -49,8 +49,8 @@ Method (see ``docs/telemetry-fit.md``):
    sways by ±20 % in 2 s.
 6. Noise: the temporal structure function at zero displacement,
    ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ) = σ² + D_turb,α(τ)`` for ``α = x, y`` and
-   ``τ = 1, 2, 3`` frames, fitted by NNLS as ``σ² + Σ_l β_l D_l,α(τ)`` with
-   the fitted layers' shapes and a free amplitude per layer (:func:`_noise`).
+   ``τ = 1, 2, 3`` frames, fitted as ``σ² + Σ_l β_l D_l,α(τ)`` with the
+   fitted layers' shapes and a free amplitude ``β_l >= 0`` per layer (:func:`_noise`).
    Per-slope variances on request.
 7. Uncertainties (:mod:`stgpao.estimation.uncertainty`): block jackknife over
    the time blocks (a lower bound) or a parametric bootstrap (replicas
@@ -67,7 +67,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares, nnls
+from scipy.optimize import least_squares, lsq_linear, nnls
 
 from ..atmosphere import Atmosphere, Layer
 from ..checks import check_choice, check_int
@@ -572,9 +572,10 @@ def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64
     ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ)`` at ``τ`` in ``_NOISE_LAGS``, with ``D_l`` the structure function of
     fitted layer ``l`` (``layer_tabs``):
 
-    * ``per_layer`` (the chosen layers): ``α = x, y`` apart (6 values), fitted by non-negative least squares
-      as ``σ² + Σ_l β_l D_l,α(τ)``: each layer's amplitude is free, so an error in the fitted Cn² split does
-      not bend the turbulence's shape, and ``x`` and ``y`` apart keep the layers' directions;
+    * ``per_layer`` (the chosen layers): ``α = x, y`` apart (6 values), fitted by least squares as
+      ``σ² + Σ_l β_l D_l,α(τ)`` with ``β_l >= 0`` (σ² unbounded, so an unresolved noise keeps its spread):
+      each layer's amplitude is free, so an error in the fitted Cn² split does not bend the turbulence's
+      shape, and ``x`` and ``y`` apart keep the layers' directions;
     * otherwise (layer sets still being chosen): the mean of ``x`` and ``y`` fitted as ``σ² + β Σ_l D_l(τ)``,
       which a missing layer biases less (a layer set without a fast layer along ``x`` would put that layer's
       ``x`` decorrelation into σ² in the per-layer fit).
@@ -592,8 +593,9 @@ def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64
         rows = [(t, p) for t in _NOISE_LAGS for p in (0, 3)]
         d_e = np.array([d(emp_tab, t, p) for t, p in rows])
         d_m = np.array([[d(tab, t, p) for tab in layer_tabs] for t, p in rows])
-        sol, _ = nnls(np.column_stack([np.ones(len(rows)), d_m]), d_e)
-        return float(sol[0])
+        K = d_m.shape[1]
+        lo, hi = np.r_[-np.inf, np.zeros(K)], np.full(K + 1, np.inf)
+        return float(lsq_linear(np.column_stack([np.ones(len(rows)), d_m]), d_e, bounds=(lo, hi)).x[0])
     turb = sum(layer_tabs)
     d_e = np.array([0.5 * (d(emp_tab, t, 0) + d(emp_tab, t, 3)) for t in _NOISE_LAGS])
     d_m = np.array([0.5 * (d(turb, t, 0) + d(turb, t, 3)) for t in _NOISE_LAGS])
