@@ -47,11 +47,11 @@ Method (see ``docs/telemetry-fit.md``):
    lenslet pairs as a DIMM reads it), which many small-scale samples fix,
    instead of the table amplitude, which the large-scale sampling error
    sways by ±20 % in 2 s.
-6. Noise: the temporal structure function at zero displacement,
-   ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ) = σ² + D_turb,α(τ)`` for ``α = x, y`` and
-   ``τ = 1, 2, 3`` frames, fitted as ``σ² + Σ_l β_l D_l,α(τ)`` with the
-   fitted layers' shapes and a free amplitude ``β_l >= 0`` per layer (:func:`_noise`).
-   Per-slope variances on request.
+6. Noise: the temporal structure function at zero displacement, mean of
+   the two axes, ``d(τ) = ½ Σ_α [E_αα(0, 0) − E_αα(0, τ)] = σ² + D_turb(τ)``
+   for ``τ = 1, 2, 3`` frames, fitted as ``σ² + Σ_l β_l D_l(τ)`` with the
+   chosen layers' shapes and a free amplitude ``β_l >= 0`` per layer
+   (:func:`_noise`).  Per-slope variances on request.
 7. Uncertainties (:mod:`stgpao.estimation.uncertainty`): block jackknife over
    the time blocks (a lower bound) or a parametric bootstrap (replicas
    simulated from the fit), each refit warm-started from the fit; 1-σ.
@@ -153,7 +153,9 @@ class FitResult:
     L0_m, L0_sigma_m : float
         Outer scale (m); the sigma is NaN when ``L0`` was fixed.
     noise_variance_rad2_per_m2, noise_sigma_rad2_per_m2 : float
-        White slope-noise variance (rad²/m²) and its 1-σ.
+        White slope-noise variance (rad²/m²) and its 1-σ: the jackknife or bootstrap spread and, in
+        quadrature, how far the estimate moves between two models of the turbulence's decorrelation (the
+        chosen layers each with its own amplitude, or their sum with one).
     noise_per_slope : ndarray or None
         Per-slope noise variances (rad²/m²) when requested.
     frames_used, dropouts : int
@@ -569,38 +571,26 @@ def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64
            per_layer: bool = True) -> float:
     """σ² (table units) from the zero-displacement temporal structure function at lags 1–3 (module notes).
 
-    ``d_α(τ) = E_αα(0, 0) − E_αα(0, τ)`` at ``τ`` in ``_NOISE_LAGS``, with ``D_l`` the structure function of
-    fitted layer ``l`` (``layer_tabs``):
-
-    * ``per_layer`` (the chosen layers): ``α = x, y`` apart (6 values), fitted by least squares as
-      ``σ² + Σ_l β_l D_l,α(τ)`` with ``β_l >= 0`` (σ² unbounded, so an unresolved noise keeps its spread):
-      each layer's amplitude is free, so an error in the fitted Cn² split does not bend the turbulence's
-      shape, and ``x`` and ``y`` apart keep the layers' directions;
-    * otherwise (layer sets still being chosen): the mean of ``x`` and ``y`` fitted as ``σ² + β Σ_l D_l(τ)``,
-      which a missing layer biases less (a layer set without a fast layer along ``x`` would put that layer's
-      ``x`` decorrelation into σ² in the per-layer fit).
-
-    At or below 0 where the noise is not resolved (the caller decides).
+    ``d(τ) = ½ Σ_α [E_αα(0, 0) − E_αα(0, τ)]`` (``α = x, y``: the mean of the two axes, which depends on a
+    layer's speed and hardly on its direction) at ``τ`` in ``_NOISE_LAGS``, fitted by least squares as
+    ``σ² + Σ_l β_l D_l(τ)`` with ``D_l`` the same of fitted layer ``l`` (``layer_tabs``) and ``β_l >= 0``
+    (σ² unbounded, so an unresolved noise keeps its spread over replicas).  ``per_layer`` (the chosen
+    layers): each layer's amplitude is free, so an error in the fitted Cn² split does not bend the
+    turbulence's shape; otherwise (layer sets still being chosen) one ``β`` for their sum, which a layer
+    missing from the set biases less.  At or below 0 where the noise is not resolved (the caller decides).
     """
     W = emp_tab.shape[-1]
     c = (W - 1) // 2
     where = {int(t): k for k, t in enumerate(lags)}
 
-    def d(tab: NDArray[np.float64], t: int, p: int) -> float:
-        return float(tab[where[0], p, c, c] - tab[where[t], p, c, c])
+    def d(tab: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.array([0.5 * sum(tab[where[0], p, c, c] - tab[where[t], p, c, c] for p in (0, 3))
+                         for t in _NOISE_LAGS])
 
-    if per_layer:
-        rows = [(t, p) for t in _NOISE_LAGS for p in (0, 3)]
-        d_e = np.array([d(emp_tab, t, p) for t, p in rows])
-        d_m = np.array([[d(tab, t, p) for tab in layer_tabs] for t, p in rows])
-        K = d_m.shape[1]
-        lo, hi = np.r_[-np.inf, np.zeros(K)], np.full(K + 1, np.inf)
-        return float(lsq_linear(np.column_stack([np.ones(len(rows)), d_m]), d_e, bounds=(lo, hi)).x[0])
-    turb = sum(layer_tabs)
-    d_e = np.array([0.5 * (d(emp_tab, t, 0) + d(emp_tab, t, 3)) for t in _NOISE_LAGS])
-    d_m = np.array([0.5 * (d(turb, t, 0) + d(turb, t, 3)) for t in _NOISE_LAGS])
-    sol, *_ = np.linalg.lstsq(np.stack([np.ones(d_e.size), d_m], axis=1), d_e, rcond=None)
-    return float(sol[0])
+    shapes = [d(tab) for tab in layer_tabs] if per_layer else [d(sum(layer_tabs))]
+    K = len(shapes)
+    A = np.column_stack([np.ones(len(_NOISE_LAGS)), *shapes])
+    return float(lsq_linear(A, d(emp_tab), bounds=(np.r_[-np.inf, np.zeros(K)], np.full(K + 1, np.inf))).x[0])
 
 
 #: Largest lenslet displacement component of the zero-lag structure function that sets r0.
@@ -928,13 +918,16 @@ def fit_slopes(
     # the noise of the chosen layers, and r0 from the zero-lag structure function at small displacements (the
     # Cn² fractions stay the table fit's)
     best, sigma2 = _Calibration(model, measured, counts, emp.lags, noise_scale, chosen=True)(best)
+    # how far the noise moves with the turbulence's modelled shape: the chosen layers' shapes each with its own
+    # amplitude, or their sum with one (a systematic error the replicas, drawn from the fit, cannot show)
+    shape_error = abs(sigma2 - _Calibration(model, measured, counts, emp.lags, noise_scale)(best)[1])
     r0, frac, vel = _summarise(best)
     reps, method = _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale,
                                          config, ok, use, r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar)
     if bar is not None:
         bar.close()
     out_layers = _fitted_layers(frac, vel, layer_sigmas(frac, vel, reps, method))
-    noise_sigma = spread([r.noise_variance for r in reps], method)
+    noise_sigma = math.hypot(spread([r.noise_variance for r in reps], method), shape_error)
     noise_note = "estimated"
     if sigma2 <= noise_sigma:
         # not resolved: the white noise is below what these frames can separate from the turbulence's own
