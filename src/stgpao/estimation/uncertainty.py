@@ -47,8 +47,6 @@ class Replica(NamedTuple):
     velocities: NDArray[np.float64]
     L0_m: float
     noise_variance: float
-    #: the squared residual of the velocity and amplitude table fit (the tables' units squared)
-    table_cost: float = math.nan
 
 
 def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
@@ -67,14 +65,13 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
     vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
     prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
     vel, L0 = _refine(prob, start.vel, start.L0, fit_L0, _GREEDY_NFEV)
-    a, resid, _ = prob.solve(vel, L0)
-    cost = float(np.sum(resid**2))
+    a, _, _ = prob.solve(vel, L0)
     scaled, noise = _Calibration(model, measured, counts, lags, noise_scale, chosen=True)(_Solution(vel, a, L0, 0.0))
     a = scaled.a
     tot = float(np.maximum(a, 0).sum())
     if tot <= 0:
-        return Replica(math.nan, a * math.nan, vel, L0, noise, cost)
-    return Replica(tot ** (-3 / 5), a / tot, vel, L0, noise, cost)
+        return Replica(math.nan, a * math.nan, vel, L0, noise)
+    return Replica(tot ** (-3 / 5), a / tot, vel, L0, noise)
 
 
 def jackknife(model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0: bool, noise_scale: float,
