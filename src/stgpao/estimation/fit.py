@@ -590,7 +590,8 @@ def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64
     shapes = [d(tab) for tab in layer_tabs] if per_layer else [d(sum(layer_tabs))]
     K = len(shapes)
     A = np.column_stack([np.ones(len(_NOISE_LAGS)), *shapes])
-    return float(lsq_linear(A, d(emp_tab), bounds=(np.r_[-np.inf, np.zeros(K)], np.full(K + 1, np.inf))).x[0])
+    bounds = (np.r_[-np.inf, np.zeros(K)], np.full(K + 1, np.inf))
+    return float(lsq_linear(A, d(emp_tab), bounds=bounds, method="bvls").x[0])  # exact active set: tiny problem
 
 
 #: Largest lenslet displacement component of the zero-lag structure function that sets r0.
