@@ -921,7 +921,7 @@ def fit_slopes(
     best, sigma2 = _Calibration(model, measured, counts, emp.lags, noise_scale, chosen=True)(best)
     # how far the noise moves with the turbulence's modelled shape: the chosen layers' shapes each with its own
     # amplitude, or their sum with one (a systematic error the replicas, drawn from the fit, cannot show)
-    shape_error = abs(sigma2 - _Calibration(model, measured, counts, emp.lags, noise_scale)(best)[1])
+    shape_error = abs(sigma2 - calibrate(best)[1])
     r0, frac, vel = _summarise(best)
     reps, method = _uncertainty_replicas(uncertainty, replicas, seed, model, emp, crop, best, fit_L0, noise_scale,
                                          config, ok, use, r0, frac, vel, sigma2, dt, wavelength, velocity_frames, bar)
