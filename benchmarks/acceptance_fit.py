@@ -20,7 +20,9 @@ Printed and written (JSON, with the machine and the commit) for every profile an
   from the fit);
 * the fit time (the baseline of the same process: the simulation time).
 
-With several ``--seeds`` the coverage of the 2-σ intervals is summed over all estimates.
+With several ``--seeds`` the coverage of the 2-σ intervals is summed over all estimates; it is also
+given less the groups that merged several true layers (whose "truth", a Cn²-weighted mean of layers
+the fit did not resolve, no estimate of the fit targets).
 
 Run: ``python benchmarks/acceptance_fit.py --json benchmarks/results/acceptance_fit.json``
 (``--profiles paper100 C``; ``--seeds 1 2 3 4 5`` adds those seed offsets; ``--tiny`` for a smoke test).
@@ -95,6 +97,7 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
                      "group": nearest[i], "fit": g.to_dict()})
     groups = []
     coverage: list[bool] = []
+    resolved_cov: list[bool] = []  # the same, less the groups that merged several true layers
     for j, g in enumerate(fit.layers):
         mine = [i for i in range(len(tl)) if nearest[i] == j]
         rec: dict[str, Any] = {"fit": g.to_dict(), "truth_layers": mine}
@@ -109,14 +112,18 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
             cov = {"cn2_fraction": abs(d_w) <= 2 * g.cn2_fraction_sigma, "speed_ms": abs(d_s) <= 2 * g.speed_sigma_ms,
                    "direction_deg": abs(d_a) <= 2 * g.direction_sigma_deg}
             rec["covered_2sigma"] = cov
+            rec["merged"] = len(mine) > 1
             if w >= MIN_SHARE:
                 coverage += list(cov.values())
+                if len(mine) == 1:
+                    resolved_cov += list(cov.values())
         groups.append(rec)
     r0_t, nv_t = float(truth["atmosphere"]["r0"]), float(truth["noise_variance"])
     r0_cov = abs(fit.r0_m - r0_t) <= 2 * fit.r0_sigma_m
     resolved = fit.noise_note == "estimated"
     nv_cov = abs(fit.noise_variance - nv_t) <= 2 * fit.noise_sigma_rad2_per_m2 if resolved else bool(nv_t <= 2 * fit.noise_variance)
     coverage += [bool(r0_cov), bool(nv_cov)]
+    resolved_cov += [bool(r0_cov), bool(nv_cov)]
     return {
         "layers": rows, "groups": groups,
         "r0": {"truth_m": r0_t, "fit_m": fit.r0_m, "sigma_m": fit.r0_sigma_m, "rel_error": fit.r0_m / r0_t - 1,
@@ -125,6 +132,7 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
                   "rel_error": fit.noise_variance / nv_t - 1, "within_5pct": bool(abs(fit.noise_variance / nv_t - 1) <= REL_TOL),
                   "covered_2sigma": bool(nv_cov)},
         "coverage": {"covered": int(sum(coverage)), "estimates": len(coverage)},
+        "coverage_resolved": {"covered": int(sum(resolved_cov)), "estimates": len(resolved_cov)},
     }
 
 
@@ -215,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     C.header("acceptance_fit")
     results: dict[str, Any] = {}
     rows, md = [], []
-    cov_tot = [0, 0]
+    cov_tot, res_tot = [0, 0], [0, 0]
     for off in args.seeds:
         for name in args.profiles:
             r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw)
@@ -224,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
             big = [g for g in c["groups"] if g.get("within_tolerance") is not None]
             cov_tot[0] += c["coverage"]["covered"]
             cov_tot[1] += c["coverage"]["estimates"]
+            res_tot[0] += c["coverage_resolved"]["covered"]
+            res_tot[1] += c["coverage_resolved"]["estimates"]
             rows.append([name, r["seed"], r["K"], r["fit_s"], e.get("ff"), e.get("waff"), e.get("sgp"),
                          r["evaluate"]["ff_beats_others"], 100 * c["r0"]["rel_error"], 100 * c["noise"]["rel_error"],
                          c["noise"]["note"] == "estimated", f"{sum(bool(g['within_tolerance']) for g in big)}/{len(big)}",
@@ -231,12 +241,15 @@ def main(argv: list[str] | None = None) -> int:
             md.append(markdown(r))
             results["coverage_2sigma"] = {"covered": cov_tot[0], "estimates": cov_tot[1],
                                           "fraction": cov_tot[0] / max(cov_tot[1], 1)}
+            results["coverage_2sigma_resolved"] = {"covered": res_tot[0], "estimates": res_tot[1],
+                                                   "fraction": res_tot[0] / max(res_tot[1], 1)}
             C.write_results(args.json, results, vars(args))
             print(f"  {name} seed {r['seed']}: K={r['K']} fit {r['fit_s']:.1f} s, FF ratio {e.get('ff'):.3f}", flush=True)
     C.print_table(["profile", "seed", "K", "fit s", "FF fit/truth", "WAFF", "S-GP", "FF best", "r0 %", "noise %", "noise resolved",
                    "groups ok (>=10%)", "2σ covers"], rows,
                   title=f"telemetry fit acceptance (fit {args.fit_frames} frames, held out to {args.frames}), this machine")
-    print(f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}")
+    print(f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}; "
+          f"less merged groups: {res_tot[0]}/{res_tot[1]} = {res_tot[0] / max(res_tot[1], 1):.2f}")
     if args.md:
         from stgpao.files import atomic_path
 

@@ -63,36 +63,68 @@ _X_NEGLIGIBLE = 700.0
 _X_SERIES = 0.3
 
 
-class _VonKarmanShape:
-    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, s_max³]`` as piecewise polynomials in ``s = x^(1/3)``.
+class _Piecewise:
+    """``g`` on ``[lo, hi]`` as polynomials of degree ``degree`` on equal intervals of about ``width``, each the
+    interpolant at its Chebyshev points; evaluated by Horner's scheme (outside ``[lo, hi]``: the end polynomials)."""
 
-    ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire, so ``f`` is an entire
-    function of ``s`` (``x² = s⁶``, ``x^(5/3) = s⁵``) and a degree-8
-    interpolant at Chebyshev points on ``s``-intervals of width 0.02
-    reproduces ``scipy.special.kv`` to ~1e-14 relative (tested), about ten
-    times faster than calling it on every lattice point.
-    """
-
-    def __init__(self, s_max: float, width: float = 0.02, degree: int = 8) -> None:
-        m = max(1, int(np.ceil(s_max / width)))
-        self.w = s_max / m
+    def __init__(self, g, lo: float, hi: float, width: float, degree: int = 8) -> None:
+        m = max(1, int(np.ceil((hi - lo) / width)))
+        self.lo, self.w = lo, (hi - lo) / m
         k = np.arange(degree + 1)
         t = np.cos(np.pi * (k + 0.5) / (degree + 1))
-        x = ((np.arange(m)[:, None] + 0.5 + 0.5 * t[None, :]) * self.w) ** 3
-        vals = x ** (5 / 6) * kv(5 / 6, x)
+        z = lo + (np.arange(m)[:, None] + 0.5 + 0.5 * t[None, :]) * self.w
         V = np.vander(t, degree + 1, increasing=True)
-        self.coef = np.ascontiguousarray(np.linalg.solve(V, vals.T).T)  # (m, degree + 1), monomials in t ∈ [−1, 1]
+        # (degree + 1, m): row k holds the t^k coefficient of every interval (monomials in t ∈ [−1, 1]); one
+        # contiguous row per Horner step keeps the gathers in cache
+        self.coef = np.ascontiguousarray(np.linalg.solve(V, g(z).T))
+
+    def __call__(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        u = z - self.lo
+        u /= self.w
+        i = u.astype(np.intp)
+        np.clip(i, 0, self.coef.shape[1] - 1, out=i)
+        t = u - i
+        t *= 2.0
+        t -= 1.0
+        d = self.coef.shape[0] - 1
+        y = np.take(self.coef[d], i)
+        for k in range(d - 1, -1, -1):
+            y *= t
+            y += np.take(self.coef[k], i, out=u)
+        return y
+
+
+def _xk(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    return x ** (5 / 6) * kv(5 / 6, x)
+
+
+#: Below ``x = _X_ROOT`` the tabulated shape is a polynomial in ``s = x^(1/3)``, above it one in ``x``.
+_X_ROOT = 0.1
+
+
+class _VonKarmanShape:
+    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, x_max]`` as piecewise polynomials (:class:`_Piecewise`, degree 8).
+
+    ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire: an entire function of ``s = x^(1/3)``
+    (``x² = s⁶``, ``x^(5/3) = s⁵``) but not of ``x`` at 0.  Below :data:`_X_ROOT` it is tabulated in ``s``
+    (degree 8 on intervals of 0.02), above in ``x`` (degree 6 on intervals of 0.01, where it is smooth),
+    which spares the cube root of most points.  Both
+    reproduce ``scipy.special.kv`` to ~2e-15 absolute (tested), several times faster than calling it on
+    every lattice point.
+    """
+
+    def __init__(self, x_max: float) -> None:
+        self.root = _Piecewise(lambda s: _xk(s**3), 0.0, _X_ROOT ** (1 / 3), 0.02, 8)
+        self.linear = _Piecewise(_xk, _X_ROOT, max(x_max, 2 * _X_ROOT), 0.01, 6)
 
     def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        s = np.cbrt(x) / self.w
-        i = np.minimum(s.astype(np.intp), self.coef.shape[0] - 1)
-        t = 2.0 * (s - i) - 1.0
-        d = self.coef.shape[1] - 1
-        flat, base = self.coef.ravel(), i * (d + 1)
-        y = flat[base + d]
-        for k in range(d - 1, -1, -1):
-            y = y * t + flat[base + k]
-        y[x < 1e-10] = _XK_AT_ZERO
+        y = self.linear(x)
+        small = x < _X_ROOT
+        if small.any():
+            xs = x[small]
+            ys = self.root(np.cbrt(xs))
+            ys[xs < 1e-10] = _XK_AT_ZERO
+            y[small] = ys
         return y
 
 
@@ -101,15 +133,23 @@ _SHAPES: dict[float, _VonKarmanShape] = {}
 
 def _xk_tabulated(x: NDArray[np.float64]) -> NDArray[np.float64]:
     """``x^(5/6) K_(5/6)(x)`` through a cached :class:`_VonKarmanShape`; 0 from ``x = _X_NEGLIGIBLE`` on."""
+    x_max = float(x.max()) if x.size else 0.0
+    if x_max < _X_NEGLIGIBLE:
+        return _shape_for(x_max)(x)
     out = np.zeros(x.shape)
     near = x < _X_NEGLIGIBLE  # e.g. a huge delay: nothing to tabulate, the covariance is 0
     xn = x[near]
-    s_need = float(np.cbrt(xn.max())) if xn.size else 0.0
-    s_max = max(1.0, np.ceil(s_need * 4.0 + 1e-9) / 4.0)  # quarter steps: few cached shapes
-    if s_max not in _SHAPES:
-        _SHAPES[s_max] = _VonKarmanShape(s_max)
-    out[near] = _SHAPES[s_max](xn)
+    out[near] = _shape_for(float(xn.max()) if xn.size else 0.0)(xn)
     return out
+
+
+def _shape_for(x_max: float) -> _VonKarmanShape:
+    """The cached :class:`_VonKarmanShape` that covers ``[0, x_max]`` (upper ends ``s³`` with ``s`` in quarter
+    steps: few shapes)."""
+    s_max = max(1.0, np.ceil(float(np.cbrt(x_max)) * 4.0 + 1e-9) / 4.0)
+    if s_max not in _SHAPES:
+        _SHAPES[s_max] = _VonKarmanShape(s_max**3)
+    return _SHAPES[s_max]
 
 
 def von_karman_covariance(r: ArrayLike, r0: float, L0: float, tabulated: bool = False) -> NDArray[np.float64]:
@@ -125,7 +165,7 @@ def von_karman_covariance(r: ArrayLike, r0: float, L0: float, tabulated: bool = 
         Outer scale in metres.
     tabulated : bool
         Evaluate ``x^(5/6) K_(5/6)(x)`` from a cached piecewise-polynomial
-        table (~1e-14 relative to ``scipy.special.kv``, about ten times
+        table (~2e-15 absolute in the shape against ``scipy.special.kv``, about ten times
         faster; how the covariance tables evaluate frozen-flow layers on
         their lattices) instead of calling ``kv`` at every point.
 

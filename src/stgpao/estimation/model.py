@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import correlate2d
 
-from ..atmosphere import von_karman_covariance
+from ..atmosphere import VK_COVARIANCE_CONSTANT, _xk_tabulated, von_karman_covariance
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
@@ -57,6 +57,10 @@ def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.f
 def direction_deg(v: NDArray[np.float64]) -> float:
     """Direction (deg, in [0, 360)) of a wind vector ``v = (v_x, v_y)`` (m/s), in the configuration's convention."""
     return float(np.degrees(np.arctan2(v[1], v[0])) % 360.0)
+
+
+#: Memory (bytes) of the tables :class:`LayerTables` keeps for velocities asked for again.
+_CACHE_BYTES = 64 * 2**20
 
 
 class LayerTables:
@@ -91,6 +95,8 @@ class LayerTables:
         st = {"x": wfs.stencil_x, "y": wfs.stencil_y}
         # X_ab[q + F − 1] = Σ_{p − p' = q} st_a[p] st_b[p']
         self.xcorr = {ab: correlate2d(st[ab[0]], st[ab[1]], mode="full") for ab in PAIRS}
+        # (Q², 4): the four cross-correlations as columns, for one product per lag with the kernel's windows
+        self._xcorr_columns = np.stack([self.xcorr[ab].ravel() for ab in PAIRS], axis=1)
         e = wfs.exposure_offsets
         pairs: dict[float, float] = {}
         for a in e:
@@ -101,25 +107,45 @@ class LayerTables:
         n = np.arange(-self.R, self.R + 1) * self.h
         self._dx = n[None, :]
         self._dy = n[:, None]
+        # the fit asks for the same velocities again (calibrations, replicas, the first steps of refits): keep
+        # the latest tables, up to _CACHE_BYTES
+        self._cache: dict[tuple[float, float, float], NDArray[np.float64]] = {}
+        self._cache_entries = max(1, _CACHE_BYTES // (self.lags.size * 4 * (2 * self.N - 1) ** 2 * 8))
 
     def tables(self, velocity: "NDArray[np.float64] | tuple[float, float]", L0: float) -> NDArray[np.float64]:
         """``T_αβ(Δ, τ; v)`` at the lags, ``(L, 4, 2D+1, 2D+1)`` in rad²/m² for ``r0 = 1 m``, unit weight.
 
         Indexed ``[D + Δi, D + Δj]`` (``D = max_displacement``; with the default the full ``(2N−1)²`` tables).
+        Read-only: the tables of recent velocities are kept and shared (copy before changing them).
         """
         vx, vy = float(velocity[0]), float(velocity[1])
+        key = (vx, vy, float(L0))
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._tables(vx, vy, float(L0))
+            hit.flags.writeable = False  # shared by every caller
+            if len(self._cache) >= self._cache_entries:
+                self._cache.pop(next(iter(self._cache)))  # the oldest
+            self._cache[key] = hit
+        return hit
+
+    def _tables(self, vx: float, vy: float, L0: float) -> NDArray[np.float64]:
         N, s, F = self.N, self.stride, self.F
         W = 2 * N - 1
         Q = 2 * F - 1
-        X = np.stack([self.xcorr[ab] for ab in PAIRS])  # (4, Q, Q)
-        out = np.zeros((self.lags.size, 4, W, W))
+        out = np.zeros((self.lags.size, W * W, 4))
+        von_karman_covariance(0.0, 1.0, float(L0))  # checks L0
+        scale = 2 * np.pi / float(L0)  # x = 2π r / L0
+        c = VK_COVARIANCE_CONSTANT * float(L0) ** (5 / 3)
         for de, w in self.exposure:
             taus = self.lags * self.dt + de
             for k, tau in enumerate(taus):
-                r = np.hypot(self._dx + tau * vx, self._dy + tau * vy)
-                K = von_karman_covariance(r, 1.0, float(L0), tabulated=True)
+                # x on the node lattice shifted by τ v: a square root of a broadcast sum (no hypot, no cube root)
+                x = np.sqrt(((self._dx + tau * vx) * scale) ** 2 + ((self._dy + tau * vy) * scale) ** 2)
+                K = _xk_tabulated(x)
+                K *= c
                 # windows K[s Δ + q] for every displacement Δ (W × W) and stencil offset q (Q × Q): a strided view
                 st = K.strides
                 win = np.lib.stride_tricks.as_strided(K, shape=(W, W, Q, Q), strides=(s * st[0], s * st[1], st[0], st[1]))
-                out[k] += w * np.einsum("abij,pij->pab", win, X, optimize=True)
-        return out
+                out[k] += w * (win.reshape(W * W, Q * Q) @ self._xcorr_columns)
+        return np.ascontiguousarray(out.reshape(self.lags.size, W, W, 4).transpose(0, 3, 1, 2))

@@ -112,7 +112,8 @@ def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float,
     sub = np.unique(np.linspace(0, phase.shape[0] - 1, min(n_flux_frames, phase.shape[0])).astype(int))
     images = [psys.sh_image(phase[k].astype(np.float64)) for k in sub]
     clean = np.array([psys.slopes(im) / cal.gain for im in images])
-    flux = _flux_for(psys, images[:40], clean[:40], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
+    # (every fifth of them for the photon-noise fixed point: 40 frames spread over the record)
+    flux = _flux_for(psys, images[::5], clean[::5], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
     D = cal.D_calibrated
     run = run_closed_loop(psys, phase, Integrator(integrator_reconstructor(D), gain), flux, cal.gain, D, rng,
                           delay=delay, n_warmup=0, progress=progress, label="SH telemetry (closed loop)",
