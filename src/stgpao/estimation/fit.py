@@ -504,6 +504,9 @@ def _greedy(prob: _Problem, measured, counts, k_max: int, L0: float, fit_L0: boo
     return sols
 
 
+#: The noise estimate counts as resolved where it exceeds this many times its 1-σ (a 2-σ detection).
+_NOISE_DETECTION = 2.0
+
 #: Function evaluations of a refit while layers are added (the final fit gets more).
 _GREEDY_NFEV = 8
 #: Iterations of the final table refit of the chosen layers.
@@ -930,11 +933,12 @@ def fit_slopes(
     out_layers = _fitted_layers(frac, vel, layer_sigmas(frac, vel, reps, method))
     noise_sigma = math.hypot(spread([r.noise_variance for r in reps], method), shape_error)
     noise_note = "estimated"
-    if sigma2 <= noise_sigma:
+    if sigma2 <= _NOISE_DETECTION * noise_sigma:
         # not resolved: the white noise is below what these frames can separate from the turbulence's own
-        # 1–3 frame decorrelation (typical at high S/N); report its 1-σ level as an upper estimate
-        noise_note = f"not resolved (estimate {sigma2:.3g} <= its 1-sigma {noise_sigma:.3g}); the 1-sigma level is reported"
-        sigma2 = max(noise_sigma, 1e-12)
+        # 1–3 frame decorrelation (typical at high S/N); report the larger of the estimate and its 1-σ level
+        noise_note = (f"not resolved (estimate {sigma2:.3g} <= {_NOISE_DETECTION:g} x its 1-sigma {noise_sigma:.3g}); "
+                      f"the larger of the estimate and its 1-sigma is reported")
+        sigma2 = max(sigma2, noise_sigma, 1e-12)
     model_tab = _model_tables_with_noise(full, best, measured, emp.lags, sigma2 / noise_scale)
     return FitResult(
         layers=out_layers,
