@@ -150,6 +150,8 @@ def test_fit_recovers_one_layer_r0_and_noise(one_layer):
     nv = tel.truth["noise_variance"]
     assert abs(res.noise_variance / nv - 1) < 0.3
     assert abs(res.noise_variance - nv) < 3 * res.noise_sigma_rad2_per_m2 + 0.02 * nv
+    assert res.noise_note == "estimated"  # a detection: S/N 10 noise is many times its 1-sigma
+    assert res.noise_variance > 2 * res.noise_sigma_rad2_per_m2
     assert res.frames_used == 600 and res.dropouts == 0
     # the fitted configuration is a valid config with the telemetry's system and the fitted atmosphere
     cfg_fit = res.to_config()
@@ -157,6 +159,18 @@ def test_fit_recovers_one_layer_r0_and_noise(one_layer):
     assert math.isclose(cfg_fit["atmosphere"]["r0"], res.r0_m)
     assert abs(cfg_fit["wfs"]["snr"] / 10.0 - 1) < 0.2  # S/N 10 from the fitted noise
     assert validate_config(__import__("tomllib").loads(dumps_toml(cfg_fit))) == cfg_fit
+
+
+def test_fit_says_a_noise_far_below_the_turbulence_is_not_resolved_and_reports_an_upper_level():
+    # S/N 10^4: the white noise is 1e-8 of the slope variance, far below what 600 frames separate from the
+    # layer's own decorrelation within a frame; the fit must not present its estimate as a measurement.  On this
+    # record the estimate (0.13) lies between one and two of its 1-sigma (0.12): only a 2-sigma detection counts
+    cfg = _config([(1.0, 10.0, 40.0)], snr=1e4)
+    tel = simulate_telemetry(cfg, 600, seed=12, progress=False)
+    res = fit_telemetry(tel, layers=1, progress=False)
+    assert res.noise_note.startswith("not resolved")
+    assert res.noise_variance >= res.noise_sigma_rad2_per_m2 > 0
+    assert res.noise_variance > tel.truth["noise_variance"]  # an upper level, above the truth
 
 
 def test_fit_skips_dropouts_and_frames(one_layer):
