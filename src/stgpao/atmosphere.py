@@ -103,7 +103,7 @@ _X_ROOT = 0.1
 
 
 class _VonKarmanShape:
-    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, x_max]`` as piecewise polynomials (:class:`_Piecewise`, degree 8).
+    """``f(x) = x^(5/6) K_(5/6)(x)`` on ``[0, x_max]`` as piecewise polynomials (two :class:`_Piecewise`).
 
     ``f = P(x²) + x^(5/3) Q(x²)`` with ``P, Q`` entire: an entire function of ``s = x^(1/3)``
     (``x² = s⁶``, ``x^(5/3) = s⁵``) but not of ``x`` at 0.  Below :data:`_X_ROOT` it is tabulated in ``s``

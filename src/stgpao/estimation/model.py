@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import correlate2d
 
-from ..atmosphere import VK_COVARIANCE_CONSTANT, _xk_tabulated, von_karman_covariance
+from ..atmosphere import VK_COVARIANCE_CONSTANT, _xk_tabulated
+from ..checks import check_positive
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
@@ -134,9 +135,9 @@ class LayerTables:
         W = 2 * N - 1
         Q = 2 * F - 1
         out = np.zeros((self.lags.size, W * W, 4))
-        von_karman_covariance(0.0, 1.0, float(L0))  # checks L0
-        scale = 2 * np.pi / float(L0)  # x = 2π r / L0
-        c = VK_COVARIANCE_CONSTANT * float(L0) ** (5 / 3)
+        L0 = check_positive("L0", L0)  # finite: the tables are covariances
+        scale = 2 * np.pi / L0  # x = 2π r / L0
+        c = VK_COVARIANCE_CONSTANT * L0 ** (5 / 3)  # the covariance for r0 = 1 m
         for de, w in self.exposure:
             taus = self.lags * self.dt + de
             for k, tau in enumerate(taus):
