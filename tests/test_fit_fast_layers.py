@@ -1,5 +1,6 @@
 """The telemetry fit's fast-layer search: a weak fast layer the table residual hides is found by the
-DM-space prediction error, and nothing is added where there is nothing to find."""
+DM-space prediction error, nothing is added where there is nothing to find, and a group where the
+atmosphere has none is dropped."""
 
 from __future__ import annotations
 
@@ -18,9 +19,10 @@ def _velocity(speed, direction):
     return np.array([speed * np.cos(th), speed * np.sin(th)])
 
 
-def _search_from(layers, start, seed):
+def _search_from(layers, start, seed, shares=None):
     """Simulate 1000 frames of the paper's 16x16 system (S/N 100) through ``layers`` and run the fast-layer
-    search on the first half from the layer velocities ``start`` (amplitudes from the tables)."""
+    search on the first half from the layer velocities ``start`` (amplitudes from the tables, or their total
+    split as ``shares``)."""
     cfg = validate_config({"wfs": {"snr": 100.0},
                            "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d}
                                                                        for c, s, d in layers]}})
@@ -39,6 +41,8 @@ def _search_from(layers, start, seed):
     train = _Problem(model, meas, counts, 0.25 * float(counts.max()))
     vel = np.array([_velocity(s, d) for s, d in start])
     a, r, _ = train.solve(vel, 20.0)
+    if shares is not None:
+        a = a.sum() * np.asarray(shares, dtype=float)
     selection: list = []
     out = _fast_layer_search(_Calibration(model, meas, counts, half.lags, noise_scale), _Solution(vel, a, 20.0, 0.0),
                              _DMScore(system, tel.slopes), 500, 1000, selection)
@@ -65,3 +69,17 @@ def test_fast_layer_search_adds_nothing_to_one_frozen_layer():
     out, selection = _search_from([(1.0, 8.5, 80.2)], [(8.5, 80.2)], seed=101)
     assert len(out.vel) == 1
     assert len(selection) == 1 and not selection[0]["kept"]
+
+
+def test_fast_layer_search_drops_a_group_where_the_atmosphere_has_none():
+    """One frozen layer, started from the truth plus a 20 % group at 29 m/s toward 130 deg (a velocity the
+    table fit gave on one record of the paper's profile): removing that group lowers the held-out DM-space
+    prediction error by far more than 1 %, so it is dropped and the true layer alone remains."""
+    out, selection = _search_from([(1.0, 8.5, 80.2)], [(8.5, 80.2), (29.0, 130.0)], seed=101, shares=[0.8, 0.2])
+    dropped = [s for s in selection if "dropped_group" in s]
+    assert len(dropped) == 1
+    assert abs(dropped[0]["speed_ms"] - 29.0) < 1e-6 and abs(dropped[0]["cn2_fraction"] - 0.2) < 1e-9
+    assert dropped[0]["heldout_after"] < 0.99 * dropped[0]["heldout_before"]
+    assert len(out.vel) == 1
+    speed = float(np.hypot(*out.vel[0]))
+    assert abs(speed - 8.5) < 1e-9

@@ -181,7 +181,8 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     (:data:`_FAST_SPEED_RANGE`), then in direction (± :data:`_FAST_DIRECTION_RANGE`), then its share (up
     to :data:`_FAST_MAX_SHARE`).  The layer is kept only if the held-out criterion (frames ``split..T-1``,
     the one K was chosen on) falls by more than :data:`_FAST_GAIN` and its share is at least
-    :data:`MIN_AUTO_SHARE`.  Skipped (``best`` returned) on systems whose screening covariance would exceed
+    :data:`MIN_AUTO_SHARE`.  Before the first round and after each kept layer, groups whose removal lowers
+    the held-out criterion by more than :data:`_FAST_GAIN` are dropped (:func:`_drop_groups`).  Skipped (``best`` returned) on systems whose screening covariance would exceed
     :data:`_FAST_MAX_ROWS` rows.  ``selection`` gains one record per round.
     """
     from scipy.optimize import minimize_scalar
@@ -190,9 +191,12 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     if _FAST_PAST * wfs.n_slopes > _FAST_MAX_ROWS:
         return best
     times = _prediction_times(_FAST_PAST, _DM_DELAY, dm_score.system.atmosphere.dt)
-    cur = best
-    scaled, nv = calibrate(cur)
-    h_cur = dm_score.error(scaled, nv, split, T)
+
+    def heldout(sol: _Solution) -> float:
+        scaled, nv = calibrate(sol)
+        return dm_score.error(scaled, nv, split, T)
+
+    cur, h_cur = _drop_groups(best, heldout(best), heldout, selection)
     for _ in range(_FAST_ROUNDS):
         scaled, nv = calibrate(cur)
         total = float(scaled.a.sum())
@@ -226,10 +230,46 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
         trial = _Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
                           cur.L0, cur.cost)
         if share >= MIN_AUTO_SHARE:
-            t_scaled, t_nv = calibrate(trial)
-            record["heldout_after"] = dm_score.error(t_scaled, t_nv, split, T)
+            record["heldout_after"] = heldout(trial)
         record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - _FAST_GAIN))
         if not record["kept"]:
             break
-        cur, h_cur = trial, record["heldout_after"]
+        # the new layer may take over what a group of the table fit stood in for: drop such groups
+        cur, h_cur = _drop_groups(trial, record["heldout_after"], heldout, selection, keep=len(trial.vel) - 1)
     return cur
+
+
+def _drop_groups(sol: _Solution, h: float, heldout: Callable[[_Solution], float], selection: list,
+                 keep: int | None = None) -> tuple[_Solution, float]:
+    """Backward elimination on the held-out criterion: drop the velocity group whose removal lowers it most
+    (the others keep their amplitudes, rescaled to the same total), while that lowers it by more than
+    :data:`_FAST_GAIN`; never the group ``keep`` nor the last one.  Returns the solution and its criterion.
+
+    A group the table fit places at a velocity where the atmosphere has none (e.g. a fast group standing in
+    for the sampling structure of the slow layers) can lower the held-out criterion against fewer layers and
+    still cost the predictor more than it gains once a layer nearer the truth is in the set.  ``selection``
+    gains one record per group dropped.
+    """
+    while len(sol.vel) > 1:
+        best_j, best_h, best_trial = -1, h, sol
+        for j in range(len(sol.vel)):
+            if j == keep:
+                continue
+            rest = np.arange(len(sol.vel)) != j
+            a = sol.a[rest]
+            if a.sum() <= 0:
+                continue
+            trial = _Solution(sol.vel[rest], a * (sol.a.sum() / a.sum()), sol.L0, sol.cost)
+            ht = heldout(trial)
+            if ht < best_h:
+                best_j, best_h, best_trial = j, ht, trial
+        if best_j < 0 or best_h >= h * (1 - _FAST_GAIN):
+            break
+        share = float(sol.a[best_j] / sol.a.sum())
+        v = sol.vel[best_j]
+        selection.append({"dropped_group": len(selection), "speed_ms": float(np.hypot(*v)), "direction_deg": direction_deg(v),
+                          "cn2_fraction": share, "heldout_before": h, "heldout_after": best_h})
+        if keep is not None and best_j < keep:
+            keep -= 1
+        sol, h = best_trial, best_h
+    return sol, h

@@ -41,7 +41,8 @@ Method (see ``docs/telemetry-fit.md``):
    Then weak fast layers, which the table residual hides under the slow
    layers' sampling error, are searched by the DM-space prediction error of
    the fitted frames and kept where the held-out error falls by more than
-   1 % (:func:`~.criterion._fast_layer_search`).
+   1 % (:func:`~.criterion._fast_layer_search`); before and after each, a
+   group whose removal lowers the held-out error by more than 1 % is dropped.
    r0 comes from the zero-lag slope structure function at small
    displacements (:func:`_r0_scale`, the differential slope variance of
    lenslet pairs as a DIMM reads it), which many small-scale samples fix,
@@ -797,7 +798,8 @@ def _choose_layers(model, measured, counts, min_pairs, slopes, wfs, lag_list, dt
                      f"(K = {K}), less layers under {100 * MIN_AUTO_SHARE:g} % of the Cn²")
         if dm_score is not None:
             criterion += (f"; then up to {_FAST_ROUNDS} weak fast layers, each kept where it lowers that held-out error "
-                          f"by more than {100 * _FAST_GAIN:g} % (fast-layer search)")
+                          f"by more than {100 * _FAST_GAIN:g} % (fast-layer search), before and after each less any "
+                          f"group whose removal lowers it by as much")
         full = _Problem(model, measured, counts, min_pairs)
         start = sols[K - 1]
         if dm_score is not None:
