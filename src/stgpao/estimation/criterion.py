@@ -182,8 +182,9 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     to :data:`_FAST_MAX_SHARE`).  The layer is kept only if the held-out criterion (frames ``split..T-1``,
     the one K was chosen on) falls by more than :data:`_FAST_GAIN` and its share is at least
     :data:`MIN_AUTO_SHARE`.  Before the first round and after each kept layer, groups whose removal lowers
-    the held-out criterion by more than :data:`_FAST_GAIN` are dropped (:func:`_drop_groups`).  Skipped (``best`` returned) on systems whose screening covariance would exceed
-    :data:`_FAST_MAX_ROWS` rows.  ``selection`` gains one record per round.
+    the held-out criterion by more than :data:`_FAST_GAIN` are dropped (:func:`_drop_groups`).  Skipped
+    (``best`` returned) on systems whose screening covariance would exceed :data:`_FAST_MAX_ROWS` rows.
+    ``selection`` gains one record per round and per dropped group.
     """
     from scipy.optimize import minimize_scalar
 
