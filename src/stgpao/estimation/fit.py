@@ -505,9 +505,6 @@ def _greedy(prob: _Problem, measured, counts, k_max: int, L0: float, fit_L0: boo
     return sols
 
 
-#: The noise estimate counts as resolved where it exceeds this many times its 1-σ (a 2-σ detection).
-_NOISE_DETECTION = 2.0
-
 #: Function evaluations of a refit while layers are added (the final fit gets more).
 _GREEDY_NFEV = 8
 #: Iterations of the final table refit of the chosen layers.
@@ -569,6 +566,8 @@ def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise
 # --------------------------------------------------------------------------- noise
 #: Frame lags of the temporal structure function that sets the noise.
 _NOISE_LAGS = (1, 2, 3)
+#: The noise estimate counts as resolved where it exceeds this many times its 1-σ (a 2-σ detection).
+_NOISE_DETECTION = 2.0
 
 
 def _noise(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64]], lags: NDArray[np.int64],

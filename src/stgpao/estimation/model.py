@@ -27,8 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import correlate2d
 
-from ..atmosphere import VK_COVARIANCE_CONSTANT, _xk_tabulated
-from ..checks import check_positive
+from ..atmosphere import von_karman_covariance
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
@@ -135,16 +134,12 @@ class LayerTables:
         W = 2 * N - 1
         Q = 2 * F - 1
         out = np.zeros((self.lags.size, W * W, 4))
-        L0 = check_positive("L0", L0)  # finite: the tables are covariances
-        scale = 2 * np.pi / L0  # x = 2π r / L0
-        c = VK_COVARIANCE_CONSTANT * L0 ** (5 / 3)  # the covariance for r0 = 1 m
         for de, w in self.exposure:
             taus = self.lags * self.dt + de
             for k, tau in enumerate(taus):
-                # x on the node lattice shifted by τ v: a square root of a broadcast sum (no hypot, no cube root)
-                x = np.sqrt(((self._dx + tau * vx) * scale) ** 2 + ((self._dy + tau * vy) * scale) ** 2)
-                K = _xk_tabulated(x)
-                K *= c
+                # radii of the node lattice shifted by τ v: a square root of a broadcast sum (cheaper than hypot)
+                r = np.sqrt((self._dx + tau * vx) ** 2 + (self._dy + tau * vy) ** 2)
+                K = von_karman_covariance(r, 1.0, L0, tabulated=True)
                 # windows K[s Δ + q] for every displacement Δ (W × W) and stencil offset q (Q × Q): a strided view
                 st = K.strides
                 win = np.lib.stride_tricks.as_strided(K, shape=(W, W, Q, Q), strides=(s * st[0], s * st[1], st[0], st[1]))
