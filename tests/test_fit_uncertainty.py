@@ -41,6 +41,24 @@ def test_bootstrap_spread_is_a_normal_sigma_that_one_outlier_does_not_inflate():
     assert spread(y, "bootstrap") < 0.5 < np.std(y, ddof=1)
 
 
+def test_bootstrap_spread_of_few_replicas_is_an_unbiased_sigma_and_its_2_sigma_covers_like_student_t():
+    """Over 10 replicas the raw half 68 % range is 15 % short of σ; corrected, the mean over many sets is σ,
+    and ±2 of it covers a new draw as often as Student's t with 9 degrees of freedom allows (~92 %)."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    for n in (5, 10):
+        sets = rng.normal(0.0, 3.0, (4000, n))
+        s = np.array([spread(row, "bootstrap") for row in sets])
+        assert s.mean() == pytest.approx(3.0, rel=0.02)
+        # a fresh draw falls within ±2 of its set's σ nearly as often as t(n − 1) allows (89 % / 92 %; the
+        # range is a little noisier than the standard deviation); the uncorrected range covered 80 % / 88 %
+        z = rng.normal(0.0, 3.0, sets.shape[0])
+        cover = float(np.mean(np.abs(z) <= 2 * s))
+        assert cover >= (0.86 if n == 5 else 0.905)
+        assert cover <= 2 * stats.norm.cdf(2.0) - 1 + 0.01
+
+
 def test_spread_of_directions_unwraps_around_the_estimate():
     a = spread([359.0, 1.0, 0.5, 358.0], "jackknife", centre=0.0, circular=True)
     assert a == pytest.approx(spread([-1.0, 1.0, 0.5, -2.0], "jackknife"), rel=1e-12)

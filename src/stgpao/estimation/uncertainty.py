@@ -15,7 +15,9 @@ tables, and report the spread of the estimates as 1-σ:
   of the telemetry simulated from the fitted atmosphere and noise (the same
   sensor, frame count and dropout frames; exact translating screens, a seed
   per replica from ``seed``), each fitted the same way;
-  ``σ`` = half the replicas' central 68 % range.  It holds the whole sampling
+  ``σ`` = half the replicas' central 68 % range, divided by its expectation
+  for as many normal draws (:func:`range_factor`: 0.853 for 10 replicas, whose
+  raw half-range is 15 % short of the standard deviation).  It holds the whole sampling
   error of a record of that length (the realisation of every layer's
   screen), at one simulation and one table fit per replica.  Conditional on
   the fitted number of layers: velocity groups the fit has merged are not
@@ -24,6 +26,7 @@ tables, and report the spread of the estimates as 1-σ:
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -33,7 +36,7 @@ from numpy.typing import NDArray
 from .empirical import EmpiricalTables, empirical_tables
 from .model import LayerTables, direction_deg
 
-__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "layer_sigmas"]
+__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "range_factor", "layer_sigmas"]
 
 #: The uncertainty methods of :func:`stgpao.fit_telemetry`.
 UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
@@ -134,8 +137,9 @@ def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: flo
     """1-σ of jackknife or bootstrap values.
 
     ``jackknife``: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``; ``bootstrap``: half the central 68 % range of the
-    replicas (linear interpolation between order statistics), the standard deviation of a normal spread that
-    one wandering replica does not inflate.  With
+    replicas (linear interpolation between order statistics) divided by :func:`range_factor` of their number,
+    an unbiased estimate of the standard deviation of a normal spread that one wandering replica does not
+    inflate.  With
     ``circular`` (degrees) the values are first unwrapped to within ±180° of ``centre``.
     """
     v = np.asarray(values, dtype=float)
@@ -147,9 +151,38 @@ def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: flo
     if method == "jackknife":
         return float(math.sqrt((v.size - 1) / v.size * np.sum((v - v.mean()) ** 2)))
     # half the central 68 % range: the standard deviation of a normal spread, but not swayed by a replica
-    # whose refit let one of two close velocity groups wander off to the other
-    q16, q84 = np.percentile(v, [15.865525393145708, 84.13447460685429])
-    return float(0.5 * (q84 - q16))
+    # whose refit let one of two close velocity groups wander off to the other; over few replicas the
+    # order statistics fall short of the population quantiles, which range_factor undoes
+    q16, q84 = np.percentile(v, [100 * _PHI_MINUS_1, 100 * (1 - _PHI_MINUS_1)])
+    return float(0.5 * (q84 - q16) / range_factor(int(v.size)))
+
+
+#: Φ(−1): the lower end of the central 68.27 % of a normal distribution.
+_PHI_MINUS_1 = 0.15865525393145707
+
+
+@functools.lru_cache(maxsize=128)
+def range_factor(n: int) -> float:
+    """Expected half central 68 % range of ``n`` standard normal draws (``n >= 2``), as :func:`spread` takes it.
+
+    ``np.percentile`` (linear interpolation) puts the upper end at position ``h = (1 − Φ(−1)) (n − 1)``
+    between the order statistics ``X_(j)`` and ``X_(j+1)`` (0-based, ``j = ⌊h⌋``), so its expectation is
+    ``(1 − g) m_j + g m_(j+1)`` with ``g = h − j`` and ``m_k = E[X_(k)] = E[Φ⁻¹(U)]``,
+    ``U ~ Beta(k + 1, n − k)``; the lower end is its mirror image.  0.740 for 5 draws, 0.853 for 10,
+    0.918 for 20, → 1 as ``n`` grows.
+    """
+    from scipy import stats
+
+    if n < 2:
+        raise ValueError(f"range_factor needs n >= 2 draws, got {n!r}")
+    h = (1 - _PHI_MINUS_1) * (n - 1)
+    j = int(math.floor(h))
+    g = h - j
+
+    def m(k: int) -> float:
+        return float(stats.beta(k + 1, n - k).expect(stats.norm.ppf))
+
+    return (1 - g) * m(j) + (g * m(j + 1) if g > 0 else 0.0)
 
 
 def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica],
