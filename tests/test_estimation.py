@@ -138,6 +138,33 @@ def test_noise_fit_per_layer_is_exact_on_model_tables_with_another_cn2_split():
     assert abs(_noise(measured, fitted, lags, per_layer=False) / sigma2 - 1) > 0.05
 
 
+def test_slow_layer_refit_moves_only_the_slow_layer_to_the_velocity_of_the_tables():
+    """Exact model tables of a 1.5 m/s and a 20 m/s layer (16x16, 3.2 m, 500 Hz: a fifth of a pitch over the
+    predictor's 6 frames is 3.3 m/s).  Started 0.3 m/s and 10° off, the slow layer goes to the tables'
+    velocity; a fast layer started off stays where it was, and so does every amplitude."""
+    from stgpao.estimation.fit import _cropper, _Problem, _refine_slow, _slow_layers
+    from stgpao.estimation.model import _Solution
+
+    wfs = ShackHartmann(Telescope(3.2, 0.0, 16), 4, **({"model": "stencil"} if LIT else {}))
+    dt, pitch = 2e-3, wfs.telescope.pitch
+    lags = np.array([0, 1, 2, 4, 8, 16, 32, 64])
+    lt = LayerTables(wfs, lags, dt, max_displacement=8)
+    true_v = np.array([[1.5 * math.cos(math.radians(200)), 1.5 * math.sin(math.radians(200))],
+                       [20.0 * math.cos(math.radians(60)), 20.0 * math.sin(math.radians(60))]])
+    measured = 0.6 * lt.tables(true_v[0], 20.0) + 0.4 * lt.tables(true_v[1], 20.0)
+    counts = np.ones(measured.shape[:1] + measured.shape[2:])
+    prob = _Problem(lt, measured, counts, 0.5)
+    start = np.array([[1.8 * math.cos(math.radians(210)), 1.8 * math.sin(math.radians(210))],
+                      [20.3 * math.cos(math.radians(70)), 20.3 * math.sin(math.radians(70))]])
+    assert list(_slow_layers(start, pitch, dt)) == [True, False]
+    a = np.array([0.55, 0.45])
+    out = _refine_slow(prob, _Solution(np.stack([start[0], true_v[1]]), a, 20.0, 0.0), pitch, dt)
+    assert np.allclose(out.vel[0], true_v[0], atol=1e-3) and np.array_equal(out.a, a)
+    off = _refine_slow(prob, _Solution(start, a, 20.0, 0.0), pitch, dt)
+    assert np.array_equal(off.vel[1], start[1]) and np.array_equal(off.a, a)
+    assert np.linalg.norm(off.vel[0] - true_v[0]) < 0.5 * np.linalg.norm(start[0] - true_v[0])
+
+
 # ------------------------------------------------------------------ the fit
 def test_fit_recovers_one_layer_r0_and_noise(one_layer):
     cfg, tel = one_layer

@@ -59,16 +59,21 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
 
     ``measured`` / ``counts`` are cropped tables ``(L, 4, 2D+1, 2D+1)`` / ``(L, 2D+1, 2D+1)`` at ``lags``: the
     noise and r0 come from them, and the velocities and amplitudes too unless ``velocity_tables`` (measured,
-    counts) gives the tables of the frames the fit took them from (the first half, with ``layers="auto"``).
+    counts) gives the tables of the frames the fit took them from (the first half, with ``layers="auto"``; the
+    slow layers' velocities are then refined on ``measured``, as the fit does).
     ``noise_scale`` converts the noise of the tabulated lenslets to the mean over all slopes.
     """
-    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine
+    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine, _refine_slow
     from .model import _Solution
 
     vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
     prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
     vel, L0 = _refine(prob, start.vel, start.L0, fit_L0, _GREEDY_NFEV)
     a, _, _ = prob.solve(vel, L0)
+    if velocity_tables is not None:
+        # as the fit: the slow layers' velocities from all frames, the amplitudes from the first half
+        everything = _Problem(model, measured, counts, 0.25 * float(counts.max()))
+        vel = _refine_slow(everything, _Solution(vel, a, L0, 0.0), model.wfs.telescope.pitch, model.dt).vel
     scaled, noise = _Calibration(model, measured, counts, lags, noise_scale, chosen=True)(_Solution(vel, a, L0, 0.0))
     a = scaled.a
     tot = float(np.maximum(a, 0).sum())
