@@ -142,7 +142,7 @@ def test_slow_layer_refit_moves_only_the_slow_layer_to_the_velocity_of_the_table
     """Exact model tables of a 1.5 m/s and a 20 m/s layer (16x16, 3.2 m, 500 Hz: a fifth of a pitch over the
     predictor's 6 frames is 3.3 m/s).  Started 0.3 m/s and 10° off, the slow layer goes to the tables'
     velocity; a fast layer started off stays where it was, and so does every amplitude."""
-    from stgpao.estimation.fit import _cropper, _Problem, _refine_slow, _slow_layers
+    from stgpao.estimation.fit import _Problem, _refine_slow, _slow_layers
     from stgpao.estimation.model import _Solution
 
     wfs = ShackHartmann(Telescope(3.2, 0.0, 16), 4, **({"model": "stencil"} if LIT else {}))

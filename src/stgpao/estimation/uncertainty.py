@@ -16,10 +16,10 @@ tables, and report the spread of the estimates as 1-σ:
   sensor, frame count and dropout frames; exact translating screens, a seed
   per replica from ``seed``), each fitted the same way;
   ``σ`` = half the replicas' central 68 % range, divided by its expectation
-  for as many normal draws (:func:`range_factor`: 0.853 for 10 replicas, whose
-  raw half-range is 15 % short of the standard deviation).  It holds the whole sampling
-  error of a record of that length (the realisation of every layer's
-  screen), at one simulation and one table fit per replica.  Conditional on
+  for as many normal draws (:func:`range_factor`: 0.853 for 10 replicas,
+  whose raw half-range is 15 % short of the standard deviation).  It holds
+  the whole sampling error of a record of that length (the realisation of
+  every layer's screen), at one simulation and one table fit per replica.  Conditional on
   the fitted number of layers: velocity groups the fit has merged are not
   split in the replicas.
 """
@@ -36,7 +36,8 @@ from numpy.typing import NDArray
 from .empirical import EmpiricalTables, empirical_tables
 from .model import LayerTables, direction_deg
 
-__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "range_factor", "layer_sigmas"]
+__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "range_factor",
+           "layer_sigmas"]
 
 #: The uncertainty methods of :func:`stgpao.fit_telemetry`.
 UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
