@@ -524,10 +524,11 @@ _PREDICTION_NFEV = 5
 _SLOW_REFIT_PITCHES = 0.2
 
 
-def _slow_layers(vel: NDArray[np.float64], pitch: float, dt: float) -> NDArray[np.bool_]:
-    """Which layers of ``vel`` (K, 2) m/s are slow in the sense of :data:`_SLOW_REFIT_PITCHES`."""
-    horizon = (len(_DM_LAGS) + _DM_DELAY - 1) * dt
-    return np.hypot(vel[:, 0], vel[:, 1]) * horizon < _SLOW_REFIT_PITCHES * pitch
+def _slow_layers(vel: NDArray[np.float64], pitch: float, dt: float, frames: int = len(_DM_LAGS) + _DM_DELAY - 1,
+                 pitches: float = _SLOW_REFIT_PITCHES) -> NDArray[np.bool_]:
+    """Which layers of ``vel`` (K, 2) m/s move less than ``pitches`` pitches over ``frames`` frames of ``dt`` s
+    (default: :data:`_SLOW_REFIT_PITCHES` over the DM-space predictor's past frames and delay)."""
+    return np.hypot(vel[:, 0], vel[:, 1]) * (frames * dt) < pitches * pitch
 
 
 def _refine_slow(prob: _Problem, sol: _Solution, pitch: float, dt: float) -> _Solution:
@@ -573,8 +574,7 @@ def _refine_prediction(prob: _Problem, wfs: ShackHartmann, sol: _Solution, noise
     half = slopes.shape[0] // 2
     # layers that move less than _SLOW_PITCHES of a pitch over the predictor's horizon keep the table velocity:
     # the prediction barely sees their motion, the long lags of the tables do
-    horizon = (_HELDOUT_DELAY + _HELDOUT_PAST - 1) * dt
-    free = np.hypot(sol.vel[:, 0], sol.vel[:, 1]) * horizon >= _SLOW_PITCHES * wfs.telescope.pitch
+    free = ~_slow_layers(sol.vel, wfs.telescope.pitch, dt, _HELDOUT_DELAY + _HELDOUT_PAST - 1, _SLOW_PITCHES)
     if not free.any():
         return sol
 
