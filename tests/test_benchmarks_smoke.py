@@ -60,3 +60,19 @@ def test_elt_smoke(tmp_path: Path) -> None:
     for k in ("total_s", "peak_gb", "estimate", "peak_over_estimate", "refinement", "condition_bound"):
         assert k in r["run"]
     assert r["floor"]["cholesky_s"] > 0
+
+
+def test_noise_limit_smoke(tmp_path: Path) -> None:
+    """The noise information bound obeys what a Cramér–Rao bound must: freeing nuisance parameters
+    (Cn², then the velocities) never lowers it, a longer window never raises it, and the turbulence
+    can only take information away from white noise alone (``sqrt(2 / (slopes · frames))``)."""
+    r = _run("noise_limit", tmp_path)
+    b = r["information_bound"]
+    short, long_ = b["A/n=2"], b["A/n=4"]
+    for x in (short, long_):
+        assert x["known"] <= x["cn2_free"] * (1 + 1e-9) and x["cn2_free"] <= x["cn2_velocity_free"] * (1 + 1e-9)
+        assert x["known"] >= (2 / (x["n_slopes"] * x["frames"])) ** 0.5
+    assert long_["known"] < short["known"]
+    for v in r["known_turbulence_ml"].values():
+        assert all(0 < q < 10 for q in v["ratios"])
+    assert set(r["predictor_noise_sensitivity"]["A"]) == {"x1", "x0.25", "x4", "x16"}

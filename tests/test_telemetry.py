@@ -239,6 +239,9 @@ def test_cli_simulate(tmp_path, capsys):
     bad = tmp_path / "bad.h5"
     assert main(["simulate", str(cfg), "--frames", "0", "--out", str(bad), "--no-progress"]) == 2
     assert "frames" in capsys.readouterr().err and not bad.exists()
+    assert main(["simulate", str(cfg), "--frames", "5", "--out", str(bad), "--remainder-features", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "remainder_features" in err and "Traceback" not in err and not bad.exists()
     assert main(["simulate", str(tmp_path / "none.toml"), "--frames", "5", "--out", str(bad)]) == 2
     assert "does not exist" in capsys.readouterr().err and not list(tmp_path.glob(".bad*"))
     again = ["simulate", str(cfg), "--frames", "5", "--out", str(out), "--no-progress"]

@@ -386,3 +386,28 @@ def test_cli_simulate_takes_the_remainder():
     assert build_parser().parse_args(base + ["--remainder", "none"]).remainder == "none"
     with pytest.raises(SystemExit):
         build_parser().parse_args(base + ["--remainder", "True"])
+
+
+def test_remainder_features_sets_the_frozen_remainders_feature_count():
+    """``remainder_features=M`` is the frozen remainder of ``M`` features (the file minus the screens-only
+    file is that remainder's slopes), a different draw from the default's, and a count below 1 is refused."""
+    from stgpao.config import build_system
+
+    cfg = _small_system_cfg(layers=[{"cn2": 1.0, "speed": 10.0, "direction": 30.0}])
+    T, seed, M = 12, 5, 64
+    none = simulate_telemetry(cfg, T, seed=seed, progress=False, remainder="none")
+    few = simulate_telemetry(cfg, T, seed=seed, progress=False, remainder_features=M)
+    default = simulate_telemetry(cfg, T, seed=seed, progress=False)
+    system = build_system(cfg)
+    wfs, atm = system.wfs(), system.atmosphere
+    child = np.random.SeedSequence(seed).spawn(len(atm.layers) + 2)[-1].spawn(len(atm.layers))[0]
+    rest = FrozenRemainder(atm.r0, float(atm.outer_scales[0]), 1.0, screen_band(wfs.grid.h / 2),
+                           np.random.default_rng(child), n_features=M)
+    assert rest.n_features == M
+    s = layer_translation(atm.layers[0], np.arange(T) * atm.dt)
+    expected = wfs.slopes(rest(wfs.grid.xy[None, :, :] + s[:, None, :]))
+    np.testing.assert_allclose(few.slopes - none.slopes, expected, rtol=0, atol=1e-5 * np.std(expected))
+    assert np.std(few.slopes - default.slopes) > 0.1 * np.std(expected)
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="remainder_features"):
+            simulate_telemetry(cfg, 5, progress=False, remainder_features=bad)

@@ -136,6 +136,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     tel = simulate_telemetry(
         cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
         progress=not args.no_progress, remainder=args.remainder,
+        remainder_features=args.remainder_features,
     )
     path = write_telemetry(args.out, tel)
     print(
@@ -321,6 +322,8 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
 
 def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     """Subcommands on telemetry: simulate, fit, evaluate."""
+    from .telemetry.screens import N_FEATURES
+
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
     sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
@@ -334,6 +337,9 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--remainder", choices=["frozen", "white", "none"], default="frozen",
                     help="the power beyond the screens' band: frozen with each layer (default), "
                          "an independent draw per frame (white), or left out (none); stgpao engine only")
+    sm.add_argument("--remainder-features", type=int, default=N_FEATURES, metavar="M",
+                    help=f"random Fourier features per layer of the frozen remainder (default {N_FEATURES}; more: finer-scale "
+                         "statistics closer to von Karman, at a cost linear in M)")
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.add_argument("--no-progress", action="store_true")
     sm.set_defaults(func=_cmd_simulate)

@@ -206,6 +206,7 @@ def simulate_telemetry(
     oversample: float = 2.0,
     max_memory_gb: float = 4.0,
     remainder: str = "frozen",
+    remainder_features: int = N_FEATURES,
 ) -> Telemetry:
     """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
 
@@ -248,6 +249,17 @@ def simulate_telemetry(
         one-frame decorrelation is then smaller than the model's, which a noise
         estimate reads as less noise.  The ``"hcipy"`` engine takes the
         screens only.
+    remainder_features : int
+        Random Fourier features per layer of the frozen remainder (default
+        :data:`~stgpao.telemetry.screens.N_FEATURES` = 1024).  One draw of
+        ``M`` features gives a record whose finest-scale statistics deviate
+        from the von Kármán model by about ``1 / sqrt(2M)`` of the
+        remainder's variance: nothing a fit of the turbulence sees, but at
+        S/N 100, where the slope noise is 10⁻⁴ of the slope variance, the
+        exact-model maximum-likelihood noise of a 2-s record of the paper
+        system scatters by about 60 % between draws with 1024 features and
+        20 % with 8192 (``benchmarks/noise_limit.py``).  The cost grows
+        linearly (8192: about 2.5× the simulation time of the paper system).
 
     Returns
     -------
@@ -258,6 +270,7 @@ def simulate_telemetry(
     check_choice("engine", engine, ENGINES)
     check_choice("loop", loop, ("open", "closed"))
     check_choice("remainder", remainder, REMAINDERS)
+    remainder_features = check_int("remainder_features", remainder_features, 1)
     seed = check_int("seed", seed, 0)
     if loop == "closed":
         gain = check_positive("gain", gain)
@@ -285,6 +298,7 @@ def simulate_telemetry(
     phase_all = simulate_phase(
         system, times, rngs[:n_layers], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress,
         remainder="frozen" if remainder == "frozen" else "none", remainder_rngs=frozen_rngs,
+        n_features=remainder_features,
     )
     phase = phase_all[:frames]
     sensed = phase if wfs.exposure_time == 0 else phase_all[frames:].reshape(frames, offsets.size, -1).mean(axis=1)

@@ -1,0 +1,209 @@
+"""How well the slope noise can be known from a few seconds of telemetry, and whether the predictor cares.
+
+At S/N 100 the white slope noise is 10⁻⁴ of the slope variance.  Three measurements, on the
+profiles of ``acceptance_fit.py`` (the paper's 16×16 system, 500 Hz, its default sensor model):
+
+1. **Information bound.**  The Cramér–Rao bound on the noise variance σ² for ``--frames`` frames
+   taken as independent windows of ``n`` consecutive frames (Gaussian data, covariance
+   ``Σ = C_turb + σ² N`` from :meth:`stgpao.covariance.CovarianceTables.data_covariance` of the
+   true atmosphere; ``N`` the sensor's noise weights): Fisher information
+   ``F_ij = ½ tr(Σ⁻¹ ∂_iΣ Σ⁻¹ ∂_jΣ)`` per window, times the number of windows.  Three cases: the
+   turbulence known; each layer's Cn² free; each layer's Cn², speed and direction free (what a fit
+   must also estimate).  1-σ of σ² relative to σ².  Longer windows hold somewhat more information
+   per frame (the ``n = 4`` and ``n = 8`` columns show the trend).
+2. **The simulator's own limit.**  The maximum-likelihood σ² with the turbulence *known* (the true
+   layers: the best any fit could do) on records of ``stgpao simulate`` (stgpao engine, open loop),
+   for several seeds and frozen-remainder feature counts (``remainder_features``).  Its scatter
+   between seeds is the information bound plus how far one draw of the remainder's random
+   features puts the record's finest-scale statistics from the von Kármán model.
+3. **What the predictor needs.**  The FF-GP (p = 5, delay 2) built from the true atmosphere with
+   the noise variance scaled by 0.25, 4 and 16, applied to held-out frames of one record per
+   profile: measured DM-space residual over that of the FF-GP with the true noise.
+
+Printed as tables and written (JSON, with the machine and the commit).
+Run: ``python benchmarks/noise_limit.py --json benchmarks/results/noise_limit.json`` (about 20 min on
+2 cores; ``--tiny`` for a smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import scipy.linalg as sl  # noqa: E402
+
+import _common as C  # noqa: E402
+from acceptance_fit import PROFILES, profile_config  # noqa: E402
+
+#: Step of the numerical velocity derivatives (m/s, deg).
+_DSPEED, _DDIR = 0.05, 0.2
+
+
+def _window_covariance(system, atmosphere, layers: list[int] | None, n: int):
+    """Turbulence covariance of ``n`` consecutive frames (``2Mn`` square) of the given layers of ``atmosphere``."""
+    from stgpao.covariance import CovarianceTables
+    from stgpao.kernels import FrozenFlowKernel
+
+    kernel = FrozenFlowKernel.from_atmosphere(atmosphere, layers)
+    times = np.arange(n) * atmosphere.dt
+    return CovarianceTables(system.wfs(), kernel).data_covariance(times, 0.0, lower_only=False)
+
+
+def _moved(atmosphere, l: int, dspeed: float = 0.0, ddir: float = 0.0):
+    """The atmosphere with layer ``l``'s speed and direction moved."""
+    layers = list(atmosphere.layers)
+    layers[l] = dataclasses.replace(layers[l], speed=layers[l].speed + dspeed, direction=layers[l].direction + ddir)
+    return dataclasses.replace(atmosphere, layers=tuple(layers))
+
+
+def information_bound(system, n: int, frames: int) -> dict[str, float]:
+    """1-σ of σ²/σ² for ``frames`` frames in independent ``n``-frame windows (module notes, item 1)."""
+    atm = system.atmosphere
+    sig2 = float(system.noise_variance)
+    L = len(atm.layers)
+    parts = [_window_covariance(system, atm, [l], n) for l in range(L)]
+    nd = np.tile(system.wfs().noise_weights, n)
+    Sig = sum(parts)
+    Sig[np.diag_indices_from(Sig)] += sig2 * nd
+    # derivatives scaled by the parameters (σ², Cn² amplitudes) or per m/s and per degree
+    D = [sig2 * np.diag(nd)] + parts
+    for l in range(L):
+        for ds, dd in ((_DSPEED, 0.0), (0.0, _DDIR)):
+            plus = _window_covariance(system, _moved(atm, l, ds, dd), [l], n)
+            minus = _window_covariance(system, _moved(atm, l, -ds, -dd), [l], n)
+            D.append((plus - minus) / (2 * (ds + dd)))
+            del plus, minus
+    cf = sl.cho_factor(Sig, lower=True, check_finite=False)
+    W = [sl.cho_solve(cf, d, check_finite=False) for d in D]
+    del D
+    F = 0.5 * np.array([[float(np.sum(Wi * Wj.T)) for Wj in W] for Wi in W]) * (frames // n)
+
+    def sd(k: int) -> float:
+        return float(math.sqrt(np.linalg.inv(F[:k, :k])[0, 0]))
+
+    return {"known": sd(1), "cn2_free": sd(1 + L), "cn2_velocity_free": sd(len(F))}
+
+
+def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
+    """Maximum-likelihood σ² (rad²/m²) of ``n``-frame windows (all starts) with the true turbulence known."""
+    from scipy.optimize import minimize_scalar
+
+    nd = np.tile(system.wfs().noise_weights, n)
+    B = _window_covariance(system, system.atmosphere, None, n)
+    w = 1.0 / np.sqrt(nd)
+    lam, U = np.linalg.eigh(w[:, None] * B * w[None, :])  # noise covariance σ² I in these coordinates
+    V = w[:, None] * U
+    ok = ~np.isnan(slopes).any(axis=1)
+    starts = [t for t in range(len(slopes) - n + 1) if ok[t : t + n].all()]
+    Y = np.stack([slopes[t : t + n].ravel() for t in starts]) @ V
+    y2 = np.mean(Y**2, axis=0)
+
+    def nll(ls: float) -> float:
+        v = lam + math.exp(ls)
+        return float(np.sum(np.log(v) + y2 / v))
+
+    ref = float(system.noise_variance)
+    res = minimize_scalar(nll, bounds=(math.log(ref) - 12, math.log(ref) + 8), method="bounded", options={"xatol": 1e-6})
+    return math.exp(res.x)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", required=True, help="results file (JSON)")
+    ap.add_argument("--txt", help="also write the printed tables here")
+    ap.add_argument("--profiles", nargs="+", default=["paper100", "A", "C", "paper10"], choices=sorted(PROFILES))
+    ap.add_argument("--frames", type=int, default=1000, help="frames of the information bound and the records")
+    ap.add_argument("--windows", type=int, nargs="+", default=[4, 8])
+    ap.add_argument("--seeds", type=int, default=6, help="records per profile and feature count (item 2)")
+    ap.add_argument("--features", type=int, nargs="+", default=[1024, 8192])
+    ap.add_argument("--mc-profiles", nargs="+", default=["paper100", "A"], choices=sorted(PROFILES))
+    ap.add_argument("--tiny", action="store_true", help="smoke test: an 8x8 system, short records")
+    args = ap.parse_args(argv)
+    from stgpao.config import build_system, model_settings
+    from stgpao.experiments.evaluate import evaluate_predictors
+    from stgpao.telemetry import simulate_telemetry
+
+    telescope = {"diameter": 1.6, "n_lenslets": 8} if args.tiny else None
+    if args.tiny:
+        args.frames, args.windows, args.seeds, args.features = 200, [2, 4], 2, [256, 1024]
+        args.profiles, args.mc_profiles = ["A"], ["A"]
+    C.header("noise_limit")
+    texts, results = [], {"information_bound": {}, "known_turbulence_ml": {}, "predictor_noise_sensitivity": {}}
+
+    # 1. information bound
+    rows = []
+    for name in args.profiles:
+        system = build_system(profile_config(name, None, telescope))
+        for n in args.windows:
+            with C.Phase() as ph:
+                b = information_bound(system, n, args.frames)
+            results["information_bound"][f"{name}/n={n}"] = {
+                **b, "snr": PROFILES[name]["snr"], "window_frames": n, "frames": args.frames,
+                "noise_variance": system.noise_variance, "n_slopes": system.wfs().n_slopes, **ph.record()}
+            rows.append([name, PROFILES[name]["snr"], n, b["known"], b["cn2_free"], b["cn2_velocity_free"], ph.seconds])
+            C.write_results(args.json, results, vars(args))
+    texts.append(C.print_table(["profile", "S/N", "window (frames)", "turbulence known", "Cn2 free", "Cn2, velocities free", "s"],
+                               rows, title=f"1-sigma of the noise variance / truth, {args.frames} frames (Cramer-Rao)"))
+
+    # 2. known-turbulence ML on simulated records
+    rows = []
+    for name in args.mc_profiles:
+        cfg = profile_config(name, None, telescope)
+        system = build_system(cfg)
+        for M in args.features:
+            est, sim_s = [], 0.0
+            for k in range(args.seeds):
+                t0 = time.perf_counter()
+                tel = simulate_telemetry(cfg, args.frames, seed=PROFILES[name]["seed"] + 100 * k, progress=False,
+                                         remainder_features=M)
+                sim_s += time.perf_counter() - t0
+                est.append(ml_noise_known_turbulence(tel.slopes, system) / system.noise_variance)
+            e = np.array(est)
+            results["known_turbulence_ml"][f"{name}/M={M}"] = {"ratios": est, "mean": float(e.mean()), "sd": float(e.std(ddof=1)),
+                                                               "simulate_s_per_record": sim_s / args.seeds}
+            rows.append([name, M, args.seeds, e.mean(), e.std(ddof=1), e.min(), e.max(), sim_s / args.seeds])
+            C.write_results(args.json, results, vars(args))
+    texts.append(C.print_table(["profile", "remainder features", "records", "mean", "sd", "min", "max", "simulate s/record"],
+                               rows, title="ML noise variance / truth with the true turbulence known (window 8 frames)"))
+
+    # 3. the predictor's sensitivity to the assumed noise
+    rows = []
+    for name in args.mc_profiles if args.tiny else [p for p in args.profiles if PROFILES[p]["snr"] >= 100]:
+        cfg = profile_config(name, None, telescope)
+        ms = model_settings(cfg)
+        tel = simulate_telemetry(cfg, 2 * args.frames, seed=PROFILES[name]["seed"], progress=False)
+        system = build_system(cfg)
+        base = None
+        row = [name]
+        out = {}
+        for f in (1.0, 0.25, 4.0, 16.0):
+            s = dataclasses.replace(system, snr=system.snr / math.sqrt(f))
+            ev = evaluate_predictors(s, tel.slopes, tel.truth_dm, ["ff"], ms["lags"], ms["delay"], args.frames, 2 * args.frames,
+                                     progress=False)["ff"]["measured_rad2"]
+            base = ev if base is None else base
+            out[f"x{f:g}"] = {"measured_rad2": ev, "ratio": ev / base}
+            if f != 1.0:
+                row.append(ev / base)
+        results["predictor_noise_sensitivity"][name] = out
+        rows.append(row)
+        C.write_results(args.json, results, vars(args))
+    texts.append(C.print_table(["profile", "noise x0.25", "noise x4", "noise x16"], rows,
+                               title="FF-GP measured residual with a wrong noise variance / with the true one (held-out frames)"))
+    if args.txt:
+        from stgpao.files import atomic_path
+
+        with atomic_path(args.txt) as tmp:
+            tmp.write_text("\n\n".join(texts) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
