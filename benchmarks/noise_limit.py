@@ -10,7 +10,9 @@ profiles of ``acceptance_fit.py`` (the paper's 16×16 system, 500 Hz, its defaul
    ``F_ij = ½ tr(Σ⁻¹ ∂_iΣ Σ⁻¹ ∂_jΣ)`` per window, times the number of windows.  Three cases: the
    turbulence known; each layer's Cn² free; each layer's Cn², speed and direction free (what a fit
    must also estimate).  1-σ of σ² relative to σ².  Longer windows hold somewhat more information
-   per frame (the ``n = 4`` and ``n = 8`` columns show the trend).
+   per frame (the ``n = 1, 4, 8`` rows show the trend).  Beside it, the least turbulence variance any
+   combination of a window's slopes holds, in units of that combination's noise variance (the
+   smallest eigenvalue of ``C_turb`` against ``σ² N``).
 2. **The simulator's own limit.**  The maximum-likelihood σ² with the turbulence *known* (the true
    layers: the best any fit could do) on records of ``stgpao simulate`` (stgpao engine, open loop),
    for several seeds and frozen-remainder feature counts (``remainder_features``).  Its scatter
@@ -81,6 +83,9 @@ def information_bound(system, n: int, frames: int) -> dict[str, float]:
             minus = _window_covariance(system, _moved(atm, l, -ds, -dd), [l], n)
             D.append((plus - minus) / (2 * (ds + dd)))
             del plus, minus
+    # the least turbulence any combination of the window's slopes holds, in units of its noise (σ² N)
+    w = 1.0 / np.sqrt(nd)
+    least = float(sl.eigvalsh((Sig - np.diag(sig2 * nd)) * w[:, None] * w[None, :], subset_by_index=[0, 0])[0]) / sig2
     cf = sl.cho_factor(Sig, lower=True, check_finite=False)
     W = [sl.cho_solve(cf, d, check_finite=False) for d in D]
     del D
@@ -89,7 +94,7 @@ def information_bound(system, n: int, frames: int) -> dict[str, float]:
     def sd(k: int) -> float:
         return float(math.sqrt(np.linalg.inv(F[:k, :k])[0, 0]))
 
-    return {"known": sd(1), "cn2_free": sd(1 + L), "cn2_velocity_free": sd(len(F))}
+    return {"known": sd(1), "cn2_free": sd(1 + L), "cn2_velocity_free": sd(len(F)), "least_turbulence_over_noise": least}
 
 
 def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
@@ -121,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--txt", help="also write the printed tables here")
     ap.add_argument("--profiles", nargs="+", default=["paper100", "A", "C", "paper10"], choices=sorted(PROFILES))
     ap.add_argument("--frames", type=int, default=1000, help="frames of the information bound and the records")
-    ap.add_argument("--windows", type=int, nargs="+", default=[4, 8])
+    ap.add_argument("--windows", type=int, nargs="+", default=[1, 4, 8])
     ap.add_argument("--seeds", type=int, default=6, help="records per profile and feature count (item 2)")
     ap.add_argument("--features", type=int, nargs="+", default=[1024, 8192])
     ap.add_argument("--mc-profiles", nargs="+", default=["paper100", "A"], choices=sorted(PROFILES))
@@ -148,9 +153,11 @@ def main(argv: list[str] | None = None) -> int:
             results["information_bound"][f"{name}/n={n}"] = {
                 **b, "snr": PROFILES[name]["snr"], "window_frames": n, "frames": args.frames,
                 "noise_variance": system.noise_variance, "n_slopes": system.wfs().n_slopes, **ph.record()}
-            rows.append([name, PROFILES[name]["snr"], n, b["known"], b["cn2_free"], b["cn2_velocity_free"], ph.seconds])
+            rows.append([name, PROFILES[name]["snr"], n, b["known"], b["cn2_free"], b["cn2_velocity_free"],
+                         b["least_turbulence_over_noise"], ph.seconds])
             C.write_results(args.json, results, vars(args))
-    texts.append(C.print_table(["profile", "S/N", "window (frames)", "turbulence known", "Cn2 free", "Cn2, velocities free", "s"],
+    texts.append(C.print_table(["profile", "S/N", "window (frames)", "turbulence known", "Cn2 free", "Cn2, velocities free",
+                                "least turbulence / noise", "s"],
                                rows, title=f"1-sigma of the noise variance / truth, {args.frames} frames (Cramer-Rao)"))
 
     # 2. known-turbulence ML on simulated records
