@@ -92,7 +92,9 @@ def information_bound(system, n: int, frames: int) -> dict[str, float]:
     F = 0.5 * np.array([[float(np.sum(Wi * Wj.T)) for Wj in W] for Wi in W]) * (frames // n)
 
     def sd(k: int) -> float:
-        return float(math.sqrt(np.linalg.inv(F[:k, :k])[0, 0]))
+        # pseudo-inverse: in one frame the layers' Cn² are one parameter (the same spatial shape) and the
+        # velocities none, which leaves σ²'s bound defined
+        return float(math.sqrt(np.linalg.pinv(F[:k, :k], rcond=1e-9, hermitian=True)[0, 0]))
 
     return {"known": sd(1), "cn2_free": sd(1 + L), "cn2_velocity_free": sd(len(F)), "least_turbulence_over_noise": least}
 
