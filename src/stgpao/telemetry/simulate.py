@@ -258,8 +258,8 @@ def simulate_telemetry(
         S/N 100, where the slope noise is 10⁻⁴ of the slope variance, the
         exact-model maximum-likelihood noise of a 2-s record of the paper
         system scatters by about 60 % between draws with 1024 features and
-        20 % with 8192 (``benchmarks/noise_limit.py``).  The cost grows
-        linearly (8192: about 2.5× the simulation time of the paper system).
+        25 % with 8192 (``benchmarks/noise_limit.py``).  The cost grows
+        linearly (8192: about 2.7× the simulation time of the paper system).
 
     Returns
     -------
