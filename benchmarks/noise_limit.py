@@ -12,7 +12,8 @@ profiles of ``acceptance_fit.py`` (the paper's 16×16 system, 500 Hz, its defaul
    must also estimate).  1-σ of σ² relative to σ².  Longer windows hold somewhat more information
    per frame (the ``n = 1, 4, 8`` rows show the trend).  Beside it, the least turbulence variance any
    combination of a window's slopes holds, in units of that combination's noise variance (the
-   smallest eigenvalue of ``C_turb`` against ``σ² N``).
+   smallest eigenvalue of ``C_turb`` against ``σ² N``).  With the turbulence known, longer windows
+   (``--long-windows``, eigenvalues alone) and the information each further frame adds.
 2. **The simulator's own limit.**  The maximum-likelihood σ² with the turbulence *known* (the true
    layers: the best any fit could do) on records of ``stgpao simulate`` (stgpao engine, open loop),
    for several seeds and frozen-remainder feature counts (``remainder_features``).  Its scatter
@@ -99,6 +100,32 @@ def information_bound(system, n: int, frames: int) -> dict[str, float]:
     return {"known": sd(1), "cn2_free": sd(1 + L), "cn2_velocity_free": sd(len(F)), "least_turbulence_over_noise": least}
 
 
+def known_bound_long(system, windows: list[int], frames: int) -> list[dict[str, float]]:
+    """The turbulence-known bound (relative 1-σ of σ²) for long windows, from the eigenvalues alone.
+
+    With ``Σ = C + σ² N`` and ``λ_j`` the eigenvalues of ``C`` against ``N``, a window's Fisher
+    information for σ² is ``½ Σ_j 1/(λ_j + σ²)²``.  Besides the bound for independent windows, the
+    information each further frame adds between consecutive windows (``(I_n − I_m)/(n − m)``) gives
+    the bound of a record whose frames all carry that much: closer to what the whole record holds.
+    """
+    sig2 = float(system.noise_variance)
+    out, prev = [], None
+    for n in windows:
+        w = 1.0 / np.sqrt(np.tile(system.wfs().noise_weights, n))
+        B = _window_covariance(system, system.atmosphere, None, n)
+        B *= w[:, None]
+        B *= w[None, :]
+        lam = sl.eigvalsh(B, overwrite_a=True, check_finite=False)
+        del B
+        info = 0.5 * float(np.sum(1.0 / (lam + sig2) ** 2))
+        row = {"window_frames": n, "independent_windows": 1.0 / math.sqrt(frames // n * info) / sig2}
+        if prev is not None:
+            row["per_frame_increment"] = 1.0 / math.sqrt(frames * (info - prev[1]) / (n - prev[0])) / sig2
+        out.append(row)
+        prev = (n, info)
+    return out
+
+
 def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
     """Maximum-likelihood σ² (rad²/m²) of ``n``-frame windows (all starts) with the true turbulence known."""
     from scipy.optimize import minimize_scalar
@@ -129,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profiles", nargs="+", default=["paper100", "A", "C", "paper10"], choices=sorted(PROFILES))
     ap.add_argument("--frames", type=int, default=1000, help="frames of the information bound and the records")
     ap.add_argument("--windows", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--long-windows", type=int, nargs="+", default=[8, 16, 32],
+                    help="windows of the turbulence-known bound from eigenvalues alone (S/N 100 profiles)")
     ap.add_argument("--seeds", type=int, default=6, help="records per profile and feature count (item 2)")
     ap.add_argument("--features", type=int, nargs="+", default=[1024, 8192])
     ap.add_argument("--mc-profiles", nargs="+", default=["paper100", "A"], choices=sorted(PROFILES))
@@ -141,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     telescope = {"diameter": 1.6, "n_lenslets": 8} if args.tiny else None
     if args.tiny:
         args.frames, args.windows, args.seeds, args.features = 200, [2, 4], 2, [256, 1024]
+        args.long_windows = [2, 4, 8]
         args.profiles, args.mc_profiles = ["A"], ["A"]
     C.header("noise_limit")
     texts, results = [], {"information_bound": {}, "known_turbulence_ml": {}, "predictor_noise_sensitivity": {}}
@@ -161,6 +191,22 @@ def main(argv: list[str] | None = None) -> int:
     texts.append(C.print_table(["profile", "S/N", "window (frames)", "turbulence known", "Cn2 free", "Cn2, velocities free",
                                 "least turbulence / noise", "s"],
                                rows, title=f"1-sigma of the noise variance / truth, {args.frames} frames (Cramer-Rao)"))
+
+    # 1b. longer windows, turbulence known
+    rows = []
+    results["known_bound_long_windows"] = {}
+    for name in args.profiles:
+        if PROFILES[name]["snr"] < 100:
+            continue
+        system = build_system(profile_config(name, None, telescope))
+        with C.Phase() as ph:
+            long_rows = known_bound_long(system, args.long_windows, args.frames)
+        results["known_bound_long_windows"][name] = {"rows": long_rows, **ph.record()}
+        for r in long_rows:
+            rows.append([name, r["window_frames"], r["independent_windows"], r.get("per_frame_increment", "-")])
+        C.write_results(args.json, results, vars(args))
+    texts.append(C.print_table(["profile", "window (frames)", "independent windows", "per-frame increment"], rows,
+                               title=f"1-sigma of the noise variance / truth, turbulence known, {args.frames} frames, long windows"))
 
     # 2. known-turbulence ML on simulated records
     rows = []

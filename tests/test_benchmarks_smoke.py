@@ -74,6 +74,9 @@ def test_noise_limit_smoke(tmp_path: Path) -> None:
         assert x["known"] <= x["cn2_free"] * (1 + 1e-9) and x["cn2_free"] <= x["cn2_velocity_free"] * (1 + 1e-9)
         assert x["known"] >= (2 / (x["n_slopes"] * x["frames"])) ** 0.5
     assert long_["known"] < short["known"]
+    rows = r["known_bound_long_windows"]["A"]["rows"]  # the same bound from the eigenvalues alone
+    assert abs(rows[0]["independent_windows"] / short["known"] - 1) < 1e-6
+    assert abs(rows[1]["independent_windows"] / long_["known"] - 1) < 1e-6
     for v in r["known_turbulence_ml"].values():
         assert all(0 < q < 10 for q in v["ratios"])
     assert set(r["predictor_noise_sensitivity"]["A"]) == {"x1", "x0.25", "x4", "x16"}
