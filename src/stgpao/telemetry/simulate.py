@@ -254,12 +254,14 @@ def simulate_telemetry(
         :data:`~stgpao.telemetry.screens.N_FEATURES` = 1024).  One draw of
         ``M`` features gives a record whose finest-scale statistics deviate
         from the von Kármán model by about ``1 / sqrt(2M)`` of the
-        remainder's variance: nothing a fit of the turbulence sees, but at
+        remainder's variance (at 1024 about 5·10⁻⁵ of the stencil model's
+        slope variance): far below what a fit of the turbulence reads, but at
         S/N 100, where the slope noise is 10⁻⁴ of the slope variance, the
         exact-model maximum-likelihood noise of a 2-s record of the paper
         system scatters by about 60 % between draws with 1024 features and
         25 % with 8192 (``benchmarks/noise_limit.py``).  The cost grows
         linearly (8192: about 2.7× the simulation time of the paper system).
+        The ``"hcipy"`` engine has no remainder and ignores it.
 
     Returns
     -------
