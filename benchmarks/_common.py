@@ -190,6 +190,16 @@ def write_results(path: str | os.PathLike, results: Mapping[str, Any], config: M
     return write_json(path, data)
 
 
+def write_text(path: str | os.PathLike | None, text: str) -> None:
+    """Write ``text`` (plus a newline) to ``path`` atomically; nothing when ``path`` is None."""
+    if path is None:
+        return
+    from stgpao.files import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(text + "\n")
+
+
 def fmt(v: Any) -> str:
     """Compact text of a table cell."""
     if isinstance(v, (bool, np.bool_)):

@@ -250,11 +250,7 @@ def main(argv: list[str] | None = None) -> int:
                   title=f"telemetry fit acceptance (fit {args.fit_frames} frames, held out to {args.frames}), this machine")
     print(f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}; "
           f"less merged groups: {res_tot[0]}/{res_tot[1]} = {res_tot[0] / max(res_tot[1], 1):.2f}")
-    if args.md:
-        from stgpao.files import atomic_path
-
-        with atomic_path(args.md) as tmp:
-            tmp.write_text("\n\n".join(md) + "\n")
+    C.write_text(args.md, "\n\n".join(md))
     return 0
 
 

@@ -126,11 +126,7 @@ def main() -> None:
          f"fit with {args.replicas} bootstrap replicas s", "model tables s", "CovarianceTables s"],
         rows, title="telemetry fit (layers='auto', L0 fixed at 20 m), this machine",
     )
-    if args.txt:
-        from stgpao.files import atomic_path
-
-        with atomic_path(args.txt) as tmp:
-            tmp.write_text(text + "\n")
+    C.write_text(args.txt, text)
 
 
 if __name__ == "__main__":

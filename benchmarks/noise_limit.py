@@ -252,11 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         C.write_results(args.json, results, vars(args))
     texts.append(C.print_table(["profile", "noise x0.25", "noise x4", "noise x16"], rows,
                                title="FF-GP measured residual with a wrong noise variance / with the true one (held-out frames)"))
-    if args.txt:
-        from stgpao.files import atomic_path
-
-        with atomic_path(args.txt) as tmp:
-            tmp.write_text("\n\n".join(texts) + "\n")
+    C.write_text(args.txt, "\n\n".join(texts))
     return 0
 
 
