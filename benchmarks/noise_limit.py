@@ -60,6 +60,14 @@ def _window_covariance(system, atmosphere, layers: list[int] | None, n: int):
     return CovarianceTables(system.wfs(), kernel).data_covariance(times, 0.0, lower_only=False)
 
 
+def _whitened(B: np.ndarray, nd: np.ndarray) -> np.ndarray:
+    """``N^(-1/2) B N^(-1/2)`` in place, ``N = diag(nd)``: noise covariance ``σ² I`` in these coordinates."""
+    w = 1.0 / np.sqrt(nd)
+    B *= w[:, None]
+    B *= w[None, :]
+    return B
+
+
 def _moved(atmosphere, l: int, dspeed: float = 0.0, ddir: float = 0.0):
     """The atmosphere with layer ``l``'s speed and direction moved."""
     layers = list(atmosphere.layers)
@@ -85,8 +93,7 @@ def information_bound(system, n: int, frames: int) -> dict[str, float]:
             D.append((plus - minus) / (2 * (ds + dd)))
             del plus, minus
     # the least turbulence any combination of the window's slopes holds, in units of its noise (σ² N)
-    w = 1.0 / np.sqrt(nd)
-    least = float(sl.eigvalsh((Sig - np.diag(sig2 * nd)) * w[:, None] * w[None, :], subset_by_index=[0, 0])[0]) / sig2
+    least = float(sl.eigvalsh(_whitened(sum(parts), nd), subset_by_index=[0, 0])[0]) / sig2
     cf = sl.cho_factor(Sig, lower=True, check_finite=False)
     W = [sl.cho_solve(cf, d, check_finite=False) for d in D]
     del D
@@ -111,10 +118,7 @@ def known_bound_long(system, windows: list[int], frames: int) -> list[dict[str, 
     sig2 = float(system.noise_variance)
     out, prev = [], None
     for n in windows:
-        w = 1.0 / np.sqrt(np.tile(system.wfs().noise_weights, n))
-        B = _window_covariance(system, system.atmosphere, None, n)
-        B *= w[:, None]
-        B *= w[None, :]
+        B = _whitened(_window_covariance(system, system.atmosphere, None, n), np.tile(system.wfs().noise_weights, n))
         lam = sl.eigvalsh(B, overwrite_a=True, check_finite=False)
         del B
         info = 0.5 * float(np.sum(1.0 / (lam + sig2) ** 2))
@@ -131,10 +135,8 @@ def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
     from scipy.optimize import minimize_scalar
 
     nd = np.tile(system.wfs().noise_weights, n)
-    B = _window_covariance(system, system.atmosphere, None, n)
-    w = 1.0 / np.sqrt(nd)
-    lam, U = np.linalg.eigh(w[:, None] * B * w[None, :])  # noise covariance σ² I in these coordinates
-    V = w[:, None] * U
+    lam, U = np.linalg.eigh(_whitened(_window_covariance(system, system.atmosphere, None, n), nd))
+    V = U / np.sqrt(nd)[:, None]  # window slopes @ V: coordinates with noise covariance σ² I
     ok = ~np.isnan(slopes).any(axis=1)
     starts = [t for t in range(len(slopes) - n + 1) if ok[t : t + n].all()]
     Y = np.stack([slopes[t : t + n].ravel() for t in starts]) @ V
