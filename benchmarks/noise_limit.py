@@ -130,13 +130,21 @@ def known_bound_long(system, windows: list[int], frames: int) -> list[dict[str, 
     return out
 
 
-def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
-    """Maximum-likelihood σ² (rad²/m²) of ``n``-frame windows (all starts) with the true turbulence known."""
-    from scipy.optimize import minimize_scalar
-
+def known_turbulence_basis(system, n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues ``λ`` and the map ``V`` of the true turbulence of ``n``-frame windows against the noise:
+    ``window slopes @ V`` has covariance ``diag(λ) + σ² I`` (one decomposition serves every record)."""
     nd = np.tile(system.wfs().noise_weights, n)
     lam, U = np.linalg.eigh(_whitened(_window_covariance(system, system.atmosphere, None, n), nd))
-    V = U / np.sqrt(nd)[:, None]  # window slopes @ V: coordinates with noise covariance σ² I
+    return lam, U / np.sqrt(nd)[:, None]
+
+
+def ml_noise_known_turbulence(slopes: np.ndarray, basis: tuple[np.ndarray, np.ndarray], reference: float) -> float:
+    """Maximum-likelihood σ² (rad²/m²) of windows (all starts) with the turbulence known (``basis`` from
+    :func:`known_turbulence_basis`); ``reference`` (rad²/m²) centres the search, 12 e-folds below to 8 above."""
+    from scipy.optimize import minimize_scalar
+
+    lam, V = basis
+    n = V.shape[0] // slopes.shape[1]
     ok = ~np.isnan(slopes).any(axis=1)
     starts = [t for t in range(len(slopes) - n + 1) if ok[t : t + n].all()]
     Y = np.stack([slopes[t : t + n].ravel() for t in starts]) @ V
@@ -146,8 +154,8 @@ def ml_noise_known_turbulence(slopes: np.ndarray, system, n: int = 8) -> float:
         v = lam + math.exp(ls)
         return float(np.sum(np.log(v) + y2 / v))
 
-    ref = float(system.noise_variance)
-    res = minimize_scalar(nll, bounds=(math.log(ref) - 12, math.log(ref) + 8), method="bounded", options={"xatol": 1e-6})
+    res = minimize_scalar(nll, bounds=(math.log(reference) - 12, math.log(reference) + 8), method="bounded",
+                          options={"xatol": 1e-6})
     return math.exp(res.x)
 
 
@@ -215,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.mc_profiles:
         cfg = profile_config(name, None, telescope)
         system = build_system(cfg)
+        basis = known_turbulence_basis(system)
         for M in args.features:
             est, sim_s = [], 0.0
             for k in range(args.seeds):
@@ -222,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                 tel = simulate_telemetry(cfg, args.frames, seed=PROFILES[name]["seed"] + 100 * k, progress=False,
                                          remainder_features=M)
                 sim_s += time.perf_counter() - t0
-                est.append(ml_noise_known_turbulence(tel.slopes, system) / system.noise_variance)
+                est.append(ml_noise_known_turbulence(tel.slopes, basis, system.noise_variance) / system.noise_variance)
             e = np.array(est)
             results["known_turbulence_ml"][f"{name}/M={M}"] = {"ratios": est, "mean": float(e.mean()), "sd": float(e.std(ddof=1)),
                                                                "simulate_s_per_record": sim_s / args.seeds}
