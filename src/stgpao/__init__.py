@@ -25,7 +25,7 @@ from .wfs import ShackHartmann  # noqa: E402
 from .estimation import FitResult, fit_telemetry  # noqa: E402
 from .bank import Bank  # noqa: E402
 
-__version__ = "0.1.0"
+from .version import __version__  # noqa: E402
 
 __all__ = [
     "Atmosphere",

@@ -260,7 +260,7 @@ def _run_options(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``stgpao`` argument parser."""
-    from . import __version__
+    from .version import __version__
 
     p = argparse.ArgumentParser(
         prog="stgpao",

@@ -32,6 +32,8 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from .version import __version__
+
 __all__ = [
     "atomic_path",
     "write_json",
@@ -63,8 +65,6 @@ _TMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<rand>[a-z0-9_]{8})(?P<suffix>\.[^.]*
 
 def software_version() -> str:
     """The installed stgpao version."""
-    from . import __version__
-
     return __version__
 
 
@@ -145,6 +145,11 @@ COMMON_DATASETS: dict[str, DatasetInfo] = {
                                     "prior (sgp: the reconstruct-and-hold error budget, sgp_exact: its exact error)"),
     "gain_dm/*": ("1", "(n_nodes,) per node, the S-GP error budget (or, *_exact, the exact hold error) / the "
                        "prior's posterior variance"),
+    "variance_dm_expected_rad2/*": ("rad^2", "(n_nodes,) DM-space error variance of the predicted frame expected under "
+                                             "the configured atmosphere (FF-GP of its layers: the exact error of the "
+                                             "prior's reconstructor; sgp: the exact hold error), per prior"),
+    "gain_dm_expected/*": ("1", "(n_nodes,) per node, the exact hold error / the prior's expected error under the "
+                                "configured atmosphere"),
     "reconstructor_dm/*": ("rad / (rad/m)", "(n_actuators, 2pM) DM reconstructor per prior: stacked slopes, "
                                             "[lag in lags order][x slopes (M), y slopes (M)] -> DM coefficients"),
     "sgp_terms_dm_rad2/*": ("rad^2", "(n_nodes,) S-GP budget terms at the nodes: temporal (hold) and spatial "
