@@ -30,7 +30,8 @@ from stgpao.files import MANIFEST, atomic_path, read_manifest, run_folder, stale
 from stgpao.geometry import Telescope
 from stgpao.kernels import SpatialKernel
 from stgpao.posterior import parse_lags
-from stgpao.resources import check_memory, estimate_prediction, estimate_sizes
+from stgpao.config import estimate_prediction
+from stgpao.resources import check_memory, estimate_sizes
 from stgpao.system import AOSystem
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -28,7 +28,8 @@ def _headline(summary: dict) -> str:
 
 def _dry_run(cfg: dict, what: str) -> int:
     """Print the sizes, the estimated peak memory and time of a prediction run; write nothing."""
-    from .resources import available_memory, estimate_prediction
+    from .config import estimate_prediction
+    from .resources import available_memory
 
     est = estimate_prediction(cfg)
     avail = available_memory()

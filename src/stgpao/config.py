@@ -28,13 +28,16 @@ from pathlib import Path
 from typing import Any
 
 from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
-from .geometry import Telescope, parse_discretization
+from .dm import DeformableMirror
+from .geometry import PhaseGrid, Telescope, parse_discretization
 from .kernels import check_waff_speed
 from .lags import parse_lags
+from .posterior import PHASE_SPACE_LIMIT
+from .resources import BASE_BYTES, HOLD_PROJECTIONS, RUN_OVERHEAD_BYTES, RUN_OVERHEAD_SECONDS, RunEstimate, estimate_sizes
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 
-__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml"]
+__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml", "estimate_prediction"]
 
 #: The built-in default (the paper's system), read from the packaged ``default.toml``.
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
@@ -291,6 +294,45 @@ def model_settings(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """``{"priors", "lags", "delay"}`` of a validated configuration."""
     m = cfg["model"]
     return {"priors": list(m["priors"]), "lags": parse_lags(m["lags"] if m["lags"] else m["history"]), "delay": m["delay"]}
+
+
+def _phase_space_default(n_nodes: int, n_data: int) -> bool:
+    return n_nodes * n_data <= PHASE_SPACE_LIMIT
+
+
+def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
+    """Estimate of the prediction study (``stgpao run``/``demo``) of a validated configuration.
+
+    Builds only the geometry (telescope, node grid, DM): nothing of the size
+    of a covariance.  The arrays of the two stages, the GP predictors (``p``
+    frames) and the S-GP hold baseline (one frame, two kernels, about
+    :data:`stgpao.resources.HOLD_PROJECTIONS` DM projections), are added (measured: what the
+    first stage frees is mostly not returned to the system before the second
+    runs), with every prior's kept float32 reconstructor and
+    :data:`stgpao.resources.RUN_OVERHEAD_BYTES` for the figures and files.  Measured peaks of
+    runs from 8×8 to 32×32 lenslets lie within 0.8–1.2 of this.  The sizes are counted by
+    :func:`stgpao.resources.estimate_sizes`.
+    """
+    tel = Telescope(**cfg["telescope"])
+    grid = PhaseGrid(tel, cfg["wfs"]["S"])
+    dm = DeformableMirror(tel, cfg["dm"]["coupling"], cfg["dm"]["cutoff"])
+    ms = model_settings(cfg)
+    M, a, m = tel.n_valid, dm.n_actuators, grid.n_nodes
+    gp = [p for p in ms["priors"] if p != "sgp"]
+    stages = []
+    if gp:
+        p = len(ms["lags"])
+        stages.append(estimate_sizes(M, p, a, m, len(gp), _phase_space_default(m, 2 * M * p)))
+    if "sgp" in ms["priors"]:
+        stages.append(estimate_sizes(M, 1, a, m, 1, _phase_space_default(m, 2 * M), HOLD_PROJECTIONS))
+    big = max(stages, key=lambda e: e.peak_bytes)
+    # the stages' arrays add up: memory the GP stage freed is largely not returned before the hold baseline runs
+    parts = {k: sum(e.parts[k] for e in stages) for k in big.parts}
+    parts["interpreter and libraries"] = BASE_BYTES
+    parts["kept float32 reconstructors"] = sum(4 * e.n_data * a * e.n_priors for e in stages)
+    parts["figures and result files"] = RUN_OVERHEAD_BYTES
+    seconds = sum(e.seconds for e in stages) + RUN_OVERHEAD_SECONDS
+    return RunEstimate(M, big.n_frames, big.n_data, a, m, len(ms["priors"]), parts, int(sum(parts.values())), seconds)
 
 
 def _toml_value(path: str, v: Any) -> str:

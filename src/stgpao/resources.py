@@ -57,7 +57,6 @@ __all__ = [
     "OPERATOR_WORK_PER_ROW",
     "OPERATOR_RATE",
     "CROSS_BUILD_ARRAYS",
-    "estimate_prediction",
     "available_memory",
     "check_memory",
 ]
@@ -214,50 +213,6 @@ def estimate_sizes(
     return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
 
 
-def _phase_space_default(n_nodes: int, n_data: int) -> bool:
-    from .posterior import PHASE_SPACE_LIMIT
-
-    return n_nodes * n_data <= PHASE_SPACE_LIMIT
-
-
-def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
-    """Estimate of the prediction study (``stgpao run``/``demo``) of a validated configuration.
-
-    Builds only the geometry (telescope, node grid, DM): nothing of the size
-    of a covariance.  The arrays of the two stages, the GP predictors (``p``
-    frames) and the S-GP hold baseline (one frame, two kernels, about
-    :data:`HOLD_PROJECTIONS` DM projections), are added (measured: what the
-    first stage frees is mostly not returned to the system before the second
-    runs), with every prior's kept float32 reconstructor and
-    :data:`RUN_OVERHEAD_BYTES` for the figures and files.  Measured peaks of
-    runs from 8×8 to 32×32 lenslets lie within 0.8–1.2 of this.
-    """
-    from .config import model_settings
-    from .dm import DeformableMirror
-    from .geometry import PhaseGrid, Telescope
-
-    tel = Telescope(**cfg["telescope"])
-    grid = PhaseGrid(tel, cfg["wfs"]["S"])
-    dm = DeformableMirror(tel, cfg["dm"]["coupling"], cfg["dm"]["cutoff"])
-    ms = model_settings(cfg)
-    M, a, m = tel.n_valid, dm.n_actuators, grid.n_nodes
-    gp = [p for p in ms["priors"] if p != "sgp"]
-    stages = []
-    if gp:
-        p = len(ms["lags"])
-        stages.append(estimate_sizes(M, p, a, m, len(gp), _phase_space_default(m, 2 * M * p)))
-    if "sgp" in ms["priors"]:
-        stages.append(estimate_sizes(M, 1, a, m, 1, _phase_space_default(m, 2 * M), HOLD_PROJECTIONS))
-    big = max(stages, key=lambda e: e.peak_bytes)
-    # the stages' arrays add up: memory the GP stage freed is largely not returned before the hold baseline runs
-    parts = {k: sum(e.parts[k] for e in stages) for k in big.parts}
-    parts["interpreter and libraries"] = BASE_BYTES
-    parts["kept float32 reconstructors"] = sum(4 * e.n_data * a * e.n_priors for e in stages)
-    parts["figures and result files"] = RUN_OVERHEAD_BYTES
-    seconds = sum(e.seconds for e in stages) + RUN_OVERHEAD_SECONDS
-    return RunEstimate(M, big.n_frames, big.n_data, a, m, len(ms["priors"]), parts, int(sum(parts.values())), seconds)
-
-
 def available_memory() -> int:
     """Memory available to a new allocation, bytes (``MemAvailable`` of /proc/meminfo, else sysconf)."""
     try:
@@ -290,3 +245,19 @@ def check_memory(estimate: RunEstimate, force: bool = False, available: int | No
         f"fewer lenslets (telescope.n_lenslets) or a lower wfs.S, or give --force (force=True) to try anyway; "
         "`stgpao run CONFIG --dry-run` prints the estimate"
     )
+
+
+def __getattr__(name: str) -> Any:
+    # Deprecated alias (one release): the estimate of a configuration moved to stgpao.config, so that
+    # this module imports nothing above the bottom floor.
+    if name == "estimate_prediction":
+        import importlib
+        import warnings
+
+        warnings.warn(
+            "stgpao.resources.estimate_prediction moved to stgpao.config.estimate_prediction",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return importlib.import_module("stgpao.config").estimate_prediction
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..config import build_system, model_settings, resolved_config
+from ..config import build_system, estimate_prediction, model_settings, resolved_config
 from ..files import COMMON_DATASETS, run_folder, save_figure, software_version, write_fits, write_hdf5, write_json
-from ..resources import check_memory, estimate_prediction
+from ..resources import check_memory
 from ..plotting import LABELS, map_panels
 from .statistics import map_statistics
 
@@ -46,7 +46,7 @@ def run_prediction(
     holding another run is refused unless ``overwrite``, which removes that
     run's files first; ``out/manifest.json`` is written last.  Before anything
     large is allocated the peak memory is estimated
-    (:func:`stgpao.resources.estimate_prediction`); a run that would not fit
+    (:func:`stgpao.config.estimate_prediction`); a run that would not fit
     in the memory available is refused unless ``force``.
 
     Returns the summary dictionary (also written as ``out/summary.json``).
