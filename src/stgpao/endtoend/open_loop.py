@@ -20,6 +20,7 @@ from ..atmosphere import Atmosphere, Layer
 from ..baseline import HoldBaseline
 from ..dm import DMLeastSquares
 from ..kernels import FrozenFlowKernel
+from ..lags import stack_history  # re-exported: also importable from here
 from ..posterior import Predictor
 from ..system import AOSystem
 
@@ -56,11 +57,6 @@ class PredictorSpec:
     lags: tuple[int, ...]
     predicted_map: NDArray[np.float64]
     truth_map: NDArray[np.float64]
-
-
-def stack_history(slopes: NDArray[np.float64], lags: tuple[int, ...], frames: NDArray[np.int64]) -> NDArray:
-    """Data vectors ``[w(k − ℓ) for ℓ in lags]`` for each latest frame ``k`` in ``frames`` → (n, 2pM)."""
-    return np.concatenate([slopes[frames - l] for l in lags], axis=1)
 
 
 def dm_residual_variance(

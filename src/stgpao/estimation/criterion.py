@@ -62,8 +62,7 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     """
     from scipy.linalg import cho_factor, cho_solve
 
-    from ..endtoend.open_loop import stack_history
-    from ..experiments.evaluate import evaluable_frames
+    from ..lags import evaluable_frames, stack_history
 
     if covariance is None:
         C, sv = _turbulence_covariance(wfs, sol, _prediction_times(past, delay, dt))
@@ -126,7 +125,7 @@ class _DMScore:
     def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int,
                past: int = len(_DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` from ``past`` frames
-        whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.experiments.evaluate.evaluable_frames`);
+        whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.lags.evaluable_frames`);
         ``covariance`` as in :func:`_prediction_errors`."""
         e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
                                self.system.atmosphere.dt, past, _DM_DELAY, covariance)

@@ -80,7 +80,7 @@ class _Scorer:
 
     def __init__(self, system, slopes: NDArray[np.float64], truth_dm: NDArray[np.float64], order: int, delay: int,
                  start: int = 0, stop: int | None = None) -> None:
-        from .evaluate import evaluable_frames
+        from ..lags import evaluable_frames
 
         self.fit = system.dm_least_squares()
         self.slopes, self.truth_dm, self.delay = slopes, truth_dm, delay

@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 
 from ..atmosphere import rad_to_nm
 from ..files import write_json
-from ..endtoend.open_loop import PredictorSpec, dm_residual_variance, stack_history
+from ..endtoend.open_loop import PredictorSpec, dm_residual_variance
+from ..lags import evaluable_frames, stack_history  # evaluable_frames: also importable from here
 from ..system import AOSystem
 
 __all__ = ["predictor_specs", "evaluable_frames", "evaluate_predictors", "run_evaluate"]
@@ -46,17 +47,6 @@ def predictor_specs(system: AOSystem, priors: list[str], lags: tuple[int, ...], 
             pr = system.predictor(prior, lags=lags, delay=delay)
             out[prior] = PredictorSpec(prior, pr.reconstructor_dm(), pr.lags, pr.posterior_variance_dm, pr.posterior_variance_dm)
     return out
-
-
-def evaluable_frames(ok: NDArray[np.bool_], lags: tuple[int, ...], delay: int, start: int, stop: int) -> NDArray[np.int64]:
-    """Latest frames ``k`` in ``[start, stop)`` whose past frames ``k − ℓ`` and target ``k + delay`` all lie in the range and are valid."""
-    k = np.arange(start + max(lags), stop - delay)
-    if k.size == 0:
-        return k
-    good = ok[k + delay].copy()
-    for l in lags:
-        good &= ok[k - l]
-    return k[good]
 
 
 def evaluate_predictors(
