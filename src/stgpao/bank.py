@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 
 from .atmosphere import PAPER_LAYERS, Atmosphere, Layer
 from .config import DEFAULT_CONFIG, build_system, model_settings, validate_config
+from .expected import prior_errors
 from .files import COMMON_DATASETS, config_hash, read_hdf5, software_version, stale_temporaries, write_hdf5, write_json
 
 __all__ = [
@@ -277,7 +278,9 @@ def compute_entry(config: Mapping[str, Any], blas_threads: int = 1) -> dict[str,
         slopes [rad/m] -> DM coefficients [rad]), ``variance_dm_rad2`` (prior ->
         DM-space posterior variance over the nodes [rad²]; for ``"sgp"`` the
         reconstruct-and-hold error budget, and ``"sgp_exact"`` its exact
-        error), ``jitter``, ``noise_variance_rad2_per_m2``, ``lags``,
+        error), ``variance_dm_expected_rad2`` (prior -> the DM-space error
+        expected under the condition's atmosphere, :mod:`stgpao.expected`; for
+        ``"sgp"`` the exact hold error), ``jitter``, ``noise_variance_rad2_per_m2``, ``lags``,
         ``delay_frames``, node and actuator coordinates, and ``task`` (host,
         pid, seconds, peak resident memory of the process).
     """
@@ -289,24 +292,21 @@ def compute_entry(config: Mapping[str, Any], blas_threads: int = 1) -> dict[str,
         ms = model_settings(dict(config))
         recon: dict[str, NDArray[np.float32]] = {}
         var: dict[str, NDArray[np.float64]] = {}
+        expected: dict[str, NDArray[np.float64]] = {}
         jitter: dict[str, float] = {}
-        for prior in ms["priors"]:
-            if prior == "sgp":
-                hb = sysm.hold_baseline(delay=ms["delay"])
-                var["sgp"] = hb.budget_variance_dm
-                var["sgp_exact"] = hb.exact_variance_dm
-                recon["sgp"] = hb.spatial.reconstructor_dm(np.float32)
-                jitter["sgp"] = hb.spatial.jitter
-            else:
-                pred = sysm.predictor(prior, lags=ms["lags"], delay=ms["delay"])
-                var[prior] = pred.posterior_variance_dm
-                recon[prior] = pred.reconstructor_dm(np.float32)
-                jitter[prior] = pred.jitter
+        for prior, e in prior_errors(sysm, ms["priors"], ms["lags"], ms["delay"]).items():
+            var[prior] = e.own_variance_dm
+            expected[prior] = e.expected_variance_dm
+            recon[prior] = np.asarray(e.reconstructor, dtype=np.float32)
+            jitter[prior] = e.jitter
+            if e.hold is not None:
+                var["sgp_exact"] = e.hold.exact_variance_dm
         grid = sysm.wfs().grid
         noise = sysm.noise_variance
     return {
         "reconstructor_dm": recon,
         "variance_dm_rad2": var,
+        "variance_dm_expected_rad2": expected,
         "jitter": jitter,
         "noise_variance_rad2_per_m2": noise,
         "lags": np.asarray(ms["lags"]),

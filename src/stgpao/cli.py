@@ -16,12 +16,25 @@ QUICK_OVERRIDES = {"telescope": {"n_lenslets": 8, "diameter": 1.6}, "model": {"n
 
 
 def _headline(summary: dict) -> str:
+    """The printed table of a run: predictors ranked by the error expected under the configured atmosphere."""
     lines = []
+    expected = summary.get("rms_dm_expected_nm", {})
+    own, gains = summary.get("rms_dm_nm", {}), summary.get("gain_dm_expected", {})
+    if expected:
+        lines.append("  ranked by the DM-space error expected under the configured atmosphere (own = the model's own posterior):")
+        for p in sorted(expected, key=expected.get):
+            o = own.get("sgp_exact" if p == "sgp" else p, float("nan"))
+            g = f"  gain {gains[p]['median']:.3f} [{gains[p]['min']:.3f}, {gains[p]['max']:.3f}]" if p in gains else ""
+            label = "sgp (exact hold)" if p == "sgp" else p
+            lines.append(f"  {label:16s} expected {expected[p]:8.2f} nm   own {o:8.2f} nm{g}")
     if "gain_dm" in summary:
         for p, g in summary["gain_dm"].items():
-            lines.append(f"  gain_dm {p:5s} median {g['median']:.3f}  [{g['min']:.3f}, {g['max']:.3f}]")
-    for p, v in summary.get("rms_dm_nm", {}).items():
-        lines.append(f"  rms_dm  {p:9s} {v:8.2f} nm")
+            lines.append(f"  gain_dm {p:5s} median {g['median']:.3f}  [{g['min']:.3f}, {g['max']:.3f}]  (own posterior, paper)")
+    for p, v in own.items():
+        what = {"sgp": "S-GP error budget", "sgp_exact": "exact hold error"}.get(p, "own posterior")
+        lines.append(f"  rms_dm  {p:9s} {v:8.2f} nm  ({what})")
+    for w in summary.get("warnings", []):
+        lines.append(f"  WARNING {w}")
     lines.append(f"  elapsed {summary.get('elapsed_s', float('nan')):.1f} s")
     return "\n".join(lines)
 
@@ -181,8 +194,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
-            print(f"  {group:6s} {prior:5s} measured {v['measured_rad2']:.5g} rad^2 ({v['measured_nm']:.1f} nm)"
-                  f"  predicted {v['predicted_rad2']:.5g} rad^2")
+            key, what = ("measured", "measured") if "measured_rad2" in v else ("measured_reconstructed", "measured (LS rec.)")
+            print(f"  {group:6s} {prior:5s} {what} {v[key + '_rad2']:.5g} rad^2 ({v[key + '_nm']:.1f} nm)"
+                  f"  predicted (own) {v['predicted_rad2']:.5g} rad^2  expected {v['expected_rad2']:.5g} rad^2")
     return 0
 
 

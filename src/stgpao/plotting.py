@@ -8,9 +8,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
 
+from .atmosphere import Atmosphere
 from .geometry import PhaseGrid
 
-__all__ = ["map_panels", "LABELS"]
+__all__ = ["map_panels", "rms_maps_nm", "residual_bars", "LABELS"]
 
 #: Display names of the priors.
 LABELS = {"ff": "FF-GP", "waff": "WAFF-GP", "sgp": "S-GP", "mix": "FF+WAFF mix", "sgp_exact": "S-GP (exact hold)"}
@@ -65,4 +66,39 @@ def map_panels(
     if shared_scale:
         fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=unit)
     fig.suptitle(title)
+    return fig
+
+
+def rms_maps_nm(maps: Mapping[str, NDArray[np.float64]], atmosphere: Atmosphere) -> dict[str, NDArray[np.float64]]:
+    """Variance maps (rad² at the atmosphere's wavelength) as RMS maps in nm of optical path, for display."""
+    return {n: atmosphere.to_nm(np.sqrt(np.maximum(np.asarray(v, dtype=float), 0.0))) for n, v in maps.items()}
+
+
+def residual_bars(values: Mapping[str, Mapping[str, float]], title: str, unit: str = "nm RMS"):
+    """Grouped bars: per predictor (outer key) one bar per quantity (inner key, e.g. measured, own, expected).
+
+    Parameters
+    ----------
+    values : mapping predictor → mapping quantity → value
+        Quantities missing for a predictor (or NaN) are left out of its group.
+    title, unit : str
+        Figure title and y-axis label.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    names = list(values)
+    kinds = list(dict.fromkeys(k for v in values.values() for k in v))
+    fig, ax = plt.subplots(figsize=(1.6 * len(names) * max(len(kinds), 1) / 2 + 2.5, 3.6), layout="constrained")
+    width = 0.8 / max(len(kinds), 1)
+    x = np.arange(len(names))
+    for j, kind in enumerate(kinds):
+        ys = np.array([values[n].get(kind, np.nan) for n in names], dtype=float)
+        bars = ax.bar(x + (j - (len(kinds) - 1) / 2) * width, ys, width, label=kind)
+        ax.bar_label(bars, labels=[f"{y:.3g}" if np.isfinite(y) else "" for y in ys], fontsize=7)
+    ax.set_xticks(x, [LABELS.get(n, n) for n in names])
+    ax.set_ylabel(unit)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
     return fig

@@ -10,12 +10,30 @@ the model predicts as the node average of its posterior variance (the exact
 hold error for S-GP): the conventions of :mod:`stgpao.endtoend.open_loop`,
 whose :func:`~stgpao.endtoend.open_loop.dm_residual_variance` does the sums.
 
+Beside the model's own prediction (``predicted_rad2``) every prior gets the
+error expected under the configuration's atmosphere (``expected_rad2``: the
+exact error of its reconstructor if the configured layers are in frozen
+flow, :mod:`stgpao.expected`); for a fitted configuration this is the error
+the fit expects, and the measured error should match it, not the claim.
+
+Real telemetry has no ``truth_dm``.  On every file, with or without truth,
+the figure a team can measure on its own data is reported,
+``measured_reconstructed_rad2``: for each evaluated frame the slope
+prediction error ``e = s(k + d) − D ĉ`` (``D`` the interaction matrix) is
+reconstructed to DM coefficients by the Tikhonov least-squares reconstructor
+of ``D`` (:func:`stgpao.telemetry.simulate.integrator_reconstructor`, the
+reconstruction of the fit's held-out criterion: it needs no turbulence model,
+so the score does not favour any prior), and the frame and node average of
+its squared piston-free DM surface is reported.  It contains the propagated
+noise of frame ``k + d`` and the reconstruction of slope content the DM
+does not represent, so it lies above the DM-space residual; it ranks
+predictors by what the DM would be asked to correct.  The slope-space
+error ``mean |s(k + d) − D ĉ|²`` per slope minus the configuration's noise
+variance (``slope_prediction_error_rad2_per_m2``, DM fitting error included)
+is kept beside it on files without truth.
+
 When the file has a ``truth`` group, the same priors are also built from the
-true atmosphere and noise and reported under ``"truth"``.  Real telemetry has
-no ``truth_dm``: then only the slope-space prediction error can be measured
-honestly, ``mean |s(k + d) − D ĉ|²`` per slope (``D`` the interaction
-matrix) minus the configuration's noise variance; it includes the DM fitting
-error and is reported as such, not as a DM-space variance.
+true atmosphere and noise and reported under ``"truth"``.
 """
 
 from __future__ import annotations
@@ -28,25 +46,51 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..atmosphere import rad_to_nm
-from ..files import write_json
+from ..dm import DMLeastSquares
+from ..expected import prior_errors
+from ..files import save_figure, write_json
 from ..endtoend.open_loop import PredictorSpec, dm_residual_variance
 from ..lags import evaluable_frames, stack_history  # evaluable_frames: also importable from here
+from ..plotting import residual_bars
 from ..system import AOSystem
+from ..telemetry import interaction_matrix
+from ..telemetry.simulate import integrator_reconstructor
 
 __all__ = ["predictor_specs", "evaluable_frames", "evaluate_predictors", "run_evaluate"]
 
+#: Frames per block of the reconstructed-residual sums.
+_BLOCK = 500
+
 
 def predictor_specs(system: AOSystem, priors: list[str], lags: tuple[int, ...], delay: float) -> dict[str, PredictorSpec]:
-    """Reconstructors and their model-predicted DM-space error maps for ``priors`` on ``system``."""
+    """Reconstructors and their DM-space error maps for ``priors`` on ``system``.
+
+    ``predicted_map`` is the model's own error (posterior variance; the exact hold error for S-GP),
+    ``truth_map`` the error expected under the system's atmosphere (:func:`stgpao.expected.prior_errors`).
+    """
     out: dict[str, PredictorSpec] = {}
-    for prior in priors:
-        if prior == "sgp":
-            hold = system.hold_baseline(delay=delay)
-            out[prior] = PredictorSpec(prior, hold.spatial.reconstructor_dm(), (0,), hold.exact_variance_dm, hold.exact_variance_dm)
-        else:
-            pr = system.predictor(prior, lags=lags, delay=delay)
-            out[prior] = PredictorSpec(prior, pr.reconstructor_dm(), pr.lags, pr.posterior_variance_dm, pr.posterior_variance_dm)
+    for prior, e in prior_errors(system, priors, lags, delay).items():
+        own = e.hold.exact_variance_dm if e.hold is not None else e.own_variance_dm
+        out[prior] = PredictorSpec(prior, e.reconstructor, e.lags, own, e.expected_variance_dm)
     return out
+
+
+def reconstructed_residuals(spec: PredictorSpec, slopes: NDArray[np.float64], frames: NDArray[np.int64], delay: int,
+                            D: NDArray[np.float64], R_ls: NDArray[np.float64], fit: DMLeastSquares) -> tuple[float, float]:
+    """``(measured_reconstructed_rad2, slope error per slope rad²/m²)`` of ``spec`` on ``frames`` (module notes).
+
+    ``D`` is the interaction matrix (2M × n_act), ``R_ls`` the least-squares reconstructor of the error
+    (n_act × 2M) and ``fit`` the DM's fitting operator.  The first number is the frame and node mean of the
+    squared piston-free DM surface of ``R_ls e`` with ``e = s(k + d) − D ĉ``; the second ``mean |e|²`` per
+    slope (noise included).
+    """
+    surf = slope = 0.0
+    for a in range(0, frames.size, _BLOCK):
+        f = frames[a : a + _BLOCK]
+        e = slopes[f + delay] - (stack_history(slopes, spec.lags, f) @ spec.R.T) @ D.T
+        slope += float(np.sum(e**2))
+        surf += float(np.sum(fit.surface(e @ R_ls.T) ** 2))
+    return surf / (frames.size * fit.n), slope / (frames.size * slopes.shape[1])
 
 
 def evaluate_predictors(
@@ -60,7 +104,7 @@ def evaluate_predictors(
     stop: int,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
-    """Measured and predicted residuals of each prior on ``slopes[start:stop]`` (see the module notes)."""
+    """Measured, predicted (own) and expected residuals of each prior on ``slopes[start:stop]`` (module notes)."""
     if not float(delay).is_integer():
         raise ValueError(f"evaluating on telemetry needs a whole number of delay frames, got model.delay = {delay!r}")
     d = int(delay)
@@ -68,8 +112,13 @@ def evaluate_predictors(
     specs = predictor_specs(system, priors, lags, float(d))
     fit = system.dm_least_squares()
     lam = system.atmosphere.wavelength
+    D = interaction_matrix(system)
+    R_ls = integrator_reconstructor(D)
+
+    def nm(v: float) -> float:
+        return float(rad_to_nm(math.sqrt(max(v, 0.0)), lam))
+
     out: dict[str, dict[str, float]] = {}
-    D = None
     it = specs.items()
     if progress:
         from tqdm.auto import tqdm
@@ -79,36 +128,41 @@ def evaluate_predictors(
         frames = evaluable_frames(ok, spec.lags, d, start, stop)
         if frames.size == 0:
             raise ValueError(f"no frame of {start}..{stop - 1} has the {max(spec.lags) + 1 + d} valid frames prior {name!r} needs")
-        predicted = float(np.mean(spec.predicted_map))
+        predicted, expected = float(np.mean(spec.predicted_map)), float(np.mean(spec.truth_map))
+        rec, per_slope = reconstructed_residuals(spec, slopes, frames, d, D, R_ls, fit)
+        row: dict[str, float] = {}
         if truth_dm is not None:
             vmap, _ = dm_residual_variance(spec, slopes, truth_dm, fit, frames, d)
             measured = float(np.mean(vmap))
-            out[name] = {
-                "measured_rad2": measured,
-                "predicted_rad2": predicted,
-                "measured_nm": float(rad_to_nm(math.sqrt(measured), lam)),
-                "predicted_nm": float(rad_to_nm(math.sqrt(predicted), lam)),
-                "frames": int(frames.size),
-            }
-        else:
-            if D is None:
-                from ..telemetry import interaction_matrix
-
-                D = interaction_matrix(system)
-            err = 0.0
-            for a in range(0, frames.size, 500):
-                f = frames[a : a + 500]
-                c_hat = stack_history(slopes, spec.lags, f) @ spec.R.T
-                err += float(np.sum((slopes[f + d] - c_hat @ D.T) ** 2))
-            per_slope = err / (frames.size * slopes.shape[1]) - system.noise_variance
-            out[name] = {
-                "measured_rad2": math.nan,
-                "predicted_rad2": predicted,
-                "measured_nm": math.nan,
-                "slope_prediction_error_rad2_per_m2": per_slope,
-                "frames": int(frames.size),
-            }
+            row.update(measured_rad2=measured, measured_nm=nm(measured))
+        row.update(measured_reconstructed_rad2=rec, measured_reconstructed_nm=nm(rec),
+                   predicted_rad2=predicted, predicted_nm=nm(predicted),
+                   expected_rad2=expected, expected_nm=nm(expected))
+        if truth_dm is None:
+            row["slope_prediction_error_rad2_per_m2"] = per_slope - system.noise_variance
+        row["frames"] = int(frames.size)
+        out[name] = row
     return out
+
+
+def residual_figure(path: Path, table: dict[str, dict[str, float]], truth: bool) -> str:
+    """Bars of the measured error against the model's own and the expected error per predictor; the file name."""
+    what = "measured (against the true DM)" if truth else "measured (least-squares reconstruction)"
+    key = "measured_nm" if truth else "measured_reconstructed_nm"
+    bars = {p: {what: v[key], "model's own posterior": v["predicted_nm"],
+                "expected under the configured atmosphere": v["expected_nm"]} for p, v in table.items()}
+    fig = residual_bars(bars, "Residual of the predicted frame on the telemetry, DM space")
+    return save_figure(fig, path).name
+
+
+_NOTE_COMMON = ("predicted = the model's own (posterior or exact hold) variance; expected = the error of the same "
+                "reconstructor expected under the configuration's atmosphere; measured_reconstructed = frame and node "
+                "average of the squared piston-free DM surface of the least-squares reconstruction of the slope "
+                "prediction error (noise of the predicted frame included)")
+_NOTE_TRUTH = ("measured = frame and node average of the DM-space residual against the true DM coefficients of the "
+               "predicted frame; " + _NOTE_COMMON)
+_NOTE_NO_TRUTH = ("no true DM coefficients in the file: measured_reconstructed and the slope-space prediction error "
+                  "(minus the config's noise variance, DM fitting error included) are measured; " + _NOTE_COMMON)
 
 
 def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: slice | None = None,
@@ -147,17 +201,13 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
         "telemetry": str(path), "config": str(config), "frames": [start, stop], "lags": list(ms["lags"]), "delay": ms["delay"],
         "loop": tel.loop, "noise_variance_config_rad2_per_m2": system.noise_variance,
         "truth_dm": tel.truth_dm is not None,
-        "note": ("measured = frame and node average of the DM-space residual against the true DM coefficients of the "
-                 "predicted frame; predicted = the model's own (posterior or exact hold) variance") if tel.truth_dm is not None
-        else ("no true DM coefficients in the file: only the slope-space prediction error (minus the config's noise "
-              "variance, DM fitting error included) is measured"),
+        "note": _NOTE_TRUTH if tel.truth_dm is not None else _NOTE_NO_TRUTH,
     }
-    from ..files import software_version
-
-    from ..files import run_folder
+    from ..files import run_folder, software_version
 
     record["version"] = software_version()
     with run_folder(out, record["settings"], overwrite=overwrite, command=command):
+        record["figures"] = [residual_figure(Path(out) / "evaluate_residuals.png", record_cfg, tel.truth_dm is not None)]
         write_json(Path(out) / "evaluate.json", record)
     record["config_priors"] = record_cfg
     return record
