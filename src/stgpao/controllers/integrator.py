@@ -44,10 +44,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..checks import check_int
+from ..checks import check_int, check_positive
 from .modes import ModalBasis
 
 __all__ = [
+    "integrator_reconstructor",
     "IntegratorSettings",
     "run_integrator",
     "gain_limit",
@@ -57,6 +58,20 @@ __all__ = [
     "tune_modal_integrator",
     "IntegratorController",
 ]
+
+
+def integrator_reconstructor(D: NDArray[np.float64], regularization: float = 1e-3) -> NDArray[np.float64]:
+    """Tikhonov least-squares reconstructor ``R = (DᵀD + α I)⁻¹ Dᵀ`` (n_act × 2M).
+
+    ``α = regularization × mean eigenvalue of DᵀD``: modes the sensor sees
+    well are inverted, poorly seen ones (waffle, edge actuators) get a gain
+    ``λ/(λ + α) < 1``, so ``R D`` has eigenvalues in ``[0, 1)`` and the
+    integrator is stable for every gain below the delay's limit.
+    """
+    check_positive("regularization", regularization)
+    DtD = D.T @ D
+    alpha = regularization * float(np.trace(DtD)) / DtD.shape[0]
+    return np.linalg.solve(DtD + alpha * np.eye(DtD.shape[0]), D.T)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from .optics import PhysicalAO
 
-__all__ = ["Telemetry", "record_telemetry"]
+__all__ = ["Telemetry", "record_telemetry", "flux_for"]
 
 
 @dataclass
@@ -81,7 +81,7 @@ def _noisy_slopes(psys: PhysicalAO, image: NDArray, flux: float, gain: float, rn
     return psys.slopes(rng.poisson(image * flux).astype(np.float64)) / gain
 
 
-def _flux_for(
+def flux_for(
     psys: PhysicalAO,
     images: list[NDArray],
     clean: NDArray,
@@ -137,7 +137,7 @@ def record_telemetry(
     sub = np.unique(np.linspace(0, T - 1, min(n_flux_frames, T)).astype(int))
     sub_images = [images[k].astype(np.float64) for k in sub]
     for snr in snrs:
-        tel.flux[snr] = _flux_for(psys, sub_images, clean[sub], tel.slope_variance / snr**2, gain, rng)
+        tel.flux[snr] = flux_for(psys, sub_images, clean[sub], tel.slope_variance / snr**2, gain, rng)
     for snr in snrs:
         tel.noisy[snr] = np.empty_like(clean)
     for k in tqdm(range(T), desc="SH telemetry (photon noise)", disable=not progress, leave=False):

@@ -49,7 +49,7 @@ def simulate_physical_telemetry(
     from ..endtoend.calibration import calibrate
     from ..endtoend.optics import PhysicalAO
     from ..endtoend.telemetry import record_telemetry
-    from .simulate import simulate_phase, truth_section
+    from .phase import simulate_phase, truth_section
 
     try:
         from ..endtoend import require_hcipy
@@ -104,8 +104,8 @@ def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float,
                  progress: bool, n_flux_frames: int = 200) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Closed-loop slopes (T, 2M), commands in force (T, n_act) and measured noise variance of the integrator loop."""
     from ..endtoend.closed_loop import Integrator, run_closed_loop
-    from ..endtoend.telemetry import _flux_for
-    from .simulate import integrator_reconstructor
+    from ..controllers.integrator import integrator_reconstructor
+    from ..endtoend.telemetry import flux_for
 
     # the flux of the configured S/N, on the open-loop spots of a subset of frames
     psys.set_dm(None)
@@ -113,7 +113,7 @@ def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float,
     images = [psys.sh_image(phase[k].astype(np.float64)) for k in sub]
     clean = np.array([psys.slopes(im) / cal.gain for im in images])
     # (every fifth of them for the photon-noise fixed point: 40 frames spread over the record)
-    flux = _flux_for(psys, images[::5], clean[::5], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
+    flux = flux_for(psys, images[::5], clean[::5], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
     D = cal.D_calibrated
     run = run_closed_loop(psys, phase, Integrator(integrator_reconstructor(D), gain), flux, cal.gain, D, rng,
                           delay=delay, n_warmup=0, progress=progress, label="SH telemetry (closed loop)",

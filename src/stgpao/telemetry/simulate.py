@@ -21,7 +21,7 @@ of ``d`` whole frames drives the DM,
 ``c_t`` the command in force at frame ``t`` (rad; DM phase ``H c``), ``A`` the
 sensor, ``H`` the influence matrix and ``R = (DᵀD + α I)⁻¹ Dᵀ`` a Tikhonov
 least-squares reconstructor of the interaction matrix ``D = A H``
-(:func:`integrator_reconstructor`).  The atmosphere and the noise are drawn
+(:func:`stgpao.controllers.integrator.integrator_reconstructor`).  The atmosphere and the noise are drawn
 before the loop runs, so open and closed loop with one seed see the same
 turbulence and noise: closed-loop pseudo-open-loop slopes ``s_t + D c_t`` are
 then the open-loop slopes.  With the ``"hcipy"`` engine the integrator drives
@@ -35,7 +35,6 @@ in rad, times in s.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -45,145 +44,17 @@ from ..checks import check_choice, check_int, check_positive
 from ..system import AOSystem
 from .files import SYSTEM_SECTIONS, Telemetry
 from .pseudo_open_loop import interaction_matrix
-from .screens import (
-    N_FEATURES,
-    FrozenRemainder,
-    NodeRemainder,
-    PeriodicScreen,
-    layer_translation,
-    screen_memory_bytes,
-    screen_size,
-)
+from ..controllers.integrator import integrator_reconstructor  # re-exported: also importable from here
+from .phase import REMAINDERS, node_remainder, screen_band, simulate_phase, truth_section  # re-exported as well
+from .screens import N_FEATURES
 
-__all__ = ["simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "ENGINES", "REMAINDERS"]
+__all__ = [
+    "simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "screen_band", "node_remainder",
+    "ENGINES", "REMAINDERS",
+]
 
 #: Telemetry engines.
 ENGINES = ("stgpao", "hcipy")
-#: What the phase carries of the power beyond the screens' band (:func:`simulate_telemetry`).
-REMAINDERS = ("frozen", "white", "none")
-_POINTS_PER_CALL = 10_000_000  # non-uniform FFT targets per call (memory ~ 60 B per point)
-
-
-def truth_section(system: AOSystem) -> dict[str, Any]:
-    """The ``[atmosphere]`` config section (explicit layers, preset ``"none"``) of a system's atmosphere."""
-    atm = system.atmosphere.to_dict()
-    return {"preset": "none", **atm}
-
-
-def integrator_reconstructor(D: NDArray[np.float64], regularization: float = 1e-3) -> NDArray[np.float64]:
-    """Tikhonov least-squares reconstructor ``R = (DᵀD + α I)⁻¹ Dᵀ`` (n_act × 2M).
-
-    ``α = regularization × mean eigenvalue of DᵀD``: modes the sensor sees
-    well are inverted, poorly seen ones (waffle, edge actuators) get a gain
-    ``λ/(λ + α) < 1``, so ``R D`` has eigenvalues in ``[0, 1)`` and the
-    integrator is stable for every gain below the delay's limit.
-    """
-    check_positive("regularization", regularization)
-    DtD = D.T @ D
-    alpha = regularization * float(np.trace(DtD)) / DtD.shape[0]
-    return np.linalg.solve(DtD + alpha * np.eye(DtD.shape[0]), D.T)
-
-
-def simulate_phase(
-    system: AOSystem,
-    times: NDArray[np.float64],
-    rngs: list[np.random.Generator],
-    oversample: float = 2.0,
-    margin: float = 2.0,
-    eps: float = 1e-8,
-    max_memory_gb: float = 4.0,
-    progress: bool = True,
-    points: NDArray[np.float64] | None = None,
-    spacing: float | None = None,
-    remainder: str = "none",
-    remainder_rngs: list[np.random.Generator] | None = None,
-    n_features: int = N_FEATURES,
-) -> NDArray[np.float64]:
-    """Phase (rad) at the system's nodes at ``times`` (s), shape ``(len(times), n_nodes)``.
-
-    One independent :class:`~stgpao.telemetry.screens.PeriodicScreen` per
-    layer (``rngs[l]`` draws it), translated by
-    :func:`~stgpao.telemetry.screens.layer_translation` and evaluated exactly.
-    Screen pixel ``spacing / oversample`` (``spacing`` defaults to the node
-    spacing ``h``); torus margin ``margin · L0``.  ``points`` (m, ``(n, 2)``)
-    replaces the nodes (e.g. a physical simulation's pupil pixels).  Refuses
-    (``ValueError``) when a layer would need more than ``max_memory_gb``.
-
-    ``remainder``, the power beyond the screens' band (one of :data:`REMAINDERS`):
-
-    * ``"none"`` (default here): screens only;
-    * ``"frozen"``: each layer also gets a
-      :class:`~stgpao.telemetry.screens.FrozenRemainder` of ``n_features``
-      features (``remainder_rngs[l]`` draws it), translated with the layer's
-      screen and evaluated at the same points and times: frozen flow with the
-      continuous von Kármán covariance at every separation and lag;
-    * ``"white"`` (nodes only): each time gets an independent
-      :class:`~stgpao.telemetry.screens.NodeRemainder` draw
-      (``remainder_rngs[0]``): exact within a time, white between times.
-    """
-    from tqdm.auto import tqdm
-
-    check_positive("oversample", oversample)
-    check_positive("margin", margin)
-    check_choice("remainder", remainder, REMAINDERS)
-    grid = system.wfs().grid
-    xy = grid.xy if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    atm = system.atmosphere
-    pixel = (grid.h if spacing is None else check_positive("spacing", spacing)) / oversample
-    times = np.asarray(times, dtype=np.float64)
-    if len(rngs) < len(atm.layers):
-        raise ValueError(f"rngs must hold one generator per layer ({len(atm.layers)}), got {len(rngs)}")
-    n_rem = {"none": 0, "frozen": len(atm.layers), "white": 1}[remainder]
-    if len(remainder_rngs or []) < n_rem:
-        raise ValueError(f"remainder={remainder!r} needs remainder_rngs with {n_rem} generator(s), got {len(remainder_rngs or [])}")
-    if remainder == "white" and points is not None:
-        raise ValueError("the white remainder is drawn on the node lattice: remainder='white' needs points=None")
-    chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
-    # the frozen remainder's working memory (its features themselves are a few kB)
-    rem_bytes = FrozenRemainder.blocks(xy.shape[0], times.size, n_features)[2] if remainder == "frozen" else 0
-    plan = []
-    for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
-        s = layer_translation(layer, times)
-        # the box swept by the points, at least the pupil square (one torus for nodes and pupil pixels)
-        half = system.telescope.diameter / 2
-        lo, hi = np.minimum(xy.min(0), -half), np.maximum(xy.max(0), half)
-        size = screen_size(lo + s.min(0), hi + s.max(0), L0, margin)
-        # the screen, the phase array and one call's points (coordinates, angles, complex values)
-        need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0] + 64 * chunk * xy.shape[0] + rem_bytes
-        if need > max_memory_gb * 2**30:
-            raise ValueError(
-                f"layer {l}'s screen needs about {need / 2**30:.1f} GB ({size[0]:.0f} m x {size[1]:.0f} m at "
-                f"{pixel * 1e3:.1f} mm pixels: pupil travel {float(np.ptp(s, axis=0).max()):.0f} m plus {margin:g} L0 margins), "
-                f"more than max_memory_gb = {max_memory_gb:g}; use fewer frames, a smaller oversample, or raise max_memory_gb"
-            )
-        plan.append((s, size, L0, w))
-    phase = np.zeros((times.size, xy.shape[0]))
-    n_calls = sum(math.ceil(times.size / chunk) for _ in plan)
-    with tqdm(total=n_calls, desc="screens", unit="call", disable=not progress, leave=False) as bar:
-        for l, ((s, size, L0, w), rng) in enumerate(zip(plan, rngs)):
-            screen = PeriodicScreen(atm.r0, float(L0), float(w), (float(size[0]), float(size[1])), pixel, rng, eps)
-            for a in range(0, times.size, chunk):
-                b = min(a + chunk, times.size)
-                phase[a:b] += screen(xy[None, :, :] + s[a:b, None, :])
-                bar.update(1)
-            del screen
-            if remainder == "frozen":
-                rest = FrozenRemainder(atm.r0, float(L0), float(w), screen_band(pixel), remainder_rngs[l], n_features)
-                rest.add(xy, s, phase)
-    if remainder == "white":
-        node_remainder(system, oversample, remainder_rngs[0]).draw(grid.node_index, phase)
-    return phase
-
-
-def screen_band(pixel: float) -> float:
-    """The screens' band edge ``1/(2p)`` (cycles/m) at screen pixel ``p`` (m)."""
-    return 0.5 / pixel
-
-
-def node_remainder(system: AOSystem, oversample: float, rng: np.random.Generator) -> NodeRemainder:
-    """The :class:`~stgpao.telemetry.screens.NodeRemainder` of screens at pixel ``h / oversample`` on the system's nodes."""
-    grid, atm = system.wfs().grid, system.atmosphere
-    return NodeRemainder(atm.r0, atm.outer_scales, atm.weights, grid.h, 0.5 * oversample / grid.h, grid.n_side, rng)
 
 
 def _config_system(cfg: dict) -> AOSystem:
