@@ -48,6 +48,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .system import AOSystem
 
 __all__ = [
+    "CONFIG_KEYS",
     "Registration",
     "RegistrationFit",
     "transform_actuators",
@@ -55,6 +56,11 @@ __all__ = [
     "model_interaction_matrix",
     "fit_registration",
 ]
+
+#: The ``[dm]`` configuration keys of a registration (m, m, degrees, scale) and the :class:`Registration` fields they set.
+CONFIG_KEYS: dict[str, str] = {
+    "shift_x": "shift_x_m", "shift_y": "shift_y_m", "rotation": "rotation_deg", "magnification": "magnification",
+}
 
 
 def _finite(name: str, v: Any) -> float:
@@ -129,6 +135,15 @@ class Registration:
     def to_dict(self) -> dict[str, float]:
         return {"shift_x_m": self.shift_x_m, "shift_y_m": self.shift_y_m, "rotation_deg": self.rotation_deg,
                 "magnification": self.magnification}
+
+    def to_config(self) -> dict[str, float]:
+        """The ``[dm]`` configuration keys of this registration (:data:`CONFIG_KEYS`)."""
+        return {key: getattr(self, name) for key, name in CONFIG_KEYS.items()}
+
+    @classmethod
+    def from_config(cls, dm: dict[str, Any]) -> Registration:
+        """The registration a ``[dm]`` configuration section holds (absent keys: the identity's)."""
+        return cls(**{name: dm[key] for key, name in CONFIG_KEYS.items() if key in dm})
 
 
 def registered_dm(dm: DeformableMirror, registration: Registration) -> DeformableMirror:
