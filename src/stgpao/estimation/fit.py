@@ -64,6 +64,7 @@ Method (see ``docs/telemetry-fit.md``):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -75,6 +76,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares, lsq_linear, nnls
 
 from ..atmosphere import Atmosphere, Layer
+from ..registration import RegistrationFit, fit_registration
 from ..checks import check_choice, check_int
 from ..files import software_version
 from ..wfs import ShackHartmann
@@ -202,6 +204,7 @@ class FitResult:
     noise_per_slope: NDArray[np.float64] | None = None
     noise_note: str = "estimated"
     uncertainty: str = "jackknife"
+    registration: RegistrationFit | None = None  # fitted on the file's interaction matrix (fit_telemetry)
     version: str = field(default_factory=software_version)
 
     @property
@@ -269,6 +272,7 @@ class FitResult:
             "lags_frames": [int(t) for t in self.lags],
             "selection": self.selection,
             **({"noise_per_slope_rad2_per_m2": self.noise_per_slope} if self.noise_per_slope is not None else {}),
+            **(self.registration.to_json_dict() if self.registration is not None else {}),  # dm_misregistration, wfs_gain
         }
 
 
@@ -1034,7 +1038,15 @@ def fit_telemetry(
     tel : stgpao.telemetry.Telemetry
         Open- or closed-loop telemetry; closed loop is fitted on
         pseudo-open-loop slopes (:func:`stgpao.telemetry.pseudo_open_loop_slopes`).
-        The ``truth`` group, if any, is never read.
+        The ``truth`` group, if any, is never read.  When the file holds a
+        measured interaction matrix, the DM registration and the per-axis
+        sensor gain are fitted on it first
+        (:func:`stgpao.registration.fit_registration`; ``FitResult.registration``,
+        ``fit.json`` keys ``dm_misregistration`` and ``wfs_gain``): the fitted
+        registration enters the result's configuration (``[dm]`` keys) and the
+        pseudo-open-loop slopes, formed with the file's matrix, are divided by
+        the gains before the turbulence is fitted (the fitted r0 and noise are
+        those of the sensor model's units).
     layers : "auto" or int
         Number of layers ``K``, or ``"auto"``: chosen among ``1..max_layers``
         by the held-out DM-space prediction error of the FF-GP built from
@@ -1076,19 +1088,31 @@ def fit_telemetry(
         The estimates do not depend on ``uncertainty``; ``FitResult.uncertainty`` records the method.
     """
     from ..telemetry import Telemetry, pseudo_open_loop_slopes, system_from_telemetry
+    from ..telemetry.pseudo_open_loop import file_interaction_matrix
 
     if not isinstance(tel, Telemetry):
         raise ValueError(f"tel must be a stgpao.telemetry.Telemetry, got {type(tel).__name__}")
     system = system_from_telemetry(tel)
+    registration = None
+    measured = file_interaction_matrix(tel)
+    if measured is not None:  # the DM registration and the sensor gain first (stgpao.registration)
+        registration = fit_registration(measured, system)
+        dm = {**tel.config["dm"], **registration.registration.to_config()}
+        tel = dataclasses.replace(tel, config={**tel.config, "dm": dm})
+        system = system_from_telemetry(tel)
     slopes = pseudo_open_loop_slopes(tel, system)
+    if registration is not None:  # slopes in the model's units: the slope variance alone cannot tell r0 from a gain
+        slopes = registration.correct_slopes(slopes)
     if frames is not None:
         if not isinstance(frames, slice):
             raise ValueError(f"frames must be a slice of frame indices, got {frames!r}")
         slopes = slopes[frames]
         if slopes.shape[0] == 0:
             raise ValueError(f"frames {frames!r} select no frame of the {tel.n_frames} in the telemetry")
-    return fit_slopes(
+    result = fit_slopes(
         slopes, system.wfs(), tel.dt, layers=layers, fix=fix, lags=lags, blocks=blocks, max_layers=max_layers,
         wavelength=wavelength, per_slope_noise=per_slope_noise, config=tel.config, progress=progress,
         max_displacement=max_displacement, system=system, uncertainty=uncertainty, replicas=replicas, seed=seed,
     )
+    result.registration = registration
+    return result
