@@ -40,6 +40,7 @@ LAYERS: dict[str, int] = {
     "stgpao.wfs": 2,
     "stgpao.dm": 2,
     "stgpao.kernels": 2,
+    "stgpao.registration": 3,
     "stgpao.covariance": 3,
     "stgpao.projection": 4,
     "stgpao.posterior": 5,
@@ -50,6 +51,8 @@ LAYERS: dict[str, int] = {
     "stgpao.system": 7,
     "stgpao.design": 8,
     "stgpao.config": 8,
+    "stgpao.expected": 8,
+    "stgpao.controller_file": 8,
     "stgpao.plotting": 8,
     "stgpao.telemetry": 9,
     "stgpao.endtoend": 9,
@@ -99,9 +102,20 @@ class Structure:
         """Imports that run back up: to a package face above the importer, or to a higher floor."""
         faces = self.faces()
         out = []
+        floors = {m: layer(m) for m in self.modules if m not in self.unplaced()}
         for a, b in sorted(self.edges):
-            if (b in faces and a.startswith(b + ".")) or layer(a) < layer(b):
+            if (b in faces and a.startswith(b + ".")) or (a in floors and b in floors and floors[a] < floors[b]):
                 out.append((a, b))
+        return out
+
+    def unplaced(self) -> list[str]:
+        """Modules with no floor in :data:`LAYERS`."""
+        out = []
+        for m in sorted(self.modules):
+            try:
+                layer(m)
+            except KeyError:
+                out.append(m)
         return out
 
     def circles_below_faces(self) -> list[list[str]]:
@@ -122,8 +136,11 @@ def is_package(path: Path) -> bool:
 
 
 def layer(module: str) -> int:
+    """The floor of a module (KeyError for a module missing from :data:`LAYERS`)."""
+    if module == PACKAGE:
+        return LAYERS[PACKAGE]
     parts = module.split(".")
-    for k in range(len(parts), 0, -1):
+    for k in range(len(parts), 1, -1):
         key = ".".join(parts[:k])
         if key in LAYERS:
             return LAYERS[key]
@@ -233,6 +250,8 @@ def report(s: Structure) -> str:
     lines = []
     cyc = s.cycles()
     lines.append(f"modules: {len(s.modules)}, imports between them: {len(s.edges)}")
+    if s.unplaced():
+        lines.append(f"modules with no floor in LAYERS (add them): {s.unplaced()}")
     lines.append(f"import circles (strongly connected groups of modules): {len(cyc)}")
     lines += [f"  {len(g)} modules: {' <-> '.join(g)}" for g in cyc]
     below = s.circles_below_faces()
