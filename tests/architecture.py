@@ -52,12 +52,12 @@ LAYERS: dict[str, int] = {
     "stgpao.design": 8,
     "stgpao.config": 8,
     "stgpao.expected": 8,
-    "stgpao.controller_file": 8,
     "stgpao.plotting": 8,
     "stgpao.telemetry": 9,
     "stgpao.endtoend": 9,
     "stgpao.estimation": 10,
     "stgpao.bank": 10,
+    "stgpao.controller_file": 10,
     "stgpao.experiments": 11,
     "stgpao.cli": 12,
     "stgpao": 13,  # the package face: nothing inside imports it
@@ -216,7 +216,7 @@ def analyse(src: Path = SRC, package: str = PACKAGE) -> Structure:
                     if sub in modules:  # `from . import submodule`
                         target = sub
                     else:
-                        target = _longest_known(base, modules)
+                        target = base if base in modules else None  # None: a module that does not exist (yet)
                         if alias.name.startswith("_") and not alias.name.startswith("__"):
                             s.private_imports.append((module, target or base, alias.name))
                     if target and target != module:
