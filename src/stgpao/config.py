@@ -6,8 +6,10 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
     [telescope]   diameter (m), obstruction (fraction of D), n_lenslets, illumination_threshold
     [wfs]         S (1, "2+1", 4, 6, 8, ...), snr, exposure_time (s), exposure_substeps, wavelength (m),
                   model ("stencil" or "lit"), noise ("uniform" or "photon"), gain (optical gain, > 0),
-                  edge_rows ("" or an HDF5 file of measured edge-lenslet responses, stgpao.wfs.save_edge_rows)
-    [dm]          coupling, cutoff (pitches)
+                  edge_rows ("" or an HDF5 file of measured edge-lenslet responses, stgpao.wfs.save_edge_rows),
+                  subapertures ("", a FITS/.npy/HDF5 subaperture map file, or an inline N × N integer list)
+    [dm]          coupling, cutoff (pitches), actuators ("", a file or an inline [[x, y], ...] in m),
+                  pitch (m, 0: the lenslet pitch)
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
                   direction_rate (deg/s, optional: a turning wind, simulated telemetry only)
@@ -28,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
-from .dm import DeformableMirror
-from .geometry import PhaseGrid, Telescope, parse_discretization
+from .dm import DeformableMirror, check_actuator_xy
+from .geometry import PhaseGrid, Telescope, check_subaperture_map, parse_discretization
 from .kernels import check_waff_speed
 from .lags import parse_lags
 from .posterior import PHASE_SPACE_LIMIT
@@ -37,7 +39,8 @@ from .resources import BASE_BYTES, HOLD_PROJECTIONS, RUN_OVERHEAD_BYTES, RUN_OVE
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 
-__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml", "estimate_prediction"]
+__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml", "estimate_prediction",
+           "build_telescope", "build_dm", "inline_geometry"]
 
 #: The built-in default (the paper's system), read from the packaged ``default.toml``.
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
@@ -47,7 +50,7 @@ _LAYER_KEYS = {"cn2", "speed", "direction", "L0", "direction_rate"}
 _NUMBER_KEYS = {
     "telescope": {"diameter", "obstruction", "illumination_threshold"},
     "wfs": {"snr", "exposure_time", "wavelength", "gain"},
-    "dm": {"coupling", "cutoff"},
+    "dm": {"coupling", "cutoff", "pitch"},
     "atmosphere": {"r0", "wavelength", "L0", "dt"},
     "model": {"delay", "speed_spread"},
 }
@@ -138,6 +141,7 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
             raise ValueError(f"config key 'wfs.{key}' must be one of {list(accepted)}, got {cfg['wfs'][key]!r}")
     if cfg["wfs"]["gain"] <= 0:
         raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {cfg['wfs']['gain']!r}")
+    _check_geometry(cfg, user)
     if not isinstance(cfg["wfs"]["edge_rows"], str):
         raise ValueError(f"config key 'wfs.edge_rows' must be \"\" (none) or the path of an edge-rows HDF5 file, "
                          f"got {cfg['wfs']['edge_rows']!r}")
@@ -203,6 +207,115 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return cfg
 
 
+def _read_array(path: str, key: str, dataset: str):
+    """The array in a FITS (primary or first image HDU), .npy or HDF5 (``dataset``) file, for config key ``key``."""
+    import numpy as np
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"config key '{key}': file {path!r} does not exist")
+    name = p.name.lower()
+    try:
+        if name.endswith((".fits", ".fit", ".fts", ".fits.gz")):
+            try:
+                from astropy.io import fits
+            except ImportError:  # pragma: no cover - depends on the environment
+                raise ValueError(f'config key \'{key}\': reading FITS needs astropy: pip install "stgpao[fits]"') from None
+            with fits.open(p) as hdul:
+                data = next((h.data for h in hdul if h.data is not None and getattr(h, "is_image", True)), None)
+                if data is None:
+                    raise ValueError(f"config key '{key}': FITS file {path!r} holds no image")
+                return np.array(data)
+        if name.endswith(".npy"):
+            return np.load(p, allow_pickle=False)
+        if name.endswith((".h5", ".hdf5", ".hdf")):
+            import h5py
+
+            with h5py.File(p, "r") as f:
+                if dataset not in f:
+                    raise ValueError(f"config key '{key}': HDF5 file {path!r} has no dataset {dataset!r}")
+                return np.asarray(f[dataset][()])
+    except (OSError, KeyError, TypeError) as exc:
+        raise ValueError(f"config key '{key}': cannot read {path!r}: {exc}") from None
+    raise ValueError(f"config key '{key}': {path!r} is not a .fits, .npy or HDF5 (.h5, .hdf5) file")
+
+
+def _subaperture_map(cfg: dict[str, dict[str, Any]]):
+    """The subaperture map of a validated configuration as an int64 array, or ``None``."""
+    v = cfg["wfs"]["subapertures"]
+    if isinstance(v, str) and not v:
+        return None
+    raw = _read_array(v, "wfs.subapertures", "subapertures") if isinstance(v, str) else v
+    return check_subaperture_map(raw, "config key 'wfs.subapertures'")
+
+
+def _actuator_xy(cfg: dict[str, dict[str, Any]]):
+    """The DM actuator positions of a validated configuration as an (n, 2) array (m), or ``None``."""
+    v = cfg["dm"]["actuators"]
+    if isinstance(v, str) and not v:
+        return None
+    raw = _read_array(v, "dm.actuators", "actuators") if isinstance(v, str) else v
+    return check_actuator_xy(raw, "config key 'dm.actuators'")
+
+
+def _check_geometry(cfg: dict[str, dict[str, Any]], user: dict[str, Any]) -> None:
+    """Check ``wfs.subapertures``, ``dm.actuators`` and ``dm.pitch`` in place; a map sets ``telescope.n_lenslets``."""
+    for key, (section, what) in {"subapertures": ("wfs", "a subaperture map"), "actuators": ("dm", "actuator positions")}.items():
+        v = cfg[section][key]
+        if hasattr(v, "tolist") and not isinstance(v, str):  # a numpy array given in Python
+            v = cfg[section][key] = v.tolist()
+        if not isinstance(v, (str, list)):
+            raise ValueError(f"config key '{section}.{key}' must be \"\" (none), a file path or an inline list "
+                             f"({what}), got {type(v).__name__}")
+    m = _subaperture_map(cfg)
+    if m is not None:
+        if isinstance(cfg["wfs"]["subapertures"], list):
+            cfg["wfs"]["subapertures"] = m.tolist()
+        given = user.get("telescope", {}).get("n_lenslets") if isinstance(user.get("telescope"), dict) else None
+        if given is not None and given != m.shape[0]:
+            raise ValueError(
+                f"config key 'telescope.n_lenslets' ({given}) contradicts the {m.shape[0]}×{m.shape[0]} subaperture map "
+                f"of 'wfs.subapertures': leave n_lenslets out (it is taken from the map) or set it to {m.shape[0]}"
+            )
+        cfg["telescope"]["n_lenslets"] = int(m.shape[0])
+    xy = _actuator_xy(cfg)
+    if xy is not None and isinstance(cfg["dm"]["actuators"], list):
+        cfg["dm"]["actuators"] = xy.tolist()
+    if cfg["dm"]["pitch"] < 0:
+        raise ValueError(f"config key 'dm.pitch' must be >= 0 m (0: the lenslet pitch), got {cfg['dm']['pitch']!r}")
+
+
+def inline_geometry(cfg: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """A validated configuration with ``wfs.subapertures`` and ``dm.actuators`` files read in as inline lists.
+
+    What a telemetry or result file records, so that it carries the geometry
+    itself (the map as an ``N × N`` nested list, the actuators as ``[[x, y], ...]``).
+    """
+    out = dict(cfg)
+    m, xy = _subaperture_map(cfg), _actuator_xy(cfg)
+    if m is not None:
+        out["wfs"] = {**cfg["wfs"], "subapertures": m.tolist()}
+    if xy is not None:
+        out["dm"] = {**cfg["dm"], "actuators": xy.tolist()}
+    return out
+
+
+def build_telescope(cfg: dict[str, dict[str, Any]]) -> Telescope:
+    """The :class:`~stgpao.geometry.Telescope` of a validated configuration (``[telescope]`` and ``wfs.subapertures``)."""
+    m = _subaperture_map(cfg)
+    t = dict(cfg["telescope"])
+    if m is not None:
+        t["subapertures"] = m
+    return _wrap("telescope", Telescope, **t)
+
+
+def build_dm(cfg: dict[str, dict[str, Any]], telescope: Telescope) -> DeformableMirror:
+    """The :class:`~stgpao.dm.DeformableMirror` of a validated configuration (``[dm]``) on ``telescope``."""
+    d = cfg["dm"]
+    return _wrap("dm", DeformableMirror, telescope, d["coupling"], d["cutoff"], actuator_xy=_actuator_xy(cfg),
+                 pitch=d["pitch"] or None)
+
+
 def _parse_S(S: Any) -> Any:
     try:
         return parse_discretization(S)
@@ -241,8 +354,9 @@ def _wrap(path: str, fn, *args, **kwargs):
 
 def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
     """The :class:`~stgpao.system.AOSystem` a validated configuration describes."""
-    t, w, d, a, m = cfg["telescope"], cfg["wfs"], cfg["dm"], cfg["atmosphere"], cfg["model"]
-    tel = _wrap("telescope", Telescope, **t)
+    w, d, a, m = cfg["wfs"], cfg["dm"], cfg["atmosphere"], cfg["model"]
+    tel = build_telescope(cfg)
+    xy = _actuator_xy(cfg)
     if a["layers"]:
         layers = tuple(_wrap(f"atmosphere.layers[{i}]", Layer, **lay) for i, lay in enumerate(a["layers"]))
     else:
@@ -274,6 +388,8 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         n_speeds=m["n_speeds"],
         ff_layers=tuple(ff_layers),
         waff_speed=m["speed"],
+        dm_actuators=xy,
+        dm_pitch=d["pitch"] or None,
     )
     if system.wfs_edge_rows is not None:
         _wrap("wfs.edge_rows", system.wfs)  # the rows must fit this sensor (lenslets, nodes)
@@ -287,7 +403,7 @@ def resolved_config(cfg: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]
     layers (``cn2`` fraction, ``speed`` m/s, ``direction`` deg) are those :func:`build_system` uses.
     """
     atm = build_system(cfg).atmosphere
-    return {**cfg, "atmosphere": {**cfg["atmosphere"], "layers": atm.to_dict()["layers"]}}
+    return {**inline_geometry(cfg), "atmosphere": {**cfg["atmosphere"], "layers": atm.to_dict()["layers"]}}
 
 
 def model_settings(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -313,9 +429,9 @@ def estimate_prediction(cfg: dict[str, dict[str, Any]]) -> RunEstimate:
     runs from 8×8 to 32×32 lenslets lie within 0.8–1.2 of this.  The sizes are counted by
     :func:`stgpao.resources.estimate_sizes`.
     """
-    tel = Telescope(**cfg["telescope"])
+    tel = build_telescope(cfg)
     grid = PhaseGrid(tel, cfg["wfs"]["S"])
-    dm = DeformableMirror(tel, cfg["dm"]["coupling"], cfg["dm"]["cutoff"])
+    dm = build_dm(cfg, tel)
     ms = model_settings(cfg)
     M, a, m = tel.n_valid, dm.n_actuators, grid.n_nodes
     gp = [p for p in ms["priors"] if p != "sgp"]

@@ -188,22 +188,19 @@ class DMProjection:
         K = self.tables.kernel_table(tau)
         node_id = np.full((g.n_side, g.n_side), -1, dtype=np.intp)
         node_id[g.node_index[:, 0], g.node_index[:, 1]] = np.arange(g.n_nodes)
-        ai = dm_ls.dm.actuator_index
-        na = dm_ls.dm.n_across
-        act_id = np.full((na, na), -1, dtype=np.intp)
-        act_id[ai[:, 0], ai[:, 1]] = np.arange(len(ai))
+        axy = dm_ls.dm.actuator_xy  # mirror images about the pupil centre, matched by position
         candidates = {
-            "flip_y": (lambda y, x, n: (n - 1 - y, x), K[::-1, :]),
-            "flip_x": (lambda y, x, n: (y, n - 1 - x), K[:, ::-1]),
-            "transpose": (lambda y, x, n: (x, y), K.T),
+            "flip_y": (lambda y, x, n: (n - 1 - y, x), K[::-1, :], axy * [1, -1]),
+            "flip_x": (lambda y, x, n: (y, n - 1 - x), K[:, ::-1], axy * [-1, 1]),
+            "transpose": (lambda y, x, n: (x, y), K.T, axy[:, ::-1]),
         }
         H = dm_ls.H.tocsr()
         out = []
-        for f, Kg in candidates.values():
+        for f, Kg, mirrored in candidates.values():
             if np.max(np.abs(Kg - K)) > 1e-12 * np.max(np.abs(K)):
                 continue
             pn = node_id[f(g.node_index[:, 0], g.node_index[:, 1], g.n_side)]
-            pa = act_id[f(ai[:, 0], ai[:, 1], na)]
+            pa = dm_ls.dm.match_positions(mirrored)
             if (pn < 0).any() or (pa < 0).any():
                 continue
             diff = H[pn][:, pa] - H

@@ -9,7 +9,7 @@ from typing import Iterable, Sequence
 from .atmosphere import Atmosphere, paper_atmosphere
 from .baseline import HoldBaseline
 from .covariance import CovarianceTables
-from .dm import DeformableMirror, DMLeastSquares
+from .dm import DeformableMirror, DMLeastSquares, check_actuator_xy
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
 from .lags import parse_lags
@@ -64,6 +64,12 @@ class AOSystem:
         Measured slope responses that replace some lenslets' rows of the
         sensor operator at ``S`` (:class:`stgpao.wfs.EdgeRows`; e.g. the partly
         lit lenslets, :mod:`stgpao.endtoend.edge_response`).
+    dm_actuators : (n_act, 2) array-like, optional
+        DM actuator positions (x, y) in metres, in the system's actuator
+        order (:class:`stgpao.dm.DeformableMirror`); stored as a tuple of
+        pairs.  ``None``: the Fried geometry.
+    dm_pitch : float, optional
+        DM actuator pitch (m) of the influence functions; ``None``: the lenslet pitch.
     """
 
     telescope: Telescope = field(default_factory=paper_telescope)
@@ -84,6 +90,8 @@ class AOSystem:
     wfs_noise: str = "uniform"
     wfs_gain: float = 1.0
     wfs_edge_rows: EdgeRows | None = None
+    dm_actuators: tuple | None = None
+    dm_pitch: float | None = None
 
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
@@ -108,6 +116,10 @@ class AOSystem:
         check_choice("wfs_model", self.wfs_model, WFS_MODELS)
         check_choice("wfs_noise", self.wfs_noise, WFS_NOISE)
         self.wfs_gain = check_positive("wfs_gain", self.wfs_gain)
+        if self.dm_actuators is not None:
+            self.dm_actuators = tuple(map(tuple, check_actuator_xy(self.dm_actuators, "dm_actuators").tolist()))
+        if self.dm_pitch is not None:
+            self.dm_pitch = check_positive("dm_pitch", self.dm_pitch)
         self._wfs: dict = {}
         self._tables: dict = {}
         self._dm_ls: dict = {}
@@ -126,7 +138,8 @@ class AOSystem:
 
     @cached_property
     def dm(self) -> DeformableMirror:
-        return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff)
+        return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff, actuator_xy=self.dm_actuators,
+                                pitch=self.dm_pitch)
 
     def dm_least_squares(self, S: Discretization | None = None) -> DMLeastSquares:
         """The DM fitting operator over the nodes of discretization ``S`` (cached)."""
@@ -252,6 +265,8 @@ class AOSystem:
             "wfs_gain": self.wfs_gain,
             "wfs_edge_rows": None if self.wfs_edge_rows is None else {
                 "lenslets": [int(i) for i in self.wfs_edge_rows.lenslets], "source": self.wfs_edge_rows.source},
+            "dm_actuators": None if self.dm_actuators is None else [list(p) for p in self.dm_actuators],
+            "dm_pitch": self.dm_pitch,
         }
 
     @property

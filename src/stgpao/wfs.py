@@ -15,7 +15,9 @@ Because the average gradient over a square lenslet of width ``d`` equals
 
 All three are exact for tilt, blind to piston, and converge to the continuous
 average gradient as ``S`` grows (tests check all three).  The slope vector of
-one frame is ``[s_x of the M valid lenslets, s_y of the M valid lenslets]``.
+one frame is ``[s_x of the M valid lenslets, s_y of the M valid lenslets]``, the
+lenslets in the telescope's order (:attr:`stgpao.geometry.Telescope.lenslet_index`:
+row-major, or a subaperture map's numbering).
 
 These are ``model="stencil"``, the paper's discretizations.  On the pixel
 grids the telescoped stencil differences the first and last pixel-centre
@@ -139,7 +141,7 @@ def _lit_gradient_weights(
     origins : (L, 2)
         Lattice index (iy, ix) of each lenslet's first footprint node.
     lit : (L, n_q, n_q)
-        Illumination weight of each sub-point (0 or 1).
+        Illumination weight of each sub-point (the pupil transmission, 0 … 1).
     in_use : (n_side, n_side) bool or None
         Nodes that exist; ``None``: an unbounded lattice (no cell is moved).
 
@@ -324,6 +326,14 @@ class ShackHartmann:
         #: The stationary stencils ``(F', F')``: ``slope = Σ stencil[p] φ(origin − stencil_shift + p)`` (1/m, gain included).
         self.stencil_x, self.stencil_y = self.gain * ax, self.gain * ay
         self.edge_rows = None if edge_rows is None else _check_edge_rows(edge_rows, self.telescope.n_valid, self.grid.n_nodes)
+        if self.model == "lit" or self.noise == "photon":
+            dark = np.nonzero(self.lit_fraction <= 0)[0]
+            if dark.size:
+                raise ValueError(
+                    f"subapertures {dark[:10].tolist()} (slope-vector indices) receive no light from the pupil, "
+                    f"which wfs model={self.model!r} / noise={self.noise!r} need: mark them −1 in the subaperture "
+                    "map, or use model='stencil' with noise='uniform'"
+                )
 
     # ---------------------------------------------------------------- lit model
     def _interior_lit_stencils(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -350,7 +360,7 @@ class ShackHartmann:
         u = (np.arange(n_q) + 0.5) / n_q * d
         x = -D / 2 + li[:, 1, None, None] * d + u[None, None, :]
         y = -D / 2 + li[:, 0, None, None] * d + u[None, :, None]
-        lit = tel.in_pupil(x + 0 * y, y + 0 * x).astype(float)
+        lit = tel.transmission(x + 0 * y, y + 0 * x)
         lens, ny, nx, wx, wy, moved = _lit_gradient_weights(g, g.lenslet_origins(), lit, g.mask)
         node_id = -np.ones((g.n_side, g.n_side), dtype=np.int64)
         node_id[g.node_index[:, 0], g.node_index[:, 1]] = np.arange(g.n_nodes)

@@ -55,25 +55,23 @@ LOOPS: tuple[str, ...] = ("open", "closed")
 
 def _system_config(config: Any) -> dict[str, dict[str, Any]]:
     """Validate the system sections of ``config`` and return them (defaults filled in)."""
-    from ..config import validate_config
+    from ..config import inline_geometry, validate_config
 
     if not isinstance(config, dict):
         raise ValueError(f"config must be a table of the sections {list(SYSTEM_SECTIONS)}, got {type(config).__name__}")
     extra = sorted(set(config) - set(SYSTEM_SECTIONS))
     if extra:
         raise ValueError(f"config holds sections {extra}; a telemetry config holds only {list(SYSTEM_SECTIONS)}")
-    cfg = validate_config({k: dict(v) if isinstance(v, dict) else v for k, v in config.items()})
+    cfg = inline_geometry(validate_config({k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}))
     return {k: cfg[k] for k in SYSTEM_SECTIONS}
 
 
 def _counts(config: dict[str, dict[str, Any]]) -> tuple[int, int]:
     """(slopes per frame 2M, DM actuators) of the system a config describes."""
-    from ..dm import DeformableMirror
-    from ..geometry import Telescope
+    from ..config import build_dm, build_telescope
 
-    tel = Telescope(**config["telescope"])
-    dm = DeformableMirror(tel, config["dm"]["coupling"], config["dm"]["cutoff"])
-    return 2 * tel.n_valid, dm.n_actuators
+    tel = build_telescope(config)
+    return 2 * tel.n_valid, build_dm(config, tel).n_actuators
 
 
 def _frames_array(name: str, value: Any, n_frames: int | None, width: int, unit: str) -> NDArray[np.float64]:
