@@ -11,7 +11,7 @@ float64).  Three parts, in this order, in one process:
    path against the float64 path, posterior variance map (max relative
    difference over the nodes) and the float32 reconstructors applied to
    simulated telemetry (exact joint draws of slopes and target,
-   ``stgpao.simulate.sample_data_and_target``; max over draws of
+   ``stgpao.sampling.sample_data_and_target``; max over draws of
    ``‖(R₃₂ − R₆₄) w‖ / ‖R₆₄ w‖``).  Goal: both <= 1e-3.
 2. The ELT-class run from nothing cached: the float32 DM-space
    reconstructor and the DM-space posterior variance map; wall time by stage,
@@ -48,7 +48,7 @@ from stgpao.geometry import Telescope  # noqa: E402
 from stgpao.linalg import cholesky_inplace  # noqa: E402
 from stgpao.posterior import Predictor  # noqa: E402
 from stgpao.resources import available_memory, check_memory, estimate_sizes  # noqa: E402
-from stgpao.simulate import sample_data_and_target  # noqa: E402
+from stgpao.sampling import sample_data_and_target  # noqa: E402
 from stgpao.system import AOSystem  # noqa: E402
 
 #: Named systems: diameter (m), central obstruction, lenslets across.

@@ -11,7 +11,7 @@ from stgpao.linalg import (REFINEMENT_TOL, CholeskyFactor, RefinedCholesky, Refi
                            largest_eigenvalue)
 from stgpao.posterior import Predictor
 from stgpao.resources import estimate_sizes
-from stgpao.simulate import sample_data_and_target
+from stgpao.sampling import sample_data_and_target
 from stgpao.system import AOSystem
 
 

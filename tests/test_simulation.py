@@ -8,7 +8,7 @@ import pytest
 from stgpao.geometry import Telescope
 from stgpao.kernels import FrozenFlowKernel, SpatialKernel
 from stgpao.posterior import Predictor
-from stgpao.simulate import noisy_slopes, sample_data_and_target, sample_phase
+from stgpao.sampling import noisy_slopes, sample_data_and_target, sample_phase
 from stgpao.system import AOSystem
 from stgpao.wfs import ShackHartmann
 
@@ -80,3 +80,15 @@ def test_samplers_are_reproducible_and_need_a_seed():
     np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="rng"):
         sample_phase(k, xy, [0.0], 3, None)
+
+
+def test_the_old_module_name_is_a_deprecated_alias() -> None:
+    import importlib
+    import sys
+
+    import stgpao.sampling
+
+    sys.modules.pop("stgpao.simulate", None)
+    with pytest.warns(DeprecationWarning, match="stgpao.sampling"):
+        old = importlib.import_module("stgpao.simulate")
+    assert old.sample_data_and_target is stgpao.sampling.sample_data_and_target

@@ -45,7 +45,7 @@ API_MODULES = [
     ("stgpao.lags", "lags"),
     ("stgpao.baseline", "baseline"),
     ("stgpao.design", "design"),
-    ("stgpao.simulate", "simulate"),
+    ("stgpao.sampling", "sampling"),
     ("stgpao.linalg", "linalg"),
     ("stgpao.files", "files"),
     ("stgpao.resources", "resources"),

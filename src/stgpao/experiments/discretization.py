@@ -3,7 +3,7 @@
 Truth and data live at S = 8 (the finest model): the stacked noisy slopes
 ``W`` of p = 5 frames and the true DM coefficients ``c*`` of the frame
 predicted 2 frames ahead are drawn *jointly and exactly* from their Gaussian
-law (:func:`stgpao.simulate.sample_data_and_target`: ``W = L ξ₁``,
+law (:func:`stgpao.sampling.sample_data_and_target`: ``W = L ξ₁``,
 ``c* = Zᵀξ₁ + chol(C_post) ξ₂`` with the S = 8 FF-GP factorisation), seeded
 by :func:`numpy.random.default_rng`.  Every model (FF-GP and WAFF-GP, each at
 S = 1, "2+1", 4, 6, 8) builds its DM reconstructor on its own grid and is
@@ -25,7 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..files import save_figure
-from ..simulate import sample_data_and_target
+from ..sampling import sample_data_and_target
 from .paper_setup import MODELS, PAPER, make_system, s_key, waff_record
 
 __all__ = ["compute", "DISCRETIZATIONS"]
