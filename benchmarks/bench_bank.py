@@ -27,7 +27,6 @@ minutes on a quiet 2-core machine); ``--entries 8`` for a short run.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile

@@ -42,7 +42,9 @@ def test_covariance_is_exact_and_continuous_at_zero():
 
 def _hankel(r: float, r0: float, L0: float) -> float:
     """c(r) = 2π ∫ Φ(f) J0(2π f r) f df, summed between the zeros of J0."""
-    f = lambda x: 2 * math.pi * von_karman_psd(x, r0, L0) * x * (special.j0(2 * math.pi * x * r) if r > 0 else 1.0)
+    def f(x: float) -> float:
+        return 2 * math.pi * von_karman_psd(x, r0, L0) * x * (special.j0(2 * math.pi * x * r) if r > 0 else 1.0)
+
     if r == 0:
         return integrate.quad(f, 0, np.inf, limit=500, epsabs=0, epsrel=1e-11)[0]
     zeros = np.concatenate([[0.0], special.jn_zeros(0, 4000) / (2 * math.pi * r)])

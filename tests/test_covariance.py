@@ -16,7 +16,6 @@ from stgpao.geometry import Telescope
 from stgpao import kernels
 from stgpao.kernels import FrozenFlowKernel
 from stgpao.system import AOSystem
-from stgpao.wfs import ShackHartmann
 
 from oracles import atmosphere_layers, dense_prior, frozen_flow_covariance, sensor_matrix, stencil_sensor
 

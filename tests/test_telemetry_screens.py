@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from stgpao.atmosphere import Atmosphere, Layer, structure_function, von_karman_covariance
+from stgpao.atmosphere import Layer, structure_function, von_karman_covariance
 from stgpao.config import validate_config
-from stgpao.kernels import FrozenFlowKernel
 from stgpao.telemetry import pseudo_open_loop_slopes, simulate_telemetry, system_from_telemetry
 from stgpao.telemetry.screens import FrozenRemainder, NodeRemainder, PeriodicScreen, layer_translation, remainder_variance
 from stgpao.telemetry.simulate import node_remainder, screen_band, simulate_phase

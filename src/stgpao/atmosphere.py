@@ -233,7 +233,7 @@ def _xk_deficit(x: NDArray[np.float64]) -> NDArray[np.float64]:
     s_minus = np.zeros_like(xs)
     term_p = np.full_like(xs, 1.0 / gamma(nu + 1))  # k = 0 term of Σ q^k / (k! Γ(k+ν+1))
     term_m = q / gamma(2 - nu)  # k = 1 term of Σ_{k>=1} q^k / (k! Γ(k−ν+1))
-    for k in range(0, 20):
+    for k in range(20):
         s_plus += term_p
         s_minus += term_m
         term_p = term_p * (q / ((k + 1) * (k + 1 + nu)))

@@ -706,10 +706,10 @@ def _run_dask(todo, finish, bar, scheduler, n_workers, blas_threads, echo, repor
             fut.release()
             bar.update()
         if errors:
-            cond, exc = errors[0]
-            kind = ValueError if isinstance(exc, ValueError) else RuntimeError
+            cond, first = errors[0]
+            kind = ValueError if isinstance(first, ValueError) else RuntimeError
             raise kind(f"{len(errors)} of {len(todo)} bank entries failed (the others are written; a rerun retries these); "
-                       f"first: {cond}: {type(exc).__name__}: {exc}")
+                       f"first: {cond}: {type(first).__name__}: {first}")
     finally:
         client.close()
         if cluster is not None:

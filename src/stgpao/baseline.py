@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,7 +60,7 @@ class HoldBaseline:
 
     def __post_init__(self) -> None:
         self.dm = self.dm if self.dm is not None else DeformableMirror(self.wfs.telescope)
-        common = dict(dt=self.dt, noise_variance=self.noise_variance, dm=self.dm, phase_space=self.phase_space)
+        common: dict[str, Any] = dict(dt=self.dt, noise_variance=self.noise_variance, dm=self.dm, phase_space=self.phase_space)
         self.spatial = Predictor(self.wfs, self.spatial_kernel, lags=[0], delay=0.0, **common)
         self.truth = Predictor(
             self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_ls=self.spatial.dm_ls, **common

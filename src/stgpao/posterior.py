@@ -42,7 +42,7 @@ from .dm import DeformableMirror, DMLeastSquares
 from .kernels import Kernel
 from .linalg import CholeskyFactor, RefinedCholesky, factorize, largest_eigenvalue
 from .projection import DMProjection
-from .checks import check_finite, check_nonnegative, check_positive, check_range
+from .checks import check_nonnegative, check_positive, check_range
 from .lags import parse_lags
 from .wfs import ShackHartmann
 
