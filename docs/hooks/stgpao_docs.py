@@ -44,6 +44,7 @@ API_MODULES = [
     ("stgpao.posterior", "posterior"),
     ("stgpao.lags", "lags"),
     ("stgpao.baseline", "baseline"),
+    ("stgpao.expected", "expected"),
     ("stgpao.design", "design"),
     ("stgpao.sampling", "sampling"),
     ("stgpao.linalg", "linalg"),
