@@ -9,7 +9,8 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
                   edge_rows ("" or an HDF5 file of measured edge-lenslet responses, stgpao.wfs.save_edge_rows),
                   subapertures ("", a FITS/.npy/HDF5 subaperture map file, or an inline N × N integer list)
     [dm]          coupling, cutoff (pitches), actuators ("", a file or an inline [[x, y], ...] in m),
-                  pitch (m, 0: the lenslet pitch)
+                  pitch (m, 0: the lenslet pitch), registration: shift_x, shift_y (m), rotation (degrees,
+                  counter-clockwise about the pupil centre), magnification (stgpao.registration)
     [atmosphere]  preset ("paper" or "none"), r0 (m), wavelength (m, of r0), L0 (m), dt (s),
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
                   direction_rate (deg/s, optional: a turning wind, simulated telemetry only)
@@ -36,6 +37,7 @@ from .kernels import check_waff_speed
 from .lags import parse_lags
 from .posterior import PHASE_SPACE_LIMIT
 from .resources import BASE_BYTES, HOLD_PROJECTIONS, RUN_OVERHEAD_BYTES, RUN_OVERHEAD_SECONDS, RunEstimate, estimate_sizes
+from .registration import Registration, registered_dm
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 
@@ -50,7 +52,7 @@ _LAYER_KEYS = {"cn2", "speed", "direction", "L0", "direction_rate"}
 _NUMBER_KEYS = {
     "telescope": {"diameter", "obstruction", "illumination_threshold"},
     "wfs": {"snr", "exposure_time", "wavelength", "gain"},
-    "dm": {"coupling", "cutoff", "pitch"},
+    "dm": {"coupling", "cutoff", "pitch", "shift_x", "shift_y", "rotation", "magnification"},
     "atmosphere": {"r0", "wavelength", "L0", "dt"},
     "model": {"delay", "speed_spread"},
 }
@@ -64,6 +66,8 @@ _RANGES: dict[str, tuple[float, float, str, str]] = {
     "wfs.exposure_substeps": (1, 1000, "", "sub-steps of the exposure average"),
     "wfs.wavelength": (*WAVELENGTH_RANGE, "m", "the sensing wavelength"),
     "dm.cutoff": (1.0, 100.0, "pitches", "an influence function must reach its neighbours"),
+    "dm.rotation": (-180.0, 180.0, "degrees", "the DM's rotation about the pupil centre"),
+    "dm.magnification": (0.5, 2.0, "", "the DM's scale on the pupil"),
     "atmosphere.r0": (*R0_RANGE, "m", "the Fried parameter"),
     "atmosphere.wavelength": (*WAVELENGTH_RANGE, "m", "the wavelength of r0"),
     "atmosphere.dt": (*DT_RANGE, "s", "the frame period"),
@@ -310,10 +314,11 @@ def build_telescope(cfg: dict[str, dict[str, Any]]) -> Telescope:
 
 
 def build_dm(cfg: dict[str, dict[str, Any]], telescope: Telescope) -> DeformableMirror:
-    """The :class:`~stgpao.dm.DeformableMirror` of a validated configuration (``[dm]``) on ``telescope``."""
+    """The :class:`~stgpao.dm.DeformableMirror` of a validated configuration (``[dm]``) on ``telescope``, registered."""
     d = cfg["dm"]
-    return _wrap("dm", DeformableMirror, telescope, d["coupling"], d["cutoff"], actuator_xy=_actuator_xy(cfg),
-                 pitch=d["pitch"] or None)
+    dm = _wrap("dm", DeformableMirror, telescope, d["coupling"], d["cutoff"], actuator_xy=_actuator_xy(cfg),
+               pitch=d["pitch"] or None)
+    return registered_dm(dm, _wrap("dm", Registration.from_config, d))
 
 
 def _parse_S(S: Any) -> Any:
@@ -390,6 +395,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         waff_speed=m["speed"],
         dm_actuators=xy,
         dm_pitch=d["pitch"] or None,
+        dm_registration=_wrap("dm", Registration.from_config, d),
     )
     if system.wfs_edge_rows is not None:
         _wrap("wfs.edge_rows", system.wfs)  # the rows must fit this sensor (lenslets, nodes)

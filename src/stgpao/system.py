@@ -10,6 +10,7 @@ from .atmosphere import Atmosphere, paper_atmosphere
 from .baseline import HoldBaseline
 from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMLeastSquares, check_actuator_xy
+from .registration import Registration, registered_dm
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
 from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
 from .lags import parse_lags
@@ -70,6 +71,11 @@ class AOSystem:
         pairs.  ``None``: the Fried geometry.
     dm_pitch : float, optional
         DM actuator pitch (m) of the influence functions; ``None``: the lenslet pitch.
+    dm_registration : Registration
+        The DM as the sensor sees it against its nominal position
+        (:mod:`stgpao.registration`): shift (m), rotation (degrees) and
+        magnification of the actuators and their influence functions; the
+        identity by default.  Every operator built on :attr:`dm` has it.
     """
 
     telescope: Telescope = field(default_factory=paper_telescope)
@@ -92,6 +98,7 @@ class AOSystem:
     wfs_edge_rows: EdgeRows | None = None
     dm_actuators: tuple | None = None
     dm_pitch: float | None = None
+    dm_registration: Registration = field(default_factory=Registration)
 
     def __post_init__(self) -> None:
         self.S = parse_discretization(self.S)
@@ -120,6 +127,8 @@ class AOSystem:
             self.dm_actuators = tuple(map(tuple, check_actuator_xy(self.dm_actuators, "dm_actuators").tolist()))
         if self.dm_pitch is not None:
             self.dm_pitch = check_positive("dm_pitch", self.dm_pitch)
+        if not isinstance(self.dm_registration, Registration):
+            raise ValueError(f"dm_registration must be a stgpao Registration, got {type(self.dm_registration).__name__}")
         self._wfs: dict = {}
         self._tables: dict = {}
         self._dm_ls: dict = {}
@@ -137,9 +146,15 @@ class AOSystem:
         return self._wfs[S]
 
     @cached_property
-    def dm(self) -> DeformableMirror:
+    def nominal_dm(self) -> DeformableMirror:
+        """The DM at its nominal actuator positions (``dm_actuators``, or the Fried geometry), unregistered."""
         return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff, actuator_xy=self.dm_actuators,
                                 pitch=self.dm_pitch)
+
+    @cached_property
+    def dm(self) -> DeformableMirror:
+        """The DM as the sensor sees it: :attr:`nominal_dm` through ``dm_registration``."""
+        return registered_dm(self.nominal_dm, self.dm_registration)
 
     def dm_least_squares(self, S: Discretization | None = None) -> DMLeastSquares:
         """The DM fitting operator over the nodes of discretization ``S`` (cached)."""
@@ -267,6 +282,7 @@ class AOSystem:
                 "lenslets": [int(i) for i in self.wfs_edge_rows.lenslets], "source": self.wfs_edge_rows.source},
             "dm_actuators": None if self.dm_actuators is None else [list(p) for p in self.dm_actuators],
             "dm_pitch": self.dm_pitch,
+            "dm_registration": self.dm_registration.to_dict(),
         }
 
     @property
