@@ -24,7 +24,11 @@ least-squares reconstructor of the interaction matrix ``D = A H``
 (:func:`stgpao.controllers.integrator.integrator_reconstructor`).  The atmosphere and the noise are drawn
 before the loop runs, so open and closed loop with one seed see the same
 turbulence and noise: closed-loop pseudo-open-loop slopes ``s_t + D c_t`` are
-then the open-loop slopes.  With the ``"hcipy"`` engine the integrator drives
+then the open-loop slopes.  A misregistered DM (``dm_registration``): the
+loop drives the true DM ``H'`` (:func:`stgpao.registration.registered_dm`)
+with ``R`` of its measured matrix ``D' = A H'``, which the file holds; the
+pseudo-open-loop slopes formed with ``D'`` are the open-loop ones, those of
+the model's ``D = A H`` are off by ``A (H − H') c_t``.  With the ``"hcipy"`` engine the integrator drives
 the physical system's DM from its measured interaction matrix
 (:mod:`stgpao.telemetry.physical`); the pseudo-open-loop slopes then differ
 from the open-loop ones by the sensor's nonlinearity.
@@ -40,7 +44,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..checks import check_choice, check_int, check_positive
+from ..checks import check_choice, check_int, check_nonnegative, check_positive
+from ..dm import DMLeastSquares
+from ..registration import Registration, registered_dm
 from ..system import AOSystem
 from .files import SYSTEM_SECTIONS, Telemetry
 from .pseudo_open_loop import interaction_matrix
@@ -78,6 +84,8 @@ def simulate_telemetry(
     max_memory_gb: float = 4.0,
     remainder: str = "frozen",
     remainder_features: int = N_FEATURES,
+    dm_registration: Registration | None = None,
+    interaction_noise: float = 0.0,
 ) -> Telemetry:
     """Simulate ``frames`` frames of telemetry of the system and atmosphere a configuration describes.
 
@@ -133,6 +141,18 @@ def simulate_telemetry(
         25 % with 8192 (``benchmarks/noise_limit.py``).  The cost grows
         linearly (8192: about 2.7× the simulation time of the paper system).
         The ``"hcipy"`` engine has no remainder and ignores it.
+    dm_registration : Registration, optional
+        ``"stgpao"`` engine: the registration of the true DM against the
+        configuration's nominal DM (:mod:`stgpao.registration`), different
+        from the model's.  The loop drives that DM with a reconstructor of
+        its measured interaction matrix, the file holds that matrix
+        (``interaction_matrix``) and ``truth_dm`` is the fit of the true
+        phase onto the true DM.  ``None``: the configuration's own DM, and no
+        matrix in the file.
+    interaction_noise : float
+        With ``dm_registration``: white measurement noise on the file's
+        interaction matrix, as a fraction of its rms element (drawn from
+        its own seed: the screens and the slope noise do not change).
 
     Returns
     -------
@@ -149,6 +169,8 @@ def simulate_telemetry(
         gain = check_positive("gain", gain)
         delay = check_int("delay", delay, 1)
     if engine == "hcipy":
+        if dm_registration is not None:
+            raise ValueError("dm_registration (a misregistered true DM) is simulated by the 'stgpao' engine only")
         from .physical import simulate_physical_telemetry
 
         return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay)
@@ -189,11 +211,19 @@ def simulate_telemetry(
     noise = np.sqrt(wfs.slope_noise_variance(sigma2)) * rngs[n_layers].standard_normal((frames, wfs.n_slopes))
     dm_ls = system.dm_least_squares()
     kw: dict[str, Any] = {}
+    measured = None
+    if dm_registration is not None:  # the true DM differs from the model's; the file holds its measured matrix
+        dm_ls = registered_dm(system.nominal_dm, dm_registration).least_squares(wfs.grid)
+        measured = np.asarray((wfs.operator @ dm_ls.H).toarray(), dtype=np.float64)
+        level = check_nonnegative("interaction_noise", interaction_noise) * float(np.sqrt(np.mean(measured**2)))
+        im_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(n_layers + 2,)))
+        measured = measured + level * im_rng.standard_normal(measured.shape)
+        kw["interaction_matrix"] = measured
     if loop == "open":
         slopes = wfs.slopes(sensed) + noise
     else:
-        slopes, commands = _closed_loop(system, sensed, noise, gain, delay, progress)
-        kw = {"dm_commands": commands, "delay_frames": float(delay)}
+        slopes, commands = _closed_loop(system, sensed, noise, gain, delay, progress, dm_ls, measured)
+        kw.update({"dm_commands": commands, "delay_frames": float(delay)})
     truth = {"atmosphere": truth_section(system), "wfs": {"snr": system.snr}, "noise_variance": sigma2}
     return Telemetry(
         slopes=slopes,
@@ -207,14 +237,18 @@ def simulate_telemetry(
 
 
 def _closed_loop(
-    system: AOSystem, phase: NDArray[np.float64], noise: NDArray[np.float64], gain: float, delay: int, progress: bool
+    system: AOSystem, phase: NDArray[np.float64], noise: NDArray[np.float64], gain: float, delay: int, progress: bool,
+    dm_ls: DMLeastSquares, measured: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Residual slopes and commands in force of the delayed integrator (module docstring)."""
+    """Residual slopes and commands in force of the delayed integrator driving ``dm_ls``'s DM (module docstring).
+
+    The reconstructor inverts ``measured`` (the DM's measured interaction matrix) when given, else the system's model.
+    """
     from tqdm.auto import tqdm
 
     A = system.wfs().operator
-    H = system.dm_least_squares().H
-    R = integrator_reconstructor(interaction_matrix(system))
+    H = dm_ls.H
+    R = integrator_reconstructor(interaction_matrix(system) if measured is None else measured)
     T = phase.shape[0]
     commands = np.zeros((T, H.shape[1]))
     slopes = np.empty((T, A.shape[0]))
