@@ -80,3 +80,11 @@ def test_noise_limit_smoke(tmp_path: Path) -> None:
     for v in r["known_turbulence_ml"].values():
         assert all(0 < q < 10 for q in v["ratios"])
     assert set(r["predictor_noise_sensitivity"]["A"]) == {"x1", "x0.25", "x4", "x16"}
+
+
+def test_geometry_smoke(tmp_path: Path) -> None:
+    r = _run("bench_geometry", tmp_path, "--p", "1")
+    for name in ("square", "eris", "eris_rowmajor"):
+        for k in ("total_s", "peak_gb", "n_slopes", "stages"):
+            assert k in r[name]
+    assert r["eris"]["n_slopes"] == r["square"]["n_slopes"]  # the tiny map is the square's, renumbered

@@ -16,7 +16,7 @@ from stgpao.atmosphere import paper_atmosphere
 from stgpao.config import build_system, dumps_toml, load_config, resolved_config, validate_config
 from stgpao.covariance import CovarianceTables
 from stgpao.dm import DeformableMirror
-from stgpao.geometry import PhaseGrid, Telescope
+from stgpao.geometry import Telescope
 from stgpao.kernels import FrozenFlowKernel
 from stgpao.projection import DMProjection
 from stgpao.system import AOSystem
@@ -318,3 +318,57 @@ def test_eris_map_builds_a_40x40_system_on_8m():
     assert ls.H.shape == (s.wfs().grid.n_nodes, dm.n_actuators)
     D = s.wfs().operator @ ls.H
     assert D.shape == (2480, dm.n_actuators)
+
+
+def test_eris_map_is_the_half_lit_set_of_an_8m_pupil_with_14_percent_obstruction():
+    """The file's valid set is the threshold rule's on the VLT-like pupil; only the order differs."""
+    m = _eris_map()
+    assert np.array_equal(m >= 0, Telescope(8.0, 0.14, 40).valid_lenslets)
+
+
+# ------------------------------------------------------------------ DM pitch and pupil mask
+def test_dm_pitch_sets_the_influence_width_and_cutoff():
+    tel = Telescope(1.2, 0.0, 6)
+    grid = ShackHartmann(tel, 2).grid
+    xy = np.array([[0.0, 0.0], [0.31, -0.12], [-0.25, 0.4]])
+    p = 0.3
+    dm = DeformableMirror(tel, coupling=0.5, cutoff=1.5, actuator_xy=xy, pitch=p)
+    r2 = ((grid.xy[:, None, 0] - xy[None, :, 0]) ** 2 + (grid.xy[:, None, 1] - xy[None, :, 1]) ** 2) / p**2
+    expected = np.where(r2 <= 1.5**2 + 1e-9, 0.5**r2, 0.0)
+    np.testing.assert_allclose(dm.influence_matrix(grid).toarray(), expected, rtol=1e-12, atol=1e-15)
+    assert dm.on_template(grid).tolist() == [True, False, False]  # (0, 0) is a lenslet corner, the others are not
+    ls = dm.least_squares(grid)
+    assert ls.interior.tolist() == [True, False, False]  # its template (at pitch p) lies on nodes in use
+    tables = CovarianceTables(ShackHartmann(tel, 2), FrozenFlowKernel.from_atmosphere(paper_atmosphere()))
+    want = _dense_dm_covariance(tables, ls)
+    np.testing.assert_allclose(DMProjection(tables, ls).covariance(0.0), want, rtol=1e-8, atol=1e-10 * np.abs(want).max())
+    with pytest.raises(ValueError, match="Fried grid"):
+        dm.actuator_index  # noqa: B018
+
+
+def test_pupil_mask_is_resampled_to_lit_fractions():
+    n, D = 320, 1.6
+    c = (np.arange(n) + 0.5) / n * D - D / 2
+    r = np.hypot(c[None, :], c[:, None])
+    mask = ((r <= D / 2) & (r >= 0.14 * D / 2)).astype(float)
+    sq = _square()
+    masked = Telescope.from_subaperture_map(sq.subaperture_map, D, pupil_mask=mask)
+    assert np.max(np.abs(masked.illuminated_fraction - sq.illuminated_fraction)) < 0.03
+    mask[:, n // 2 : n // 2 + 8] = 0.0  # a spider 1/40 of D wide along y, on the x = 0 line
+    spider = Telescope.from_subaperture_map(sq.subaperture_map, D, pupil_mask=mask)
+    li = spider.lenslet_index
+    hit = (li[:, 1] == 4) & (sq.illuminated_fraction[li[:, 0], li[:, 1]] > 0.999)
+    assert np.allclose(spider.illuminated_fraction[li[hit, 0], li[hit, 1]], 0.8, atol=0.02)  # 8 of 40 pixels dark
+    assert Telescope(**spider.to_dict()) == spider
+    s = _system(spider, S=4, wfs_model="lit", wfs_noise="photon")
+    assert np.all(np.isfinite(s.wfs().noise_weights))
+    assert s.wfs().edge_lenslets.size > _system(sq, S=4, wfs_model="lit").wfs().edge_lenslets.size
+
+
+def test_subapertures_without_light_are_refused_by_the_lit_model():
+    m = -np.ones((8, 8), dtype=int)
+    m[0, 0], m[3, 3] = 0, 1  # a corner lenslet outside the circular pupil
+    tel = Telescope.from_subaperture_map(m, 1.6)
+    ShackHartmann(tel, 4)  # the stencil model does not need the light
+    with pytest.raises(ValueError, match=r"subapertures \[0\].*no light"):
+        ShackHartmann(tel, 4, model="lit")

@@ -244,22 +244,23 @@ def _read_array(path: str, key: str, dataset: str):
     raise ValueError(f"config key '{key}': {path!r} is not a .fits, .npy or HDF5 (.h5, .hdf5) file")
 
 
-def _subaperture_map(cfg: dict[str, dict[str, Any]]):
-    """The subaperture map of a validated configuration as an int64 array, or ``None``."""
-    v = cfg["wfs"]["subapertures"]
+def _geometry_array(cfg: dict[str, dict[str, Any]], section: str, key: str, check):
+    """``check`` of the array config key ``section.key`` gives (read from its file, or inline), or ``None`` for ""."""
+    v = cfg[section][key]
     if isinstance(v, str) and not v:
         return None
-    raw = _read_array(v, "wfs.subapertures", "subapertures") if isinstance(v, str) else v
-    return check_subaperture_map(raw, "config key 'wfs.subapertures'")
+    raw = _read_array(v, f"{section}.{key}", key) if isinstance(v, str) else v
+    return check(raw, f"config key '{section}.{key}'")
+
+
+def _subaperture_map(cfg: dict[str, dict[str, Any]]):
+    """The subaperture map of a validated configuration as an int64 array, or ``None``."""
+    return _geometry_array(cfg, "wfs", "subapertures", check_subaperture_map)
 
 
 def _actuator_xy(cfg: dict[str, dict[str, Any]]):
     """The DM actuator positions of a validated configuration as an (n, 2) array (m), or ``None``."""
-    v = cfg["dm"]["actuators"]
-    if isinstance(v, str) and not v:
-        return None
-    raw = _read_array(v, "dm.actuators", "actuators") if isinstance(v, str) else v
-    return check_actuator_xy(raw, "config key 'dm.actuators'")
+    return _geometry_array(cfg, "dm", "actuators", check_actuator_xy)
 
 
 def _check_geometry(cfg: dict[str, dict[str, Any]], user: dict[str, Any]) -> None:

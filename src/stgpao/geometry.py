@@ -232,8 +232,9 @@ class Telescope:
             ``lenslet_index[k]`` = (iy, ix) of the subaperture numbered ``k``.
         """
         m = check_subaperture_map(subaperture_map, "subaperture_map")
+        mask = None if pupil_mask is None else _nested_tuple(check_pupil_mask(pupil_mask))
         return cls(diameter=diameter, obstruction=obstruction, n_lenslets=int(m.shape[0]), subapertures=_nested_tuple(m),
-                   pupil_mask=pupil_mask)
+                   pupil_mask=mask)
 
     @property
     def pitch(self) -> float:
