@@ -280,7 +280,7 @@ def rad2_to_nm2(variance_rad2: ArrayLike, wavelength: float) -> NDArray[np.float
     return np.asarray(variance_rad2, dtype=np.float64) * (wavelength / (2 * math.pi) * 1e9) ** 2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Layer:
     """One frozen-flow turbulent layer.
 
@@ -320,6 +320,11 @@ class Layer:
         if self.L0 is not None:
             object.__setattr__(self, "L0", check_outer_scale("layer L0", self.L0))
 
+    def __repr__(self) -> str:
+        extra = (f", L0={self.L0!r}" if self.L0 is not None else "") + (
+            f", direction_rate={self.direction_rate!r}" if self.direction_rate else "")
+        return f"Layer(cn2={self.cn2!r}, speed={self.speed!r}, direction={self.direction!r}{extra})"
+
     @property
     def velocity(self) -> NDArray[np.float64]:
         """Wind velocity vector (vx, vy) in m/s."""
@@ -327,7 +332,7 @@ class Layer:
         return np.array([self.speed * math.cos(th), self.speed * math.sin(th)])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Atmosphere:
     """A layered von Kármán atmosphere in frozen flow.
 
@@ -365,6 +370,22 @@ class Atmosphere:
             if not isinstance(lay, Layer):
                 raise ValueError(f"layers must be Layer objects, got {type(lay).__name__}")
         object.__setattr__(self, "layers", layers)
+
+    def __repr__(self) -> str:
+        """A short summary: r0, L0, the frame period, the coherence time and the layers (at most 8 listed)."""
+        lines = [
+            f"Atmosphere: {len(self.layers)} layers, r0 = {self.r0:.3g} m at {self.wavelength * 1e9:.0f} nm, "
+            f"L0 = {self.L0:.3g} m, dt = {self.dt * 1e3:.3g} ms",
+            f"  tau0 = {self.tau0 * 1e3:.3g} ms (5/3-moment speed {self.wind_speed_53:.3g} m/s), "
+            f"mean speed {self.mean_wind_speed:.3g} m/s",
+            "  layer  Cn² fraction  speed (m/s)  direction (deg)  L0 (m)",
+        ]
+        for i, (lay, w, L0) in enumerate(zip(self.layers[:8], self.weights, self.outer_scales)):
+            turn = f"  turning {lay.direction_rate:+.3g} deg/s" if lay.direction_rate else ""
+            lines.append(f"  {i:5d}  {w:12.3f}  {lay.speed:11.2f}  {lay.direction:15.1f}  {L0:6.3g}{turn}")
+        if len(self.layers) > 8:
+            lines.append(f"  ... and {len(self.layers) - 8} more layers")
+        return "\n".join(lines)
 
     @property
     def weights(self) -> NDArray[np.float64]:

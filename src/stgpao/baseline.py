@@ -27,7 +27,7 @@ from .wfs import ShackHartmann
 __all__ = ["HoldBaseline"]
 
 
-@dataclass
+@dataclass(repr=False)
 class HoldBaseline:
     """S-GP reconstruct-and-hold, evaluated under a true spatiotemporal kernel.
 
@@ -65,6 +65,16 @@ class HoldBaseline:
         self.truth = Predictor(
             self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_ls=self.spatial.dm_ls, **common
         )
+
+    def __repr__(self) -> str:
+        """Two lines: the spatial prior that reconstructs, the hold, and the prior the error is judged under."""
+        nv = self.noise_variance
+        return "\n".join([
+            f"HoldBaseline (S-GP): reconstruct the latest frame with {type(self.spatial_kernel).__name__}, "
+            f"hold it {self.delay:g} frames ({self.delay * self.dt * 1e3:.3g} ms)",
+            f"  error judged under {type(self.true_kernel).__name__}; {self.wfs.n_lenslets} lenslets, "
+            f"noise variance {float(np.mean(nv)):.3g} rad²/m²",
+        ])
 
     @property
     def tau(self) -> float:

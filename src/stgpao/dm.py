@@ -99,6 +99,12 @@ class DeformableMirror:
         if self._xy is not None:
             self._xy.flags.writeable = False
 
+    def __repr__(self) -> str:
+        """One line: actuators, their layout and the influence functions."""
+        where = (f"{self.n_across}×{self.n_across} Fried grid" if self._xy is None else "given positions")
+        return (f"DeformableMirror: {self.n_actuators} actuators ({where}, pitch {self.pitch:.3g} m), Gaussian influence "
+                f"functions, coupling {self.coupling:g} at one pitch, cut at {self.cutoff:g} pitches")
+
     @property
     def n_across(self) -> int:
         """Actuators across the pupil on the Fried grid, ``N + 1``."""

@@ -144,7 +144,7 @@ def _nested_tuple(a: NDArray) -> tuple:
     return tuple(tuple(row) for row in a.tolist())
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Telescope:
     """Telescope pupil and its N×N Shack–Hartmann lenslet array.
 
@@ -200,6 +200,15 @@ class Telescope:
             object.__setattr__(self, "subapertures", _nested_tuple(m))
         if self.pupil_mask is not None:
             object.__setattr__(self, "pupil_mask", _nested_tuple(check_pupil_mask(self.pupil_mask)))
+
+    def __repr__(self) -> str:
+        """One line: diameter, obstruction, lenslets and how many are valid."""
+        n = self.n_lenslets
+        how = ("from a subaperture map" if self.subapertures is not None
+               else f"lit fraction >= {self.illumination_threshold:g}")
+        mask = ", pupil from a mask" if self.pupil_mask is not None else ""
+        return (f"Telescope: D = {self.diameter:g} m, central obstruction {self.obstruction:g}, {n}×{n} lenslets "
+                f"of {self.pitch:.3g} m, {self.n_valid} valid ({how}){mask}")
 
     @classmethod
     def from_subaperture_map(

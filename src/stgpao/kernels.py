@@ -245,6 +245,9 @@ class _FrozenAtZeroLag(Kernel):
     def __init__(self, base: Kernel) -> None:
         self.base = base
 
+    def __repr__(self) -> str:
+        return "at zero lag (frozen in time): " + repr(self.base)
+
     def __call__(self, dx, dy, tau=0.0):
         return self.base(dx, dy, 0.0)
 
@@ -281,6 +284,9 @@ class SpatialKernel(Kernel):
         self.r0 = check_positive("r0", r0)
         self.L0 = check_outer_scale("L0", L0)
         self.weight = check_positive("weight", weight)
+
+    def __repr__(self) -> str:
+        return f"SpatialKernel: von Kármán, r0 = {self.r0:.3g} m, L0 = {self.L0:.3g} m, weight {self.weight:.3g} (no time dependence)"
 
     @classmethod
     def from_atmosphere(cls, atm: Atmosphere) -> "SpatialKernel":
@@ -336,6 +342,16 @@ class FrozenFlowKernel(Kernel):
                 f"L0, weights and velocities must have one entry per layer, got {len(self.L0s)}, {n}, {vel.shape[0]}"
             )
         self.velocities = vel
+
+    def __repr__(self) -> str:
+        """The layers (at most 8 listed): weight, wind speed and direction, outer scale."""
+        lines = [f"FrozenFlowKernel: von Kármán, r0 = {self.r0:.3g} m, {len(self.weights)} frozen-flow layers"]
+        for w, L0, v in list(zip(self.weights, self.L0s, self.velocities))[:8]:
+            speed, direction = float(np.hypot(*v)), float(np.degrees(np.arctan2(v[1], v[0]))) % 360
+            lines.append(f"  weight {w:.3f}, wind {speed:.3g} m/s toward {direction:.1f} deg, L0 = {L0:.3g} m")
+        if len(self.weights) > 8:
+            lines.append(f"  ... and {len(self.weights) - 8} more layers")
+        return "\n".join(lines)
 
     @classmethod
     def from_atmosphere(cls, atm: Atmosphere, layers: Sequence[int] | None = None) -> "FrozenFlowKernel":
@@ -440,6 +456,11 @@ class WindAveragedKernel(Kernel):
         self.n_speeds = check_int("n_speeds", n_speeds, 1)
         #: How ``speed`` was obtained: "given", or a reading of :func:`waff_speed`.
         self.speed_reading: str = "given"
+
+    def __repr__(self) -> str:
+        spread = f" ± {self.speed_spread:g} m/s ({self.n_speeds} speeds)" if self.speed_spread else ""
+        return (f"WindAveragedKernel: von Kármán, r0 = {self.r0:.3g} m, L0 = {self.L0:.3g} m, weight {self.weight:.3g}, "
+                f"speed {self.speed:.3g} m/s{spread} ({self.speed_reading}) averaged over {self.n_angles} directions")
 
     @classmethod
     def from_atmosphere(
@@ -554,6 +575,10 @@ class SumKernel(Kernel):
         self.parts = flat
         self.static = all(p.static for p in flat)
 
+    def __repr__(self) -> str:
+        parts = "\n".join("  + " + repr(p).replace("\n", "\n    ") for p in self.parts)
+        return f"SumKernel of {len(self.parts)} independent parts:\n{parts}"
+
     def __call__(self, dx, dy, tau=0.0):
         return sum(p(dx, dy, tau) for p in self.parts)
 
@@ -582,6 +607,9 @@ class ScaledKernel(Kernel):
         self.base = base
         self.scale = check_positive("scale", scale)
         self.static = base.static
+
+    def __repr__(self) -> str:
+        return f"ScaledKernel: {self.scale:.3g} × " + repr(self.base)
 
     def __call__(self, dx, dy, tau=0.0):
         return self.scale * self.base(dx, dy, tau)

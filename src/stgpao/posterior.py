@@ -170,6 +170,22 @@ class Predictor:
             )
         object.__setattr__(self, name, value)
 
+    def __repr__(self) -> str:
+        """Three lines: prior and frame design, data and noise, precision and state."""
+        lags = self.lags
+        design = (f"lags 0–{len(lags) - 1}" if lags == tuple(range(len(lags))) and len(lags) > 1
+                  else f"lags {list(lags)}")
+        nv = self.noise_variance
+        noise = f"{float(np.mean(nv)):.3g} rad²/m²" + (" (mean of per-slope values)" if np.ndim(nv) else "")
+        state = "factorized" if self._fitted else "not factorized yet"
+        return "\n".join([
+            f"Predictor: {type(self.kernel).__name__} prior, {len(lags)} frames ({design}), "
+            f"predicts {self.delay:g} frames ahead ({self.target_time * 1e3:.3g} ms at dt = {self.dt * 1e3:.3g} ms)",
+            f"  data 2pM = {self.n_data} slopes ({self.wfs.n_lenslets} lenslets), noise variance {noise}, "
+            f"DM {self.dm.n_actuators} actuators",
+            f"  {self.precision}, phase space {'on' if self.phase_space else 'off'}, {state}",
+        ])
+
     # --------------------------------------------------------------- geometry
     @property
     def times(self) -> NDArray[np.float64]:

@@ -25,7 +25,7 @@ __all__ = ["AOSystem", "PRIORS", "paper_system"]
 PRIORS = ("ff", "waff", "sgp", "mix")
 
 
-@dataclass
+@dataclass(repr=False)
 class AOSystem:
     """A single-conjugate AO system in open loop, and its noise.
 
@@ -132,6 +132,27 @@ class AOSystem:
         self._wfs: dict = {}
         self._tables: dict = {}
         self._dm_ls: dict = {}
+
+    def __repr__(self) -> str:
+        """A few lines: telescope and sensor, atmosphere, DM and the priors' settings (nothing is built)."""
+        tel, atm = self.telescope, self.atmosphere
+        n = tel.n_lenslets
+        dm = f"{len(self.dm_actuators)} actuators at given positions" if self.dm_actuators is not None else "Fried actuators"
+        registration = getattr(self, "dm_registration", None)
+        reg = "" if registration is None or registration.is_identity else f", {registration!r}"
+        spread = f", speed spread {self.speed_spread:g} m/s in {self.n_speeds} speeds" if self.speed_spread else ""
+        lines = [
+            f"AOSystem: {tel.diameter:g} m telescope (obstruction {tel.obstruction:g}), {n}×{n} lenslets, "
+            f"{tel.n_valid} valid, S/N {self.snr:g}",
+            f"  atmosphere: r0 = {atm.r0:.3g} m at {atm.wavelength * 1e9:.0f} nm, L0 = {atm.L0:.3g} m, "
+            f"{len(atm.layers)} layers, dt = {atm.dt * 1e3:.3g} ms, tau0 = {atm.tau0 * 1e3:.3g} ms",
+            f"  wfs: S = {self.S} (noise from S = {self.noise_S}), model {self.wfs_model!r}, noise {self.wfs_noise!r}, "
+            f"gain {self.wfs_gain:g}" + (f", exposure {self.exposure_time * 1e3:.3g} ms" if self.exposure_time else "")
+            + (", measured edge rows" if self.wfs_edge_rows is not None else ""),
+            f"  dm: {dm}, coupling {self.coupling:g}, cutoff {self.dm_cutoff:g} pitches{reg}",
+            f"  waff: speed {self.waff_speed!r}, {self.n_angles} directions{spread}; mix: FF layers {list(self.ff_layers)}",
+        ]
+        return "\n".join(lines)
 
     # ----------------------------------------------------------------- parts
     def wfs(self, S: Discretization | None = None) -> ShackHartmann:

@@ -335,6 +335,24 @@ class ShackHartmann:
                     "map, or use model='stencil' with noise='uniform'"
                 )
 
+    def __repr__(self) -> str:
+        """Two or three lines: lenslets and slopes, the discretization and the noise model."""
+        n = self.telescope.n_lenslets
+        lines = [
+            f"ShackHartmann: {self.n_lenslets} valid lenslets of {n}×{n} (pitch {self.telescope.pitch:.3g} m), "
+            f"{self.n_slopes} slopes (x then y, rad/m)",
+            f"  model {self.model!r} at S = {self.S} ({self.grid.n_nodes} phase nodes, spacing {self.grid.h * 1e3:.3g} mm), "
+            f"noise {self.noise!r}, gain {self.gain:g}",
+        ]
+        extra = []
+        if self.exposure_time:
+            extra.append(f"exposure {self.exposure_time * 1e3:.3g} ms in {self.exposure_substeps} steps")
+        if self.edge_rows is not None:
+            extra.append("measured edge-lenslet rows")
+        if extra:
+            lines.append("  " + ", ".join(extra))
+        return "\n".join(lines)
+
     # ---------------------------------------------------------------- lit model
     def _interior_lit_stencils(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         g = self.grid

@@ -88,7 +88,7 @@ def _frames_array(name: str, value: Any, n_frames: int | None, width: int, unit:
     return arr
 
 
-@dataclass
+@dataclass(repr=False)
 class Telemetry:
     """Wavefront-sensor telemetry of one AO system.
 
@@ -165,6 +165,25 @@ class Telemetry:
                 raise ValueError(f"truth noise_variance must be >= 0 rad²/m², got {self.truth['noise_variance']!r}")
         if self.truth_dm is not None:
             self.truth_dm = _frames_array("truth_dm", self.truth_dm, T, n_act, "actuators")
+
+    def __repr__(self) -> str:
+        """Two or three lines: frames, slopes, frame period, loop, dropouts and what else the record holds."""
+        T = self.n_frames
+        drop = int(np.count_nonzero(self.dropouts))
+        loop = self.loop + " loop"
+        if self.loop == "closed" and self.delay_frames is not None:
+            loop += f", delay {self.delay_frames:g} frames"
+        held = [name for name, key in (("DM commands", "dm_commands"), ("true DM coefficients", "truth_dm"),
+                                       ("an interaction matrix", "interaction_matrix")) if getattr(self, key, None) is not None]
+        lines = [
+            f"Telemetry: {T} frames × {self.n_slopes} slopes, dt = {self.dt * 1e3:.3g} ms ({T * self.dt:.3g} s), {loop}",
+            f"  dropouts: {drop} frame{'s' if drop != 1 else ''}" + (f"; holds {', '.join(held)}" if held else ""),
+        ]
+        if self.truth is not None:
+            atm = self.truth.get("atmosphere", {})
+            lines.append(f"  simulated: r0 = {atm.get('r0', float('nan')):.3g} m, {len(atm.get('layers', []))} layers, "
+                         f"S/N {self.truth.get('wfs', {}).get('snr', float('nan')):g}")
+        return "\n".join(lines)
 
     @property
     def n_frames(self) -> int:
