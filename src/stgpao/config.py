@@ -15,7 +15,8 @@ to the paper's system (tables 1–2) at S = 4, S/N = 100, p = 5, delay 2::
                   [[atmosphere.layers]] cn2, speed (m/s), direction (deg), L0 (m, optional),
                   direction_rate (deg/s, optional: a turning wind, simulated telemetry only)
     [model]       priors (list of "ff", "waff", "sgp", "mix"), history (int) or lags (list),
-                  delay (frames), speed ("vector_mean", "mean_speed" or m/s: the WAFF-GP speed),
+                  delay (frames), speed (the WAFF-GP speed: "moment_53", the default, "optimal",
+                  "vector_mean", "mean_speed" or m/s),
                   n_angles, speed_spread (m/s), n_speeds, ff_layers (list)
 
 Unknown sections or keys, and bad values, raise ``ValueError`` naming them.
@@ -394,6 +395,8 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         n_speeds=m["n_speeds"],
         ff_layers=tuple(ff_layers),
         waff_speed=m["speed"],
+        waff_lags=model_settings(cfg)["lags"],  # the design the "optimal" WAFF-GP speed is chosen for
+        waff_delay=m["delay"],
         dm_actuators=xy,
         dm_pitch=d["pitch"] or None,
         dm_registration=_wrap("dm", Registration.from_config, d),

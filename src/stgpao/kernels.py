@@ -32,6 +32,7 @@ __all__ = [
     "FrozenFlowKernel",
     "WindAveragedKernel",
     "WAFF_SPEED_READINGS",
+    "WAFF_SPEED_CLOSED_FORM",
     "waff_speed",
     "check_waff_speed",
     "SumKernel",
@@ -76,7 +77,11 @@ def _layer_indices(atm: Atmosphere, layers: Sequence[int] | None) -> list[int]:
 
 
 #: Named readings of the WAFF-GP speed ``|v_avg|`` (besides a number in m/s).
-WAFF_SPEED_READINGS: tuple[str, ...] = ("vector_mean", "mean_speed")
+WAFF_SPEED_READINGS: tuple[str, ...] = ("vector_mean", "mean_speed", "moment_53", "optimal")
+
+#: The readings :func:`waff_speed` computes from the layers alone (``"optimal"`` needs a whole
+#: system: :meth:`stgpao.system.AOSystem.optimal_waff_speed`).
+WAFF_SPEED_CLOSED_FORM: tuple[str, ...] = ("vector_mean", "mean_speed", "moment_53")
 
 #: Below this fraction of the mean speed the vector-mean speed draws a warning.
 _LOW_VECTOR_MEAN = 0.05
@@ -97,7 +102,7 @@ def check_waff_speed(speed: str | float) -> str | float:
 
 
 def waff_speed(
-    atm: Atmosphere, layers: Sequence[int] | None = None, speed: str | float = "vector_mean"
+    atm: Atmosphere, layers: Sequence[int] | None = None, speed: str | float = "vector_mean", warn: bool = True
 ) -> tuple[float, str]:
     """The WAFF-GP speed ``|v_avg|`` (m/s) of an atmosphere's layers, and its reading.
 
@@ -106,43 +111,61 @@ def waff_speed(
     atm : Atmosphere
     layers : sequence of int, optional
         Layer indices (default: all), weighted by their Cn² fractions ``w_l``.
-    speed : "vector_mean", "mean_speed" or float
-        * ``"vector_mean"`` (default): ``|Σ w_l v_l| / Σ w_l``, the magnitude of
-          the Cn²-weighted mean wind velocity vector.  The paper randomizes
-          the direction ``θ = v_avg / |v_avg|`` of this vector, so this is its
-          ``|v_avg|`` (7.05 m/s for the paper's seven layers).
+    speed : "vector_mean", "mean_speed", "moment_53" or float
+        * ``"vector_mean"`` (the paper's): ``|Σ w_l v_l| / Σ w_l``, the
+          magnitude of the Cn²-weighted mean wind velocity vector.  The paper
+          randomizes the direction ``θ = v_avg / |v_avg|`` of this vector, so
+          this is its ``|v_avg|`` (7.05 m/s for the paper's seven layers).
         * ``"mean_speed"``: ``Σ w_l |v_l| / Σ w_l``, the Cn²-weighted mean of the
           speeds (9.26 m/s for the paper's layers).
+        * ``"moment_53"``: ``(Σ w_l |v_l|^(5/3) / Σ w_l)^(3/5)``, the 5/3-moment
+          speed that sets the coherence time ``τ0 ≈ 0.314 r0 / v`` (what a τ0
+          from a site monitor gives; 9.74 m/s for the paper's layers).
         * a finite number >= 0: that speed in m/s, reading ``"given"``.
+
+        ``"optimal"`` (the speed of least expected error) depends on the
+        sensor, the noise and the design, not on the layers alone: it is
+        resolved by :meth:`stgpao.system.AOSystem.optimal_waff_speed` and
+        refused here.
+    warn : bool
+        Warn when the vector mean is below 5 % of the mean speed (only for
+        ``"vector_mean"``).
 
     Returns
     -------
     (float, str)
-        The speed in m/s and the reading (``"vector_mean"``, ``"mean_speed"``
-        or ``"given"``).
+        The speed in m/s and the reading (``"vector_mean"``, ``"mean_speed"``,
+        ``"moment_53"`` or ``"given"``).
 
     Notes
     -----
     Opposite winds of equal weight give a vector mean of 0: WAFF-GP then
     reduces to a static prior, without temporal decorrelation from the wind.
     When the vector mean is below 5 % of the mean speed a ``UserWarning``
-    says so; ``"mean_speed"`` or a number with a ``speed_spread`` then
-    describe such an atmosphere better.
+    says so; another reading describes such an atmosphere better.
     """
     speed = check_waff_speed(speed)
     idx = _layer_indices(atm, layers)
     if not isinstance(speed, str):
         return float(speed), "given"
+    if speed not in WAFF_SPEED_CLOSED_FORM:
+        raise ValueError(
+            f"speed {speed!r} depends on the sensor, noise and design, not on the layers alone: "
+            f"give it to an AOSystem (waff_speed={speed!r}), or use one of {list(WAFF_SPEED_CLOSED_FORM)!r} here"
+        )
     w = atm.weights[idx]
-    mean_speed = float(np.sum(w * np.array([atm.layers[i].speed for i in idx])) / np.sum(w))
+    speeds = np.array([atm.layers[i].speed for i in idx])
+    mean_speed = float(np.sum(w * speeds) / np.sum(w))
     if speed == "mean_speed":
         return mean_speed, "mean_speed"
+    if speed == "moment_53":
+        return float((np.sum(w * speeds ** (5 / 3)) / np.sum(w)) ** (3 / 5)), "moment_53"
     vector_mean = float(np.hypot(*(w @ atm.velocities[idx])) / np.sum(w))
-    if vector_mean < _LOW_VECTOR_MEAN * mean_speed:
+    if warn and vector_mean < _LOW_VECTOR_MEAN * mean_speed:
         warnings.warn(
             f"the Cn²-weighted mean wind velocity is {vector_mean:.3g} m/s, below 5 % of the mean speed "
             f"({mean_speed:.3g} m/s): WAFF-GP at this speed is nearly static; consider "
-            "speed='mean_speed' or a given speed with a speed_spread",
+            "speed='moment_53', 'mean_speed' or 'optimal'",
             UserWarning,
             stacklevel=3,
         )
@@ -478,12 +501,14 @@ class WindAveragedKernel(Kernel):
         layers : sequence of int, optional
             Layer indices averaged into this kernel (default: all); its
             weight is their summed Cn² fraction.
-        speed : "vector_mean", "mean_speed" or float
+        speed : "vector_mean", "mean_speed", "moment_53" or float
             How ``|v_avg|`` is read (see :func:`waff_speed`): the magnitude
-            of the Cn²-weighted mean wind velocity (default, the paper's
-            reading), the Cn²-weighted mean of the speeds, or a number in
-            m/s (>= 0) used as is.  The reading is kept as
-            ``speed_reading`` and recorded by :meth:`to_dict`.
+            of the Cn²-weighted mean wind velocity (default here, the paper's
+            reading), the Cn²-weighted mean of the speeds, their 5/3 moment,
+            or a number in m/s (>= 0) used as is.  The reading is kept as
+            ``speed_reading`` and recorded by :meth:`to_dict`.  The
+            ``"optimal"`` reading needs a system
+            (:meth:`stgpao.system.AOSystem.optimal_waff_speed`).
         **kwargs
             ``n_angles``, ``speed_spread``, ``n_speeds`` of the constructor.
 
@@ -494,8 +519,8 @@ class WindAveragedKernel(Kernel):
         where WAFF-GP is a static prior with no temporal decorrelation from
         the wind (every past frame counts as the present one).  A
         ``UserWarning`` is issued when the vector mean is below 5 % of the
-        mean speed; use ``speed="mean_speed"``, or a number with a
-        ``speed_spread``, for such atmospheres.
+        mean speed; another reading (``"moment_53"``, ``"mean_speed"``), or a
+        number with a ``speed_spread``, suits such atmospheres better.
         """
         v, reading = waff_speed(atm, layers, speed)
         idx = _layer_indices(atm, layers)

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from scipy.optimize import minimize_scalar
 
 from .atmosphere import Atmosphere, paper_atmosphere
 from .baseline import HoldBaseline
@@ -12,17 +16,33 @@ from .covariance import CovarianceTables
 from .dm import DeformableMirror, DMLeastSquares, check_actuator_xy
 from .registration import Registration, registered_dm
 from .geometry import Discretization, Telescope, paper_telescope, parse_discretization
-from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel, check_waff_speed
+from .kernels import (
+    WAFF_SPEED_CLOSED_FORM,
+    FrozenFlowKernel,
+    Kernel,
+    SpatialKernel,
+    WindAveragedKernel,
+    check_waff_speed,
+    waff_speed,
+)
 from .lags import parse_lags
 from .posterior import SNR_RANGE, Predictor
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import WFS_MODELS, WFS_NOISE, EdgeRows, ShackHartmann
 
-__all__ = ["AOSystem", "PRIORS", "paper_system"]
+__all__ = ["AOSystem", "PRIORS", "DEFAULT_WAFF_SPEED", "OPTIMAL_SPEED_XATOL", "paper_system"]
 
 #: Prior names: FF-GP, WAFF-GP, S-GP, and an FF (``ff_layers``) + WAFF (the rest) mixture.
 PRIORS = ("ff", "waff", "sgp", "mix")
+
+#: The WAFF-GP speed reading of a system unless told otherwise, chosen by measurement
+#: (``benchmarks/waff_readings.py``; docs/method.md, "The speed").  The paper's
+#: reproduction pins ``"vector_mean"`` instead.
+DEFAULT_WAFF_SPEED: str = "moment_53"
+
+#: Absolute tolerance (m/s) of the bounded search of the ``"optimal"`` WAFF-GP speed.
+OPTIMAL_SPEED_XATOL: float = 0.1
 
 
 @dataclass(repr=False)
@@ -46,11 +66,22 @@ class AOSystem:
         Slope averaging over the exposure (see :mod:`stgpao.wfs`).
     n_angles, speed_spread, n_speeds :
         WAFF-GP quadrature and speed spread (m/s).
-    waff_speed : "vector_mean", "mean_speed" or float
-        WAFF-GP speed ``|v_avg|`` (of the ``"waff"`` prior and of the WAFF
-        part of ``"mix"``): the magnitude of the Cn²-weighted mean wind
-        velocity (default), the Cn²-weighted mean speed, or a number in m/s
-        (see :func:`stgpao.kernels.waff_speed`).
+    waff_speed : "moment_53", "optimal", "vector_mean", "mean_speed" or float
+        WAFF-GP speed ``|v_avg|`` in m/s (of the ``"waff"`` prior and of the
+        WAFF part of ``"mix"``): the 5/3-moment speed
+        ``(Σ w_l |v_l|^(5/3) / Σ w_l)^(3/5)`` (the default,
+        :data:`DEFAULT_WAFF_SPEED`: within 1 % of the best speed on the
+        measured profiles, at no cost), the speed of least expected error
+        under the atmosphere for the design ``waff_lags``, ``waff_delay``
+        (``"optimal"``: :meth:`optimal_waff_speed`, about ten predictor
+        builds), the magnitude of the Cn²-weighted mean wind velocity (the
+        paper's; too slow with crossing winds), the Cn²-weighted mean speed,
+        or a number in m/s (see :func:`stgpao.kernels.waff_speed`).
+    waff_lags, waff_delay : int or sequence of int, float
+        Past frames and delay (frames) the ``"optimal"`` speed is chosen for;
+        :func:`stgpao.config.build_system` sets them to the configured
+        ``[model]`` design.  Predictors with another design use the same
+        speed.
     ff_layers : sequence of int
         Layers modelled as frozen flow in the ``"mix"`` prior (the rest is WAFF).
     wfs_model : "stencil" or "lit"
@@ -91,7 +122,9 @@ class AOSystem:
     speed_spread: float = 0.0
     n_speeds: int = 5
     ff_layers: Sequence[int] = (0,)
-    waff_speed: str | float = "vector_mean"
+    waff_speed: str | float = DEFAULT_WAFF_SPEED
+    waff_lags: int | Sequence[int] = 5
+    waff_delay: float = 2.0
     wfs_model: str = "stencil"
     wfs_noise: str = "uniform"
     wfs_gain: float = 1.0
@@ -120,6 +153,11 @@ class AOSystem:
             self.waff_speed = check_waff_speed(self.waff_speed)
         except ValueError as exc:
             raise ValueError(f"waff_speed: {exc}") from None
+        try:
+            parse_lags(self.waff_lags)
+        except ValueError as exc:
+            raise ValueError(f"waff_lags: {exc}") from None
+        self.waff_delay = check_nonnegative("waff_delay", self.waff_delay)
         check_choice("wfs_model", self.wfs_model, WFS_MODELS)
         check_choice("wfs_noise", self.wfs_noise, WFS_NOISE)
         self.wfs_gain = check_positive("wfs_gain", self.wfs_gain)
@@ -190,23 +228,132 @@ class AOSystem:
         key = ("kernel", prior)
         if key not in self._tables:
             atm = self.atmosphere
-            waff = dict(
-                speed=self.waff_speed, n_angles=self.n_angles, speed_spread=self.speed_spread, n_speeds=self.n_speeds
-            )
             if prior == "ff":
                 k: Kernel = FrozenFlowKernel.from_atmosphere(atm)
-            elif prior == "waff":
-                k = WindAveragedKernel.from_atmosphere(atm, **waff)
             elif prior == "sgp":
                 k = SpatialKernel.from_atmosphere(atm)
+            elif self.waff_speed == "optimal" and self._waff_layers(prior):
+                k = self._waff_prior(prior, self.optimal_waff_speed(prior)["speed_m_s"], "optimal")
             else:
-                ff = [int(i) for i in self.ff_layers]
-                rest = [i for i in range(len(atm.layers)) if i not in ff]
-                k = FrozenFlowKernel.from_atmosphere(atm, ff)
-                if rest:
-                    k = k + WindAveragedKernel.from_atmosphere(atm, rest, **waff)
+                k = self._waff_prior(prior, self.waff_speed)
             self._tables[key] = k
         return self._tables[key]
+
+    # ------------------------------------------------------ the WAFF-GP speed
+    def _waff_layers(self, prior: str) -> list[int]:
+        """The layers averaged by the WAFF part of ``"waff"`` (all) or ``"mix"`` (all but ``ff_layers``)."""
+        n = len(self.atmosphere.layers)
+        if prior == "waff":
+            return list(range(n))
+        ff = {int(i) for i in self.ff_layers}
+        return [i for i in range(n) if i not in ff]
+
+    def _waff_prior(self, prior: str, speed: str | float, reading: str | None = None) -> Kernel:
+        """The ``"waff"`` or ``"mix"`` kernel with its WAFF part at ``speed`` (a closed-form reading or m/s)."""
+        atm = self.atmosphere
+        waff: dict[str, Any] = dict(speed=speed, n_angles=self.n_angles, speed_spread=self.speed_spread,
+                                    n_speeds=self.n_speeds)
+        rest = self._waff_layers(prior)
+        if prior == "waff":
+            part = WindAveragedKernel.from_atmosphere(atm, **waff)
+            k: Kernel = part
+        else:
+            k = FrozenFlowKernel.from_atmosphere(atm, [int(i) for i in self.ff_layers])
+            if not rest:
+                return k
+            part = WindAveragedKernel.from_atmosphere(atm, rest, **waff)
+            k = k + part
+        if reading is not None:
+            part.speed_reading = reading
+        return k
+
+    def optimal_waff_speed(self, prior: str = "waff") -> dict[str, Any]:
+        """The WAFF-GP speed (m/s) of least expected DM-space error under the atmosphere; cached.
+
+        The expected error of a WAFF-GP reconstructor ``R`` built at speed
+        ``v`` is the mean over the DM-space nodes of the error variance map
+        under the system's atmosphere (the FF-GP of all layers):
+        ``FF.error_covariance_dm(R)`` of the FF-GP predictor with the same
+        past frames ``waff_lags``, delay ``waff_delay``, discretization and
+        noise.  It is minimised over ``v`` in ``[speed_spread, max layer
+        speed]`` by bounded Brent search
+        (``scipy.optimize.minimize_scalar``, tolerance
+        :data:`OPTIMAL_SPEED_XATOL` m/s); the closed-form readings are
+        evaluated too and the best of all is kept, so the result is never
+        worse than any of them for this design.
+
+        Parameters
+        ----------
+        prior : "waff" or "mix"
+            The prior whose WAFF part is tuned (``"mix"``: the layers not in
+            ``ff_layers``, with the FF part fixed).
+
+        Returns
+        -------
+        dict
+            ``speed_m_s``; ``expected_variance_rad2`` (mean over the nodes of
+            the expected DM-space error map at that speed, rad²);
+            ``candidates`` (per closed-form reading: ``speed_m_s`` and
+            ``expected_variance_rad2``); ``bounds_m_s``; ``lags``;
+            ``delay_frames``; ``evaluations`` (WAFF-GP predictors built) and
+            ``seconds``.
+
+        Notes
+        -----
+        Cost: one FF-GP factorization plus one WAFF-GP predictor (tables,
+        factorization, reconstructor) per evaluation, typically 10–20
+        evaluations: about 15× a WAFF-GP predictor (≈ 10 s for the paper's
+        16×16 system at S = 4, p = 5 on two cores).  Large systems may
+        prefer a closed-form reading.
+        """
+        check_choice("prior", prior, ("waff", "mix"))
+        key = ("waff_optimal", prior)
+        if key in self._tables:
+            return self._tables[key]
+        layers = self._waff_layers(prior)
+        if not layers:
+            raise ValueError("prior 'mix' has no WAFF part: ff_layers lists every layer")
+        t0 = time.perf_counter()
+        lags = parse_lags(self.waff_lags)
+        truth = self.predictor("ff", lags=lags, delay=self.waff_delay, phase_space=False)
+        dm_ls = self.dm_least_squares()
+        n_eval = [0]
+
+        def expected(v: float) -> float:
+            n_eval[0] += 1
+            pred = Predictor(self.wfs(), self._waff_prior(prior, float(v)), lags=lags, delay=self.waff_delay,
+                             dt=self.atmosphere.dt, noise_variance=self.noise_variance, dm=self.dm, dm_ls=dm_ls,
+                             phase_space=False)
+            return float(np.mean(dm_ls.surface_variance(truth.error_covariance_dm(pred.reconstructor_dm()))))
+
+        low = self.speed_spread
+        high = max(low, max(self.atmosphere.layers[i].speed for i in layers))
+        tried: dict[float, float] = {}
+        candidates: dict[str, dict[str, float]] = {}
+        for reading in WAFF_SPEED_CLOSED_FORM:
+            v = waff_speed(self.atmosphere, layers, reading, warn=False)[0]
+            if v >= low:
+                tried[v] = tried[v] if v in tried else expected(v)
+                candidates[reading] = {"speed_m_s": v, "expected_variance_rad2": tried[v]}
+        if high > low:
+            res = minimize_scalar(expected, bounds=(low, high), method="bounded",
+                                  options={"xatol": OPTIMAL_SPEED_XATOL})
+            tried[float(res.x)] = float(res.fun)
+        else:
+            tried.setdefault(low, expected(low))
+        best = min(tried, key=tried.__getitem__)
+        out = {
+            "speed_m_s": float(best),
+            "expected_variance_rad2": tried[best],
+            "candidates": candidates,
+            "bounds_m_s": [float(low), float(high)],
+            "lags": list(lags),
+            "delay_frames": self.waff_delay,
+            "evaluations": n_eval[0],
+            "seconds": time.perf_counter() - t0,
+        }
+        self._tables[key] = out
+        return out
 
     @property
     def true_kernel(self) -> Kernel:
@@ -296,6 +443,7 @@ class AOSystem:
             "ff_layers": list(self.ff_layers),
             "waff_speed": self.waff_speed,
             "waff_speed_m_s": self.waff_speed_m_s,
+            **({"waff_speed_search": self.optimal_waff_speed("waff")} if self.waff_speed == "optimal" else {}),
             "wfs_model": self.wfs_model,
             "wfs_noise": self.wfs_noise,
             "wfs_gain": self.wfs_gain,

@@ -21,7 +21,7 @@ from ..atmosphere import paper_atmosphere
 from ..geometry import Discretization, Telescope, paper_telescope
 from ..system import AOSystem
 
-__all__ = ["PAPER", "SNRS", "MODELS", "QUICK_TELESCOPE", "make_system", "waff_record", "s_key", "Timer"]
+__all__ = ["PAPER", "SNRS", "MODELS", "QUICK_TELESCOPE", "PAPER_WAFF_SPEED", "make_system", "waff_record", "s_key", "Timer"]
 
 #: The paper's reported values (sec. 5.2–5.4), stored beside ours.
 PAPER: dict[str, Any] = {
@@ -62,16 +62,21 @@ QUICK_TELESCOPE = dict(diameter=1.6, obstruction=0.14, n_lenslets=8)
 #: The paper's sensor model: the S-stencils of sec. 5.3, equal noise on every slope, unit gain.
 PAPER_SENSOR: dict[str, Any] = {"wfs_model": "stencil", "wfs_noise": "uniform", "wfs_gain": 1.0}
 
+#: The paper's WAFF-GP speed reading: |v_avg|, the magnitude of the Cn²-weighted mean velocity
+#: (:func:`stgpao.kernels.waff_speed`), whatever the package default for users.
+PAPER_WAFF_SPEED: str = "vector_mean"
+
 
 def make_system(quick: bool, S: Discretization, snr: float, dt: float = 2e-3, **kwargs) -> AOSystem:
     """The paper's AO system (or the reduced quick one) at discretization ``S``, slope S/N ``snr``, frame period ``dt`` (s).
 
     The sensor is the paper's: the stencil slope model, uniform noise and unit
-    gain (:mod:`stgpao.wfs`), pinned here so the reproduction does not follow
-    a change of the package defaults.
+    gain (:mod:`stgpao.wfs`), and so is the WAFF-GP speed reading
+    (:data:`PAPER_WAFF_SPEED`, unless ``waff_speed`` is given), pinned here so
+    the reproduction does not follow a change of the package defaults.
     """
     tel = Telescope(**QUICK_TELESCOPE) if quick else paper_telescope()
-    for key, value in PAPER_SENSOR.items():
+    for key, value in {**PAPER_SENSOR, "waff_speed": PAPER_WAFF_SPEED}.items():
         kwargs.setdefault(key, value)
     return AOSystem(telescope=tel, atmosphere=paper_atmosphere(dt=dt), S=S, snr=snr, **kwargs)
 

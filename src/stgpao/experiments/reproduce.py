@@ -21,7 +21,7 @@ from threadpoolctl import threadpool_limits
 from ..files import COMMON_DATASETS, run_folder, software_version, write_hdf5, write_json
 from ..kernels import check_waff_speed
 from . import discretization, greedy, history, variance
-from .paper_setup import PAPER, QUICK_TELESCOPE, Timer
+from .paper_setup import PAPER, PAPER_WAFF_SPEED, QUICK_TELESCOPE, Timer
 
 __all__ = ["run", "EXPERIMENTS"]
 
@@ -106,7 +106,7 @@ def run(
     out: Path,
     quick: bool = False,
     progress: bool = True,
-    waff_speed: str | float = "vector_mean",
+    waff_speed: str | float = PAPER_WAFF_SPEED,
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run one experiment (or ``"all"``) and write ``out/results.json``, ``out/results.h5`` and figures.
@@ -122,10 +122,11 @@ def run(
         grid in ``variance``, fewer draws; seconds) for the tests.
     progress : bool
         Show tqdm progress bars.
-    waff_speed : "vector_mean", "mean_speed" or float
+    waff_speed : "vector_mean", "mean_speed", "moment_53", "optimal" or float
         The WAFF-GP speed ``|v_avg|`` (see :func:`stgpao.kernels.waff_speed`):
         the magnitude of the Cn²-weighted mean wind velocity (default, the
-        paper's), the Cn²-weighted mean speed, or a number in m/s.
+        paper's, :data:`~.paper_setup.PAPER_WAFF_SPEED`, whatever the
+        package default for ``run``), another reading, or a number in m/s.
     overwrite : bool
         Replace an earlier run in ``out`` (its files are removed first); without
         it a folder holding another run is refused (:func:`stgpao.files.run_folder`).
