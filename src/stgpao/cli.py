@@ -1,4 +1,4 @@
-"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate | fit | evaluate | bank | bank-select``."""
+"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate | fit | evaluate | compare | bank | bank-select | convert | export``."""
 
 from __future__ import annotations
 
@@ -152,7 +152,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         progress=not args.no_progress, remainder=args.remainder,
         remainder_features=args.remainder_features,
     )
-    path = write_telemetry(args.out, tel)
+    path = write_telemetry(args.out, tel, args.format)
     print(
         f"stgpao simulate {args.config}: {tel.n_frames} frames x {tel.n_slopes} slopes, {args.engine} engine, "
         f"{tel.loop} loop, noise variance {tel.truth['noise_variance']:.4g} rad^2/m^2 -> {path} "
@@ -168,7 +168,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
                   progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,
                   command=" ".join(["stgpao", *args.argv]), uncertainty=args.uncertainty, replicas=args.replicas,
-                  seed=args.seed)
+                  seed=args.seed, wfs=args.wfs)
     print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
     print(f"  r0 {res.r0_m:.4f} ± {res.r0_sigma_m:.4f} m, L0 {res.L0_m:g} m, noise {res.noise_variance:.4g} rad^2/m^2")
     for l in res.layers:
@@ -190,7 +190,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .experiments.evaluate import run_evaluate
 
     res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress,
-                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]))
+                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
@@ -208,9 +208,35 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                       n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds,
                       fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto", window=args.window,
                       closed_loop=args.closed_loop, closed_loop_frames=args.closed_loop_frames, progress=not args.no_progress, overwrite=args.overwrite,
-                      command=" ".join(["stgpao", *args.argv]))
+                      command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
     print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
     print(res["markdown"], end="")
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from .files import check_output_file
+    from .telemetry import convert_telemetry
+
+    out = Path(args.target)
+    if out.is_dir():
+        raise ValueError(f"target {str(out)!r} is a folder; give the telemetry file to write")
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"target {str(out)!r} exists; pass --overwrite to replace it")
+    check_output_file(out)
+    tel = convert_telemetry(args.source, out, format=args.format, wfs=args.wfs)
+    print(f"stgpao convert {args.source} -> {out}: {tel.n_frames} frames x {tel.n_slopes} slopes, {tel.loop} loop, "
+          f"{int(tel.dropouts.sum())} dropouts")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .controller_file import export_controller
+
+    ctrl = export_controller(args.config, args.out, prior=args.prior, telemetry=args.telemetry, wfs=args.wfs,
+                             overwrite=args.overwrite)
+    print(f"stgpao export {args.config} --prior {args.prior} -> {args.out}: R {ctrl.R.shape[0]} x {ctrl.R.shape[1]} "
+          f"({ctrl.units.command_unit} per {ctrl.units.slope_unit}), lags {list(ctrl.lags)}, delay {ctrl.delay:g} frames")
     return 0
 
 
@@ -260,6 +286,7 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
     return 0
 
 
+_WFS_HELP = "the Shack-Hartmann (AOT uid) to read from an AOT file that holds several"
 _OVERWRITE_HELP = "replace an earlier run in --out (its files are removed first); without it such a folder is refused"
 
 
@@ -288,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study_commands(sub)
     _add_telemetry_commands(sub)
     _add_controller_commands(sub)
+    _add_file_commands(sub)
     return p
 
 
@@ -342,7 +370,8 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
     sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
-    sm.add_argument("--out", required=True, help="telemetry file to write (HDF5)")
+    sm.add_argument("--out", required=True, help="telemetry file to write (HDF5; AOT FITS for a .fits name or --format aot)")
+    sm.add_argument("--format", choices=["hdf5", "aot"], help="file layout (default: aot for .fits/.fit/.fts, else hdf5)")
     sm.add_argument("--engine", choices=["stgpao", "hcipy"], default="stgpao",
                     help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open or closed loop; needs stgpao[hcipy])")
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -362,6 +391,7 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ft = sub.add_parser("fit", help="estimate the turbulence layers, r0, L0 and slope noise from WFS telemetry (HDF5)")
     ft.add_argument("telemetry", help="telemetry file (HDF5, `stgpao simulate` layout)")
     ft.add_argument("--out", required=True, help="output folder: fit.json, fitted.toml, fit.h5, figures")
+    ft.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ft.add_argument("--layers", default="auto", help="number of layers K, or 'auto' (held-out prediction error; default)")
     ft.add_argument("--fix", action="append", metavar="NAME=VALUE",
                     help="hold a parameter fixed (default L0=20; 'none' fits L0 too)")
@@ -380,10 +410,32 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("telemetry", help="telemetry file (HDF5)")
     ev.add_argument("--config", required=True, help="TOML configuration whose predictors to apply (e.g. a fitted.toml)")
     ev.add_argument("--out", required=True, help="output folder: evaluate.json")
+    ev.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_cmd_evaluate)
+
+
+def _add_file_commands(sub: argparse._SubParsersAction) -> None:
+    """Subcommands on files: convert (telemetry layouts), export (the controller for an RTC)."""
+    cv = sub.add_parser("convert", help="convert telemetry between stgpao's HDF5 layout and AOT FITS (either way)")
+    cv.add_argument("source", help="telemetry file to read (HDF5 or AOT FITS, recognised by its content)")
+    cv.add_argument("target", help="file to write (AOT FITS for .fits/.fit/.fts or --format aot, else HDF5)")
+    cv.add_argument("--format", choices=["hdf5", "aot"], help="layout of the target (default: by its suffix)")
+    cv.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
+    cv.add_argument("--overwrite", action="store_true", help="replace an existing target")
+    cv.set_defaults(func=_cmd_convert)
+
+    ex = sub.add_parser("export", help="write a predictor of a configuration as a controller file for an RTC (FITS)")
+    ex.add_argument("config", help="TOML configuration (e.g. the fitted.toml of `stgpao fit`): system, atmosphere, lags, delay")
+    ex.add_argument("--out", required=True, help="controller file to write (FITS)")
+    ex.add_argument("--prior", default="ff", help="predictor to export: ff (default), waff, mix or sgp")
+    ex.add_argument("--telemetry", help="the telemetry the system came from: R is written in its units "
+                                        "(an AOT file's slope unit and metres of DM surface)")
+    ex.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    ex.set_defaults(func=_cmd_export)
 
 
 def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
@@ -392,6 +444,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--train", required=True, help="training telemetry (HDF5): EOF, integrators and the GP fit learn from it")
     cp.add_argument("--test", required=True, help="test telemetry of the same system, with truth/dm_coefficients")
     cp.add_argument("--out", required=True, help="output folder: results.json, results.md, figures")
+    cp.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     cp.add_argument("--train-seconds", metavar="T1,T2,...", help="EOF training lengths in s (default 0.5,1,2,5,10,20)")
     cp.add_argument("--fit-seconds", type=float, default=2.0, help="training seconds the GP fit uses (default 2)")
     cp.add_argument("--fit-layers", default="auto", help="layers of the GP fit: K or 'auto' (default)")

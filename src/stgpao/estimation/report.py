@@ -161,7 +161,7 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
 def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
             frames: slice | None = None, progress: bool = True, per_slope_noise: bool = False,
             overwrite: bool = False, command: str = "stgpao fit", uncertainty: str = "jackknife",
-            replicas: int = 10, seed: int = 0) -> FitResult:
+            replicas: int = 10, seed: int = 0, wfs: str | None = None) -> FitResult:
     """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
 
     The folder is owned by this run (:func:`stgpao.files.run_folder`: a manifest
@@ -171,7 +171,7 @@ def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix
     from ..files import run_folder
     from ..telemetry import read_telemetry
 
-    tel = read_telemetry(path)
+    tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, progress=progress, per_slope_noise=per_slope_noise,
                         uncertainty=uncertainty, replicas=replicas, seed=seed)
     record = {"telemetry": str(path), "layers": layers, "fix": fix or {}, "frames": str(frames),

@@ -175,6 +175,7 @@ def run_compare(
     progress: bool = True,
     overwrite: bool = False,
     command: str = "stgpao compare",
+    wfs: str | None = None,
 ) -> dict[str, Any]:
     """Run the comparison (module notes); write ``results.json``, ``results.md`` and figures into ``out``.
 
@@ -208,7 +209,7 @@ def run_compare(
     t_start = time.time()
     order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames = _checked(
         order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames, regressors)
-    tr, te = read_telemetry(train), read_telemetry(test)
+    tr, te = read_telemetry(train, wfs=wfs), read_telemetry(test, wfs=wfs)  # wfs: an AOT file's sensor
     if tr.n_slopes != te.n_slopes or not math.isclose(tr.dt, te.dt, rel_tol=1e-9) or tr.config != te.config:
         raise ValueError(f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
                          "(config, slopes per frame and frame period)")

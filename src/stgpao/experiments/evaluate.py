@@ -166,7 +166,8 @@ _NOTE_NO_TRUTH = ("no true DM coefficients in the file: measured_reconstructed a
 
 
 def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: slice | None = None,
-                 progress: bool = True, overwrite: bool = False, command: str = "stgpao evaluate") -> dict[str, Any]:
+                 progress: bool = True, overwrite: bool = False, command: str = "stgpao evaluate",
+                 wfs: str | None = None) -> dict[str, Any]:
     """``stgpao evaluate``: write ``evaluate.json`` into ``out`` and return its content.
 
     ``out`` is owned by this run (:func:`stgpao.files.run_folder`) and touched
@@ -175,7 +176,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     from ..config import load_config, model_settings, build_system
     from ..telemetry import pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
 
-    tel = read_telemetry(path)
+    tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     cfg = load_config(config)
     system = build_system(cfg)
     if system.wfs().n_slopes != tel.n_slopes:

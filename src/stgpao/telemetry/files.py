@@ -9,6 +9,9 @@ One HDF5 layout (documented in ``docs/telemetry.md``)::
     attrs stgpao_version
     /dm_commands               float64 (T, n_actuators) rad, the command in force at each frame (closed loop)
     attrs delay_frames         loop delay in frames (closed loop)
+    /interaction_matrix        optional float64 (2M, n_actuators) rad/m of slope per rad of command (measured)
+    attrs metadata             optional JSON: what the file says about itself (e.g. an AOT file's atmospheric
+                               parameters and the conventions it was read with); never read by a fit
     /truth                     optional group (simulated telemetry only; a fit never reads it)
         attrs atmosphere       JSON of the [atmosphere] section that made the data (explicit layers)
         attrs wfs              JSON {"snr": ...}
@@ -16,6 +19,9 @@ One HDF5 layout (documented in ``docs/telemetry.md``)::
         /truth/dm_coefficients float64 (T, n_actuators) rad, DM fit G Π φ_t of each frame's true phase
 
 Every dataset carries the attributes ``units`` and ``description`` (:data:`TELEMETRY_DATASETS`).
+
+This module reads and writes the HDF5 layout; :mod:`stgpao.telemetry.formats`
+dispatches between it and AOT FITS files (:mod:`stgpao.telemetry.aot`).
 
 A frame (row of ``slopes``) holding any NaN is a dropout.
 """
@@ -37,13 +43,15 @@ from ..atmosphere import Atmosphere
 from ..files import atomic_path, jsonable, set_dataset_info, software_version
 from ..system import AOSystem
 
-__all__ = ["Telemetry", "write_telemetry", "read_telemetry", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
+__all__ = ["Telemetry", "write_telemetry_hdf5", "read_telemetry_hdf5", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
 
 #: ``(units, description)`` attributes of the datasets of a telemetry file (the layout above).
 TELEMETRY_DATASETS: dict[str, tuple[str, str]] = {
     "slopes": ("rad/m", "(T, 2M) frame t = k dt: [s_x of the M valid lenslets, s_y], phase gradient at the "
                         "atmosphere's wavelength; a row holding NaN is a dropout"),
     "dm_commands": ("rad", "(T, n_actuators) DM command in force at each frame (closed loop)"),
+    "interaction_matrix": ("rad/m per rad", "(2M, n_actuators) measured slopes [s_x of the M valid lenslets, s_y] "
+                                            "of 1 rad of phase command on each actuator"),
     "truth/dm_coefficients": ("rad", "(T, n_actuators) DM least-squares fit G Pi phi_t of each frame's true phase"),
 }
 
@@ -118,6 +126,17 @@ class Telemetry:
     truth_dm : ndarray (T, n_actuators) or None
         Simulated telemetry: DM-space coefficients ``G Π φ_t`` of each frame's
         true (open-loop) phase, rad, for evaluation only.
+    interaction_matrix : ndarray (2M, n_actuators) or None
+        A measured interaction matrix ``D``: the slopes (rad/m, the slope order
+        above) of the DM phase of 1 rad of command on each actuator (the
+        system's actuator order), with stgpao's sign: closed-loop slopes are
+        ``s = A φ − D c`` and pseudo-open-loop slopes ``s + D c``, so ``D`` is
+        the negative of the response ``∂s/∂c`` an RTC records by poking
+        (:mod:`stgpao.telemetry.aot` converts).
+    metadata : dict or None
+        JSON-able description the file gives of itself (e.g. an AOT file's
+        atmospheric parameters and the conventions it was read with).  A fit
+        never reads it.
     """
 
     slopes: NDArray[np.float64]
@@ -128,6 +147,8 @@ class Telemetry:
     delay_frames: float | None = None
     truth: dict[str, Any] | None = None
     truth_dm: NDArray[np.float64] | None = None
+    interaction_matrix: NDArray[np.float64] | None = None
+    metadata: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         self.config = _system_config(self.config)
@@ -165,6 +186,24 @@ class Telemetry:
                 raise ValueError(f"truth noise_variance must be >= 0 rad²/m², got {self.truth['noise_variance']!r}")
         if self.truth_dm is not None:
             self.truth_dm = _frames_array("truth_dm", self.truth_dm, T, n_act, "actuators")
+        if self.interaction_matrix is not None:
+            try:
+                D = np.asarray(self.interaction_matrix, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("interaction_matrix must be a numeric array") from None
+            if D.shape != (n_slopes, n_act):
+                raise ValueError(f"interaction_matrix has shape {D.shape}; the config's system needs (slopes, actuators) "
+                                 f"= ({n_slopes}, {n_act})")
+            if not np.all(np.isfinite(D)):
+                raise ValueError("interaction_matrix must be finite")
+            self.interaction_matrix = D
+        if self.metadata is not None:
+            if not isinstance(self.metadata, dict):
+                raise ValueError(f"metadata must be a dict, got {type(self.metadata).__name__}")
+            try:
+                json.dumps(jsonable(self.metadata), allow_nan=False)
+            except (TypeError, ValueError):
+                raise ValueError("metadata must be JSON-able (numbers, strings, lists, dicts)") from None
 
     def __repr__(self) -> str:
         """Two or three lines: frames, slopes, frame period, loop, dropouts and what else the record holds."""
@@ -201,7 +240,7 @@ class Telemetry:
         return np.isnan(self.slopes).any(axis=1)
 
 
-def write_telemetry(path: str | os.PathLike, tel: Telemetry) -> Path:
+def write_telemetry_hdf5(path: str | os.PathLike, tel: Telemetry) -> Path:
     """Atomically write ``tel`` to an HDF5 file in the layout of this module; return the path."""
     import h5py
 
@@ -220,6 +259,11 @@ def write_telemetry(path: str | os.PathLike, tel: Telemetry) -> Path:
                 set_dataset_info(ds, *TELEMETRY_DATASETS["dm_commands"])
             if tel.delay_frames is not None:
                 f.attrs["delay_frames"] = tel.delay_frames
+            if tel.interaction_matrix is not None:
+                ds = f.create_dataset("interaction_matrix", data=tel.interaction_matrix)
+                set_dataset_info(ds, *TELEMETRY_DATASETS["interaction_matrix"])
+            if tel.metadata is not None:
+                f.attrs["metadata"] = json.dumps(jsonable(tel.metadata))
             if tel.truth is not None:
                 g = f.create_group("truth")
                 g.attrs["atmosphere"] = json.dumps(jsonable(tel.truth["atmosphere"]))
@@ -240,8 +284,8 @@ def _attr_json(name: str, raw: Any) -> Any:
         raise ValueError(f"attribute '{name}' is not valid JSON") from None
 
 
-def read_telemetry(path: str | os.PathLike) -> Telemetry:
-    """Read and validate a telemetry file written by :func:`write_telemetry` (or by hand in its layout).
+def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
+    """Read and validate a telemetry file written by :func:`write_telemetry_hdf5` (or by hand in its layout).
 
     Raises
     ------
@@ -285,6 +329,10 @@ def read_telemetry(path: str | os.PathLike) -> Telemetry:
                 kw["dm_commands"] = f["dm_commands"][()]
             if "delay_frames" in f.attrs:
                 kw["delay_frames"] = float(f.attrs["delay_frames"])
+            if "interaction_matrix" in f:
+                kw["interaction_matrix"] = f["interaction_matrix"][()]
+            if "metadata" in f.attrs:
+                kw["metadata"] = _attr_json("metadata", f.attrs["metadata"])
             if "truth" in f:
                 g = f["truth"]
                 for name in ("atmosphere", "wfs", "noise_variance"):
