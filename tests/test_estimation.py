@@ -294,7 +294,7 @@ def test_cli_fit_and_evaluate_write_their_files(one_layer, tmp_path, capsys):
     from stgpao.files import read_manifest
 
     for folder, names in (("fit", {"fit.json", "fitted.toml", "fit.h5", "fit_maps.png", "fit_layers.png"}),
-                          ("ev", {"evaluate.json"})):
+                          ("ev", {"evaluate.json", "evaluate_residuals.png"})):
         man = read_manifest(tmp_path / folder)
         assert man["status"] == "complete" and {f["path"] for f in man["files"]} == names
     capsys.readouterr()

@@ -10,22 +10,59 @@ the Bayesian design of which past frames to use.
 Units: metres, seconds, phase in radians at the wavelength ``r0`` is quoted at.
 """
 
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from typing import TYPE_CHECKING, Any
+
 from . import blas as _blas
+from .version import __version__
 
-_blas.configure_openblas()
+_blas.configure_openblas()  # before numpy loads (nothing above imports it)
 
-from .atmosphere import Atmosphere, Layer, paper_atmosphere, von_karman_covariance  # noqa: E402
-from .baseline import HoldBaseline  # noqa: E402
-from .dm import DeformableMirror  # noqa: E402
-from .geometry import PhaseGrid, Telescope, paper_telescope  # noqa: E402
-from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel  # noqa: E402
-from .posterior import Predictor  # noqa: E402
-from .system import AOSystem, paper_system  # noqa: E402
-from .wfs import ShackHartmann  # noqa: E402
-from .estimation import FitResult, fit_telemetry  # noqa: E402
-from .bank import Bank  # noqa: E402
+# The public names load on first use (PEP 562), so that `import stgpao` and `stgpao --help` are fast;
+# `from stgpao import Predictor` works as before.  Name -> module that defines it.
+_EXPORTS = {
+    "Atmosphere": "atmosphere", "Layer": "atmosphere", "paper_atmosphere": "atmosphere",
+    "von_karman_covariance": "atmosphere",
+    "HoldBaseline": "baseline",
+    "DeformableMirror": "dm",
+    "PhaseGrid": "geometry", "Telescope": "geometry", "paper_telescope": "geometry",
+    "FrozenFlowKernel": "kernels", "Kernel": "kernels", "SpatialKernel": "kernels", "WindAveragedKernel": "kernels",
+    "Predictor": "posterior",
+    "AOSystem": "system", "paper_system": "system",
+    "ShackHartmann": "wfs",
+    "FitResult": "estimation", "fit_telemetry": "estimation",
+    "Bank": "bank",
+}
 
-from .version import __version__  # noqa: E402
+if TYPE_CHECKING:  # for type checkers and the API reference: the same names, imported eagerly
+    from .atmosphere import Atmosphere, Layer, paper_atmosphere, von_karman_covariance
+    from .bank import Bank
+    from .baseline import HoldBaseline
+    from .dm import DeformableMirror
+    from .estimation import FitResult, fit_telemetry
+    from .geometry import PhaseGrid, Telescope, paper_telescope
+    from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
+    from .posterior import Predictor
+    from .system import AOSystem, paper_system
+    from .wfs import ShackHartmann
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value  # later lookups skip this function
+        return value
+    if importlib.util.find_spec(f"{__name__}.{name}") is not None:  # a subpackage or module: stgpao.telemetry
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 __all__ = [
     "Atmosphere",

@@ -138,6 +138,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import load_config
     from .files import check_output_file
     from .telemetry import simulate_telemetry, write_telemetry
+    from .telemetry.screens import N_FEATURES
 
     out = Path(args.out)
     if out.is_dir():
@@ -150,7 +151,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     tel = simulate_telemetry(
         cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
         progress=not args.no_progress, remainder=args.remainder,
-        remainder_features=args.remainder_features,
+        remainder_features=N_FEATURES if args.remainder_features is None else args.remainder_features,
     )
     path = write_telemetry(args.out, tel, args.format)
     print(
@@ -288,6 +289,7 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
 
 _WFS_HELP = "the Shack-Hartmann (AOT uid) to read from an AOT file that holds several"
 _OVERWRITE_HELP = "replace an earlier run in --out (its files are removed first); without it such a folder is refused"
+_NO_PROGRESS_HELP = "no progress bars (for logs and batch jobs); the results are the same"
 
 
 def _run_options(parser: argparse.ArgumentParser) -> None:
@@ -324,7 +326,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="run the built-in default: the paper's system at S=4, S/N=100, p=5, delay 2")
     d.add_argument("--out", default="stgpao-demo", help="output folder (default ./stgpao-demo)")
     d.add_argument("--quick", action="store_true", help="a reduced 8x8-lenslet system (seconds)")
-    d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     d.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     _run_options(d)
     d.set_defaults(func=_cmd_demo)
@@ -332,7 +334,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("run", help="run the prediction study for a system described in a TOML file")
     r.add_argument("config", help="TOML configuration (see `stgpao config`)")
     r.add_argument("--out", default="stgpao-run", help="output folder (default ./stgpao-run)")
-    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     r.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     _run_options(r)
     r.set_defaults(func=_cmd_run)
@@ -349,7 +351,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
         default="vector_mean",
         help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind velocity|, default), mean_speed, or m/s",
     )
-    rep.add_argument("--no-progress", action="store_true")
+    rep.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     rep.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     rep.set_defaults(func=_cmd_reproduce)
 
@@ -358,15 +360,13 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--out", required=True, help="output folder")
     v.add_argument("--quick", action="store_true", help="reduced size for tests")
     v.add_argument("--seed", type=int, default=0, help="random seed")
-    v.add_argument("--no-progress", action="store_true")
+    v.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     v.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     v.set_defaults(func=_cmd_validate)
 
 
 def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     """Subcommands on telemetry: simulate, fit, evaluate."""
-    from .telemetry.screens import N_FEATURES
-
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
     sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
@@ -381,11 +381,12 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--remainder", choices=["frozen", "white", "none"], default="frozen",
                     help="the power beyond the screens' band: frozen with each layer (default), "
                          "an independent draw per frame (white), or left out (none); stgpao engine only")
-    sm.add_argument("--remainder-features", type=int, default=N_FEATURES, metavar="M",
-                    help=f"random Fourier features per layer of the frozen remainder (default {N_FEATURES}; more: finer-scale "
+    # the default is stgpao.telemetry.screens.N_FEATURES, not imported here: `stgpao --help` stays light
+    sm.add_argument("--remainder-features", type=int, default=None, metavar="M",
+                    help="random Fourier features per layer of the frozen remainder (default 1024; more: finer-scale "
                          "statistics closer to von Karman, at a cost linear in M)")
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    sm.add_argument("--no-progress", action="store_true")
+    sm.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     sm.set_defaults(func=_cmd_simulate)
 
     ft = sub.add_parser("fit", help="estimate the turbulence layers, r0, L0 and slope noise from WFS telemetry (HDF5)")
@@ -403,7 +404,7 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ft.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ft.add_argument("--seed", type=int, default=0, help="seed of the bootstrap replicas (default 0)")
     ft.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    ft.add_argument("--no-progress", action="store_true")
+    ft.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ft.set_defaults(func=_cmd_fit)
 
     ev = sub.add_parser("evaluate", help="apply the predictors of a config to telemetry: measured vs predicted DM-space residual")
@@ -413,7 +414,7 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    ev.add_argument("--no-progress", action="store_true")
+    ev.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ev.set_defaults(func=_cmd_evaluate)
 
 
@@ -458,7 +459,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
                     help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])")
     cp.add_argument("--closed-loop-frames", type=int, default=200, help="scored closed-loop frames (default 200)")
     cp.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    cp.add_argument("--no-progress", action="store_true")
+    cp.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     cp.set_defaults(func=_cmd_compare)
 
     bk = sub.add_parser("bank", help="build a bank of reconstructors over a grid of conditions (Dask; resumable)")
@@ -468,7 +469,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     bk.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
     bk.add_argument("--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)")
     bk.add_argument("--blas-threads", type=int, help="BLAS threads per task (default: cores // workers; 1 on a scheduler)")
-    bk.add_argument("--no-progress", action="store_true")
+    bk.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     bk.set_defaults(func=_cmd_bank)
 
     bs = sub.add_parser("bank-select", help="the bank entry nearest to the conditions of a telemetry fit (fit.json)")

@@ -440,7 +440,7 @@ def run_folder(
             raise ValueError(
                 f"output folder (--out) {str(out)!r} holds another run ({previous.get('run_id')}, "
                 f"status {previous.get('status')!r}, started {previous.get('start_utc')}); "
-                "give --overwrite (overwrite=True) to remove its files first, or choose another folder"
+                "give --overwrite to remove its files first, or choose another folder"
             )
         _remove_previous_run(out, previous)
     leftovers = _run_files(out)

@@ -242,7 +242,7 @@ def check_memory(estimate: RunEstimate, force: bool = False, available: int | No
         f"this run needs an estimated {estimate.peak_bytes / _GB:.3g} GB of memory at its peak "
         f"(largest part: {big}, {estimate.parts[big] / _GB:.3g} GB, with 2pM = {estimate.n_data} slopes), "
         f"but {avail / _GB:.3g} GB is available: use fewer past frames (model.history or model.lags), "
-        f"fewer lenslets (telescope.n_lenslets) or a lower wfs.S, or give --force (force=True) to try anyway; "
+        f"fewer lenslets (telescope.n_lenslets) or a lower wfs.S, or give --force to try anyway; "
         "`stgpao run CONFIG --dry-run` prints the estimate"
     )
 
