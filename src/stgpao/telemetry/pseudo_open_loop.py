@@ -27,8 +27,6 @@ brings them to the model's).
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -55,9 +53,8 @@ def interaction_matrix(system: AOSystem) -> NDArray[np.float64]:
 
 
 def file_interaction_matrix(tel: Telemetry) -> NDArray[np.float64] | None:
-    """The interaction matrix a telemetry file holds (rad/m per rad), or ``None``."""
-    D: Any = getattr(tel, "interaction_matrix", None)
-    return None if D is None else np.asarray(D, dtype=np.float64)
+    """The interaction matrix a telemetry file holds (rad/m per rad of command, ``Telemetry.interaction_matrix``), or ``None``."""
+    return None if tel.interaction_matrix is None else np.asarray(tel.interaction_matrix, dtype=np.float64)
 
 
 def pseudo_open_loop_slopes(tel: Telemetry, system: AOSystem, matrix: str = "auto") -> NDArray[np.float64]:
