@@ -48,6 +48,7 @@ nav:
   - Command line: cli.md                # (generated) from stgpao.cli.build_parser()
   - Tutorials: []
   - Telemetry: []
+  - AOT files and the RTC controller: aot.md
   - Reconstructor banks: bank.md
   - Reproduction of the paper: REPRODUCTION.md   # (generated) from REPRODUCTION.md
   - Validation: VALIDATION.md
