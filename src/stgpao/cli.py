@@ -349,7 +349,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     rep.add_argument(
         "--waff-speed",
         default="vector_mean",
-        help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind velocity|, default), mean_speed, or m/s",
+        help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind|, the paper's, default), mean_speed, moment_53, optimal, m/s",
     )
     rep.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     rep.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)

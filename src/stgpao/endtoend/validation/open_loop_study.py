@@ -193,7 +193,7 @@ def _detector_design(setup: ValidationSetup, design: dict, phase, truth, rng: np
     flat = dither["gain_flat"]  # the flat-wavefront tilt gain calibrates this design's slopes
     tel = record_telemetry(psys, phase, SNRS, flat, rng, progress=progress)
     sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=dither["gain"] / flat, wfs_model=cfg["wfs_model"],
-                            wfs_noise=cfg["wfs_noise"])
+                            wfs_noise=cfg["wfs_noise"], waff_speed="vector_mean")  # the paper's |v_avg|
     frames = np.arange(p - 1, phase.shape[0] - d)
     open_loop: dict[str, dict] = {}
     for snr in SNRS:

@@ -89,6 +89,7 @@ class ValidationSetup:
 
 
 def _model_system(cfg: dict[str, Any], wfs_model: str, **kw) -> AOSystem:
+    kw.setdefault("waff_speed", "vector_mean")  # the paper's |v_avg|, as in docs/VALIDATION.md
     return paper_system(S=cfg["S"], snr=100.0, wfs_model=wfs_model, wfs_noise=cfg["wfs_noise"], **kw)
 
 
