@@ -99,6 +99,7 @@ def residual_bars(values: Mapping[str, Mapping[str, float]], title: str, unit: s
         ax.bar_label(bars, labels=[f"{y:.3g}" if np.isfinite(y) else "" for y in ys], fontsize=7)
     ax.set_xticks(x, [LABELS.get(n, n) for n in names])
     ax.set_ylabel(unit)
-    ax.legend(fontsize=8)
+    ax.set_ylim(0, 1.12 * float(np.nanmax([v for d in values.values() for v in d.values()] + [0.0])) or 1.0)
+    fig.legend(loc="outside lower center", ncols=max(len(kinds), 1), fontsize=8)
     ax.set_title(title)
     return fig

@@ -147,7 +147,7 @@ def evaluate_predictors(
 
 def residual_figure(path: Path, table: dict[str, dict[str, float]], truth: bool) -> str:
     """Bars of the measured error against the model's own and the expected error per predictor; the file name."""
-    what = "measured (against the true DM)" if truth else "measured (least-squares reconstruction)"
+    what = "measured (against the true DM)" if truth else "measured (least-squares reconstruction, noise included)"
     key = "measured_nm" if truth else "measured_reconstructed_nm"
     bars = {p: {what: v[key], "model's own posterior": v["predicted_nm"],
                 "expected under the configured atmosphere": v["expected_nm"]} for p, v in table.items()}
