@@ -372,3 +372,22 @@ def test_subapertures_without_light_are_refused_by_the_lit_model():
     ShackHartmann(tel, 4)  # the stencil model does not need the light
     with pytest.raises(ValueError, match=r"subapertures \[0\].*no light"):
         ShackHartmann(tel, 4, model="lit")
+
+
+def test_physical_sensor_follows_the_map_order():
+    """HCIPy lists the lenslets row-major; its slopes come back in the map's order."""
+    pytest.importorskip("hcipy")
+    from stgpao.endtoend.optics import PhysicalAO
+
+    sq = Telescope(0.8, 0.0, 4)
+    base = sq.subaperture_map
+    q = np.random.default_rng(2).permutation(sq.n_valid)
+    m = base.copy()
+    m[base >= 0] = q[base[base >= 0]]
+    a = PhysicalAO(_system(sq, S=4), pixels_per_lenslet=6)
+    b = PhysicalAO(_system(Telescope.from_subaperture_map(m, 0.8), S=4), pixels_per_lenslet=6)
+    x, y = np.asarray(a.grid.x), np.asarray(a.grid.y)
+    phase = 3.0 * x + 1.0 * y**2 / 0.4  # a tilt and a curvature: every lenslet sees its own slope
+    sa, sb = a.slopes(a.sh_image(phase)), b.slopes(b.sh_image(phase))
+    M = sq.n_valid
+    np.testing.assert_allclose(sb[np.concatenate([q, M + q])], sa, rtol=1e-9, atol=1e-9 * np.abs(sa).max())

@@ -127,7 +127,10 @@ class PhysicalAO:
         self.estimator = hp.ShackHartmannWavefrontSensorEstimator(
             self.wfs_optics.mla_grid, self.wfs_optics.mla_index, valid
         )
-        est_xy = np.asarray(self.estimator.estimation_grid.points)
+        # HCIPy lists the valid lenslets row-major; stgpao's order is the telescope's (a subaperture map's)
+        key = li[:, 0] * self.N + li[:, 1]
+        self._estimator_order = np.argsort(np.argsort(key))  # HCIPy position of stgpao's lenslet k
+        est_xy = np.asarray(self.estimator.estimation_grid.points)[self._estimator_order]
         want = np.stack([centres[li[:, 1]], centres[li[:, 0]]], axis=1)
         if not np.allclose(est_xy, want):
             raise RuntimeError("internal error: HCIPy lenslet order differs from stgpao's")
@@ -205,7 +208,7 @@ class PhysicalAO:
             warnings.simplefilter("ignore", DeprecationWarning)  # scipy.ndimage.measurements in HCIPy
             warnings.simplefilter("ignore", RuntimeWarning)  # 0/0 in an empty lenslet
             c = np.asarray(self.estimator.estimate([field]), dtype=np.float64)
-        s = c.reshape(-1) * self.raw_slope_per_metre
+        s = c[:, self._estimator_order].reshape(-1) * self.raw_slope_per_metre
         s[~np.isfinite(s)] = 0.0
         return s
 
