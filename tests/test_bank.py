@@ -172,6 +172,7 @@ def _finished(out: Path) -> list[Path]:
     return [p for p in (out / "entries").glob("*.h5") if not p.name.startswith(".")] if (out / "entries").is_dir() else []
 
 
+@pytest.mark.slow
 def test_local_cluster_run_and_kill_and_resume_give_the_same_entries(tmp_path):
     cfg = validate_config(QUICK)
     grid = parse_grid(GRID)

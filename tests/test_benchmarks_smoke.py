@@ -47,6 +47,7 @@ def test_realtime_smoke(tmp_path: Path) -> None:
         assert k in r
 
 
+@pytest.mark.slow
 def test_scaling_smoke(tmp_path: Path) -> None:
     r = _run("bench_scaling", tmp_path)
     assert len(r["N_sweep"]["points"]) == 3 and len(r["p_sweep"]["points"]) == 3
@@ -62,6 +63,7 @@ def test_elt_smoke(tmp_path: Path) -> None:
     assert r["floor"]["cholesky_s"] > 0
 
 
+@pytest.mark.slow
 def test_noise_limit_smoke(tmp_path: Path) -> None:
     """The noise information bound obeys what a Cramér–Rao bound must: freeing nuisance parameters
     (Cn², then the velocities) never lowers it, a longer window never raises it, and the turbulence

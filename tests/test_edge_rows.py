@@ -51,6 +51,7 @@ def test_edge_rows_replace_exactly_their_rows_of_the_operator():
 
 
 @pytest.mark.parametrize("model", ["stencil", "lit"])
+@pytest.mark.slow
 def test_tables_with_measured_edge_rows_equal_dense_A_C_At(model, two_layer_atm):
     tel = Telescope(diameter=1.6, obstruction=0.2, n_lenslets=6)
     base = ShackHartmann(tel, 4, model=model)

@@ -182,6 +182,7 @@ def _cli(capsys, *args):
     return rc, capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_compare_cli_on_quick_sizes(small_telemetry, tmp_path, capsys):
     d = small_telemetry
     out = tmp_path / "cmp"

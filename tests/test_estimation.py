@@ -210,6 +210,7 @@ def test_fit_skips_dropouts_and_frames(one_layer):
     assert abs(res.layers[0].speed_ms - 10.0) < 1.0
 
 
+@pytest.mark.slow
 def test_fit_auto_separates_a_slow_and_a_fast_layer():
     """Two layers, 1.5 m/s and 28 m/s: auto finds both, and the slow one is not mistaken for static."""
     cfg = _config([(0.6, 1.5, 120.0), (0.4, 28.0, 300.0)], snr=10.0)

@@ -13,6 +13,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.slow
 def test_acceptance_fit_smoke(tmp_path: Path) -> None:
     sys.path.insert(0, str(BENCH))
     try:

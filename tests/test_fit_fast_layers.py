@@ -5,6 +5,7 @@ atmosphere has none is dropped."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from stgpao.config import validate_config
 from stgpao.estimation import LayerTables, empirical_tables
@@ -49,6 +50,7 @@ def _search_from(layers, start, seed, shares=None):
     return out, selection
 
 
+@pytest.mark.slow
 def test_fast_layer_search_finds_a_weak_fast_layer():
     """92 % of the Cn² at 8.5 m/s, 8 % at 22 m/s (the paper's fastest layer): started from the slow layer alone,
     the search adds one layer near 22 m/s and the paper's direction, with a few per cent of the Cn², because
@@ -63,6 +65,7 @@ def test_fast_layer_search_finds_a_weak_fast_layer():
     assert selection[0]["heldout_after"] < 0.99 * selection[0]["heldout_before"]
 
 
+@pytest.mark.slow
 def test_fast_layer_search_adds_nothing_to_one_frozen_layer():
     """One frozen layer, started from the truth: no added velocity lowers the held-out error by 1 %, so the
     fit is returned unchanged (and the round is recorded as not kept)."""
@@ -71,6 +74,7 @@ def test_fast_layer_search_adds_nothing_to_one_frozen_layer():
     assert len(selection) == 1 and not selection[0]["kept"]
 
 
+@pytest.mark.slow
 def test_fast_layer_search_drops_a_group_where_the_atmosphere_has_none():
     """One frozen layer, started from the truth plus a 20 % group at 29 m/s toward 130 deg (a velocity the
     table fit gave on one record of the paper's profile): removing that group lowers the held-out DM-space

@@ -29,6 +29,7 @@ def two_layers():
     return cfg, tel
 
 
+@pytest.mark.slow
 def test_r0_scale_ignores_constants_noise_and_velocities(two_layers):
     """κ fits D(Δ) = E(0) − σ² − E(Δ) at lag 0: a constant per table (sampled tip/tilt) does not change it, the
     white noise at Δ = 0 is taken out, and any velocity gives the same lag-0 model (instantaneous frames)."""
@@ -48,6 +49,7 @@ def test_r0_scale_ignores_constants_noise_and_velocities(two_layers):
     assert _r0_scale(1.37 * other, turb, counts, np.array(lags)) == pytest.approx(1.37, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_r0_from_the_structure_function_on_simulated_telemetry(two_layers):
     """On 800 frames of an 8x8 system, the zero-lag structure function gives r0 within 5 % from the true
     layers' tables in each half of the record."""
@@ -78,6 +80,7 @@ def test_high_pass_removes_constants_and_keeps_the_noise_out():
     assert np.array_equal(_HighPass(ok, 0, None)(t), t)
 
 
+@pytest.mark.slow
 def test_dm_score_prefers_the_true_layers(two_layers):
     """The held-out DM-space prediction error of the FF-GP of the true layers is below that of a wrong wind."""
     cfg, tel = two_layers
@@ -93,6 +96,7 @@ def test_dm_score_prefers_the_true_layers(two_layers):
     assert np.isfinite(e_true) and e_true < 0.8 * e_wrong
 
 
+@pytest.mark.slow
 def test_dm_score_is_proper_against_spurious_layers():
     """One frozen layer on the paper's 16x16 system (1000 frames, S/N 100): the DM-space score ranks the true
     layer above a fit with two spurious small layers (which the table fit produced on this record), as the

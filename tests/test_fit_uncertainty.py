@@ -67,6 +67,7 @@ def test_spread_of_directions_unwraps_around_the_estimate():
     assert spread([359.0, 1.0, 0.5, 358.0], "bootstrap", centre=0.0, circular=True) < 3.0
 
 
+@pytest.mark.slow
 def test_bootstrap_replicas_are_seeded_and_the_cli_passes_them_through(small, tmp_path, capsys):
     cfg, tel = small
     a = fit_telemetry(tel, layers=1, uncertainty="bootstrap", replicas=3, seed=5, progress=False)

@@ -47,6 +47,7 @@ def quick_run(tmp_path_factory):
     return out, run(out, quick=True, progress=False, seed=0)
 
 
+@pytest.mark.slow
 def test_quick_run_writes_the_contracted_files_and_keys(quick_run):
     out, res = quick_run
     on_disk = json.loads((out / "results.json").read_text())
@@ -62,6 +63,7 @@ def test_quick_run_writes_the_contracted_files_and_keys(quick_run):
     assert on_disk["model_error"]
 
 
+@pytest.mark.slow
 def test_calibration_gain_sign_and_axes(quick_run):
     cal = quick_run[1]["calibration"]
     # Nyquist-sampled spots in a 4 λ/d field: the small-signal centroid gain is just below 1
@@ -72,6 +74,7 @@ def test_calibration_gain_sign_and_axes(quick_run):
     assert 0.8 < cal["turbulence_gain"] < 1.1
 
 
+@pytest.mark.slow
 def test_telemetry_noise_matches_the_requested_snr(quick_run):
     tel = quick_run[1]["telemetry"]
     for snr in ("100", "4"):
@@ -101,6 +104,7 @@ def _sampling_spread(res: dict) -> float:
     return math.sqrt(sum(x * x for x in rel) / len(rel))
 
 
+@pytest.mark.slow
 def test_open_loop_prediction_beats_hold_and_matches_prediction(quick_run):
     """Measured against predicted DM-space variance, with bounds from the run's own sampling spread.
 
@@ -139,6 +143,7 @@ def test_open_loop_prediction_beats_hold_and_matches_prediction(quick_run):
         assert r["ff"]["no_reference_ratio_to_true_atmosphere"] > r["ff"]["ratio_to_true_atmosphere"]
 
 
+@pytest.mark.slow
 def test_reference_slopes_are_the_partly_lit_lenslets_offsets(quick_run):
     """A flat wavefront's centroids: zero on fully lit lenslets by symmetry, not on the partly lit ones."""
     h5py = pytest.importorskip("h5py")
@@ -153,6 +158,7 @@ def test_reference_slopes_are_the_partly_lit_lenslets_offsets(quick_run):
     assert 0.15 < res["sensor_model"]["reference_slopes_edge_rms_over_slope_rms"] < 0.5
 
 
+@pytest.mark.slow
 def test_dither_gain_on_turbulence_is_below_the_flat_gain(quick_run):
     sm = quick_run[1]["sensor_model"]
     dz = sm["dither"]
@@ -175,6 +181,7 @@ def test_binned_centroid_is_hcipys_centre_of_gravity():
     np.testing.assert_allclose(psys.sample_nodes(x), psys.system.wfs().grid.xy[:, 0], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_closed_loop_ff_beats_best_integrator(quick_run):
     cl = quick_run[1]["closed_loop"]
     assert cl["ff"]["rms_nm"] < cl["integrator"]["rms_nm"]
@@ -185,6 +192,7 @@ def test_closed_loop_ff_beats_best_integrator(quick_run):
         assert abs(cl[m]["strehl_h"] - cl[m]["strehl_marechal_h"]) < 0.1
 
 
+@pytest.mark.slow
 def test_wrong_wind_direction_costs_ff_gp(quick_run):
     me = quick_run[1]["model_error"]["100"]
     wrong = [v for v in me["variants"] if v["kind"] == "direction" and abs(v["direction_error_deg"]) == 30]
@@ -193,6 +201,7 @@ def test_wrong_wind_direction_costs_ff_gp(quick_run):
     assert all(v["expected_nm"] > v["own_posterior_nm"] for v in wrong)
 
 
+@pytest.mark.slow
 def test_model_gain_term_reproduces_the_hcipy_interaction_matrix(quick_run):
     """ShackHartmann(gain=g) A H against HCIPy's push-pull interaction matrix (raw slopes per coefficient)."""
     h5py = pytest.importorskip("h5py")

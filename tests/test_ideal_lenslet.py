@@ -15,6 +15,7 @@ from stgpao.geometry import Telescope
 from stgpao.system import AOSystem
 
 
+@pytest.mark.slow
 def test_lit_model_is_right_about_an_ideal_lenslet_and_the_stencil_is_pessimistic():
     system = AOSystem(telescope=Telescope(0.8, 0.0, 4), atmosphere=paper_atmosphere(), S=4)
     r = ideal_lenslet_ratios(system, q=3, history=3)["ratio"]

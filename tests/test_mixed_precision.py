@@ -90,6 +90,7 @@ def test_largest_eigenvalue():
     assert largest_eigenvalue(lambda X: A @ X, 120) == pytest.approx(lam.max(), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_float32_path_matches_float64_on_a_16x16_system():
     """Posterior variance map and R on simulated telemetry: the refined float32 path agrees to 1e-6 relative.
 

@@ -18,6 +18,7 @@ from oracles import dense_error_covariance, dense_prior, prior_function, prior_k
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])
 @pytest.mark.parametrize("prior", ["ff", "waff"])
+@pytest.mark.slow
 def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, S)
     k = prior_kernel(prior, two_layer_atm, n_angles=16)
@@ -34,6 +35,7 @@ def test_data_space_equals_state_space(S, prior, tiny_telescope, two_layer_atm):
     np.testing.assert_allclose(pred.posterior_covariance_dm, Cdm, atol=1e-8 * np.abs(Cdm).max())
 
 
+@pytest.mark.slow
 def test_tables_equal_dense_slope_covariance_with_exposure_averaging(tiny_telescope, two_layer_atm):
     # the dense reference: hand-written frozen-flow kernel and S = 4 stencil (tests/oracles.py)
     wfs = stencil_sensor(tiny_telescope, 4, exposure_time=1.5e-3, exposure_substeps=3)
@@ -90,6 +92,7 @@ def test_posterior_variance_never_above_prior(S, tiny_telescope, atm):
     extra=st.integers(0, 12),
     delay=st.floats(0.0, 4.0),
 )
+@pytest.mark.slow
 def test_adding_a_past_frame_never_increases_the_trace(lags, extra, delay):
     from stgpao.atmosphere import paper_atmosphere
     from stgpao.geometry import Telescope

@@ -55,6 +55,7 @@ def test_interior_actuators_have_their_whole_cutoff_disc_on_nodes_in_use(S, medi
 
 
 @pytest.mark.parametrize("S, exposure", [(1, False), ("2+1", False), (3, True)])
+@pytest.mark.slow
 def test_table_projection_equals_dense_projection(S, exposure, medium_telescope, two_layer_atm):
     extra = dict(exposure_time=1.2e-3, exposure_substeps=3) if exposure else {}
     wfs = ShackHartmann(medium_telescope, S, **extra)
@@ -76,6 +77,7 @@ def test_table_projection_equals_dense_projection(S, exposure, medium_telescope,
 
 
 @pytest.mark.parametrize("S, prior", [(1, "ff"), ("2+1", "waff")])
+@pytest.mark.slow
 def test_dm_space_with_interior_actuators_equals_state_space(S, prior, medium_telescope, two_layer_atm):
     wfs = ShackHartmann(medium_telescope, S)
     k = prior_kernel(prior, two_layer_atm, n_angles=12)

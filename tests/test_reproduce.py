@@ -20,6 +20,7 @@ def quick(tmp_path_factory):
     return out, res, read_hdf5(out / "results.h5")
 
 
+@pytest.mark.slow
 def test_files_and_keys(quick):
     out, res, h5 = quick
     on_disk = json.loads((out / "results.json").read_text())
@@ -38,6 +39,7 @@ def test_files_and_keys(quick):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_every_dataset_carries_units_and_a_description(quick):
     from test_result_files import datasets_without_units
 
@@ -49,6 +51,7 @@ def test_unknown_experiment_names_the_accepted_ones(tmp_path):
         run("fig9", tmp_path)
 
 
+@pytest.mark.slow
 def test_variance_ordering_ff_waff_sgp(quick):
     _, res, h5 = quick
     for k in ("snr100", "snr4"):
@@ -66,6 +69,7 @@ def test_variance_ordering_ff_waff_sgp(quick):
         assert np.median(ph["ff"]) < np.median(ph["waff"]) < np.median(ph["sgp"])
 
 
+@pytest.mark.slow
 def test_gains_smaller_at_high_noise(quick):
     _, res, _ = quick
     for name in ("gain_dm", "gain_dm_scalar_temporal", "gain_dm_exact"):
@@ -75,6 +79,7 @@ def test_gains_smaller_at_high_noise(quick):
         assert res["variance"][name]["ff"]["snr100"]["median"] > res["variance"][name]["waff"]["snr100"]["median"]
 
 
+@pytest.mark.slow
 def test_discretization_monte_carlo(quick):
     _, res, h5 = quick
     d = res["discretization"]
@@ -94,6 +99,7 @@ def test_discretization_monte_carlo(quick):
     assert d["rms_nm_optimal"] < d["rms_nm_prior"]
 
 
+@pytest.mark.slow
 def test_history_never_worse_and_ff_gains_more(quick):
     _, res, _ = quick
     rel = res["history"]["relative"]
@@ -107,6 +113,7 @@ def test_history_never_worse_and_ff_gains_more(quick):
         assert rel["ff"][k][-1] < rel["waff"][k][-1], "FF-GP must gain more from history than WAFF-GP"
 
 
+@pytest.mark.slow
 def test_greedy_beats_latest_frames(quick):
     _, res, _ = quick
     g = res["greedy"]
@@ -125,6 +132,7 @@ def test_greedy_beats_latest_frames(quick):
 
 
 @pytest.mark.parametrize("key", ["snr100", "snr4"])
+@pytest.mark.slow
 def test_full_size_waff_gain_lies_in_the_papers_range(key):
     """Sec. 5.2 at the paper's size (S = 8, 16x16 lenslets, p = 5, delay 2): the WAFF-GP DM-space gain.
 

@@ -42,6 +42,7 @@ def test_write_hdf5_describes_every_dataset_or_refuses(tmp_path):
     assert dataset_info("reconstructor_dm/ff", COMMON_DATASETS)[0] == "rad / (rad/m)"
 
 
+@pytest.mark.slow
 def test_demo_records_the_resolved_atmosphere_and_units(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--no-progress", "--out", str(out)]) == 0
@@ -73,6 +74,7 @@ def test_telemetry_file_datasets_carry_units(tmp_path):
         assert f["slopes"].attrs["units"] == "rad/m" and f["truth/dm_coefficients"].attrs["units"] == "rad"
 
 
+@pytest.mark.slow
 def test_every_hdf5_writer_in_the_package_describes_its_datasets():
     """Each ``write_hdf5`` call in src/ passes ``describe`` (which then refuses an undescribed dataset)."""
     import ast

@@ -19,6 +19,7 @@ def _load(path: Path, name: str):
     return mod
 
 
+@pytest.mark.slow
 def test_paper_system_tutorial_quick(tmp_path: Path, capsys) -> None:
     tut = _load(DOCS / "tutorials" / "paper_system.py", "tutorial_paper_system")
     res = tut.main(["--quick", "--out", str(tmp_path)])
@@ -29,6 +30,7 @@ def test_paper_system_tutorial_quick(tmp_path: Path, capsys) -> None:
     assert "median gain over S-GP" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_telemetry_to_predictor_tutorial_quick(tmp_path: Path, capsys) -> None:
     tut = _load(DOCS / "tutorials" / "telemetry_to_predictor.py", "tutorial_telemetry_to_predictor")
     res = tut.main(["--quick", "--out", str(tmp_path)])

@@ -111,6 +111,7 @@ def test_config_model_speed_round_trip_and_refusal(tmp_path):
             load_config(p)
 
 
+@pytest.mark.slow
 def test_prediction_summary_records_the_speed(tmp_path):
     from stgpao.experiments.prediction import run_prediction
     from stgpao.files import read_hdf5

@@ -67,6 +67,7 @@ def test_interior_lit_stencil_is_the_interpolated_edge_difference():
         )
 
 
+@pytest.mark.slow
 def test_lit_model_matches_a_dense_quadrature_over_partly_lit_lenslets():
     tel = paper_telescope()
     a, b, c = 7.0, -5.0, 0.4  # rad/m: ~1.4 and 1.0 rad across a lenslet
@@ -90,6 +91,7 @@ def test_lit_model_matches_a_dense_quadrature_over_partly_lit_lenslets():
 
 
 @pytest.mark.parametrize("S", [1, 4])
+@pytest.mark.slow
 def test_tables_with_edge_rows_equal_dense_A_C_At(S, two_layer_atm):
     tel = Telescope(diameter=1.6, obstruction=0.2, n_lenslets=6)
     wfs = ShackHartmann(tel, S, model="lit", gain=0.9, noise="photon")
@@ -114,6 +116,7 @@ def test_tables_with_edge_rows_equal_dense_A_C_At(S, two_layer_atm):
         np.testing.assert_allclose(P, V.T @ Kt @ A.T, rtol=1e-8, atol=1e-10 * np.abs(P).max())
 
 
+@pytest.mark.slow
 def test_dm_cross_covariance_with_edge_rows_uses_interior_and_edge_actuators(two_layer_atm):
     tel = Telescope(diameter=4.0, obstruction=0.1, n_lenslets=20)
     s = AOSystem(telescope=tel, atmosphere=two_layer_atm, S=4, dm_cutoff=1.5, wfs_model="lit", exposure_time=1e-3,
