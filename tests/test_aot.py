@@ -284,3 +284,30 @@ def test_controller_in_system_units(tmp_path, closed):
     assert h["BUNIT"] == "m / (pix)" and h["CMDTYPE"] == "absolute" and h["LAGS"] == "0"
     assert "x block then y block" in h["SLPORDER"] and "pseudo-open-loop" in h["SLPTYPE"]
     assert fits.getheader(p, "SUBAPERTURE MAP")["MAPORIEN"].startswith("rows y")
+
+
+def test_a_window_of_frames_reads_the_same_rows(tmp_path, closed):
+    p = write_telemetry(tmp_path / "a.fits", closed)
+    full = read_telemetry(p)
+    part = read_telemetry(p, options=AotReadOptions(frames=slice(50, 120)))
+    assert part.n_frames == 70 and part.metadata["frames_read"] == [50, 120]
+    assert np.array_equal(part.slopes, full.slopes[50:120], equal_nan=True)
+    assert np.array_equal(part.dm_commands, full.dm_commands[50:120])
+    assert np.array_equal(part.truth_dm, full.truth_dm[50:120])
+
+
+def test_gaps_from_timestamps(tmp_path):
+    p, mask, meas, loop = _aot_file(tmp_path, closed=False)
+    sys = aotpy.AOSystem.read_from_file(p)
+    ts = 1.7e9 + np.arange(50) * 0.002
+    ts[30:] += 0.004  # two frames missing after frame 29
+    w = sys.wavefront_sensors[0]
+    w.measurements.time = aotpy.Time("stamps", timestamps=ts.tolist())
+    sys.loops[0].time = w.measurements.time
+    sys.loops[0].commands = None
+    q = tmp_path / "ts.fits"
+    sys.write_to_file(q, overwrite=True)
+    tel = read_telemetry(q)
+    assert tel.n_frames == 52 and tel.loop == "open"
+    assert np.flatnonzero(tel.dropouts).tolist() == [30, 31]
+    np.testing.assert_allclose(tel.slopes[32, :48], meas[30, 0] * slope_scale("arcsec", 500e-9))

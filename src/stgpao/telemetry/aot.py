@@ -111,6 +111,9 @@ class AotReadOptions:
         Whether AOT's command metres are of DM surface (default) or of wavefront.
     delay_frames : float or None
         Loop delay (frames, AOT's definition) when the file's loop declares none.
+    frames : slice or None
+        Read only these recorded frames (rows of the measurements, step 1):
+        the memory is that of the frames read, not of the file.
     """
 
     wfs: str | None = None
@@ -118,6 +121,7 @@ class AotReadOptions:
     slope_unit: str | None = None
     command_convention: str = "surface"
     delay_frames: float | None = None
+    frames: slice | None = None
 
     def __post_init__(self) -> None:
         w = self.wavelength
@@ -131,6 +135,8 @@ class AotReadOptions:
             d = self.delay_frames
             if isinstance(d, bool) or not isinstance(d, (int, float)) or not (math.isfinite(d) and d >= 0):
                 raise ValueError(f"delay_frames must be a number of frames >= 0, got {d!r}")
+        if self.frames is not None and (not isinstance(self.frames, slice) or self.frames.step not in (None, 1)):
+            raise ValueError(f"frames must be a slice of recorded frames with step 1, got {self.frames!r}")
 
 
 def slope_scale(unit: str | None, wavelength: float, pixel_scale: float | None = None,
@@ -317,25 +323,37 @@ def _frame_numbers(time: Any, n: int, dt: float, origin: float | None, what: str
     return fn
 
 
-def _slopes(wfs: Any, scale: float, ref: NDArray[np.float64] | None, rows: NDArray[np.int64], n_out: int) -> NDArray[np.float64]:
-    """(n_out, 2M) rad/m, NaN where no frame was recorded; converted in blocks of frames."""
-    data = wfs.measurements.data
-    t, _, m = data.shape
+def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None, first: int, rows: NDArray[np.int64],
+            n_out: int) -> NDArray[np.float64]:
+    """(n_out, 2M) rad/m from recorded rows ``first, first + 1, ...``, NaN where no frame was recorded.
+
+    Read in blocks of frames through astropy's ``section`` (only those bytes
+    are read), or from aotpy's memory-mapped array for an image in another file.
+    """
+    from astropy.io import fits
+
+    img = wfs.measurements
+    t, m = rows.size, img.data.shape[2]
     out = np.full((n_out, 2 * m), np.nan)
-    for a in range(0, t, _BLOCK):
-        b = min(a + _BLOCK, t)
-        blk = np.asarray(data[a:b], dtype=np.float64).reshape(b - a, 2 * m)
-        if ref is not None:
-            blk = blk - ref
-        if scale != 1.0:
-            blk = blk * scale
-        out[rows[a:b]] = blk
+    with fits.open(path, memmap=False, lazy_load_hdus=True) as hdus:
+        source = hdus[img.name].section if img.name and img.name in hdus else img.data
+        for a in range(0, t, _BLOCK):
+            b = min(a + _BLOCK, t)
+            blk = np.asarray(source[first + a:first + b], dtype=np.float64).reshape(b - a, 2 * m)
+            if ref is not None:
+                blk = blk - ref
+            if scale != 1.0:
+                blk = blk * scale
+            out[rows[a:b]] = blk
     return out
 
 
-def _commands_in_force(loop: Any, frames: NDArray[np.int64], delay: float, scale: float, dt: float,
-                       origin: float | None) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Command in force at each absolute frame (rad) and whether the file holds it (module notes)."""
+def _commands_in_force(loop: Any, frames: NDArray[np.int64], span: tuple[int, int], delay: float, scale: float,
+                       dt: float, origin: float | None) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Command in force at each absolute frame of ``span`` (first, last; rad) and whether the file holds it.
+
+    ``frames``: the absolute frame numbers of every recorded measurement (the commands' own when they have none).
+    """
     img = loop.commands
     data = img.data
     if data.ndim != 2:
@@ -355,7 +373,7 @@ def _commands_in_force(loop: Any, frames: NDArray[np.int64], delay: float, scale
             raise ValueError(f"reference commands have {ref.size} actuators, the commands {data.shape[1]}")
     n = int(math.floor(delay))
     f = delay - n
-    full = np.arange(frames[0], frames[-1] + 1)
+    full = np.arange(span[0], span[1] + 1)
     out = np.zeros((full.size, data.shape[1]))
     known = np.ones(full.size, dtype=bool)
     taps = [(n, 1.0 - f)] + ([(n + 1, f)] if f > 0 else [])
@@ -464,16 +482,18 @@ def _read_units(wfs: Any, opts: AotReadOptions) -> tuple[str, float, float | Non
     return str(unit).strip().lower(), scale, pixel_scale, phase_wl
 
 
-def _truth_dm(path: Path, n_frames: int) -> NDArray[np.float64] | None:
+def _truth_dm(path: Path, rows: slice, n_frames: int) -> NDArray[np.float64] | None:
     from astropy.io import fits
 
     with fits.open(path, memmap=True) as hdus:
         hdu = next((h for h in hdus[1:] if h.is_image and TRUTH_KEYWORD in h.header), None)
         if hdu is None:
             return None
-        data = np.array(hdu.data, dtype=np.float64)
-    if data.ndim != 2 or data.shape[0] != n_frames:
-        raise ValueError(f"the {TRUTH_KEYWORD} image has shape {data.shape}, expected ({n_frames}, actuators)")
+        if hdu.data.ndim != 2 or hdu.data.shape[0] < rows.stop:
+            raise ValueError(f"the {TRUTH_KEYWORD} image has shape {hdu.data.shape}, expected (frames, actuators)")
+        data = np.array(hdu.data[rows], dtype=np.float64)
+    if data.shape[0] != n_frames:
+        raise ValueError(f"the {TRUTH_KEYWORD} image has {data.shape[0]} frames for {n_frames} read")
     return data
 
 
@@ -531,11 +551,15 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
     meas_time = wfs.measurements.time or (loop.time if loop is not None else None)
     frames = _frame_numbers(meas_time, data.shape[0], dt, None, "measurements")
     frames = np.arange(data.shape[0], dtype=np.int64) if frames is None else frames
+    first, last = (0, data.shape[0]) if opts.frames is None else opts.frames.indices(data.shape[0])[:2]
+    if last <= first:
+        raise ValueError(f"frames {opts.frames!r} select none of the {data.shape[0]} recorded frames")
+    sel = frames[first:last]
     origin = None
     if meas_time is not None and not meas_time.frame_numbers and meas_time.timestamps:
         origin = float(meas_time.timestamps[0])
-    n_out = int(frames[-1] - frames[0] + 1)
-    slopes = _slopes(wfs, scale, ref, frames - frames[0], n_out)
+    n_out = int(sel[-1] - sel[0] + 1)
+    slopes = _slopes(p, wfs, scale, ref, first, sel - sel[0], n_out)
     assumed: list[str] = []
     config = rec["config"] if rec is not None else _system_config(system, wfs, loop, mask, assumed)
     kw: dict[str, Any] = {"loop": "open"}
@@ -550,7 +574,7 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
     if loop is not None and loop.commands is not None and (closed or delay is not None):
         if delay is None or not (math.isfinite(float(delay)) and float(delay) >= 0):
             raise ValueError(f"loop {loop.uid!r} declares no delay (frames); give delay_frames")
-        cmds, known = _commands_in_force(loop, frames, float(delay), cmd_scale, dt, origin)
+        cmds, known = _commands_in_force(loop, frames, (int(sel[0]), int(sel[-1])), float(delay), cmd_scale, dt, origin)
         slopes[~known] = np.nan
         kw.update(dm_commands=cmds, delay_frames=float(delay), loop="closed" if closed else "open")
     if rec is not None and rec.get("loop") in ("open", "closed") and (rec["loop"] == "open" or "dm_commands" in kw):
@@ -562,7 +586,7 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
         im_unit = None
     if rec is not None and rec.get("truth") is not None:
         kw["truth"] = rec["truth"]
-        kw["truth_dm"] = _truth_dm(p, n_out)
+        kw["truth_dm"] = _truth_dm(p, slice(int(sel[0] - frames[0]), int(sel[-1] - frames[0]) + 1), n_out)
     meta = {
         "format": "AOT", "file": str(p), "sensor": wfs.uid, "loop_uid": None if loop is None else loop.uid,
         "ao_mode": system.ao_mode, "system_name": system.name, "written_by_stgpao": rec is not None,
@@ -573,7 +597,7 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
             "command_convention": opts.command_convention, "command_factor_rad_per_m": cmd_scale,
             "interaction_matrix_unit": im_unit, "slope_order": "x block then y block, subapertures in mask-index order",
         },
-        "frames_recorded": int(data.shape[0]), "dropouts_from_gaps": int(n_out - data.shape[0]),
+        "frames_recorded": int(data.shape[0]), "frames_read": [first, last], "dropouts_from_gaps": int(n_out - sel.size),
         "assumed": assumed, "atmosphere": _atmosphere_metadata(system), "aot_warnings": caught,
     }
     if rec is not None and isinstance(rec.get("metadata"), dict):
