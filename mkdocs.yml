@@ -44,6 +44,7 @@ plugins:
 # the hook fills "Tutorials" and "API reference" and adds the telemetry pages when they exist.
 nav:
   - Home: index.md                      # (generated) from README.md
+  - Installation and troubleshooting: install.md
   - The method: method.md
   - Command line: cli.md                # (generated) from stgpao.cli.build_parser()
   - Tutorials: []

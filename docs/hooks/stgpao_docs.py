@@ -202,3 +202,28 @@ def on_page_markdown(markdown, page, config, files, **kwargs):
         return f"{m.group(1)}{rel}{'#' + anchor if anchor else ''}{m.group(3)}"
 
     return _LINK.sub(fix, markdown)
+
+
+# ------------------------------------------------------------ docstring roles
+#: Sphinx cross-reference roles as mkdocstrings leaves them in the HTML: ``:class:<code>~stgpao.x.Y</code>``.
+_ROLE = re.compile(r":(?:class|func|meth|mod|data|attr|obj|exc|const):<code>(~?)([^<]+)</code>")
+
+
+def on_page_content(html, page, config, files, **kwargs):
+    """Turn the docstrings' Sphinx roles into links to the API pages (or plain code where there is none)."""
+    here = page.url if page.url.endswith("/") else posixpath.dirname(page.url)  # the folder links start from
+    pages = {mod: files.get_file_from_path(f"api/{mod}.md") for mod, _ in API_MODULES}
+
+    def link(m: re.Match) -> str:
+        short, target = m.group(1) == "~", m.group(2).strip().rstrip("()")
+        label = target.rsplit(".", 1)[-1] if short else target
+        parts = target.split(".")
+        for k in range(len(parts), 0, -1):
+            f = pages.get(".".join(parts[:k]))
+            if f is not None:
+                url = posixpath.relpath(f.url or ".", here or ".") + ("/" if f.url.endswith("/") else "")
+                anchor = "" if k == len(parts) else f"#{target}"
+                return f'<a href="{url}{anchor}"><code>{label}</code></a>'
+        return f"<code>{label}</code>"
+
+    return _ROLE.sub(link, html)

@@ -202,8 +202,10 @@ def von_karman_psd(f: ArrayLike, r0: float, L0: float) -> NDArray[np.float64]:
     ----------
     f : array_like
         Spatial frequency modulus in cycles per metre.
-    r0, L0 : float
-        Fried parameter and outer scale in metres.
+    r0 : float
+        Fried parameter in metres.
+    L0 : float
+        Outer scale in metres.
 
     Returns
     -------

@@ -295,8 +295,10 @@ class SpatialKernel(Kernel):
 
     Parameters
     ----------
-    r0, L0 : float
-        Fried parameter and outer scale in metres.
+    r0 : float
+        Fried parameter in metres.
+    L0 : float
+        Outer scale in metres.
     weight : float
         Scale (Cn² fraction), > 0.
     """
@@ -444,8 +446,10 @@ class WindAveragedKernel(Kernel):
 
     Parameters
     ----------
-    r0, L0 : float
-        Fried parameter and outer scale (m).
+    r0 : float
+        Fried parameter (m).
+    L0 : float
+        Outer scale (m).
     speed : float
         ``|v_avg|`` in m/s (>= 0).
     weight : float

@@ -60,12 +60,20 @@ class AOSystem:
     noise_S : discretization, optional
         Discretization whose slope variance defines σ² (default ``S``); the
         Monte Carlo study sets it to the truth's S = 8 for every model.
-    coupling, dm_cutoff : float
-        DM influence coupling at one pitch and truncation radius (pitches).
-    exposure_time, exposure_substeps :
-        Slope averaging over the exposure (see :mod:`stgpao.wfs`).
-    n_angles, speed_spread, n_speeds :
-        WAFF-GP quadrature and speed spread (m/s).
+    coupling : float
+        DM influence-function coupling: the influence at one pitch from an actuator.
+    dm_cutoff : float
+        Truncation radius of the DM influence functions, in pitches.
+    exposure_time : float
+        Slope averaging time over the exposure, seconds (0: instantaneous; see :mod:`stgpao.wfs`).
+    exposure_substeps : int
+        Sub-steps of the exposure average.
+    n_angles : int
+        WAFF-GP quadrature: wind directions averaged over the circle.
+    speed_spread : float
+        WAFF-GP half-width of the uniform wind-speed interval, m/s (0: one speed).
+    n_speeds : int
+        WAFF-GP Gauss–Legendre nodes over the speed interval.
     waff_speed : "moment_53", "optimal", "vector_mean", "mean_speed" or float
         WAFF-GP speed ``|v_avg|`` in m/s (of the ``"waff"`` prior and of the
         WAFF part of ``"mix"``): the 5/3-moment speed
@@ -77,11 +85,13 @@ class AOSystem:
         builds), the magnitude of the Cn²-weighted mean wind velocity (the
         paper's; too slow with crossing winds), the Cn²-weighted mean speed,
         or a number in m/s (see :func:`stgpao.kernels.waff_speed`).
-    waff_lags, waff_delay : int or sequence of int, float
-        Past frames and delay (frames) the ``"optimal"`` speed is chosen for;
-        :func:`stgpao.config.build_system` sets them to the configured
-        ``[model]`` design.  Predictors with another design use the same
-        speed.
+    waff_lags : int or sequence of int
+        Past frames the ``"optimal"`` speed is chosen for (an int ``p``: the
+        ``p`` latest); :func:`stgpao.config.build_system` sets them to the
+        configured ``[model]`` design.  Predictors with another design use
+        the same speed.
+    waff_delay : float
+        Delay (frames) the ``"optimal"`` speed is chosen for, set like ``waff_lags``.
     ff_layers : sequence of int
         Layers modelled as frozen flow in the ``"mix"`` prior (the rest is WAFF).
     wfs_model : "stencil" or "lit"
