@@ -391,3 +391,49 @@ def test_physical_sensor_follows_the_map_order():
     sa, sb = a.slopes(a.sh_image(phase)), b.slopes(b.sh_image(phase))
     M = sq.n_valid
     np.testing.assert_allclose(sb[np.concatenate([q, M + q])], sa, rtol=1e-9, atol=1e-9 * np.abs(sa).max())
+
+
+@pytest.mark.slow
+def test_simulated_telemetry_follows_the_map_order():
+    """The same screens seen through a renumbered map: the slopes permute, the DM commands do not change."""
+    from stgpao.telemetry.simulate import simulate_telemetry
+
+    base = _square().subaperture_map
+    q = np.random.default_rng(0).permutation(int((base >= 0).sum()))
+    m = base.copy()
+    m[base >= 0] = q[base[base >= 0]]
+    snr = 1e6  # the noise draws follow the slope order: keep them far below the tolerance
+    c0 = validate_config({"telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"S": 4, "snr": snr}})
+    c1 = validate_config({"telescope": {"diameter": 1.6}, "wfs": {"S": 4, "snr": snr, "subapertures": m.tolist()}})
+    t0 = simulate_telemetry(c0, 30, seed=3, progress=False, loop="closed")
+    t1 = simulate_telemetry(c1, 30, seed=3, progress=False, loop="closed")
+    M = q.size
+    s0 = t0.slopes
+    np.testing.assert_allclose(t1.slopes[:, np.concatenate([q, M + q])], s0, atol=1e-4 * np.abs(s0).max())
+    np.testing.assert_allclose(t1.dm_commands, t0.dm_commands, atol=1e-4 * np.abs(t0.dm_commands).max())
+    assert t1.config["wfs"]["subapertures"] == m.tolist()
+
+
+def test_telemetry_files_carry_the_map_and_the_actuators(tmp_path):
+    from stgpao.telemetry import Telemetry, read_telemetry_hdf5, system_from_telemetry, write_telemetry_hdf5
+
+    sq = _square()
+    m = sq.subaperture_map.T.copy()  # the same pupil, numbered down the columns
+    m[m >= 0] = np.arange(int((m >= 0).sum()))
+    m = m.T
+    np.save(tmp_path / "map.npy", m)
+    xy = DeformableMirror(sq).actuator_xy[::-1].copy()
+    np.save(tmp_path / "act.npy", xy)
+    cfg = validate_config({"telescope": {"diameter": 1.6}, "wfs": {"subapertures": str(tmp_path / "map.npy")},
+                           "dm": {"actuators": str(tmp_path / "act.npy")}})
+    slopes = np.random.default_rng(0).standard_normal((5, 2 * sq.n_valid))
+    tel = Telemetry(slopes=slopes, dt=0.002, config={k: cfg[k] for k in ("telescope", "wfs", "dm")})
+    assert tel.config["wfs"]["subapertures"] == m.tolist()  # the file carries the geometry, not the path
+    write_telemetry_hdf5(tmp_path / "t.h5", tel)
+    (tmp_path / "map.npy").unlink()
+    (tmp_path / "act.npy").unlink()
+    back = read_telemetry_hdf5(tmp_path / "t.h5")
+    s = system_from_telemetry(back)
+    assert np.array_equal(s.telescope.subaperture_map, m)
+    np.testing.assert_array_equal(s.dm.actuator_xy, xy)
+    np.testing.assert_array_equal(back.slopes, slopes)

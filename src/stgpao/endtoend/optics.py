@@ -138,6 +138,8 @@ class PhysicalAO:
 
         # Deformable mirror at stgpao's used actuators.
         dm = system.dm
+        if abs(dm.pitch - self.d) > 1e-9 * self.d:
+            raise ValueError(f"the physical model's DM has the lenslet pitch {self.d:g} m; this DM's pitch is {dm.pitch:g} m")
         ifs = hp.make_gaussian_influence_functions(
             self.grid, self.N + 1, self.d, crosstalk=dm.coupling, cutoff=dm.cutoff
         )
