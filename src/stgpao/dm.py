@@ -95,7 +95,7 @@ class DeformableMirror:
         )
         self.pitch = telescope.pitch if pitch is None else check_positive("pitch (DM actuator pitch, m)", pitch)
         self._given_pitch = pitch is not None
-        self._xy = None if actuator_xy is None else check_actuator_xy(actuator_xy)
+        self._xy = None if actuator_xy is None else check_actuator_xy(actuator_xy).copy()  # never the caller's array
         if self._xy is not None:
             self._xy.flags.writeable = False
 
