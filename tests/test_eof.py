@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from stgpao.controllers.eof import RecursiveEOF, regression_data, ridge_cv, train_eof, _blocks
+from stgpao.controllers.eof import RecursiveEOF, cv_blocks, regression_data, ridge_cv, train_eof
 from stgpao.controllers.integrator import gain_limit, modal_gain_cost, optimal_modal_gains, tune_integrator
 from stgpao.controllers.modes import ModalBasis, kl_basis, surface_metric
 
@@ -60,7 +60,7 @@ def test_cross_validation_is_deterministic_and_equals_direct_refits():
     scale = np.trace(X.T @ X) / X.shape[1]
     for i in (0, 7, 14):  # the one-eigendecomposition sums against refitting each fold
         rho, err = a["rho_grid"][i], 0.0
-        for blk in _blocks(400, 4):
+        for blk in cv_blocks(400, 4):
             keep = np.ones(400, bool)
             keep[blk] = False
             G = X[keep].T @ X[keep] + rho * scale * np.eye(12)

@@ -298,11 +298,11 @@ def test_ok_cli_demo_quick_says_what_it_runs(tmp_path, capsys):
     assert rc == 0
     rc, out, _ = _cli(["run", _tiny(tmp_path), "--out", tmp_path / "o", "--no-progress"], capsys)
     assert rc == 0
-    from stgpao.cli import _system_words
+    from stgpao.cli import system_words
 
-    assert "reduced" in _system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
-    assert "8x8" in _system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
-    assert "paper" in _system_words(validate_config({}))
+    assert "reduced" in system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
+    assert "8x8" in system_words(validate_config({"telescope": {"n_lenslets": 8, "diameter": 1.6}}))
+    assert "paper" in system_words(validate_config({}))
 
 
 # ------------------------------------------------------------------ output folders

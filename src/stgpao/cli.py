@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["main", "QUICK_OVERRIDES"]
+__all__ = ["main", "build_parser", "system_words", "QUICK_OVERRIDES"]
 
 #: What ``--quick`` changes in a configuration: a small telescope for tests and smoke runs.
 QUICK_OVERRIDES = {"telescope": {"n_lenslets": 8, "diameter": 1.6}, "model": {"n_angles": 16}}
@@ -53,7 +53,7 @@ def _dry_run(cfg: dict, what: str) -> int:
     return 0
 
 
-def _system_words(cfg: dict) -> str:
+def system_words(cfg: dict) -> str:
     """What the demo runs: the paper's system, or the reduced ``--quick`` one, with its size."""
     from .config import default_config
 
@@ -73,7 +73,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
         command=" ".join(["stgpao", *args.argv]),
     )
-    print(f"stgpao demo: {_system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
+    print(f"stgpao demo: {system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
     print(_headline(summary))
     return 0
 

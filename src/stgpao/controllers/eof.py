@@ -51,7 +51,7 @@ from numpy.typing import NDArray
 from ..checks import check_int, check_positive
 from .modes import ModalBasis
 
-__all__ = ["EOFPredictor", "RecursiveEOF", "modal_series", "regression_data", "ridge_cv", "train_eof", "DEFAULT_RHO_GRID", "REGRESSORS"]
+__all__ = ["EOFPredictor", "RecursiveEOF", "modal_series", "regression_data", "ridge_cv", "cv_blocks", "train_eof", "DEFAULT_RHO_GRID", "REGRESSORS"]
 
 #: Relative Tikhonov strengths ``ρ`` tried by the cross-validation (``α = ρ tr(XᵀX)/q``).
 DEFAULT_RHO_GRID: tuple[float, ...] = tuple(float(x) for x in np.logspace(-6, 3, 19))
@@ -142,7 +142,8 @@ class _Design:
         return F
 
 
-def _blocks(n: int, folds: int) -> list[slice]:
+def cv_blocks(n: int, folds: int) -> list[slice]:
+    """The ``folds`` contiguous blocks of ``range(n)`` (as equal as rounding allows) the cross-validation holds out in turn."""
     edges = np.linspace(0, n, folds + 1).round().astype(int)
     return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
@@ -172,7 +173,7 @@ def ridge_cv(X: NDArray[np.float64], Y: NDArray[np.float64], rho_grid: tuple[flo
     C = X.T @ Y
     scale = float(np.trace(G)) / q
     err = np.zeros(rho.size)
-    for blk in _blocks(N, folds):
+    for blk in cv_blocks(N, folds):
         Xj, Yj = X[blk], Y[blk]
         s, U = np.linalg.eigh(G - Xj.T @ Xj)
         Bm = U.T @ (C - Xj.T @ Yj)  # (q, n)
