@@ -47,6 +47,7 @@ import _common as C  # noqa: E402
 PROFILES: dict[str, dict[str, Any]] = {
     "paper100": {"layers": None, "snr": 100.0, "seed": 1},
     "paper10": {"layers": None, "snr": 10.0, "seed": 2},
+    "paper30": {"layers": None, "snr": 30.0, "seed": 3},
     "A": {"layers": [(0.6, 1.5, 45.0), (0.4, 28.0, 250.0)], "snr": 100.0, "seed": 11},
     "B": {"layers": [(0.5, 10.0, 0.0), (0.3, 1.2, 200.0), (0.2, 30.0, 120.0)], "snr": 10.0, "seed": 12},
     "C": {"layers": [(0.4, 6.0, 300.0), (0.25, 15.0, 60.0), (0.2, 1.8, 150.0), (0.15, 26.0, 210.0)], "snr": 100.0, "seed": 13},
@@ -96,6 +97,8 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
         rows.append({"truth": {"cn2_fraction": float(tw[i]), "speed_ms": l["speed"], "direction_deg": l["direction"] % 360.0},
                      "group": nearest[i], "fit": g.to_dict()})
     groups = []
+    estimates: list[dict[str, Any]] = []  # every checked estimate: error, reported 1-σ, the method's inflation
+    infl = float(getattr(fit, "uncertainty_inflation", 1.0))
     coverage: list[bool] = []
     resolved_cov: list[bool] = []  # the same, less the groups that merged several true layers
     for j, g in enumerate(fit.layers):
@@ -114,6 +117,10 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
             rec["covered_2sigma"] = cov
             rec["merged"] = len(mine) > 1
             if w >= MIN_SHARE:
+                sig = {"cn2_fraction": g.cn2_fraction_sigma, "speed_ms": g.speed_sigma_ms, "direction_deg": g.direction_sigma_deg}
+                err = {"cn2_fraction": d_w, "speed_ms": d_s, "direction_deg": d_a}
+                estimates += [{"what": k, "error": float(err[k]), "sigma": float(sig[k]), "inflation": infl,
+                               "merged": len(mine) > 1} for k in err]
                 coverage += list(cov.values())
                 if len(mine) == 1:
                     resolved_cov += list(cov.values())
@@ -124,21 +131,33 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
     nv_cov = abs(fit.noise_variance - nv_t) <= 2 * fit.noise_sigma_rad2_per_m2 if resolved else bool(nv_t <= 2 * fit.noise_variance)
     coverage += [bool(r0_cov), bool(nv_cov)]
     resolved_cov += [bool(r0_cov), bool(nv_cov)]
+    estimates.append({"what": "r0_m", "error": fit.r0_m - r0_t, "sigma": fit.r0_sigma_m, "inflation": infl, "merged": False})
+    L0_t = float(truth["atmosphere"].get("L0", 20.0))
+    if not fit.L0_fixed:  # a fitted L0 is an estimate too
+        L0_cov = abs(fit.L0_m - L0_t) <= 2 * fit.L0_sigma_m
+        coverage.append(bool(L0_cov))
+        resolved_cov.append(bool(L0_cov))
+        estimates.append({"what": "L0_m", "error": fit.L0_m - L0_t, "sigma": fit.L0_sigma_m, "inflation": infl,
+                          "merged": False})
     return {
         "layers": rows, "groups": groups,
         "r0": {"truth_m": r0_t, "fit_m": fit.r0_m, "sigma_m": fit.r0_sigma_m, "rel_error": fit.r0_m / r0_t - 1,
                "within_5pct": bool(abs(fit.r0_m / r0_t - 1) <= REL_TOL), "covered_2sigma": bool(r0_cov)},
         "noise": {"truth": nv_t, "fit": fit.noise_variance, "sigma": fit.noise_sigma_rad2_per_m2, "note": fit.noise_note,
                   "rel_error": fit.noise_variance / nv_t - 1, "within_5pct": bool(abs(fit.noise_variance / nv_t - 1) <= REL_TOL),
-                  "covered_2sigma": bool(nv_cov)},
+                  "covered_2sigma": bool(nv_cov), "estimate": fit.noise_estimate_rad2_per_m2,
+                  "decorrelation": fit.noise_decorrelation_rad2_per_m2, "sigma_terms": dict(fit.noise_sigma_terms),
+                  "inflation": infl, "z": (fit.noise_variance - nv_t) / fit.noise_sigma_rad2_per_m2},
+        "L0": {"truth_m": L0_t, "fit_m": fit.L0_m, "sigma_m": fit.L0_sigma_m, "fixed": bool(fit.L0_fixed), "note": fit.L0_note},
+        "estimates": estimates,
         "coverage": {"covered": int(sum(coverage)), "estimates": len(coverage)},
         "coverage_resolved": {"covered": int(sum(resolved_cov)), "estimates": len(resolved_cov)},
     }
 
 
 def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames: int = 1000, wfs_model: str | None = None,
-                telescope: dict | None = None, fit_kw: dict | None = None) -> dict[str, Any]:
-    """Simulate, fit and evaluate one profile (see the module notes)."""
+                telescope: dict | None = None, fit_kw: dict | None = None, evaluate: bool = True) -> dict[str, Any]:
+    """Simulate, fit and evaluate one profile (see the module notes); ``evaluate=False`` skips the predictors."""
     from stgpao.config import build_system, model_settings
     from stgpao.estimation import fit_telemetry
     from stgpao.experiments.evaluate import evaluate_predictors
@@ -152,8 +171,14 @@ def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames:
                              gain=p.get("gain", 0.5), delay=p.get("delay", 2), progress=False)
     sim_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fit = fit_telemetry(tel, layers="auto", fix={"L0": 20.0}, frames=slice(0, fit_frames), progress=False, **(fit_kw or {}))
+    fit = fit_telemetry(tel, layers="auto", frames=slice(0, fit_frames), progress=False, **{"fix": None, **(fit_kw or {})})
     fit_s = time.perf_counter() - t0
+    common = {"profile": name, "seed": seed, "frames": frames, "fit_frames": [0, fit_frames],
+              "wfs_model": cfg["wfs"]["model"], "noise_model": cfg["wfs"]["noise"], "engine": p.get("engine", "stgpao"),
+              "loop": p.get("loop", "open"), "snr": p["snr"], "K": len(fit.layers), "criterion": fit.criterion,
+              "simulate_s": sim_s, "fit_s": fit_s, "compare": compare(fit, tel.truth), "fit": fit.to_json_dict()}
+    if not evaluate:
+        return common
     ms = model_settings(cfg)
     slopes = pseudo_open_loop_slopes(tel, system_from_telemetry(tel))
     t0 = time.perf_counter()
@@ -201,6 +226,77 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: Coverage the calibration asks of its own records: above the 90 % required, so that a verification set of
+#: about 150 estimates (binomial 1-σ 2.4 %) meets 90 % when the calibration is right.
+CALIBRATION_TARGET = 0.92
+#: Grids of the jackknife inflation and of the noise model floor the calibration searches.
+INFLATION_GRID = np.round(np.arange(1.0, 6.0001, 0.05), 2)
+FLOOR_GRID = np.round(np.arange(0.0, 0.2001, 0.0025), 4)
+
+
+def noise_label(nz: dict[str, Any], inflation: float, floor: float) -> dict[str, Any]:
+    """The noise's 1-σ, label and coverage with the replicas' spread times ``inflation`` and the model floor
+    ``floor`` × the fitted turbulence's one-frame decorrelation (the fit's rule: estimated above 2 σ)."""
+    t = nz["sigma_terms"]
+    rep_raw = t["replicas"] / nz["inflation"]
+    sig = math.sqrt((inflation * rep_raw) ** 2 + t["shape"] ** 2 + (floor * nz["decorrelation"]) ** 2)
+    est = nz["estimate"]
+    estimated = bool(est > 2 * sig)
+    value = est if estimated else max(est, sig)
+    covered = abs(value - nz["truth"]) <= 2 * sig if estimated else bool(nz["truth"] <= 2 * value)
+    return {"sigma": sig, "estimated": estimated, "value": value, "covered": bool(covered),
+            "z": (value - nz["truth"]) / sig, "rel_error": value / nz["truth"] - 1}
+
+
+def coverage_with(records: list[dict[str, Any]], inflation: float, floor: float) -> dict[str, Any]:
+    """2-σ coverage of the layers (groups of ≥ 10 % not merged), r0, L0 and the noise, with the jackknife σ
+    times ``inflation`` (bootstrap σ as reported) and the noise model floor ``floor``."""
+    cov, n, bad = 0, 0, []
+    for r in records:
+        jk = r["fit"]["uncertainty"] == "jackknife"
+        for e in r["compare"]["estimates"]:
+            if e["merged"] or not math.isfinite(e["sigma"]):
+                continue
+            sig = e["sigma"] / e["inflation"] * (inflation if jk else 1.0)
+            cov += abs(e["error"]) <= 2 * sig
+            n += 1
+        lab = noise_label(r["compare"]["noise"], inflation if jk else 1.0, floor)
+        cov += lab["covered"]
+        n += 1
+        if lab["estimated"] and abs(lab["z"]) > 3:
+            bad.append(f"{r['profile']}/seed{r['seed']}")
+    return {"covered": int(cov), "estimates": int(n), "fraction": cov / max(n, 1), "noise_estimated_off_by_3_sigma": bad}
+
+
+def calibrate(records: list[dict[str, Any]]) -> dict[str, float]:
+    """The jackknife inflation and the noise model floor from calibration records.
+
+    The inflation: the smallest on :data:`INFLATION_GRID` whose 2-σ intervals cover
+    :data:`CALIBRATION_TARGET` of the layer, r0 and L0 estimates (merged groups left out); then the floor:
+    the smallest on :data:`FLOOR_GRID` with which every noise is covered (an estimated one within 2 σ, an
+    unresolved one's upper level at least half the truth) and none labelled estimated is off by 3 σ.
+    """
+    infl = float(INFLATION_GRID[-1])
+    for c in INFLATION_GRID:
+        cov = n = 0
+        for r in records:
+            for e in r["compare"]["estimates"]:
+                if e["merged"] or not math.isfinite(e["sigma"]):
+                    continue
+                cov += abs(e["error"]) <= 2 * c * e["sigma"] / e["inflation"]
+                n += 1
+        if n and cov / n >= CALIBRATION_TARGET:
+            infl = float(c)
+            break
+    floor = float(FLOOR_GRID[-1])
+    for f in FLOOR_GRID:
+        labs = [noise_label(r["compare"]["noise"], infl, float(f)) for r in records]
+        if all(l["covered"] and not (l["estimated"] and abs(l["z"]) > 3) for l in labs):
+            floor = float(f)
+            break
+    return {"jackknife_inflation": infl, "noise_model_floor": floor}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", required=True, help="results file (JSON)")
@@ -214,8 +310,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="the fit's 1-sigma: parametric bootstrap (default here) or block jackknife")
     ap.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ap.add_argument("--tiny", action="store_true", help="smoke test: 8×8 system, 400 frames, profile A")
+    ap.add_argument("--no-evaluate", action="store_true", help="fit only: no predictors on the held-out frames")
+    ap.add_argument("--fix-L0", type=float, default=None, help="hold L0 at this value (m); default: the fit decides")
+    ap.add_argument("--calibration-seeds", nargs="*", type=int, default=[],
+                    help="seed offsets whose records calibrate the jackknife inflation and the noise model floor; "
+                         "the other records verify them")
     args = ap.parse_args(argv)
-    fit_kw = {"uncertainty": args.uncertainty, "replicas": args.replicas}
+    fit_kw: dict[str, Any] = {"uncertainty": args.uncertainty, "replicas": args.replicas}
+    if args.fix_L0 is not None:
+        fit_kw["fix"] = {"L0": args.fix_L0}
     telescope = None
     if args.tiny:
         args.profiles, args.frames, args.fit_frames, telescope = ["A"], 400, 200, {"diameter": 1.6, "n_lenslets": 8}
@@ -226,30 +329,48 @@ def main(argv: list[str] | None = None) -> int:
     cov_tot, res_tot = [0, 0], [0, 0]
     for off in args.seeds:
         for name in args.profiles:
-            r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw)
+            r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw,
+                            evaluate=not args.no_evaluate)
+            r["seed_offset"] = off
             results[f"{name}/seed{r['seed']}"] = r
-            c, e = r["compare"], r["evaluate"]["ratio_fit_over_truth"]
+            c, e = r["compare"], r.get("evaluate", {}).get("ratio_fit_over_truth", {})
             big = [g for g in c["groups"] if g.get("within_tolerance") is not None]
             cov_tot[0] += c["coverage"]["covered"]
             cov_tot[1] += c["coverage"]["estimates"]
             res_tot[0] += c["coverage_resolved"]["covered"]
             res_tot[1] += c["coverage_resolved"]["estimates"]
             rows.append([name, r["seed"], r["K"], r["fit_s"], e.get("ff"), e.get("waff"), e.get("sgp"),
-                         r["evaluate"]["ff_beats_others"], 100 * c["r0"]["rel_error"], 100 * c["noise"]["rel_error"],
-                         c["noise"]["note"] == "estimated", f"{sum(bool(g['within_tolerance']) for g in big)}/{len(big)}",
+                         r.get("evaluate", {}).get("ff_beats_others"), 100 * c["r0"]["rel_error"],
+                         "held" if c["L0"]["fixed"] else f"{c['L0']['fit_m']:.3g}", 100 * c["noise"]["rel_error"],
+                         c["noise"]["note"] == "estimated", f"{c['noise']['z']:+.1f}",
+                         f"{sum(bool(g['within_tolerance']) for g in big)}/{len(big)}",
                          f"{c['coverage']['covered']}/{c['coverage']['estimates']}"])
-            md.append(markdown(r))
+            if "evaluate" in r:
+                md.append(markdown(r))
             results["coverage_2sigma"] = {"covered": cov_tot[0], "estimates": cov_tot[1],
                                           "fraction": cov_tot[0] / max(cov_tot[1], 1)}
             results["coverage_2sigma_resolved"] = {"covered": res_tot[0], "estimates": res_tot[1],
                                                    "fraction": res_tot[0] / max(res_tot[1], 1)}
             C.write_results(args.json, results, vars(args))
-            print(f"  {name} seed {r['seed']}: K={r['K']} fit {r['fit_s']:.1f} s, FF ratio {e.get('ff'):.3f}", flush=True)
-    C.print_table(["profile", "seed", "K", "fit s", "FF fit/truth", "WAFF", "S-GP", "FF best", "r0 %", "noise %", "noise resolved",
-                   "groups ok (>=10%)", "2σ covers"], rows,
+            print(f"  {name} seed {r['seed']}: K={r['K']} fit {r['fit_s']:.1f} s, FF ratio {e.get('ff', math.nan):.3f}",
+                  flush=True)
+    C.print_table(["profile", "seed", "K", "fit s", "FF fit/truth", "WAFF", "S-GP", "FF best", "r0 %", "L0", "noise %",
+                   "noise resolved", "noise z", "groups ok (>=10%)", "2σ covers"], rows,
                   title=f"telemetry fit acceptance (fit {args.fit_frames} frames, held out to {args.frames}), this machine")
     print(f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}; "
           f"less merged groups: {res_tot[0]}/{res_tot[1]} = {res_tot[0] / max(res_tot[1], 1):.2f}")
+    if args.calibration_seeds:
+        recs = [v for v in results.values() if isinstance(v, dict) and "compare" in v]
+        cal = [v for v in recs if v["seed_offset"] in args.calibration_seeds]
+        ver = [v for v in recs if v["seed_offset"] not in args.calibration_seeds]
+        factors = calibrate(cal)
+        results["calibration"] = {"seed_offsets": args.calibration_seeds, **factors,
+                                  "calibration_records": len(cal), "verification_records": len(ver),
+                                  "on_calibration": coverage_with(cal, factors["jackknife_inflation"], factors["noise_model_floor"]),
+                                  "on_verification": coverage_with(ver, factors["jackknife_inflation"], factors["noise_model_floor"])}
+        C.write_results(args.json, results, vars(args))
+        print(f"calibrated on {len(cal)} records: {factors}; verification on {len(ver)} records: "
+              f"{results['calibration']['on_verification']}")
     C.write_text(args.md, "\n\n".join(md))
     return 0
 

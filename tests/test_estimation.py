@@ -123,7 +123,7 @@ def test_layer_tables_scale_as_r0_power_and_move_with_the_wind():
 def test_noise_fit_per_layer_is_exact_on_model_tables_with_another_cn2_split():
     """Tables made of σ² (zero lag and displacement, xx and yy) plus two layers at a Cn² split the fitted
     amplitudes do not share: the per-layer, per-axis fit returns σ² exactly; one shared turbulence shape does not."""
-    from stgpao.estimation.fit import _noise
+    from stgpao.estimation.noise import noise_from_tables
 
     wfs = ShackHartmann(Telescope(3.2, 0.0, 16), 4, **({"model": "stencil"} if LIT else {}))
     lags = np.array([0, 1, 2, 3])
@@ -134,16 +134,16 @@ def test_noise_fit_per_layer_is_exact_on_model_tables_with_another_cn2_split():
     measured[0, 0, 3, 3] += sigma2
     measured[0, 3, 3, 3] += sigma2
     fitted = [0.5 * slow, 0.5 * fast]  # a wrong split: the per-layer fit frees each amplitude
-    assert _noise(measured, fitted, lags) == pytest.approx(sigma2, rel=1e-9)
-    assert abs(_noise(measured, fitted, lags, per_layer=False) / sigma2 - 1) > 0.05
+    assert noise_from_tables(measured, fitted, lags) == pytest.approx(sigma2, rel=1e-9)
+    assert abs(noise_from_tables(measured, fitted, lags, per_layer=False) / sigma2 - 1) > 0.05
 
 
 def test_slow_layer_refit_moves_only_the_slow_layer_to_the_velocity_of_the_tables():
     """Exact model tables of a 1.5 m/s and a 20 m/s layer (16x16, 3.2 m, 500 Hz: a fifth of a pitch over the
     predictor's 6 frames is 3.3 m/s).  Started 0.3 m/s and 10° off, the slow layer goes to the tables'
     velocity; a fast layer started off stays where it was, and so does every amplitude."""
-    from stgpao.estimation.fit import _Problem, _refine_slow, _slow_layers
-    from stgpao.estimation.model import _Solution
+    from stgpao.estimation.model import Solution
+    from stgpao.estimation.problem import TableProblem, refine_slow, slow_layers
 
     wfs = ShackHartmann(Telescope(3.2, 0.0, 16), 4, **({"model": "stencil"} if LIT else {}))
     dt, pitch = 2e-3, wfs.telescope.pitch
@@ -153,14 +153,14 @@ def test_slow_layer_refit_moves_only_the_slow_layer_to_the_velocity_of_the_table
                        [20.0 * math.cos(math.radians(60)), 20.0 * math.sin(math.radians(60))]])
     measured = 0.6 * lt.tables(true_v[0], 20.0) + 0.4 * lt.tables(true_v[1], 20.0)
     counts = np.ones(measured.shape[:1] + measured.shape[2:])
-    prob = _Problem(lt, measured, counts, 0.5)
+    prob = TableProblem(lt, measured, counts, 0.5)
     start = np.array([[1.8 * math.cos(math.radians(210)), 1.8 * math.sin(math.radians(210))],
                       [20.3 * math.cos(math.radians(70)), 20.3 * math.sin(math.radians(70))]])
-    assert list(_slow_layers(start, pitch, dt)) == [True, False]
+    assert list(slow_layers(start, pitch, dt)) == [True, False]
     a = np.array([0.55, 0.45])
-    out = _refine_slow(prob, _Solution(np.stack([start[0], true_v[1]]), a, 20.0, 0.0), pitch, dt)
+    out = refine_slow(prob, Solution(np.stack([start[0], true_v[1]]), a, 20.0, 0.0), pitch, dt)
     assert np.allclose(out.vel[0], true_v[0], atol=1e-3) and np.array_equal(out.a, a)
-    off = _refine_slow(prob, _Solution(start, a, 20.0, 0.0), pitch, dt)
+    off = refine_slow(prob, Solution(start, a, 20.0, 0.0), pitch, dt)
     assert np.array_equal(off.vel[1], start[1]) and np.array_equal(off.a, a)
     assert np.linalg.norm(off.vel[0] - true_v[0]) < 0.5 * np.linalg.norm(start[0] - true_v[0])
 

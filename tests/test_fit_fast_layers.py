@@ -9,9 +9,10 @@ import pytest
 
 from stgpao.config import validate_config
 from stgpao.estimation import LayerTables, empirical_tables
-from stgpao.estimation.criterion import MIN_AUTO_SHARE, _DMScore, _fast_layer_search
-from stgpao.estimation.fit import _Calibration, _cropper, _Problem, default_lags
-from stgpao.estimation.model import _Solution
+from stgpao.estimation.criterion import MIN_AUTO_SHARE, DMScore, fast_layer_search
+from stgpao.estimation.fit import default_lags
+from stgpao.estimation.model import Solution
+from stgpao.estimation.problem import Calibration, TableProblem, cropper
 from stgpao.telemetry import simulate_telemetry, system_from_telemetry
 
 
@@ -37,16 +38,16 @@ def _search_from(layers, start, seed, shares=None):
     weights = np.asarray(getattr(wfs, "noise_weights", np.ones(wfs.n_slopes)), dtype=float)
     noise_scale = 1.0 / float(np.mean(np.concatenate([weights[: wfs.n_lenslets][use], weights[wfs.n_lenslets:][use]])))
     model = LayerTables(wfs, half.lags, tel.dt, max_displacement=15)
-    crop = _cropper(wfs.telescope.n_lenslets, model.D)
+    crop = cropper(wfs.telescope.n_lenslets, model.D)
     meas, counts = crop(half.tables()), crop(half.counts())
-    train = _Problem(model, meas, counts, 0.25 * float(counts.max()))
+    train = TableProblem(model, meas, counts, 0.25 * float(counts.max()))
     vel = np.array([_velocity(s, d) for s, d in start])
     a, r, _ = train.solve(vel, 20.0)
     if shares is not None:
         a = a.sum() * np.asarray(shares, dtype=float)
     selection: list = []
-    out = _fast_layer_search(_Calibration(model, meas, counts, half.lags, noise_scale), _Solution(vel, a, 20.0, 0.0),
-                             _DMScore(system, tel.slopes), 500, 1000, selection)
+    out = fast_layer_search(Calibration(model, meas, counts, half.lags, noise_scale), Solution(vel, a, 20.0, 0.0),
+                             DMScore(system, tel.slopes), 500, 1000, selection)
     return out, selection
 
 

@@ -7,7 +7,10 @@ import pytest
 
 from stgpao.config import validate_config
 from stgpao.estimation import LayerTables, empirical_tables
-from stgpao.estimation.fit import _DMScore, _HighPass, _r0_scale, _Solution, _summarise
+from stgpao.estimation.criterion import DMScore
+from stgpao.estimation.model import Solution, summarise
+from stgpao.estimation.noise import r0_scale
+from stgpao.estimation.problem import HighPass
 from stgpao.telemetry import simulate_telemetry, system_from_telemetry
 
 SMALL = {"telescope": {"diameter": 1.6, "n_lenslets": 8}}
@@ -43,10 +46,10 @@ def test_r0_scale_ignores_constants_noise_and_velocities(two_layers):
     c = (turb.shape[-1] - 1) // 2
     meas[0, 0, c, c] += 5.0  # noise
     meas[0, 3, c, c] += 5.0
-    assert _r0_scale(meas, turb, counts, np.array(lags), noise=5.0) == pytest.approx(1.37, rel=1e-12)
-    assert _r0_scale(meas, turb, counts, np.array(lags)) > 1.37  # the noise left in reads as turbulence
+    assert r0_scale(meas, turb, counts, np.array(lags), noise=5.0) == pytest.approx(1.37, rel=1e-12)
+    assert r0_scale(meas, turb, counts, np.array(lags)) > 1.37  # the noise left in reads as turbulence
     other = lt.tables(_velocity(3.0, 100.0), 20.0)
-    assert _r0_scale(1.37 * other, turb, counts, np.array(lags)) == pytest.approx(1.37, rel=1e-9)
+    assert r0_scale(1.37 * other, turb, counts, np.array(lags)) == pytest.approx(1.37, rel=1e-9)
 
 
 @pytest.mark.slow
@@ -61,7 +64,7 @@ def test_r0_from_the_structure_function_on_simulated_telemetry(two_layers):
     for part in (slice(0, 400), slice(400, 800)):
         emp = empirical_tables(tel.slopes[part], wfs.telescope, lags, tel.dt)
         # amplitude r0^(-5/3) for the r0 = 1 m tables, the true noise taken out
-        kappa = _r0_scale(emp.tables(), unit, emp.counts(), emp.lags, tel.truth["noise_variance"])
+        kappa = r0_scale(emp.tables(), unit, emp.counts(), emp.lags, tel.truth["noise_variance"])
         assert kappa ** (-3 / 5) == pytest.approx(tel.truth["atmosphere"]["r0"], rel=0.05)
 
 
@@ -69,7 +72,7 @@ def test_high_pass_removes_constants_and_keeps_the_noise_out():
     rng = np.random.default_rng(0)
     t = rng.standard_normal((3, 4, 11, 11))
     ok = np.ones((3, 11, 11), dtype=bool)
-    hp = _HighPass(ok, 0, 2.0)
+    hp = HighPass(ok, 0, 2.0)
     shifted = t + np.arange(12).reshape(3, 4, 1, 1)
     assert np.allclose(hp(shifted), hp(t), atol=1e-10)
     noisy = t.copy()
@@ -77,7 +80,7 @@ def test_high_pass_removes_constants_and_keeps_the_noise_out():
     noisy[0, 3, 5, 5] += 100.0
     assert np.allclose(hp(noisy), hp(t))
     assert np.abs(hp(t)).max() > 0.1  # not the zero map
-    assert np.array_equal(_HighPass(ok, 0, None)(t), t)
+    assert np.array_equal(HighPass(ok, 0, None)(t), t)
 
 
 @pytest.mark.slow
@@ -85,11 +88,11 @@ def test_dm_score_prefers_the_true_layers(two_layers):
     """The held-out DM-space prediction error of the FF-GP of the true layers is below that of a wrong wind."""
     cfg, tel = two_layers
     system = system_from_telemetry(tel)
-    score = _DMScore(system, tel.slopes)
+    score = DMScore(system, tel.slopes)
     a = np.array([0.7, 0.3]) * 0.15 ** (-5 / 3)
-    true = _Solution(np.array([_velocity(8.0, 30.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
-    wrong = _Solution(np.array([_velocity(8.0, 120.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
-    assert _summarise(true)[0] == pytest.approx(0.15)
+    true = Solution(np.array([_velocity(8.0, 30.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
+    wrong = Solution(np.array([_velocity(8.0, 120.0), _velocity(15.0, 200.0)]), a, 20.0, 0.0)
+    assert summarise(true)[0] == pytest.approx(0.15)
     nv = tel.truth["noise_variance"]
     e_true = score.error(true, nv, 400, 800)
     e_wrong = score.error(wrong, nv, 400, 800)
@@ -110,11 +113,11 @@ def test_dm_score_is_proper_against_spurious_layers():
                            "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.5, "direction": 80.2}]}})
     tel = simulate_telemetry(cfg, 1000, seed=101, progress=False)
     system = system_from_telemetry(tel)
-    score = _DMScore(system, tel.slopes)
+    score = DMScore(system, tel.slopes)
     r0 = 0.15
-    true = _Solution(np.array([_velocity(8.5, 80.2)]), np.array([1.0]) * r0 ** (-5 / 3), 20.0, 0.0)
+    true = Solution(np.array([_velocity(8.5, 80.2)]), np.array([1.0]) * r0 ** (-5 / 3), 20.0, 0.0)
     fr = np.array([0.89, 0.055, 0.055])
-    spurious = _Solution(np.array([_velocity(8.47, 80.3), _velocity(6.22, 356.1), _velocity(45.1, 305.9)]),
+    spurious = Solution(np.array([_velocity(8.47, 80.3), _velocity(6.22, 356.1), _velocity(45.1, 305.9)]),
                          fr * r0 ** (-5 / 3), 20.0, 0.0)
     nv = tel.truth["noise_variance"]
     e_true, e_spur = score.error(true, nv, 500, 1000), score.error(spurious, nv, 500, 1000)

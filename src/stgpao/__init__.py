@@ -33,7 +33,7 @@ _EXPORTS = {
     "Predictor": "posterior",
     "AOSystem": "system", "paper_system": "system",
     "ShackHartmann": "wfs",
-    "FitResult": "estimation", "fit_telemetry": "estimation",
+    "FitResult": "estimation", "fit_telemetry": "estimation", "TurbulenceFit": "estimation",
     "Bank": "bank",
 }
 
@@ -42,7 +42,7 @@ if TYPE_CHECKING:  # for type checkers and the API reference: the same names, im
     from .bank import Bank
     from .baseline import HoldBaseline
     from .dm import DeformableMirror
-    from .estimation import FitResult, fit_telemetry
+    from .estimation import FitResult, TurbulenceFit, fit_telemetry
     from .geometry import PhaseGrid, Telescope, paper_telescope
     from .kernels import FrozenFlowKernel, Kernel, SpatialKernel, WindAveragedKernel
     from .posterior import Predictor
@@ -84,6 +84,7 @@ __all__ = [
     "paper_system",
     "fit_telemetry",
     "FitResult",
+    "TurbulenceFit",
     "Bank",
     "__version__",
 ]

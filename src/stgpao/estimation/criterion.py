@@ -1,9 +1,9 @@
 """The fit's held-out criterion and its search for weak fast layers.
 
-Both score a candidate fit (:class:`~stgpao.estimation.model._Solution`) by what it is for: the FF-GP
+Both score a candidate fit (:class:`~stgpao.estimation.model.Solution`) by what it is for: the FF-GP
 built from it predicts frames of the telemetry (their conditional mean under the fitted layers and
-noise) and its error is measured where the DM acts (:class:`_DMScore`, proper: the true atmosphere
-minimises its expected value).  :func:`_fast_layer_search` uses it to add weak fast layers, which the
+noise) and its error is measured where the DM acts (:class:`DMScore`, proper: the true atmosphere
+minimises its expected value).  :func:`fast_layer_search` uses it to add weak fast layers, which the
 table residual of a few seconds of telemetry hides under the slow layers' sampling error (see
 ``docs/telemetry-fit.md``, method steps 5 and 6).
 """
@@ -17,22 +17,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..wfs import ShackHartmann
-from .model import _Solution, _summarise, direction_deg
+from .model import Solution, direction_deg, summarise
 
-#: Held-out criterion: predict frame t + 2 from frames t, t−1 (the FF-GP in slope space).
-_HELDOUT_DELAY = 2
+__all__ = ["HELDOUT_DELAY", "HELDOUT_PAST", "DM_LAGS", "DM_DELAY", "MIN_AUTO_SHARE", "FAST_ROUNDS", "FAST_GAIN",
+           "DMScore", "prediction_errors", "heldout_error", "fast_layer_search"]
+
+#: Held-out criterion without the system: predict frame t + 2 (``HELDOUT_DELAY``) from frames t, t−1
+#: (``HELDOUT_PAST`` frames; the FF-GP in slope space).
+HELDOUT_DELAY = 2
+HELDOUT_PAST = 2
 #: Smallest noise variance of the selection predictor, relative to the slope variance (S/N 100).
 _HELDOUT_MIN_NOISE = 1e-4
-_HELDOUT_PAST = 2
 
 
-def _turbulence_covariance(wfs: ShackHartmann, sol: _Solution, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+def _turbulence_covariance(wfs: ShackHartmann, sol: Solution, times: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     """The fitted layers' slope covariance of frames at ``times`` (s), ``(2pM, 2pM)`` without noise, and the
     mean slope variance (rad²/m²)."""
     from ..covariance import CovarianceTables
     from ..kernels import FrozenFlowKernel
 
-    r0, frac, vel = _summarise(sol)
+    r0, frac, vel = summarise(sol)
     keep = frac > 0
     kern = FrozenFlowKernel(r0=r0, L0=[sol.L0] * int(keep.sum()), weights=frac[keep], velocities=vel[keep])
     tabs = CovarianceTables(wfs, kern)
@@ -51,8 +55,8 @@ def _prediction_times(past: int, delay: int, dt: float) -> NDArray[np.float64]:
     return np.array([delay] + [-l for l in range(past)], dtype=float) * dt
 
 
-def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float, past: int = _HELDOUT_PAST, delay: int = _HELDOUT_DELAY,
+def prediction_errors(wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64],
+                       start: int, dt: float, past: int = HELDOUT_PAST, delay: int = HELDOUT_DELAY,
                        covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
 
@@ -80,23 +84,23 @@ def _prediction_errors(wfs: ShackHartmann, sol: _Solution, noise_variance: float
     return slopes[t + delay] - stack_history(slopes, lags, t) @ R.T
 
 
-def _heldout_error(wfs: ShackHartmann, sol: _Solution, noise_variance: float, slopes: NDArray[np.float64],
+def heldout_error(wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64],
                    split: int, dt: float) -> float:
     """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
-    err = _prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
+    err = prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
     return float(np.mean(err**2)) if err.size else math.inf
 
 
 #: Past frames and delay of the DM-space selection predictor (the configuration default: p = 5, delay 2).
-_DM_LAGS = (0, 1, 2, 3, 4)
-_DM_DELAY = 2
+DM_LAGS = (0, 1, 2, 3, 4)
+DM_DELAY = 2
 
 
-class _DMScore:
+class DMScore:
     """Held-out DM-space prediction error of the FF-GP built from a fit: what the fit is for.
 
     A candidate fit's FF-GP predicts the slopes of frame ``k + d`` from frames ``k, …, k − p + 1``
-    (:data:`_DM_LAGS`, delay :data:`_DM_DELAY`: the configuration default) as their conditional mean under
+    (:data:`DM_LAGS`, delay :data:`DM_DELAY`: the configuration default) as their conditional mean under
     the fitted layers and noise; the score is the mean squared piston-free DM surface of the least-squares
     reconstruction (:func:`stgpao.telemetry.simulate.integrator_reconstructor` of the interaction matrix) of
     the prediction error.  The target — the reconstruction of frame ``k + d``'s own slopes — is predicted by
@@ -122,16 +126,16 @@ class _DMScore:
         self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
         self.wfs = system.wfs()
 
-    def errors(self, sol: "_Solution", noise_variance: float, start: int, stop: int,
-               past: int = len(_DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def errors(self, sol: "Solution", noise_variance: float, start: int, stop: int,
+               past: int = len(DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` from ``past`` frames
         whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.lags.evaluable_frames`);
-        ``covariance`` as in :func:`_prediction_errors`."""
-        e = _prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
-                               self.system.atmosphere.dt, past, _DM_DELAY, covariance)
+        ``covariance`` as in :func:`prediction_errors`."""
+        e = prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
+                               self.system.atmosphere.dt, past, DM_DELAY, covariance)
         return (e @ self.R.T) @ self.metric
 
-    def error(self, sol: "_Solution", noise_variance: float, start: int, stop: int, past: int = len(_DM_LAGS),
+    def error(self, sol: "Solution", noise_variance: float, start: int, stop: int, past: int = len(DM_LAGS),
               covariance: NDArray[np.float64] | None = None) -> float:
         """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)`` (``past`` frames per prediction)."""
         e = self.errors(sol, noise_variance, start, stop, past, covariance)
@@ -142,7 +146,7 @@ class _DMScore:
 MIN_AUTO_SHARE = 0.02
 
 #: Rounds of the fast-layer search after the choice of K (each adds at most one layer).
-_FAST_ROUNDS = 2
+FAST_ROUNDS = 2
 #: Directions screened by the fast-layer search, and the speed (m/s) they are screened at.
 _FAST_DIRECTIONS = 12
 _FAST_SPEED = 20.0
@@ -163,11 +167,11 @@ _FAST_PAST = 3
 _FAST_MAX_ROWS = 4000
 #: Relative fall of the held-out criterion a layer of the fast-layer search must bring to be kept (it was chosen
 #: out of a grid on the fitted frames: a stricter test than the choice of K's).
-_FAST_GAIN = 0.01
+FAST_GAIN = 0.01
 
 
-def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]], best: _Solution, dm_score: _DMScore,
-                       split: int, T: int, selection: list) -> _Solution:
+def fast_layer_search(calibrate: Callable[[Solution], tuple[Solution, float]], best: Solution, dm_score: DMScore,
+                       split: int, T: int, selection: list) -> Solution:
     """Add weak fast layers that the table residual does not propose, where the held-out criterion improves.
 
     The table residual of a few seconds of telemetry is dominated by the sampling error of the strong slow
@@ -179,9 +183,9 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     :data:`_FAST_DIRECTIONS` directions, then along the best direction in speed
     (:data:`_FAST_SPEED_RANGE`), then in direction (± :data:`_FAST_DIRECTION_RANGE`), then its share (up
     to :data:`_FAST_MAX_SHARE`).  The layer is kept only if the held-out criterion (frames ``split..T-1``,
-    the one K was chosen on) falls by more than :data:`_FAST_GAIN` and its share is at least
+    the one K was chosen on) falls by more than :data:`FAST_GAIN` and its share is at least
     :data:`MIN_AUTO_SHARE`.  Before the first round and after each kept layer, groups whose removal lowers
-    the held-out criterion by more than :data:`_FAST_GAIN` are dropped (:func:`_drop_groups`).  Skipped
+    the held-out criterion by more than :data:`FAST_GAIN` are dropped (:func:`_drop_groups`).  Skipped
     (``best`` returned) on systems whose screening covariance would exceed :data:`_FAST_MAX_ROWS` rows.
     ``selection`` gains one record per round and per dropped group.
     """
@@ -190,14 +194,14 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     wfs = dm_score.wfs
     if _FAST_PAST * wfs.n_slopes > _FAST_MAX_ROWS:
         return best
-    times = _prediction_times(_FAST_PAST, _DM_DELAY, dm_score.system.atmosphere.dt)
+    times = _prediction_times(_FAST_PAST, DM_DELAY, dm_score.system.atmosphere.dt)
 
-    def heldout(sol: _Solution) -> float:
+    def heldout(sol: Solution) -> float:
         scaled, nv = calibrate(sol)
         return dm_score.error(scaled, nv, split, T)
 
     cur, h_cur = _drop_groups(best, heldout(best), heldout, selection)
-    for _ in range(_FAST_ROUNDS):
+    for _ in range(FAST_ROUNDS):
         scaled, nv = calibrate(cur)
         total = float(scaled.a.sum())
         turb, sv = _turbulence_covariance(wfs, scaled, times)
@@ -206,7 +210,7 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
         def layer(theta: float, speed: float) -> NDArray[np.float64]:
             """Covariance of one layer at ``speed`` toward ``theta`` (rad) with all of the Cn²."""
             v = speed * np.array([[math.cos(theta), math.sin(theta)]])
-            return _turbulence_covariance(wfs, _Solution(v, np.array([total]), cur.L0, 0.0), times)[0]
+            return _turbulence_covariance(wfs, Solution(v, np.array([total]), cur.L0, 0.0), times)[0]
 
         def screen(one: NDArray[np.float64], share: float = _FAST_SHARE) -> float:
             C = (1 - share) * turb + share * one
@@ -227,11 +231,11 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
         record = {"fast_layer_search": len(selection), "speed_ms": speed, "direction_deg": direction_deg(v_new),
                   "cn2_fraction": share, "heldout_before": h_cur}
         selection.append(record)
-        trial = _Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
+        trial = Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
                           cur.L0, cur.cost)
         if share >= MIN_AUTO_SHARE:
             record["heldout_after"] = heldout(trial)
-        record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - _FAST_GAIN))
+        record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - FAST_GAIN))
         if not record["kept"]:
             break
         # the new layer may take over what a group of the table fit stood in for: drop such groups
@@ -239,11 +243,11 @@ def _fast_layer_search(calibrate: Callable[[_Solution], tuple[_Solution, float]]
     return cur
 
 
-def _drop_groups(sol: _Solution, h: float, heldout: Callable[[_Solution], float], selection: list,
-                 keep: int | None = None) -> tuple[_Solution, float]:
+def _drop_groups(sol: Solution, h: float, heldout: Callable[[Solution], float], selection: list,
+                 keep: int | None = None) -> tuple[Solution, float]:
     """Backward elimination on the held-out criterion: drop the velocity group whose removal lowers it most
     (the others keep their amplitudes, rescaled to the same total), while that lowers it by more than
-    :data:`_FAST_GAIN`; never the group ``keep`` nor the last one.  Returns the solution and its criterion.
+    :data:`FAST_GAIN`; never the group ``keep`` nor the last one.  Returns the solution and its criterion.
 
     A group the table fit places at a velocity where the atmosphere has none (e.g. a fast group standing in
     for the sampling structure of the slow layers) can lower the held-out criterion against fewer layers and
@@ -259,11 +263,11 @@ def _drop_groups(sol: _Solution, h: float, heldout: Callable[[_Solution], float]
             a = sol.a[rest]
             if a.sum() <= 0:
                 continue
-            trial = _Solution(sol.vel[rest], a * (sol.a.sum() / a.sum()), sol.L0, sol.cost)
+            trial = Solution(sol.vel[rest], a * (sol.a.sum() / a.sum()), sol.L0, sol.cost)
             ht = heldout(trial)
             if ht < best_h:
                 best_j, best_h, best_trial = j, ht, trial
-        if best_j < 0 or best_h >= h * (1 - _FAST_GAIN):
+        if best_j < 0 or best_h >= h * (1 - FAST_GAIN):
             break
         share = float(sol.a[best_j] / sol.a.sum())
         v = sol.vel[best_j]

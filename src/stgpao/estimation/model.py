@@ -31,11 +31,11 @@ from ..atmosphere import von_karman_covariance
 from ..wfs import ShackHartmann
 from .empirical import PAIRS
 
-__all__ = ["LayerTables", "direction_deg"]
+__all__ = ["LayerTables", "Solution", "summarise", "direction_deg"]
 
 
 @dataclass
-class _Solution:
+class Solution:
     """A set of fitted layers: velocities ``vel`` (K, 2) m/s, table amplitudes ``a`` (``w_l r0^(-5/3)``, r0 in m),
     the outer scale ``L0`` (m) and the weighted table residual ``cost`` of the fit that gave them."""
 
@@ -45,7 +45,7 @@ class _Solution:
     cost: float
 
 
-def _summarise(sol: _Solution) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
+def summarise(sol: Solution) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
     """(r0, fractions, velocities) of a solution, layers with zero amplitude dropped."""
     a = np.maximum(sol.a, 0.0)
     total = float(a.sum())

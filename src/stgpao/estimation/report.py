@@ -30,10 +30,11 @@ def parse_frames(text: str | None) -> slice | None:
     return slice(a, b)
 
 
-def parse_fix(items: list[str] | None) -> dict[str, float]:
-    """``["L0=20"]`` → ``{"L0": 20.0}``; ``["none"]`` → ``{}`` (fit everything); default ``{"L0": 20.0}``."""
+def parse_fix(items: list[str] | None) -> dict[str, float] | None:
+    """``["L0=20"]`` → ``{"L0": 20.0}``; ``["none"]`` → ``{}`` (fit everything); default ``None`` (``L0`` fitted
+    where the held-out criterion resolves it, else held at 20 m)."""
     if not items:
-        return {"L0": 20.0}
+        return None
     out: dict[str, float] = {}
     for it in items:
         if it.strip().lower() == "none":
@@ -159,24 +160,24 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
 
 
 def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
-            frames: slice | None = None, progress: bool = True, per_slope_noise: bool = False,
-            overwrite: bool = False, command: str = "stgpao fit", uncertainty: str = "jackknife",
-            replicas: int = 10, seed: int = 0, wfs: str | None = None) -> FitResult:
+            frames: slice | None = None, *, overwrite: bool = False, command: str = "stgpao fit",
+            **fit_kw: Any) -> FitResult:
     """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
 
-    The folder is owned by this run (:func:`stgpao.files.run_folder`: a manifest
-    written first and last, another run's folder refused unless ``overwrite``);
-    it is touched only once the fit has succeeded, so a bad input writes nothing.
+    ``fit_kw``: the further keywords of :func:`~stgpao.estimation.fit_telemetry` (``progress``,
+    ``per_slope_noise``, ``uncertainty``, ``replicas``, ``seed``, ...).  The folder is owned by this run
+    (:func:`stgpao.files.run_folder`: a manifest written first and last, another run's folder refused unless
+    ``overwrite``); it is touched only once the fit has succeeded, so a bad input writes nothing.
     """
     from ..files import run_folder
     from ..telemetry import read_telemetry
 
-    tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
-    res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, progress=progress, per_slope_noise=per_slope_noise,
-                        uncertainty=uncertainty, replicas=replicas, seed=seed)
-    record = {"telemetry": str(path), "layers": layers, "fix": fix or {}, "frames": str(frames),
-              "per_slope_noise": per_slope_noise, "uncertainty": uncertainty,
-              **({"replicas": replicas, "seed": seed} if uncertainty == "bootstrap" else {})}
+    tel = read_telemetry(path)
+    res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, **fit_kw)
+    uncertainty = fit_kw.get("uncertainty", "jackknife")
+    record = {"telemetry": str(path), "layers": layers, "fix": fix, "L0_fixed": bool(res.L0_fixed), "frames": str(frames),
+              "per_slope_noise": bool(fit_kw.get("per_slope_noise", False)), "uncertainty": uncertainty,
+              **({"replicas": fit_kw.get("replicas", 10), "seed": fit_kw.get("seed", 0)} if uncertainty == "bootstrap" else {})}
     with run_folder(out, record, overwrite=overwrite, command=command):
         write_fit(res, out, truth=tel.truth)
     return res

@@ -34,13 +34,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .empirical import EmpiricalTables, empirical_tables
-from .model import LayerTables, direction_deg
+from .model import LayerTables, Solution, direction_deg
+from .problem import GREEDY_NFEV, Calibration, TableData, TableProblem, refine_slow, refine_velocities
 
-__all__ = ["Replica", "UNCERTAINTY_METHODS", "refit_tables", "jackknife", "bootstrap", "spread", "range_factor",
-           "layer_sigmas"]
+__all__ = ["Replica", "UNCERTAINTY_METHODS", "INFLATION", "refit_tables", "jackknife", "bootstrap", "spread",
+           "sigma", "range_factor", "layer_sigmas"]
 
 #: The uncertainty methods of :func:`stgpao.fit_telemetry`.
 UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
+
+#: Factor on the spread of each method that the fit reports as 1-σ (:func:`sigma`).  The block jackknife's
+#: blocks share the slow layers' large-scale modes and its five blocks give a spread with four degrees of
+#: freedom: its raw spread is a lower bound, and the factor is calibrated so that 2-σ intervals cover the
+#: truth on simulated records (``benchmarks/acceptance_fit.py``, calibration seeds apart from the seeds that
+#: verify it; ``docs/telemetry-fit.md``).  The bootstrap's spread is used as it is.
+INFLATION: dict[str, float] = {"jackknife": 1.0, "bootstrap": 1.0}
 
 
 class Replica(NamedTuple):
@@ -64,18 +72,15 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
     slow layers' velocities are then refined on ``measured``, as the fit does).
     ``noise_scale`` converts the noise of the tabulated lenslets to the mean over all slopes.
     """
-    from .fit import _GREEDY_NFEV, _Calibration, _Problem, _refine, _refine_slow
-    from .model import _Solution
-
     vt, vc = velocity_tables if velocity_tables is not None else (measured, counts)
-    prob = _Problem(model, vt, vc, 0.25 * float(vc.max()))
-    vel, L0 = _refine(prob, start.vel, start.L0, fit_L0, _GREEDY_NFEV)
+    prob = TableProblem(model, vt, vc, 0.25 * float(vc.max()))
+    vel, L0 = refine_velocities(prob, start.vel, start.L0, fit_L0, GREEDY_NFEV)
     a, _, _ = prob.solve(vel, L0)
     if velocity_tables is not None:
         # as the fit: the slow layers' velocities from all frames, the amplitudes from the first half
-        everything = _Problem(model, measured, counts, 0.25 * float(counts.max()))
-        vel = _refine_slow(everything, _Solution(vel, a, L0, 0.0), model.wfs.telescope.pitch, model.dt).vel
-    scaled, noise = _Calibration(model, measured, counts, lags, noise_scale, chosen=True)(_Solution(vel, a, L0, 0.0))
+        everything = TableProblem(model, measured, counts, 0.25 * float(counts.max()))
+        vel = refine_slow(everything, Solution(vel, a, L0, 0.0), model.wfs.telescope.pitch, model.dt).vel
+    scaled, noise = Calibration(model, measured, counts, lags, noise_scale, chosen=True)(Solution(vel, a, L0, 0.0))
     a = scaled.a
     tot = float(np.maximum(a, 0).sum())
     if tot <= 0:
@@ -96,20 +101,24 @@ def jackknife(model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0
     return out
 
 
-def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: float, config: dict[str, Any],
-              valid: NDArray[np.bool_], lags: NDArray[np.int64], use: NDArray[np.bool_], replicas: int, seed: int,
-              velocity_frames: slice = slice(None), bar=None) -> list[Replica]:
+def bootstrap(data: TableData, start: Any, fit_L0: bool, config: dict[str, Any], valid: NDArray[np.bool_],
+              replicas: int, seed: int, velocity_frames: slice = slice(None), bar=None) -> list[Replica]:
     """Parametric-bootstrap refits: telemetry simulated from the fitted configuration ``config``.
 
     Parameters
     ----------
+    data : TableData
+        The fit's tables: its model tables, frame lags, the lenslets its tables use, the crop and the noise
+        scale (the measured tables themselves are not read).
+    start : Solution
+        The fit, where each refit starts.
+    fit_L0 : bool
+        Whether the refits fit L0.
     config : dict
         The validated configuration of the fit (:meth:`FitResult.to_config`): the telemetry's sensor and DM, the
         fitted atmosphere, and the S/N of the fitted noise.
     valid : ndarray of bool, (T,)
         The telemetry's valid frames; the replicas have the same frames and dropouts.
-    lags, use :
-        The fit's frame lags and the lenslets its tables use.
     replicas, seed :
         Number of replicas (>= 2) and the seed of their simulations (replica ``i`` uses the ``i``-th child of
         ``numpy.random.SeedSequence(seed)``).
@@ -118,6 +127,7 @@ def bootstrap(model: LayerTables, crop, start: Any, fit_L0: bool, noise_scale: f
     """
     from ..telemetry import simulate_telemetry  # telemetry builds on estimation: import here
 
+    model, crop, lags, use, noise_scale = data.model, data.crop, data.lags, data.use, data.noise_scale
     out = []
     children = np.random.SeedSequence(seed).spawn(replicas)
     T = int(valid.size)
@@ -191,15 +201,21 @@ def range_factor(n: int) -> float:
     return (1 - g) * m(j) + (g * m(j + 1) if g > 0 else 0.0)
 
 
+def sigma(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
+          circular: bool = False) -> float:
+    """The 1-σ the fit reports: :func:`spread` times the method's calibrated :data:`INFLATION`."""
+    return INFLATION[method] * spread(values, method, centre=centre, circular=circular)
+
+
 def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica],
                  method: str) -> list[tuple[float, float, float]]:
-    """Per fitted layer ``(σ Cn² fraction, σ speed m/s, σ direction deg)``."""
+    """Per fitted layer ``(σ Cn² fraction, σ speed m/s, σ direction deg)`` (:func:`sigma`)."""
     out = []
     for l in range(len(fractions)):
         ang = direction_deg(velocities[l])
         out.append((
-            spread([r.fractions[l] for r in reps], method),
-            spread([np.hypot(*r.velocities[l]) for r in reps], method),
-            spread([direction_deg(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
+            sigma([r.fractions[l] for r in reps], method),
+            sigma([np.hypot(*r.velocities[l]) for r in reps], method),
+            sigma([direction_deg(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
         ))
     return out
