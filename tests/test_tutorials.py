@@ -59,3 +59,25 @@ def test_cli_reference_lists_every_subcommand() -> None:
     subs = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
     for name in subs.choices:
         assert f"## stgpao {name}" in page
+
+
+def test_a_tutorial_page_shows_what_its_run_printed_and_drew() -> None:
+    pytest.importorskip("mkdocs")
+    hook = _load(DOCS / "hooks" / "stgpao_docs.py", "stgpao_docs_hook")
+    path = DOCS / "tutorials" / "paper_system.py"
+    run = hook.TutorialRun(["--out", "DIR"], "ff    median gain over S-GP 2.50\n", 12.0, {"gains.png": b"\x89PNG"})
+    page = hook._tutorial_page(path, run)
+    assert page.index("```python") < page.index("## Output") < page.index("median gain over S-GP 2.50")
+    assert f"python docs/tutorials/{path.name} --out DIR" in page and "(12 s on the build machine)" in page
+    assert "![gains.png](paper_system/gains.png)" in page
+    assert "## Output" not in hook._tutorial_page(path, None)
+
+
+def test_tutorials_can_be_left_out_of_a_quick_docs_build(monkeypatch) -> None:
+    pytest.importorskip("mkdocs")
+    hook = _load(DOCS / "hooks" / "stgpao_docs.py", "stgpao_docs_hook")
+    monkeypatch.setenv(hook.TUTORIALS_ENV, "skip")
+    assert hook._run_tutorial(DOCS / "tutorials" / "paper_system.py") is None
+    monkeypatch.setenv(hook.TUTORIALS_ENV, "sometimes")
+    with pytest.raises(ValueError, match="full, quick or skip"):
+        hook._run_tutorial(DOCS / "tutorials" / "paper_system.py")

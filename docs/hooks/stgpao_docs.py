@@ -7,7 +7,9 @@
 * one API page per module (mkdocstrings), including the optional subpackages
   (``stgpao.telemetry``, ``stgpao.estimation``) when they exist;
 * each tutorial script in ``docs/tutorials/`` as a page: its docstring as
-  text, then the code.
+  text, the code, then what the script printed and drew when it ran during
+  the build (``STGPAO_DOCS_TUTORIALS=quick`` runs it with ``--quick``,
+  ``skip`` not at all).
 
 Optional pages (telemetry docs, tutorials) join the navigation only when
 their files exist.
@@ -20,6 +22,11 @@ import ast
 import os
 import posixpath
 import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from mkdocs.structure.files import File
@@ -58,6 +65,9 @@ API_MODULES = [
     ("stgpao.endtoend", "endtoend"),
     ("stgpao.endtoend.validation", "endtoend.validation"),
 ]
+
+#: Environment variable: how the tutorials run while the site builds ("full", the default; "quick"; "skip").
+TUTORIALS_ENV = "STGPAO_DOCS_TUTORIALS"
 
 #: Optional hand-written pages: (title, file under docs/).
 OPTIONAL_PAGES = [("Telemetry files", "telemetry.md"), ("Fitting telemetry", "telemetry-fit.md")]
@@ -128,7 +138,7 @@ def _api_page(module: str, title: str) -> str:
     return f"# {title}\n\n::: {module}\n"
 
 
-def _tutorial_page(path: Path) -> str:
+def _tutorial_page(path: Path, run: TutorialRun | None = None) -> str:
     text = path.read_text(encoding="utf-8")
     tree = ast.parse(text)
     doc = ast.get_docstring(tree) or ""
@@ -139,11 +149,46 @@ def _tutorial_page(path: Path) -> str:
     head = f"# {lines[0].rstrip('.')}" if lines else f"# {path.stem}"
     body = "\n".join(lines[1:]).strip()
     src = f"docs/tutorials/{path.name}"
-    return f"{head}\n\n{body}\n\nThe script is `{src}` in the repository:\n\n```python\n{code.rstrip()}\n```\n"
+    page = f"{head}\n\n{body}\n\nThe script is `{src}` in the repository:\n\n```python\n{code.rstrip()}\n```\n"
+    if run is not None:
+        page += (f"\n## Output\n\nPrinted by `python {src} {' '.join(run.args)}` when this site was built "
+                 f"({run.seconds:.0f} s on the build machine):\n\n```text\n{run.stdout.rstrip()}\n```\n")
+        for name in run.figures:
+            page += f"\n![{name}]({path.stem}/{name})\n"
+    return page
+
+
+@dataclass
+class TutorialRun:
+    """What one tutorial printed and drew when the site was built."""
+
+    args: list[str]
+    stdout: str
+    seconds: float
+    figures: dict[str, bytes] = field(default_factory=dict)
+
+
+def _run_tutorial(path: Path) -> TutorialRun | None:
+    """Run a tutorial script in a fresh process: its full size, ``--quick`` or not at all (:data:`TUTORIALS_ENV`)."""
+    mode = os.environ.get(TUTORIALS_ENV, "full")
+    if mode not in ("full", "quick", "skip"):
+        raise ValueError(f"{TUTORIALS_ENV} must be full, quick or skip, got {mode!r}")
+    if mode == "skip":
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["--out", "DIR"] + (["--quick"] if mode == "quick" else [])
+        cmd = [sys.executable, str(path), *[tmp if a == "DIR" else a for a in args]]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env={**os.environ, "MPLBACKEND": "Agg"})
+        seconds = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"tutorial {path.name} failed ({' '.join(cmd)}):\n{proc.stderr[-3000:]}")
+        figures = {p.name: p.read_bytes() for p in sorted(Path(tmp).rglob("*.png"))}
+        return TutorialRun(args, proc.stdout.replace(tmp, "DIR"), seconds, figures)
 
 
 def on_files(files, config, **kwargs):
-    def add(uri: str, content: str) -> None:
+    def add(uri: str, content: str | bytes) -> None:
         if files.get_file_from_path(uri) is not None:
             files.remove(files.get_file_from_path(uri))
         files.append(File.generated(config, uri, content=content))
@@ -155,7 +200,10 @@ def on_files(files, config, **kwargs):
         if _module_exists(mod):
             add(f"api/{mod}.md", _api_page(mod, title))
     for path in _tutorials():
-        add(f"tutorials/{path.stem}.md", _tutorial_page(path))
+        run = _run_tutorial(path)
+        add(f"tutorials/{path.stem}.md", _tutorial_page(path, run))
+        for name, data in (run.figures if run else {}).items():
+            add(f"tutorials/{path.stem}/{name}", data)
     return files
 
 

@@ -1,4 +1,4 @@
-"""The paper's system in five minutes.
+"""The paper's system, step by step.
 
 Build the paper's adaptive-optics system (a 3.2 m telescope, a 16 × 16
 Shack–Hartmann sensor, a 17 × 17 deformable mirror and seven frozen-flow
@@ -6,8 +6,8 @@ layers), the FF-GP, WAFF-GP and S-GP predictors of the frame two frames
 ahead, their gains over S-GP reconstruct-and-hold, a figure of the DM-space
 variance maps, and a greedy choice of past frames on a small system.
 
-Run it with `python docs/tutorials/paper_system.py --out DIR` (under half a
-minute on two cores), or with `--quick` for a reduced 8 × 8-lenslet system
+Run it with `python docs/tutorials/paper_system.py --out DIR` (about 10 s on
+two cores), or with `--quick` for a reduced 8 × 8-lenslet system
 (seconds). Phases are in radians at 500 nm, the wavelength of r0; see the
 method page for the conventions.
 """

@@ -11,18 +11,17 @@ predictor's measured DM-space residual against the true phase is set beside
 the residual the model itself predicts, and beside the same predictors built
 from the true atmosphere.
 
-What to look for (the full run, seed 1): FF-GP built from the fit leaves
-the same residual on the held-out frames as FF-GP built from the true
-atmosphere (55 and 54 nm RMS, against 63 nm for S-GP hold), and its own
-predicted error is the measured one. The fit finds both winds, r0 to 1 %,
-and a slope noise about 25 % low; the weak third layer it adds (8 % of
-the Cn²) changes little. WAFF-GP shows a model that is wrong in a way its posterior cannot
-see: one averaged speed in place of two layers blowing in opposite
-directions, so its predicted error (43 nm) is far below its measured one
-(68–69 nm), with the fit and with the truth alike.
+What to look for (the full run, seed 1, printed at the end of this page):
+FF-GP built from the fit leaves the same residual on the held-out frames as
+FF-GP built from the true atmosphere (56.4 and 55.3 nm RMS, against 63.3 nm
+for S-GP hold), and its own predicted error is the measured one (56.9 nm).
+The fit finds both winds, r0 to 1 % and the slope noise as simulated
+(1.89 rad²/m²); the weak third layer it adds (8 % of the Cn²) changes
+little. WAFF-GP, one averaged speed in place of two layers blowing in
+opposite directions, gains little over S-GP hold (59.8 nm).
 
 Run it with `python docs/tutorials/telemetry_to_predictor.py --out DIR`
-(an 8 × 8-lenslet system, 2000 frames: a few minutes on two cores), or
+(an 8 × 8-lenslet system, 2000 frames: about 20 s on two cores), or
 with `--quick` for a 6 × 6-lenslet system and 400 frames (seconds). Phases
 are in radians at 500 nm, the wavelength of r0; see the method page for the
 conventions, and the telemetry pages for the file layout and the fit.
