@@ -35,6 +35,7 @@ def test_vs_paper_smoke(tmp_path: Path) -> None:
     assert r["max_rel_diff_R"] < 1e-6  # the paper's formula and stgpao agree
 
 
+@pytest.mark.slow
 def test_xao40_smoke(tmp_path: Path) -> None:
     r = _run("bench_xao40", tmp_path)
     for k in ("total_s", "cholesky_floor_s", "peak_gb", "ratio_to_floor"):

@@ -73,6 +73,7 @@ def test_tables_with_measured_edge_rows_equal_dense_A_C_At(model, two_layer_atm)
         np.testing.assert_allclose(P, V.T @ Kt @ A.T, rtol=1e-8, atol=1e-10 * np.abs(P).max())
 
 
+@pytest.mark.slow
 def test_regression_recovers_a_known_edge_response():
     """A sensor whose edge slopes are a known linear response plus white error: the rows come back."""
     tel = Telescope(diameter=1.6, obstruction=0.2, n_lenslets=6)

@@ -264,6 +264,7 @@ def test_fit_refuses_bad_input(one_layer):
 
 
 # ------------------------------------------------------------------ CLI
+@pytest.mark.slow
 def test_cli_fit_and_evaluate_write_their_files(one_layer, tmp_path, capsys):
     cfg, tel = one_layer
     path = write_telemetry(tmp_path / "tel.h5", tel)

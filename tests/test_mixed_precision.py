@@ -51,6 +51,7 @@ def test_data_covariance_operator_is_the_symmetric_matrix_the_factorization_read
     assert np.all(np.abs(C32 - C) <= np.abs(C) * np.finfo(np.float32).eps * 1.01)  # the diagonal rounds twice (+ noise)
 
 
+@pytest.mark.slow
 def test_float32_blocked_cholesky_matches_lapack():
     A, _ = _spd(300, 1e3, 0)
     a = np.ascontiguousarray(A, dtype=np.float32)

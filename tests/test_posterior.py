@@ -123,6 +123,7 @@ def test_predict_is_the_state_space_posterior_mean(tiny_telescope, two_layer_atm
         pred.predict(W[:, :-1])
 
 
+@pytest.mark.slow
 def test_error_of_another_estimator_equals_the_dense_error(tiny_telescope, two_layer_atm):
     wfs = ShackHartmann(tiny_telescope, 4)
     ff = Predictor(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm), lags=2, dt=two_layer_atm.dt, snr=50)
