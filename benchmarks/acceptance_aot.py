@@ -25,6 +25,7 @@ Run: ``nice -n 5 python benchmarks/acceptance_aot.py --json benchmarks/results/a
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import sys
@@ -104,6 +105,7 @@ def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
             info = synthetic_file(path, frames, mask, (s + 1) ** 2, work)
         (work / "meas.npy").unlink()
         (work / "cmds.npy").unlink()
+        gc.collect()  # the writer's arrays, before the reading phases measure their peaks
         with C.Phase("baseline") as ph_b:  # the raw bytes of the measurements, in blocks, by astropy
             with fits.open(path, memmap=False, lazy_load_hdus=True) as hdus:
                 sec = hdus["HO GRADIENTS"].section
@@ -125,11 +127,13 @@ def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
     return {
         **info, "window": window, "output_gb_whole": out_gb, "dropouts_whole": n_drop,
         "write_s": ph_w.seconds,
-        "baseline_astropy_blocks": {"seconds": ph_b.seconds, "peak_gb": ph_b.peak_gb, "frames_per_s": frames / ph_b.seconds},
+        "baseline_astropy_blocks": {"seconds": ph_b.seconds, "peak_gb": ph_b.peak_gb, "start_gb": ph_b.start_gb,
+                                    "added_gb": ph_b.peak_gb - ph_b.start_gb, "frames_per_s": frames / ph_b.seconds},
         "whole": {"seconds": ph_a.seconds, "peak_gb": ph_a.peak_gb, "start_gb": ph_a.start_gb,
-                  "frames_per_s": frames / ph_a.seconds},
+                  "added_gb": ph_a.peak_gb - ph_a.start_gb, "frames_per_s": frames / ph_a.seconds},
         "windows": {"seconds": ph_win.seconds, "peak_gb": ph_win.peak_gb, "start_gb": ph_win.start_gb,
-                    "frames_per_s": frames / ph_win.seconds, "per_window_s": windows},
+                    "added_gb": ph_win.peak_gb - ph_win.start_gb, "frames_per_s": frames / ph_win.seconds,
+                    "per_window_s": windows},
         "peak_reset": ph_win.peak_reset,
     }
 
@@ -201,13 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     if "read" in args.parts:
         r = results["read"] = read_part(args.read_frames, args.window, args.tiny)
         C.write_results(args.json, results, vars(args))
-        C.print_table(["phase", "s", "frames/s", "peak GB"], [
-            ["baseline: astropy blocks (measurements only)", r["baseline_astropy_blocks"]["seconds"],
-             r["baseline_astropy_blocks"]["frames_per_s"], r["baseline_astropy_blocks"]["peak_gb"]],
-            ["stgpao: whole file (slopes + commands, float64)", r["whole"]["seconds"], r["whole"]["frames_per_s"],
-             r["whole"]["peak_gb"]],
-            [f"stgpao: windows of {args.window} frames", r["windows"]["seconds"], r["windows"]["frames_per_s"],
-             r["windows"]["peak_gb"]],
+        C.print_table(["phase", "s", "frames/s", "peak GB", "added GB"], [
+            [what, r[key]["seconds"], r[key]["frames_per_s"], r[key]["peak_gb"], r[key]["added_gb"]]
+            for what, key in (("baseline: astropy blocks (measurements only)", "baseline_astropy_blocks"),
+                              (f"stgpao: whole file (slopes + commands, float64; {r['output_gb_whole']:.2f} GB)", "whole"),
+                              (f"stgpao: windows of {args.window} frames", "windows"))
         ], title=f"reading {r['frames']} frames x {r['subapertures']} subapertures ({r['bytes'] / 1e9:.2f} GB AOT file), "
                  "this machine")
     if "fit" in args.parts:

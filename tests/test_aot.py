@@ -194,10 +194,14 @@ def test_permuted_order_permutes_the_slopes(tmp_path):
     ({"coords": False}, "neither actuator coordinates nor an interaction matrix"),
     ({"frame_numbers": [0, 1, 1, 2] + list(range(3, 49))}, "must increase"),
 ])
-def test_bad_aot_files_refused(tmp_path, kw, match):
+def test_bad_aot_files_refused(tmp_path, kw, match, capsys):
     p, *_ = _aot_file(tmp_path, **kw)
     with pytest.raises(ValueError, match=match):
         read_telemetry(p)
+    target = tmp_path / "out.h5"
+    assert main(["convert", str(p), str(target)]) == 2  # one line, exit 2, nothing written
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not target.exists() and not list(tmp_path.glob(".out.h5*"))
 
 
 def test_bad_masks_refused(tmp_path):
@@ -311,3 +315,18 @@ def test_gaps_from_timestamps(tmp_path):
     assert tel.n_frames == 52 and tel.loop == "open"
     assert np.flatnonzero(tel.dropouts).tolist() == [30, 31]
     np.testing.assert_allclose(tel.slopes[32, :48], meas[30, 0] * slope_scale("arcsec", 500e-9))
+
+
+def test_cli_export_in_the_files_units(tmp_path, closed):
+    from astropy.io import fits
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[telescope]\nn_lenslets = 8\ndiameter = 1.6\n[model]\nlags = [0, 1]\ndelay = 2\n")
+    tel_path = write_telemetry(tmp_path / "tel.fits", closed)
+    out = tmp_path / "R.fits"
+    assert main(["export", str(cfg), "--telemetry", str(tel_path), "--out", str(out)]) == 0
+    h = fits.getheader(out)
+    assert h["BUNIT"] == "m / (rad/m)" and h["NLAGS"] == 2 and h["DELAY"] == 2.0
+    ctrl = read_controller(out)
+    assert ctrl.R.shape == (closed.dm_commands.shape[1], 2 * closed.n_slopes) and ctrl.R.dtype == np.float32
+    assert main(["export", str(cfg), "--out", str(out)]) == 2  # exists: refused without --overwrite

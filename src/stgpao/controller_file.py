@@ -188,7 +188,11 @@ def apply_controller(controller: Controller, slopes: NDArray[np.float64]) -> tup
 
 
 def controller_from_predictor(predictor: Any, units: ControllerUnits | None = None, dtype: type = np.float32) -> Controller:
-    """The :class:`Controller` of a :class:`~stgpao.posterior.Predictor` (its reconstructor, lags, delay, geometry)."""
+    """The :class:`Controller` of a reconstructor (its ``R``, lags, delay and geometry).
+
+    ``predictor`` is any :class:`~stgpao.posterior.Reconstructor`: a :class:`~stgpao.posterior.Predictor` or the
+    S-GP :class:`~stgpao.baseline.HoldBaseline` (``AOSystem.reconstructor``).
+    """
     u = ControllerUnits() if units is None else units
     R = predictor.reconstructor_dm(np.float64) * (u.slope_factor / u.command_factor)
     A = predictor.wfs.operator
@@ -269,7 +273,7 @@ def read_controller(path: str | os.PathLike) -> Controller:
             h = hdus[0].header
             units = ControllerUnits(str(h["SLPUNIT"]), float(h["SLPFACT"]), str(h["CMDUNIT"]), float(h["CMDFACT"]))
             return Controller(
-                R=np.array(hdus[0].data), lags=tuple(int(v) for v in hdus["LAGS"].data), delay=float(h["DELAY"]),
+                R=np.array(hdus[0].data, dtype=hdus[0].data.dtype.newbyteorder("=")), lags=tuple(int(v) for v in hdus["LAGS"].data), delay=float(h["DELAY"]),
                 dt=float(h["FRAMEPER"]), subaperture_map=np.array(hdus["SUBAPERTURE MAP"].data, dtype=np.int64),
                 actuator_xy=np.array(hdus["ACTUATOR XY"].data, dtype=np.float64),
                 model_interaction_matrix=np.array(hdus["MODEL INTERACTION MATRIX"].data, dtype=np.float64), units=units,
@@ -310,11 +314,6 @@ def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: 
             raise ValueError(f"telemetry {str(telemetry)!r} has {tel.n_slopes} slopes per frame but config {str(config)!r} "
                              f"{system.wfs().n_slopes}")
         units = ControllerUnits.from_metadata(tel.metadata)
-    if prior == "sgp":
-        predictor = system.hold_baseline(delay=float(ms["delay"])).spatial
-    else:
-        predictor = system.predictor(prior, lags=ms["lags"], delay=float(ms["delay"]))
-    ctrl = controller_from_predictor(predictor, units)
-    ctrl.delay = float(ms["delay"])
+    ctrl = controller_from_predictor(system.reconstructor(prior, lags=ms["lags"], delay=float(ms["delay"])), units)
     write_controller(path, ctrl, name=prior)
     return ctrl

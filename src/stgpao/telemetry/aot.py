@@ -58,9 +58,10 @@ import json
 import math
 import os
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -323,6 +324,15 @@ def _frame_numbers(time: Any, n: int, dt: float, origin: float | None, what: str
     return fn
 
 
+@contextmanager
+def _rows_of(path: Path, img: Any) -> Iterator[Any]:
+    """Something to slice frames from: astropy's ``section`` of the image (reads only those bytes), else aotpy's array."""
+    from astropy.io import fits
+
+    with fits.open(path, memmap=False, lazy_load_hdus=True) as hdus:
+        yield hdus[img.name].section if img.name and img.name in hdus else img.data
+
+
 def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None, first: int, rows: NDArray[np.int64],
             n_out: int) -> NDArray[np.float64]:
     """(n_out, 2M) rad/m from recorded rows ``first, first + 1, ...``, NaN where no frame was recorded.
@@ -330,13 +340,10 @@ def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None,
     Read in blocks of frames through astropy's ``section`` (only those bytes
     are read), or from aotpy's memory-mapped array for an image in another file.
     """
-    from astropy.io import fits
-
     img = wfs.measurements
     t, m = rows.size, img.data.shape[2]
     out = np.full((n_out, 2 * m), np.nan)
-    with fits.open(path, memmap=False, lazy_load_hdus=True) as hdus:
-        source = hdus[img.name].section if img.name and img.name in hdus else img.data
+    with _rows_of(path, img) as source:
         for a in range(0, t, _BLOCK):
             b = min(a + _BLOCK, t)
             blk = np.asarray(source[first + a:first + b], dtype=np.float64).reshape(b - a, 2 * m)
@@ -348,7 +355,7 @@ def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None,
     return out
 
 
-def _commands_in_force(loop: Any, frames: NDArray[np.int64], span: tuple[int, int], delay: float, scale: float,
+def _commands_in_force(path: Path, loop: Any, frames: NDArray[np.int64], span: tuple[int, int], delay: float, scale: float,
                        dt: float, origin: float | None) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Command in force at each absolute frame of ``span`` (first, last; rad) and whether the file holds it.
 
@@ -382,12 +389,14 @@ def _commands_in_force(loop: Any, frames: NDArray[np.int64], span: tuple[int, in
         pos = np.clip(np.searchsorted(sent, want), 0, sent.size - 1)
         ok = sent[pos] == want
         known &= ok
-        for a in range(0, full.size, _BLOCK):
-            sl = slice(a, min(a + _BLOCK, full.size))
-            blk = np.asarray(data[pos[sl]], dtype=np.float64)
-            if ref is not None:
-                blk = blk - ref
-            out[sl] += blk if w == 1.0 else w * blk
+        with _rows_of(path, img) as source:
+            for a in range(0, full.size, _BLOCK):
+                sl = slice(a, min(a + _BLOCK, full.size))
+                lo, hi = int(pos[sl].min()), int(pos[sl].max())  # pos does not decrease: one contiguous read
+                blk = np.asarray(source[lo:hi + 1], dtype=np.float64)[pos[sl] - lo]
+                if ref is not None:
+                    blk = blk - ref
+                out[sl] += blk if w == 1.0 else w * blk
     out[~known] = 0.0
     if scale != 1.0:
         out *= scale
@@ -574,7 +583,7 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
     if loop is not None and loop.commands is not None and (closed or delay is not None):
         if delay is None or not (math.isfinite(float(delay)) and float(delay) >= 0):
             raise ValueError(f"loop {loop.uid!r} declares no delay (frames); give delay_frames")
-        cmds, known = _commands_in_force(loop, frames, (int(sel[0]), int(sel[-1])), float(delay), cmd_scale, dt, origin)
+        cmds, known = _commands_in_force(p, loop, frames, (int(sel[0]), int(sel[-1])), float(delay), cmd_scale, dt, origin)
         slopes[~known] = np.nan
         kw.update(dm_commands=cmds, delay_frames=float(delay), loop="closed" if closed else "open")
     if rec is not None and rec.get("loop") in ("open", "closed") and (rec["loop"] == "open" or "dm_commands" in kw):
