@@ -14,12 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .dm import DeformableMirror
+from .dm import DeformableMirror, DMLeastSquares
 from .kernels import Kernel
 from .posterior import Predictor
 from .wfs import ShackHartmann
@@ -75,6 +75,41 @@ class HoldBaseline:
             f"  error judged under {type(self.true_kernel).__name__}; {self.wfs.n_lenslets} lenslets, "
             f"noise variance {float(np.mean(nv)):.3g} rad²/m²",
         ])
+
+    # ------------------------------------------- the Reconstructor protocol
+    #: The prior's name (:class:`stgpao.posterior.Reconstructor`).
+    kind: ClassVar[str] = "sgp"
+
+    @property
+    def lags(self) -> tuple[int, ...]:
+        """Past frames read: the latest only, ``(0,)``."""
+        return (0,)
+
+    @property
+    def dm_ls(self) -> DMLeastSquares:
+        """The DM fitting operator of the node maps (the spatial predictor's)."""
+        return self.spatial.dm_ls
+
+    @property
+    def jitter(self) -> float:
+        """Jitter added to the spatial predictor's data covariance (rad²/m²)."""
+        return self.spatial.jitter
+
+    @property
+    def variance_dm(self) -> NDArray[np.float64]:
+        """The model's own DM-space error claim: the paper's error budget :attr:`budget_variance_dm` (rad²).
+
+        The exact error of reconstruct-and-hold under the true kernel is :attr:`exact_variance_dm`.
+        """
+        return self.budget_variance_dm
+
+    def reconstructor_dm(self, dtype: type = np.float64) -> NDArray:
+        """``R`` (n_act × 2M): the latest frame's slopes (rad/m) → DM coefficients (rad), held ``delay`` frames."""
+        return self.spatial.reconstructor_dm(dtype)
+
+    def predict(self, slopes: NDArray) -> NDArray[np.float64]:
+        """DM coefficients (rad) for frame ``k + delay`` from the slopes ``(..., 2M)`` (rad/m) of frame ``k``."""
+        return self.spatial.predict(slopes)
 
     @property
     def tau(self) -> float:

@@ -124,9 +124,9 @@ def prior_errors(system: AOSystem, priors: Sequence[str], lags: Sequence[int] | 
     truth: Predictor | None = None
     for prior in order:
         bar.set_postfix_str(prior)
-        pred = system.predictor(prior, lags=lags, delay=delay)
-        built.append((prior, pred.reconstructor_dm(), pred.posterior_variance_dm, pred.jitter))
-        if prior == "ff":
+        pred = system.reconstructor(prior, lags=lags, delay=delay)
+        built.append((prior, pred.reconstructor_dm(), pred.variance_dm, pred.jitter))
+        if isinstance(pred, Predictor) and prior == "ff":
             truth = pred
         del pred
         bar.update(1)
@@ -138,9 +138,10 @@ def prior_errors(system: AOSystem, priors: Sequence[str], lags: Sequence[int] | 
     del truth
     if "sgp" in priors:
         bar.set_postfix_str("sgp")
-        hb = system.hold_baseline(delay=delay)
-        out["sgp"] = PriorError("sgp", hb.spatial.reconstructor_dm(), (0,), hb.budget_variance_dm,
-                                hb.exact_variance_dm, hb.spatial.jitter, hb)
+        hb = system.reconstructor("sgp", delay=delay)
+        assert isinstance(hb, HoldBaseline)
+        out["sgp"] = PriorError("sgp", hb.reconstructor_dm(), hb.lags, hb.variance_dm, hb.exact_variance_dm,
+                                hb.jitter, hb)
         bar.update(1)
     bar.close()
     return {p: out[p] for p in priors}

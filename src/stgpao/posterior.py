@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import time
 from functools import cached_property
-from typing import Iterable
+from typing import Iterable, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,7 +46,7 @@ from .checks import check_nonnegative, check_positive, check_range
 from .lags import parse_lags
 from .wfs import ShackHartmann
 
-__all__ = ["Predictor"]
+__all__ = ["Predictor", "Reconstructor"]
 
 #: Phase-space products are kept by default while n_nodes × n_data stays below this.
 PHASE_SPACE_LIMIT = 40_000_000
@@ -65,6 +65,75 @@ MAX_DELAY_FRAMES = 1000.0
 #: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
 #: (or the data covariance is singular to working precision).
 SNR_RANGE: tuple[float, float] = (1e-3, 1e6)
+
+
+@runtime_checkable
+class Reconstructor(Protocol):
+    """What every stgpao reconstructor offers, GP predictor or S-GP reconstruct-and-hold.
+
+    :meth:`stgpao.system.AOSystem.reconstructor` returns one: a
+    :class:`Predictor` for ``"ff"``, ``"waff"`` and ``"mix"``, a
+    :class:`stgpao.baseline.HoldBaseline` for ``"sgp"``.  The DM coefficients
+    meant for frame ``k + delay`` are ``R w``, with ``R = reconstructor_dm()``
+    and ``w`` the slopes (rad/m) of frames ``k − ℓ`` for ``ℓ`` in ``lags``,
+    stacked in that order, each frame ``[s_x (M), s_y (M)]``.
+
+    Attributes
+    ----------
+    kind : str
+        The prior: ``"ff"``, ``"waff"``, ``"mix"`` or ``"sgp"`` (``"gp"`` for a
+        :class:`Predictor` built outside :class:`~stgpao.system.AOSystem`).
+    lags : tuple of int
+        Past frames read, counted back from the latest (``(0,)`` for S-GP hold).
+    delay : float
+        Frames between the latest slopes and the frame the coefficients are for.
+    dt : float
+        Frame period in seconds.
+    wfs : ShackHartmann
+    dm : DeformableMirror
+    dm_ls : DMLeastSquares
+        The DM fitting operator of the node maps.
+    jitter : float
+        Jitter added to the factored data covariance (rad²/m²).
+    variance_dm : ndarray (n_nodes,)
+        The model's own DM-space error claim, rad²: the posterior variance map
+        of a GP predictor, the paper's error budget for S-GP hold.
+    """
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def lags(self) -> tuple[int, ...]: ...
+
+    @property
+    def delay(self) -> float: ...
+
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def wfs(self) -> ShackHartmann: ...
+
+    @property
+    def dm(self) -> DeformableMirror | None: ...
+
+    @property
+    def dm_ls(self) -> DMLeastSquares: ...
+
+    @property
+    def jitter(self) -> float: ...
+
+    @property
+    def variance_dm(self) -> NDArray[np.float64]: ...
+
+    def reconstructor_dm(self, dtype: type = np.float64) -> NDArray:
+        """``R`` (n_act × 2pM): stacked slopes (rad/m) → DM coefficients (rad), in ``dtype``."""
+        ...
+
+    def predict(self, slopes: NDArray) -> NDArray[np.float64]:
+        """DM coefficients (rad) from stacked slopes ``(..., 2pM)`` (rad/m)."""
+        ...
 
 
 class Predictor:
@@ -160,6 +229,8 @@ class Predictor:
             raise ValueError(f"phase_space=True needs precision='float64' (precision={precision!r} is DM space only)")
         self.phase_space = bool(phase_space)
         self._fitted = False
+        #: The prior's name when built by :meth:`stgpao.system.AOSystem.predictor`, else ``"gp"``.
+        self.kind: str = "gp"
         self._initialised = True
 
     def __setattr__(self, name: str, value: object) -> None:
@@ -319,6 +390,11 @@ class Predictor:
     def posterior_variance_dm(self) -> NDArray[np.float64]:
         """DM-space posterior variance map at the grid nodes (piston-free), rad²."""
         return self.dm_ls.surface_variance(self.posterior_covariance_dm)
+
+    @property
+    def variance_dm(self) -> NDArray[np.float64]:
+        """The model's own DM-space error claim: :attr:`posterior_variance_dm` (rad², :class:`Reconstructor`)."""
+        return self.posterior_variance_dm
 
     @cached_property
     def prior_variance_dm(self) -> NDArray[np.float64]:

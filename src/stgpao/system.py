@@ -26,7 +26,7 @@ from .kernels import (
     waff_speed,
 )
 from .lags import parse_lags
-from .posterior import SNR_RANGE, Predictor
+from .posterior import SNR_RANGE, Predictor, Reconstructor
 from .resources import check_memory, estimate_sizes
 from .checks import check_choice, check_int, check_nonnegative, check_positive, check_range
 from .wfs import WFS_MODELS, WFS_NOISE, EdgeRows, ShackHartmann
@@ -408,7 +408,7 @@ class AOSystem:
         est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes,
                              precision=precision)
         check_memory(est, force=force)
-        return Predictor(
+        pred = Predictor(
             self.wfs(S),
             self.kernel(prior),
             lags=lags,
@@ -421,6 +421,59 @@ class AOSystem:
             phase_space=phase_space,
             precision=precision,
         )
+        pred.kind = prior
+        return pred
+
+    def reconstructor(
+        self,
+        prior: str,
+        lags: Iterable[int] | int = 5,
+        delay: float = 2.0,
+        S: Discretization | None = None,
+        phase_space: bool | None = None,
+        force: bool = False,
+        precision: str = "float64",
+    ) -> Reconstructor:
+        """The reconstructor of any prior of :data:`PRIORS`, behind one interface.
+
+        ``"ff"``, ``"waff"`` and ``"mix"`` give the GP :meth:`predictor` for
+        past frames ``lags`` and ``delay`` frames ahead; ``"sgp"`` gives the
+        S-GP reconstruct-and-hold :meth:`hold_baseline`, which reads the
+        latest frame only (``lags`` is then not used) and holds its
+        reconstruction ``delay`` frames.  Both follow
+        :class:`stgpao.posterior.Reconstructor`: ``kind``, ``lags``,
+        ``delay``, ``reconstructor_dm(dtype)``, ``predict(slopes)`` and
+        ``variance_dm``, the model's own DM-space error claim (the posterior
+        variance, or the paper's error budget for S-GP; the hold's exact
+        error is ``exact_variance_dm``).
+
+        Parameters
+        ----------
+        prior : "ff", "waff", "mix" or "sgp"
+        lags : int or sequence of int
+            Past frames of a GP predictor (an int ``p``: the ``p`` latest).
+        delay : float
+            Frames ahead (the hold time for S-GP), >= 0.
+        S : discretization, optional
+            Discretization of the model (default: the system's).
+        phase_space : bool, optional
+            Keep the phase-space products (default: when they are small).
+        force : bool
+            Build a GP predictor even if its estimated memory does not fit.
+        precision : "float64" or "float32"
+            Of a GP predictor's factorization (:meth:`predictor`); S-GP hold is float64 only.
+
+        Returns
+        -------
+        Predictor or HoldBaseline
+        """
+        check_choice("prior", prior, PRIORS)
+        if prior != "sgp":
+            return self.predictor(prior, lags=lags, delay=delay, S=S, phase_space=phase_space, force=force,
+                                  precision=precision)
+        if precision != "float64":
+            raise ValueError(f"precision must be 'float64' for prior 'sgp' (one frame of data), got {precision!r}")
+        return self.hold_baseline(delay=delay, S=S, phase_space=phase_space)
 
     def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None) -> HoldBaseline:
         """The S-GP reconstruct-and-hold baseline under the true (FF) atmosphere."""

@@ -237,7 +237,7 @@ def run_compare(
         truth_system = system_from_telemetry(te, atmosphere=te.truth["atmosphere"], snr=float(te.truth["wfs"]["snr"]))
         scorer = _Scorer(fitted, s_te, te.truth_dm, order, delay)
         hold = fitted.hold_baseline(delay=float(delay))
-        R0 = hold.spatial.reconstructor_dm()
+        R0 = hold.reconstructor_dm()
         basis_full = kl_basis(hold.spatial.prior_covariance_dm, fitted.dm_least_squares())
         basis = basis_full if n_modes is None else basis_full.truncated(n_modes)
         W = surface_metric(fitted.dm_least_squares())
@@ -376,7 +376,6 @@ def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, or
         seg = (a + n_w, a + n_w + step)
         sc = _Scorer(fitted, s_te, te.truth_dm, order, delay, start=seg[0], stop=seg[1])
         refit, rec = _fitted_system(te, slice(a, a + n_w), progress, fit_layers)
-        hold = refit.hold_baseline(delay=float(delay))
         eof = train_eof(s_te[a : a + n_w], R0, basis, order=order, delay=delay, regressors=regressors)
         re_gps = _gp_reconstructors(refit, order, delay)
         row = {
@@ -384,7 +383,7 @@ def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, or
             "eof_window": sc.predictor(eof.reconstructor_dm(), eof.lags)["residual_nm"],
             "ff_refit": sc.predictor(*re_gps["ff"])["residual_nm"],
             "waff_refit": sc.predictor(*re_gps["waff"])["residual_nm"],
-            "sgp_refit": sc.predictor(hold.spatial.reconstructor_dm(), (0,))["residual_nm"],
+            "sgp_refit": sc.predictor(*re_gps["sgp"])["residual_nm"],
             "eof_static": sc.predictor(static_eof.reconstructor_dm(), static_eof.lags)["residual_nm"],
             "ff_fit_static": sc.predictor(*gps["ff"])["residual_nm"],
             "ff_truth_initial": sc.predictor(*truth_gps["ff"])["residual_nm"],

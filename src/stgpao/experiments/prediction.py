@@ -143,7 +143,7 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
     }
     if fits:
         for p, R in recon.items():
-            hdr = {"prior": p, "lags": list(lags if p != "sgp" else [0]), "delay": delay if p != "sgp" else 0.0,
+            hdr = {"prior": p, "lags": list(errors[p].lags), "delay": delay if p != "sgp" else 0.0,
                    "units": "rad per (rad/m)", "layout": "rows actuators, columns [frame][x(M), y(M)]"}
             write_fits(out / f"reconstructor_dm_{p}.fits", R, hdr)
     write_hdf5(out / "results.h5", data, cfg, describe=COMMON_DATASETS)
