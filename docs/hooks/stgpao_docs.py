@@ -46,6 +46,7 @@ API_MODULES = [
     ("stgpao.geometry", "geometry"),
     ("stgpao.wfs", "wfs"),
     ("stgpao.dm", "dm"),
+    ("stgpao.registration", "registration"),
     ("stgpao.covariance", "covariance"),
     ("stgpao.projection", "projection"),
     ("stgpao.posterior", "posterior"),
