@@ -41,9 +41,9 @@ def _tiny_telemetry():
 def run(tel, seconds: float, order: int = 5, delay: int = 2) -> dict:
     from stgpao.controllers import RecursiveEOF, kl_basis, train_eof
     from stgpao.controllers.eof import modal_series, regression_data
-    from stgpao.telemetry import pseudo_open_loop_slopes, system_from_telemetry
+    from stgpao.telemetry import pseudo_open_loop_slopes
 
-    system = system_from_telemetry(tel, atmosphere=tel.truth["atmosphere"], snr=float(tel.truth["wfs"]["snr"]))
+    system = tel.truth_system()
     slopes = pseudo_open_loop_slopes(tel, system)
     n = min(int(round(seconds / tel.dt)), tel.n_frames)
     hold = system.hold_baseline(delay=float(delay))

@@ -45,14 +45,14 @@ def run_case(name: str, seed: int = 0, replicas: int = 0) -> dict:
     from stgpao.estimation import LayerTables, empirical_tables, fit_telemetry
     from stgpao.estimation.fit import default_lags
     from stgpao.kernels import FrozenFlowKernel
-    from stgpao.telemetry import simulate_telemetry, system_from_telemetry
+    from stgpao.telemetry import simulate_telemetry
 
     case = CASES[name]
     cfg = validate_config({"telescope": case["telescope"], "wfs": {"snr": 100.0}})
     t0 = time.perf_counter()
     tel = simulate_telemetry(cfg, case["frames"], seed=seed, progress=False)
     sim_s = time.perf_counter() - t0
-    system = system_from_telemetry(tel)
+    system = tel.system()
     wfs = system.wfs()
     lags = default_lags(tel.n_frames, wfs.telescope.pitch, tel.dt)
     with C.Phase("tables") as ph_t:

@@ -204,7 +204,7 @@ def run_compare(
         the truth, and EOF trained on the longest length.
     """
     from ..controllers.modes import kl_basis, surface_metric
-    from ..telemetry import interaction_matrix, pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
+    from ..telemetry import interaction_matrix, pseudo_open_loop_slopes, read_telemetry
 
     t_start = time.time()
     order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames = _checked(
@@ -217,7 +217,7 @@ def run_compare(
         raise ValueError(f"test telemetry {str(test)!r} has no truth group with dm_coefficients: the DM-space residual "
                          "cannot be measured (use simulated telemetry)")
     dt = tr.dt
-    placeholder = system_from_telemetry(tr)
+    placeholder = tr.system()
     s_tr = pseudo_open_loop_slopes(tr, placeholder)
     s_te = pseudo_open_loop_slopes(te, placeholder)
     n_fit = min(int(round(fit_seconds / dt)), tr.n_frames)
@@ -234,7 +234,7 @@ def run_compare(
         t0 = time.time()
         fitted, fit_record = _fitted_system(tr, slice(0, n_fit), progress, fit_layers)
         timings["gp_fit_s"] = time.time() - t0
-        truth_system = system_from_telemetry(te, atmosphere=te.truth["atmosphere"], snr=float(te.truth["wfs"]["snr"]))
+        truth_system = te.truth_system()
         scorer = _Scorer(fitted, s_te, te.truth_dm, order, delay)
         hold = fitted.hold_baseline(delay=float(delay))
         R0 = hold.reconstructor_dm()

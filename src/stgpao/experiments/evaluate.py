@@ -174,7 +174,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     only once the evaluation has succeeded.
     """
     from ..config import load_config, model_settings, build_system
-    from ..telemetry import pseudo_open_loop_slopes, read_telemetry, system_from_telemetry
+    from ..telemetry import pseudo_open_loop_slopes, read_telemetry
 
     tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     cfg = load_config(config)
@@ -196,7 +196,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     record: dict[str, Any] = dict(res)
     record_cfg = dict(res)
     if tel.truth is not None:
-        ts = system_from_telemetry(tel, atmosphere=tel.truth["atmosphere"], snr=float(tel.truth["wfs"]["snr"]))
+        ts = tel.truth_system()
         record["truth"] = evaluate_predictors(ts, slopes, tel.truth_dm, ms["priors"], ms["lags"], ms["delay"], start, stop, progress)
     record["settings"] = {
         "telemetry": str(path), "config": str(config), "frames": [start, stop], "lags": list(ms["lags"]), "delay": ms["delay"],

@@ -239,6 +239,52 @@ class Telemetry:
         """(T,) True for frames holding any NaN slope."""
         return np.isnan(self.slopes).any(axis=1)
 
+    # ------------------------------------------------------------- the system
+    def system(self, **overrides: Any) -> AOSystem:
+        """The :class:`~stgpao.system.AOSystem` of this telemetry's config (:func:`system_from_telemetry`).
+
+        ``overrides`` are those of :func:`system_from_telemetry`: ``atmosphere``
+        (an :class:`~stgpao.atmosphere.Atmosphere` or an ``[atmosphere]``
+        table; without it the paper's atmosphere at the file's ``dt``, a
+        placeholder for the geometry, sensor and DM) and
+        :class:`~stgpao.system.AOSystem` fields (``snr``, ``S``, ...).  The
+        system is built once per set of overrides and returned again while the
+        telemetry's ``config``, ``dt`` and ``truth`` stay the same, so its
+        sensor, DM and covariance tables are shared: do not modify it (use
+        ``dataclasses.replace``).
+        """
+        try:
+            key = (self._system_state(), tuple(sorted((k, _override_key(v)) for k, v in overrides.items())))
+            hash(key)
+        except TypeError:  # an unhashable override: built each time
+            return system_from_telemetry(self, **overrides)
+        cache: dict = self.__dict__.setdefault("_systems", {})
+        if key not in cache:
+            cache[key] = system_from_telemetry(self, **overrides)
+        return cache[key]
+
+    def truth_system(self, **overrides: Any) -> AOSystem:
+        """The true system of simulated telemetry: :meth:`system` with ``truth``'s atmosphere and slope S/N.
+
+        ``overrides`` are further :class:`~stgpao.system.AOSystem` fields.  Telemetry without a ``truth``
+        (measured, or an AOT file) is refused with a ``ValueError``.
+        """
+        if self.truth is None:
+            raise ValueError("this telemetry has no truth (the simulated atmosphere and S/N): its true system is "
+                             "unknown; use Telemetry.system() with a fitted atmosphere")
+        truth = {"atmosphere": self.truth["atmosphere"], "snr": float(self.truth["wfs"]["snr"])}
+        return self.system(**{**truth, **overrides})
+
+    def _system_state(self) -> tuple[str, float, str]:
+        """What the system is built from: the config, the frame period and the truth (as JSON)."""
+        return (json.dumps(jsonable(self.config), sort_keys=True), self.dt,
+                json.dumps(jsonable(self.truth), sort_keys=True))
+
+
+def _override_key(value: Any) -> Any:
+    """A hashable stand-in for a :meth:`Telemetry.system` override: a table as JSON, else the value."""
+    return ("json", json.dumps(jsonable(value), sort_keys=True)) if isinstance(value, (dict, list)) else value
+
 
 def write_telemetry_hdf5(path: str | os.PathLike, tel: Telemetry) -> Path:
     """Atomically write ``tel`` to an HDF5 file in the layout of this module; return the path."""
