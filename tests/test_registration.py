@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -199,3 +200,24 @@ def test_pol_slopes_of_a_misregistered_closed_loop_are_the_open_loop_slopes():
     assert np.sqrt(np.mean((model - opened.slopes) ** 2)) > 1e-3 * np.std(opened.slopes)
     fit = fit_registration(closed.interaction_matrix, sysm)
     assert abs(fit.rotation_deg - 1.5) < 0.01 and abs(fit.magnification - 1.02) < 1e-3
+
+
+@pytest.mark.slow
+def test_fit_telemetry_fits_the_registration_first_and_records_it():
+    from stgpao.estimation import fit_telemetry
+
+    cfg = small_config(6)
+    d = 0.2
+    reg = Registration(0.3 * d, -0.2 * d, 1.5, 1.02)
+    tel = simulate_telemetry(cfg, 400, seed=2, loop="closed", gain=0.5, delay=2, progress=False, dm_registration=reg)
+    fit = fit_telemetry(tel, layers=1, progress=False)
+    rec = fit.to_json_dict()
+    m, g = rec["dm_misregistration"], rec["wfs_gain"]
+    assert abs(m["shift_x_m"] - reg.shift_x_m) < 0.05 * d and abs(m["shift_y_m"] - reg.shift_y_m) < 0.05 * d
+    assert abs(m["rotation_deg"] - 1.5) < 0.2 and abs(m["magnification"] - 1.02) < 0.005
+    assert abs(g["x"] - 1) < 0.005 and abs(g["y"] - 1) < 0.005
+    # the fitted registration is in the fit's configuration: the system built from it has the registered DM
+    assert build_system(fit.to_config()).dm_registration == fit.registration.registration
+    # without a matrix in the file: nothing fitted, nothing recorded
+    plain = fit_telemetry(dataclasses.replace(tel, interaction_matrix=None), layers=1, progress=False)
+    assert plain.registration is None and "dm_misregistration" not in plain.to_json_dict()
