@@ -330,3 +330,21 @@ def test_cli_export_in_the_files_units(tmp_path, closed):
     ctrl = read_controller(out)
     assert ctrl.R.shape == (closed.dm_commands.shape[1], 2 * closed.n_slopes) and ctrl.R.dtype == np.float32
     assert main(["export", str(cfg), "--out", str(out)]) == 2  # exists: refused without --overwrite
+
+
+def test_one_frame_controller_as_an_aot_control_loop(tmp_path, closed):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[telescope]\nn_lenslets = 8\ndiameter = 1.6\n[model]\nlags = [0, 1]\ndelay = 2\n")
+    out = tmp_path / "sgp.fits"
+    assert main(["export", str(cfg), "--prior", "sgp", "--format", "aot", "--out", str(out)]) == 0
+    sys = aotpy.AOSystem.read_from_file(out)
+    loop = sys.loops[0]
+    cm = loop.control_matrix.data  # (a_v, 2, s_v): the latest frame's x block, then its y block
+    n_act, M = cm.shape[0], cm.shape[2]
+    system = system_from_telemetry(closed)
+    R = system.reconstructor("sgp", delay=2.0).reconstructor_dm()
+    np.testing.assert_allclose(cm.reshape(n_act, 2 * M), R, rtol=1e-6, atol=1e-6 * np.abs(R).max())
+    assert loop.delay == 2.0 and loop.framerate == pytest.approx(1 / closed.dt)
+    # a predictor over two frames does not fit AOT's control matrix: refused, nothing written
+    out2 = tmp_path / "ff.fits"
+    assert main(["export", str(cfg), "--format", "aot", "--out", str(out2)]) == 2 and not out2.exists()

@@ -1,4 +1,4 @@
-"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate | fit | evaluate | bank | bank-select``."""
+"""Command-line interface: ``stgpao demo | run | config | reproduce | validate | simulate | fit | evaluate | compare | bank | bank-select | convert | export``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["main", "QUICK_OVERRIDES"]
+__all__ = ["main", "build_parser", "system_words", "QUICK_OVERRIDES"]
 
 #: What ``--quick`` changes in a configuration: a small telescope for tests and smoke runs.
 QUICK_OVERRIDES = {"telescope": {"n_lenslets": 8, "diameter": 1.6}, "model": {"n_angles": 16}}
@@ -53,7 +53,7 @@ def _dry_run(cfg: dict, what: str) -> int:
     return 0
 
 
-def _system_words(cfg: dict) -> str:
+def system_words(cfg: dict) -> str:
     """What the demo runs: the paper's system, or the reduced ``--quick`` one, with its size."""
     from .config import default_config
 
@@ -73,7 +73,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
         command=" ".join(["stgpao", *args.argv]),
     )
-    print(f"stgpao demo: {_system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
+    print(f"stgpao demo: {system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
     print(_headline(summary))
     return 0
 
@@ -138,6 +138,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import load_config
     from .files import check_output_file
     from .telemetry import simulate_telemetry, write_telemetry
+    from .telemetry.screens import N_FEATURES
 
     out = Path(args.out)
     if out.is_dir():
@@ -150,9 +151,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     tel = simulate_telemetry(
         cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
         progress=not args.no_progress, remainder=args.remainder,
-        remainder_features=args.remainder_features,
+        remainder_features=N_FEATURES if args.remainder_features is None else args.remainder_features,
     )
-    path = write_telemetry(args.out, tel)
+    path = write_telemetry(args.out, tel, args.format)
     print(
         f"stgpao simulate {args.config}: {tel.n_frames} frames x {tel.n_slopes} slopes, {args.engine} engine, "
         f"{tel.loop} loop, noise variance {tel.truth['noise_variance']:.4g} rad^2/m^2 -> {path} "
@@ -168,7 +169,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
                   progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,
                   command=" ".join(["stgpao", *args.argv]), uncertainty=args.uncertainty, replicas=args.replicas,
-                  seed=args.seed)
+                  seed=args.seed, wfs=args.wfs)
     print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
     for line in res.summary_lines():
         print(f"  {line}")
@@ -188,7 +189,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .experiments.evaluate import run_evaluate
 
     res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress,
-                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]))
+                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
@@ -206,9 +207,35 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                       n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds,
                       fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto", window=args.window,
                       closed_loop=args.closed_loop, closed_loop_frames=args.closed_loop_frames, progress=not args.no_progress, overwrite=args.overwrite,
-                      command=" ".join(["stgpao", *args.argv]))
+                      command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
     print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
     print(res["markdown"], end="")
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from .files import check_output_file
+    from .telemetry import convert_telemetry
+
+    out = Path(args.target)
+    if out.is_dir():
+        raise ValueError(f"target {str(out)!r} is a folder; give the telemetry file to write")
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"target {str(out)!r} exists; pass --overwrite to replace it")
+    check_output_file(out)
+    tel = convert_telemetry(args.source, out, format=args.format, wfs=args.wfs)
+    print(f"stgpao convert {args.source} -> {out}: {tel.n_frames} frames x {tel.n_slopes} slopes, {tel.loop} loop, "
+          f"{int(tel.dropouts.sum())} dropouts")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .controller_file import export_controller
+
+    ctrl = export_controller(args.config, args.out, prior=args.prior, telemetry=args.telemetry, wfs=args.wfs,
+                             overwrite=args.overwrite, format=args.format)
+    print(f"stgpao export {args.config} --prior {args.prior} -> {args.out}: R {ctrl.R.shape[0]} x {ctrl.R.shape[1]} "
+          f"({ctrl.units.command_unit} per {ctrl.units.slope_unit}), lags {list(ctrl.lags)}, delay {ctrl.delay:g} frames")
     return 0
 
 
@@ -258,7 +285,9 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
     return 0
 
 
+_WFS_HELP = "the Shack-Hartmann (AOT uid) to read from an AOT file that holds several"
 _OVERWRITE_HELP = "replace an earlier run in --out (its files are removed first); without it such a folder is refused"
+_NO_PROGRESS_HELP = "no progress bars (for logs and batch jobs); the results are the same"
 
 
 def _run_options(parser: argparse.ArgumentParser) -> None:
@@ -286,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study_commands(sub)
     _add_telemetry_commands(sub)
     _add_controller_commands(sub)
+    _add_file_commands(sub)
     return p
 
 
@@ -294,7 +324,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="run the built-in default: the paper's system at S=4, S/N=100, p=5, delay 2")
     d.add_argument("--out", default="stgpao-demo", help="output folder (default ./stgpao-demo)")
     d.add_argument("--quick", action="store_true", help="a reduced 8x8-lenslet system (seconds)")
-    d.add_argument("--no-progress", action="store_true", help="no progress bar")
+    d.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     d.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     _run_options(d)
     d.set_defaults(func=_cmd_demo)
@@ -302,7 +332,7 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("run", help="run the prediction study for a system described in a TOML file")
     r.add_argument("config", help="TOML configuration (see `stgpao config`)")
     r.add_argument("--out", default="stgpao-run", help="output folder (default ./stgpao-run)")
-    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     r.add_argument("--fits", action="store_true", help="also write the float32 reconstructors as FITS (astropy)")
     _run_options(r)
     r.set_defaults(func=_cmd_run)
@@ -317,9 +347,9 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     rep.add_argument(
         "--waff-speed",
         default="vector_mean",
-        help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind velocity|, default), mean_speed, or m/s",
+        help="WAFF-GP speed: vector_mean (|Cn2-weighted mean wind|, the paper's, default), mean_speed, moment_53, optimal, m/s",
     )
-    rep.add_argument("--no-progress", action="store_true")
+    rep.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     rep.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     rep.set_defaults(func=_cmd_reproduce)
 
@@ -328,19 +358,18 @@ def _add_study_commands(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--out", required=True, help="output folder")
     v.add_argument("--quick", action="store_true", help="reduced size for tests")
     v.add_argument("--seed", type=int, default=0, help="random seed")
-    v.add_argument("--no-progress", action="store_true")
+    v.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     v.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     v.set_defaults(func=_cmd_validate)
 
 
 def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     """Subcommands on telemetry: simulate, fit, evaluate."""
-    from .telemetry.screens import N_FEATURES
-
     sm = sub.add_parser("simulate", help="simulate WFS telemetry (HDF5) of the system and atmosphere in a TOML file")
     sm.add_argument("config", help="TOML configuration (see `stgpao config`)")
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
-    sm.add_argument("--out", required=True, help="telemetry file to write (HDF5)")
+    sm.add_argument("--out", required=True, help="telemetry file to write (HDF5; AOT FITS for a .fits name or --format aot)")
+    sm.add_argument("--format", choices=["hdf5", "aot"], help="file layout (default: aot for .fits/.fit/.fts, else hdf5)")
     sm.add_argument("--engine", choices=["stgpao", "hcipy"], default="stgpao",
                     help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open or closed loop; needs stgpao[hcipy])")
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -350,16 +379,18 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--remainder", choices=["frozen", "white", "none"], default="frozen",
                     help="the power beyond the screens' band: frozen with each layer (default), "
                          "an independent draw per frame (white), or left out (none); stgpao engine only")
-    sm.add_argument("--remainder-features", type=int, default=N_FEATURES, metavar="M",
-                    help=f"random Fourier features per layer of the frozen remainder (default {N_FEATURES}; more: finer-scale "
+    # the default is stgpao.telemetry.screens.N_FEATURES, not imported here: `stgpao --help` stays light
+    sm.add_argument("--remainder-features", type=int, default=None, metavar="M",
+                    help="random Fourier features per layer of the frozen remainder (default 1024; more: finer-scale "
                          "statistics closer to von Karman, at a cost linear in M)")
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
-    sm.add_argument("--no-progress", action="store_true")
+    sm.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     sm.set_defaults(func=_cmd_simulate)
 
     ft = sub.add_parser("fit", help="estimate the turbulence layers, r0, L0 and slope noise from WFS telemetry (HDF5)")
     ft.add_argument("telemetry", help="telemetry file (HDF5, `stgpao simulate` layout)")
     ft.add_argument("--out", required=True, help="output folder: fit.json, fitted.toml, fit.h5, figures")
+    ft.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ft.add_argument("--layers", default="auto", help="number of layers K, or 'auto' (held-out prediction error; default)")
     ft.add_argument("--fix", action="append", metavar="NAME=VALUE",
                     help="hold a parameter fixed, e.g. L0=20; 'none' fits L0 (default: L0 fitted where the "
@@ -372,17 +403,41 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ft.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ft.add_argument("--seed", type=int, default=0, help="seed of the bootstrap replicas (default 0)")
     ft.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    ft.add_argument("--no-progress", action="store_true")
+    ft.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ft.set_defaults(func=_cmd_fit)
 
     ev = sub.add_parser("evaluate", help="apply the predictors of a config to telemetry: measured vs predicted DM-space residual")
     ev.add_argument("telemetry", help="telemetry file (HDF5)")
     ev.add_argument("--config", required=True, help="TOML configuration whose predictors to apply (e.g. a fitted.toml)")
     ev.add_argument("--out", required=True, help="output folder: evaluate.json")
+    ev.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    ev.add_argument("--no-progress", action="store_true")
+    ev.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ev.set_defaults(func=_cmd_evaluate)
+
+
+def _add_file_commands(sub: argparse._SubParsersAction) -> None:
+    """Subcommands on files: convert (telemetry layouts), export (the controller for an RTC)."""
+    cv = sub.add_parser("convert", help="convert telemetry between stgpao's HDF5 layout and AOT FITS (either way)")
+    cv.add_argument("source", help="telemetry file to read (HDF5 or AOT FITS, recognised by its content)")
+    cv.add_argument("target", help="file to write (AOT FITS for .fits/.fit/.fts or --format aot, else HDF5)")
+    cv.add_argument("--format", choices=["hdf5", "aot"], help="layout of the target (default: by its suffix)")
+    cv.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
+    cv.add_argument("--overwrite", action="store_true", help="replace an existing target")
+    cv.set_defaults(func=_cmd_convert)
+
+    ex = sub.add_parser("export", help="write a predictor of a configuration as a controller file for an RTC (FITS)")
+    ex.add_argument("config", help="TOML configuration (e.g. the fitted.toml of `stgpao fit`): system, atmosphere, lags, delay")
+    ex.add_argument("--out", required=True, help="controller file to write (FITS)")
+    ex.add_argument("--prior", default="ff", help="predictor to export: ff (default), waff, mix or sgp")
+    ex.add_argument("--telemetry", help="the telemetry the system came from: R is written in its units "
+                                        "(an AOT file's slope unit and metres of DM surface)")
+    ex.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
+    ex.add_argument("--format", choices=["fits", "aot"], default="fits",
+                    help="fits (default: R with its lags and conventions) or aot (an AOT control loop; one-frame controllers)")
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    ex.set_defaults(func=_cmd_export)
 
 
 def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
@@ -391,6 +446,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--train", required=True, help="training telemetry (HDF5): EOF, integrators and the GP fit learn from it")
     cp.add_argument("--test", required=True, help="test telemetry of the same system, with truth/dm_coefficients")
     cp.add_argument("--out", required=True, help="output folder: results.json, results.md, figures")
+    cp.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     cp.add_argument("--train-seconds", metavar="T1,T2,...", help="EOF training lengths in s (default 0.5,1,2,5,10,20)")
     cp.add_argument("--fit-seconds", type=float, default=2.0, help="training seconds the GP fit uses (default 2)")
     cp.add_argument("--fit-layers", default="auto", help="layers of the GP fit: K or 'auto' (default)")
@@ -404,7 +460,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
                     help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])")
     cp.add_argument("--closed-loop-frames", type=int, default=200, help="scored closed-loop frames (default 200)")
     cp.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    cp.add_argument("--no-progress", action="store_true")
+    cp.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     cp.set_defaults(func=_cmd_compare)
 
     bk = sub.add_parser("bank", help="build a bank of reconstructors over a grid of conditions (Dask; resumable)")
@@ -414,7 +470,7 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     bk.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
     bk.add_argument("--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)")
     bk.add_argument("--blas-threads", type=int, help="BLAS threads per task (default: cores // workers; 1 on a scheduler)")
-    bk.add_argument("--no-progress", action="store_true")
+    bk.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     bk.set_defaults(func=_cmd_bank)
 
     bs = sub.add_parser("bank-select", help="the bank entry nearest to the conditions of a telemetry fit (fit.json)")

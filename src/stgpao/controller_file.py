@@ -58,7 +58,7 @@ from .files import atomic_path, software_version
 from .lags import parse_lags, stack_history
 
 __all__ = ["ControllerUnits", "Controller", "stack_windows", "apply_controller", "write_controller", "read_controller",
-           "controller_from_predictor", "RECIPE"]
+           "write_controller_aot", "controller_from_predictor", "export_controller", "RECIPE"]
 
 #: The recipe, as written into every controller file.
 RECIPE: tuple[str, ...] = (
@@ -284,7 +284,7 @@ def read_controller(path: str | os.PathLike) -> Controller:
 
 def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: str = "ff",
                       telemetry: str | os.PathLike | None = None, wfs: str | None = None,
-                      overwrite: bool = False) -> Controller:
+                      overwrite: bool = False, format: str = "fits") -> Controller:
     """``stgpao export``: the predictor ``prior`` of a configuration, written as a controller file.
 
     ``config`` is a TOML configuration (e.g. a fit's ``fitted.toml``): its
@@ -292,12 +292,16 @@ def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: 
     ``telemetry`` (the file the system came from) ``R`` is written in that
     file's units (:meth:`ControllerUnits.from_metadata`); the slope and
     actuator counts must agree.  ``prior="sgp"``: the one-frame S-GP
-    reconstructor held for ``model.delay`` frames.  Nothing is written on error.
+    reconstructor held for ``model.delay`` frames.  ``format="aot"``: an AOT
+    control loop (:func:`write_controller_aot`; one-frame controllers only).
+    Nothing is written on error.
     """
     from .config import build_system, load_config, model_settings
     from .files import check_output_file
     from .telemetry import read_telemetry
 
+    if format not in ("fits", "aot"):
+        raise ValueError(f"format must be 'fits' or 'aot', got {format!r}")
     path = Path(out)
     if path.is_dir():
         raise ValueError(f"--out {str(path)!r} is a folder; give the controller file to write (e.g. controller.fits)")
@@ -307,6 +311,9 @@ def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: 
     cfg = load_config(Path(config))
     system = build_system(cfg)
     ms = model_settings(cfg)
+    if format == "aot" and prior != "sgp" and tuple(ms["lags"]) != (0,):
+        raise ValueError(f"an AOT control matrix maps the latest frame only; prior {prior!r} uses lags {list(ms['lags'])}: "
+                         "export it as FITS (--format fits)")
     units = ControllerUnits()
     if telemetry is not None:
         tel = read_telemetry(telemetry, wfs=wfs)
@@ -315,5 +322,52 @@ def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: 
                              f"{system.wfs().n_slopes}")
         units = ControllerUnits.from_metadata(tel.metadata)
     ctrl = controller_from_predictor(system.reconstructor(prior, lags=ms["lags"], delay=float(ms["delay"])), units)
-    write_controller(path, ctrl, name=prior)
+    if format == "aot":
+        write_controller_aot(path, ctrl, name=prior)
+    else:
+        write_controller(path, ctrl, name=prior)
     return ctrl
+
+
+def write_controller_aot(path: str | os.PathLike, controller: Controller, name: str = "sgp") -> Path:
+    """Write a one-frame controller (``lags == (0,)``) as an AOT control loop; return the path.
+
+    AOT's ``ControlLoop.control_matrix`` (a_v, 2, s_v) maps the latest frame's
+    measurements to the commands, with no lags: a predictor over several
+    frames does not fit the standard and is refused (write it with
+    :func:`write_controller`).  The loop carries the delay, the frame rate,
+    the subaperture mask, the actuator coordinates and the model interaction
+    matrix (s_v, 2, a_v, the slopes' response); the recipe is the system's
+    ``CONFIG`` text and the control matrix's unit is ``R``'s.
+    """
+    import aotpy
+
+    c = controller
+    if c.lags != (0,):
+        raise ValueError(f"an AOT control matrix maps the latest frame only; this controller uses lags {list(c.lags)}: "
+                         "write it as FITS (write_controller, stgpao export --format fits)")
+    M = c.n_slopes // 2
+    n_act = int(c.R.shape[0])
+    tel = aotpy.MainTelescope("telescope")
+    src = aotpy.NaturalGuideStar("guide star")
+    wfs = aotpy.ShackHartmann(uid="wfs", source=src, n_valid_subapertures=M,
+                              subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", np.asarray(c.subaperture_map)))
+    dm = aotpy.DeformableMirror(uid="dm", telescope=tel, n_valid_actuators=n_act,
+                                actuator_coordinates=[aotpy.Coordinates(float(x), float(y)) for x, y in c.actuator_xy])
+    u = c.units
+    cm = np.asarray(c.R, dtype=np.float64).reshape(n_act, 2, M)
+    im = np.ascontiguousarray(np.asarray(c.model_interaction_matrix).reshape(2, M, n_act).transpose(1, 0, 2))
+    loop = aotpy.ControlLoop(
+        uid=f"stgpao {name}", commanded_corrector=dm, input_sensor=wfs, framerate=1.0 / c.dt, delay=c.delay,
+        control_matrix=aotpy.Image("CONTROL MATRIX", cm, unit=f"{u.command_unit}/({u.slope_unit})"),
+        interaction_matrix=aotpy.Image("MODEL INTERACTION MATRIX", im, unit=f"{u.slope_unit}/{u.command_unit}"),
+    )
+    system = aotpy.AOSystem(ao_mode="SCAO", name="stgpao controller", main_telescope=tel, sources=[src],
+                            wavefront_sensors=[wfs], wavefront_correctors=[dm], loops=[loop], config="; ".join(RECIPE))
+    try:
+        hdus = aotpy.AOTFITSWriter(system).get_hdulist()
+    except Exception as exc:  # aotpy's own checks of the system it is given
+        raise ValueError(f"aotpy refused the AOT control loop: {type(exc).__name__}: {exc}") from None
+    with atomic_path(path, suffix=".fits") as tmp:
+        hdus.writeto(tmp, overwrite=True)
+    return Path(path)

@@ -161,18 +161,19 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
 
 def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
             frames: slice | None = None, *, overwrite: bool = False, command: str = "stgpao fit",
-            **fit_kw: Any) -> FitResult:
+            wfs: str | None = None, **fit_kw: Any) -> FitResult:
     """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
 
     ``fit_kw``: the further keywords of :func:`~stgpao.estimation.fit_telemetry` (``progress``,
-    ``per_slope_noise``, ``uncertainty``, ``replicas``, ``seed``, ...).  The folder is owned by this run
-    (:func:`stgpao.files.run_folder`: a manifest written first and last, another run's folder refused unless
-    ``overwrite``); it is touched only once the fit has succeeded, so a bad input writes nothing.
+    ``per_slope_noise``, ``uncertainty``, ``replicas``, ``seed``, ...); ``wfs``: the sensor of an AOT file that
+    holds several.  The folder is owned by this run (:func:`stgpao.files.run_folder`: a manifest written
+    first and last, another run's folder refused unless ``overwrite``); it is touched only once the fit has
+    succeeded, so a bad input writes nothing.
     """
     from ..files import run_folder
     from ..telemetry import read_telemetry
 
-    tel = read_telemetry(path)
+    tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, **fit_kw)
     uncertainty = fit_kw.get("uncertainty", "jackknife")
     record = {"telemetry": str(path), "layers": layers, "fix": fix, "L0_fixed": bool(res.L0_fixed), "frames": str(frames),
