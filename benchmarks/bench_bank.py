@@ -76,10 +76,10 @@ def cluster_start(workers: int) -> float:
     """Seconds to start a LocalCluster of ``workers`` processes with a client, and close both."""
     from distributed import Client
 
-    from stgpao.bank import _local_cluster
+    from stgpao.bank.build import local_cluster
 
     t0 = time.perf_counter()
-    cluster = _local_cluster(workers, 1)
+    cluster = local_cluster(workers, 1)
     client = Client(cluster)
     client.close()
     cluster.close()
