@@ -142,7 +142,7 @@ def test_full_size_waff_gain_lies_in_the_papers_range(key):
     from stgpao.experiments.variance import SNRS
     from stgpao.system import paper_system
 
-    system = paper_system(S=8, snr=SNRS[key])
+    system = paper_system(S=8, snr=SNRS[key], waff_speed="vector_mean")
     hold = system.hold_baseline(delay=2.0, phase_space=False)
     waff = system.predictor("waff", lags=5, delay=2.0, phase_space=False)
     lo, hi = PAPER["variance"]["gain_dm"]["waff"][key]

@@ -239,3 +239,18 @@ def test_the_reproduction_keeps_the_papers_reading():
     assert sysm.waff_speed == "vector_mean" and sysm.kernel("waff").speed_reading == "vector_mean"
     assert sysm.waff_speed_m_s == pytest.approx(7.05, abs=0.005)
     assert make_system(True, 1, 100.0, waff_speed="mean_speed").waff_speed == "mean_speed"
+
+
+def test_banks_and_fitted_configurations_get_the_default():
+    from stgpao.bank import condition_config
+    from stgpao.config import default_config
+
+    cfg = condition_config(default_config(), {"r0": 0.12, "speed_scale": 2.0})
+    assert cfg["model"]["speed"] == DEFAULT_WAFF_SPEED
+    # a fit's configuration is the telemetry's system sections with the fitted atmosphere: no [model] of its own
+    from stgpao.telemetry.files import SYSTEM_SECTIONS
+
+    assert "model" not in SYSTEM_SECTIONS
+    layers = [{"cn2": 0.7, "speed": 6.0, "direction": 0.0}, {"cn2": 0.3, "speed": 20.0, "direction": 100.0}]
+    fitted = validate_config({"atmosphere": {"preset": "none", "layers": layers}})
+    assert build_system(fitted).kernel("waff").speed_reading == DEFAULT_WAFF_SPEED
