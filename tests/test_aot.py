@@ -108,7 +108,7 @@ def test_aot_file_is_standard_and_commands_are_as_sent(tmp_path, closed):
 
 
 def _aot_file(tmp_path, *, unit="arcsec", m_order=None, n_frames=50, pixel_scale=None, two_sensors=False,
-              frame_numbers=None, im_shape=None, coords=True, closed=True, ref=False):
+              frame_numbers=None, im_shape=None, coords=True, closed=True, ref=False, no_mask=False, no_diameter=False):
     """An AOT file built with aotpy's own objects: an 8x8 map of 3.2 m, a 9x9 Fried DM."""
     rng = np.random.default_rng(0)
     s = 8
@@ -119,7 +119,7 @@ def _aot_file(tmp_path, *, unit="arcsec", m_order=None, n_frames=50, pixel_scale
     M = int(valid.sum())
     order = np.arange(M) if m_order is None else m_order
     mask[valid] = order  # any order: here row-major unless permuted
-    tel = aotpy.MainTelescope("UT", enclosing_diameter=3.2, obstruction_diameter=0.0)
+    tel = aotpy.MainTelescope("UT", enclosing_diameter=None if no_diameter else 3.2, obstruction_diameter=0.0)
     src = aotpy.NaturalGuideStar("star")
     det = aotpy.Detector("det", pixel_scale=pixel_scale)
     fn = list(range(n_frames)) if frame_numbers is None else frame_numbers
@@ -131,7 +131,7 @@ def _aot_file(tmp_path, *, unit="arcsec", m_order=None, n_frames=50, pixel_scale
             uid=name, source=src, n_valid_subapertures=M, detector=det, wavelength=1.65e-6,
             measurements=aotpy.Image(f"{name} gradients", meas, unit=unit, time=time),
             ref_measurements=aotpy.Image(f"{name} ref", np.full((2, M), 0.05), unit=unit) if ref else None,
-            subaperture_mask=aotpy.Image(f"{name} mask", mask)))
+            subaperture_mask=None if no_mask else aotpy.Image(f"{name} mask", mask)))
     ax = (np.arange(s + 1) - s / 2) * 0.4
     xy = [(x, y) for y in ax for x in ax]
     dm = aotpy.DeformableMirror("dm", telescope=tel, n_valid_actuators=len(xy),
@@ -193,6 +193,8 @@ def test_permuted_order_permutes_the_slopes(tmp_path):
     ({"im_shape": (48, 2, 80)}, "interaction matrix has shape"),
     ({"coords": False}, "neither actuator coordinates nor an interaction matrix"),
     ({"frame_numbers": [0, 1, 1, 2] + list(range(3, 49))}, "must increase"),
+    ({"no_mask": True}, "has no subaperture mask"),
+    ({"no_diameter": True}, "no pupil diameter"),
 ])
 def test_bad_aot_files_refused(tmp_path, kw, match, capsys):
     p, *_ = _aot_file(tmp_path, **kw)
