@@ -19,7 +19,6 @@ MAX_PARAMS = 10
 LONG_FUNCTIONS = {
     ("stgpao.telemetry.simulate", "simulate_telemetry"),  # 163 lines
     ("stgpao.experiments.compare", "run_compare"),  # 119
-    ("stgpao.bank*", "build_bank"),  # 108
 }
 WIDE_FUNCTIONS = {
     ("stgpao.experiments.compare", "_open_loop"),  # 20 parameters

@@ -115,6 +115,21 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _workers_and_threads(scheduler: str | None, workers: int | None, blas_threads: int | None) -> tuple[int, int]:
+    """The local cluster's worker processes and the BLAS threads per task, checked (defaults: :func:`build_bank`)."""
+    cores = _cores()
+    if scheduler is not None and workers is not None:
+        raise ValueError("--workers sets the size of the local cluster; with --scheduler the workers are the cluster's own")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"--workers must be an integer >= 0 (0: no cluster, one task after another), got {workers!r}")
+    n_workers = cores if workers is None else workers
+    if blas_threads is None:
+        blas_threads = 1 if scheduler is not None else (cores if n_workers == 0 else max(1, cores // n_workers))
+    if isinstance(blas_threads, bool) or not isinstance(blas_threads, int) or blas_threads < 1:
+        raise ValueError(f"--blas-threads must be an integer >= 1, got {blas_threads!r}")
+    return n_workers, blas_threads
+
+
 def _normalised(grid: BankGrid, cfg_of: Callable[[dict[str, Any]], dict]) -> list[tuple[dict[str, Any], dict]]:
     """(conditions, configuration) of every grid point; dotted-axis values as the configuration holds them."""
     out = []
@@ -198,16 +213,7 @@ def build_bank(
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
-    cores = _cores()
-    if scheduler is not None and workers is not None:
-        raise ValueError("--workers sets the size of the local cluster; with --scheduler the workers are the cluster's own")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
-        raise ValueError(f"--workers must be an integer >= 0 (0: no cluster, one task after another), got {workers!r}")
-    n_workers = cores if workers is None else workers
-    if blas_threads is None:
-        blas_threads = 1 if scheduler is not None else (cores if n_workers == 0 else max(1, cores // n_workers))
-    if isinstance(blas_threads, bool) or not isinstance(blas_threads, int) or blas_threads < 1:
-        raise ValueError(f"--blas-threads must be an integer >= 1, got {blas_threads!r}")
+    n_workers, blas_threads = _workers_and_threads(scheduler, workers, blas_threads)
     if not isinstance(grid, BankGrid):
         raise ValueError(f"grid must be a BankGrid (parse_grid or load_grid), got {type(grid).__name__}")
     config = validate_config(dict(config))
