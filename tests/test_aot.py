@@ -240,6 +240,7 @@ def test_slope_unit_given_when_the_file_has_none(tmp_path):
     np.testing.assert_allclose(tel.slopes[7, M:], meas[7, 1] * slope_scale("arcsec", 500e-9))
 
 
+@pytest.mark.slow
 def test_simulate_format_aot(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[telescope]\nn_lenslets = 8\ndiameter = 1.6\n")

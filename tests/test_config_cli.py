@@ -124,6 +124,7 @@ def test_interrupted_write_leaves_no_file(tmp_path):
     assert not target.exists() and not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_fits_export_of_reconstructors(tmp_path):
     fits = pytest.importorskip("astropy.io.fits")
     out = tmp_path / "demo"

@@ -37,10 +37,7 @@ def test_no_table_row_prints_as_raw_text(page: str) -> None:
 @pytest.mark.parametrize("name", [n for n in stgpao.__all__ if inspect.isclass(getattr(stgpao, n)) or inspect.isfunction(getattr(stgpao, n))])
 def test_public_parameters_are_documented_one_per_entry(name: str) -> None:
     """``a, b : type`` shows the first one's type and default on the API pages for all of them: split it."""
-    obj = getattr(stgpao, name)
-    if obj.__module__.startswith("stgpao.estimation"):
-        pytest.skip("the estimation package's docstrings are being reworked with its split")  # temporary
-    doc = inspect.getdoc(obj) or ""
+    doc = inspect.getdoc(getattr(stgpao, name)) or ""
     section = doc.split("Parameters\n----------", 1)[1] if "Parameters\n----------" in doc else ""
     section = re.split(r"\n\n[A-Z][a-z]+\n-+\n", section)[0]
     grouped = re.findall(r"^(\w+(?:, \w+)+) :", section, re.M)

@@ -229,6 +229,7 @@ def test_fit_auto_separates_a_slow_and_a_fast_layer():
     assert abs(res.noise_variance / tel.truth["noise_variance"] - 1) < 0.3
 
 
+@pytest.mark.slow
 def test_fit_closed_loop_through_pseudo_open_loop_slopes():
     """An integrator (gain 0.5, delay 2) on the same atmosphere and noise: the fit of the pseudo-open-loop
     slopes is the fit of the open-loop slopes, and finds the wind."""
