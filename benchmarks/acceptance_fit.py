@@ -229,9 +229,6 @@ def markdown(r: dict[str, Any]) -> str:
 #: Coverage the calibration asks of its own records: above the 90 % required, so that a verification set of
 #: about 150 estimates (binomial 1-σ 2.4 %) meets 90 % when the calibration is right.
 CALIBRATION_TARGET = 0.92
-#: Grids of the jackknife inflation and of the noise model floor the calibration searches.
-INFLATION_GRID = np.round(np.arange(1.0, 6.0001, 0.05), 2)
-FLOOR_GRID = np.round(np.arange(0.0, 0.2001, 0.0025), 4)
 
 
 def noise_label(nz: dict[str, Any], inflation: float, floor: float) -> dict[str, Any]:
@@ -271,30 +268,64 @@ def coverage_with(records: list[dict[str, Any]], inflation: float, floor: float)
 def calibrate(records: list[dict[str, Any]]) -> dict[str, float]:
     """The jackknife inflation and the noise model floor from calibration records.
 
-    The inflation: the smallest on :data:`INFLATION_GRID` whose 2-σ intervals cover
-    :data:`CALIBRATION_TARGET` of the layer, r0 and L0 estimates (merged groups left out); then the floor:
-    the smallest on :data:`FLOOR_GRID` with which every noise is covered (an estimated one within 2 σ, an
-    unresolved one's upper level at least half the truth) and none labelled estimated is off by 3 σ.
+    The inflation: the :data:`CALIBRATION_TARGET` quantile of ``|error| / (2 σ)`` over the jackknife's layer
+    (groups of ≥ 10 % of the Cn², not merged), r0 and L0 estimates, rounded up to 0.05: the factor whose 2-σ
+    intervals cover that fraction of them.  The floor: the same quantile of ``|estimate − truth| / (2 d1)``
+    over the noise estimates (``d1`` the fitted turbulence's one-frame decorrelation), rounded up to 0.0025:
+    a 2-σ floor alone would cover that fraction of the noise errors, whatever the replicas' spread.
     """
-    infl = float(INFLATION_GRID[-1])
-    for c in INFLATION_GRID:
-        cov = n = 0
-        for r in records:
-            for e in r["compare"]["estimates"]:
-                if e["merged"] or not math.isfinite(e["sigma"]):
-                    continue
-                cov += abs(e["error"]) <= 2 * c * e["sigma"] / e["inflation"]
-                n += 1
-        if n and cov / n >= CALIBRATION_TARGET:
-            infl = float(c)
-            break
-    floor = float(FLOOR_GRID[-1])
-    for f in FLOOR_GRID:
-        labs = [noise_label(r["compare"]["noise"], infl, float(f)) for r in records]
-        if all(l["covered"] and not (l["estimated"] and abs(l["z"]) > 3) for l in labs):
-            floor = float(f)
-            break
-    return {"jackknife_inflation": infl, "noise_model_floor": floor}
+    z = [abs(e["error"]) / (2 * e["sigma"] / e["inflation"]) for r in records if r["fit"]["uncertainty"] == "jackknife"
+         for e in r["compare"]["estimates"] if not e["merged"] and math.isfinite(e["sigma"]) and e["sigma"] > 0]
+    infl = max(1.0, math.ceil(float(np.quantile(z, CALIBRATION_TARGET)) / 0.05 - 1e-9) * 0.05) if z else 1.0
+    w = [abs(r["compare"]["noise"]["estimate"] - r["compare"]["noise"]["truth"]) / (2 * r["compare"]["noise"]["decorrelation"])
+         for r in records]
+    floor = math.ceil(float(np.quantile(w, CALIBRATION_TARGET)) / 0.0025 - 1e-9) * 0.0025 if w else 0.0
+    return {"jackknife_inflation": round(infl, 2), "noise_model_floor": round(floor, 4)}
+
+
+def calibration_report(results: dict[str, Any], calibration_seeds: list[int]) -> dict[str, Any]:
+    """Calibrate on the records of ``calibration_seeds`` (seed offsets), verify on the others; a table per record
+    (noise with the calibrated 1-σ and label) and the coverage and noise labels before and after."""
+    recs = [v for v in results.values() if isinstance(v, dict) and "compare" in v]
+    cal = [v for v in recs if v["seed_offset"] in calibration_seeds]
+    ver = [v for v in recs if v["seed_offset"] not in calibration_seeds]
+    f = calibrate(cal)
+    c, e = f["jackknife_inflation"], f["noise_model_floor"]
+    rows = []
+    for r in sorted(recs, key=lambda r: (r["seed_offset"] not in calibration_seeds, r["profile"], r["seed"])):
+        nz = r["compare"]["noise"]
+        lab = noise_label(nz, c if r["fit"]["uncertainty"] == "jackknife" else 1.0, e)
+        raw = noise_label(nz, 1.0, 0.0)
+        rows.append([r["profile"], r["seed"], "calibration" if r["seed_offset"] in calibration_seeds else "verification",
+                     r["snr"], r["K"], f"{r['fit_s']:.0f}", "held" if r["compare"]["L0"]["fixed"] else f"{r['compare']['L0']['fit_m']:.3g}",
+                     f"{nz['truth']:.4g}", f"{nz['estimate']:.4g}", f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}",
+                     "estimated" if raw["estimated"] else "not resolved", f"{raw['z']:+.1f}",
+                     f"{lab['sigma']:.3g}", "estimated" if lab["estimated"] else "not resolved", f"{lab['z']:+.1f}",
+                     "yes" if lab["covered"] else "NO"])
+    summary = {**f, "calibration_seed_offsets": calibration_seeds, "calibration_records": len(cal),
+               "verification_records": len(ver),
+               "before": {"calibration": coverage_with(cal, 1.0, 0.0), "verification": coverage_with(ver, 1.0, 0.0)},
+               "after": {"calibration": coverage_with(cal, c, e), "verification": coverage_with(ver, c, e)}}
+    import io
+    from contextlib import redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        C.print_table(["profile", "seed", "set", "S/N", "K", "fit s", "L0", "noise truth", "estimate", "est. %",
+                       "label before", "z before", "sigma after", "label after", "z after", "covered"], rows,
+                      title=f"noise labels and 2-sigma coverage: jackknife x {c:g}, noise model floor {e:g} x the "
+                            "one-frame decorrelation")
+    lines = [buf.getvalue().rstrip()]
+    for when, cc, ee in (("before (jackknife x 1, no floor)", 1.0, 0.0), (f"after (jackknife x {c:g}, floor {e:g})", c, e)):
+        for name, part in (("calibration", cal), ("verification", ver)):
+            cw = coverage_with(part, cc, ee)
+            lines.append(f"{when}, {name} records ({len(part)}): 2-sigma coverage less merged groups {cw['covered']}/"
+                         f"{cw['estimates']} = {cw['fraction']:.3f}; noise labelled estimated but off by > 3 sigma: "
+                         f"{len(cw['noise_estimated_off_by_3_sigma'])} {cw['noise_estimated_off_by_3_sigma']}")
+    head = ["profile", "seed", "set", "S/N", "K", "fit s", "L0", "noise truth", "estimate", "estimate − truth (%)",
+            "label before", "z before", "σ after", "label after", "z after", "covered"]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+    return {"summary": summary, "text": "\n".join(lines), "markdown": "\n".join(md + [""] + lines[1:])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -315,7 +346,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibration-seeds", nargs="*", type=int, default=[],
                     help="seed offsets whose records calibrate the jackknife inflation and the noise model floor; "
                          "the other records verify them")
+    ap.add_argument("--merge", nargs="+", metavar="JSON",
+                    help="run nothing: read the records of these results files (e.g. of runs side by side) and "
+                         "calibrate and verify on them (--calibration-seeds)")
+    ap.add_argument("--txt", help="also write the calibration table here")
     args = ap.parse_args(argv)
+    if args.merge:
+        import json
+
+        results = {}
+        for path in args.merge:
+            results.update({k: v for k, v in json.loads(Path(path).read_text())["results"].items() if "compare" in v})
+        report = calibration_report(results, args.calibration_seeds)
+        results["calibration"] = report["summary"]
+        C.write_results(args.json, results, vars(args))
+        print(report["text"])
+        C.write_text(args.txt, report["text"])
+        C.write_text(args.md, report["markdown"])
+        return 0
     fit_kw: dict[str, Any] = {"uncertainty": args.uncertainty, "replicas": args.replicas}
     if args.fix_L0 is not None:
         fit_kw["fix"] = {"L0": args.fix_L0}

@@ -7,21 +7,15 @@ import math
 
 import pytest
 
+import test_fit_uncertainty
+
 from stgpao.cli import main
-from stgpao.config import validate_config
 from stgpao.estimation import fit_telemetry
 from stgpao.estimation.noise import NOISE_DETECTION, label_noise
 from stgpao.telemetry import simulate_telemetry, write_telemetry
 
-
-@pytest.fixture(scope="module")
-def small():
-    """400 frames of an 8x8 system, one 10 m/s layer towards 40 deg, S/N 10."""
-    cfg = validate_config({
-        "telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"snr": 10.0},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
-    })
-    return cfg, simulate_telemetry(cfg, 400, seed=7, progress=False)
+#: 400 frames of an 8x8 system, one 10 m/s layer towards 40 deg, S/N 10 (the uncertainty tests' fixture)
+small = test_fit_uncertainty.small
 
 
 def test_fit_json_and_text_say_whether_L0_was_held_or_fitted(small, tmp_path, capsys):
@@ -76,3 +70,28 @@ def test_noise_of_a_record_once_labelled_estimated_at_five_times_the_truth_is_no
     assert res.noise_estimate_rad2_per_m2 > 3 * truth  # the case: an estimate far off the truth
     assert res.noise_note.startswith("not resolved")
     assert res.noise_variance >= truth / 2
+
+
+def test_turbulence_fit_is_an_estimator_whose_fit_returns_itself_with_learned_attributes(small):
+    from stgpao.estimation import FitOptions, TurbulenceFit
+
+    _, tel = small
+    est = TurbulenceFit(layers=1, options=FitOptions(blocks=4))
+    assert "layers=1" in repr(est) and est.get_params()["layers"] == 1
+    with pytest.raises(AttributeError, match="not fitted"):
+        est.system_
+    assert est.fit(tel) is est
+    res = est.result_
+    assert est.r0_ == res.r0_m and est.L0_ == res.L0_m == 20.0 and est.L0_fixed_ is True
+    assert est.noise_variance_ == res.noise_variance and len(est.layers_) == 1
+    # the same fit as one call
+    again = fit_telemetry(tel, layers=1, blocks=4, progress=False)
+    assert again.r0_m == res.r0_m and again.layers[0].speed_ms == res.layers[0].speed_ms
+    assert est.system_.atmosphere.r0 == pytest.approx(res.r0_m)
+    text = repr(res)
+    assert "L0 20 m (held, not fitted)" in text and "m/s" in text and ("estimated" in text or "not resolved" in text)
+    assert "L0 20 m (held, not fitted)" in repr(est)
+    with pytest.raises(ValueError, match="no parameter"):
+        est.set_params(colour="red")
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        fit_telemetry(tel, layers=1, colour="red", progress=False)

@@ -108,23 +108,13 @@ def _fitted_layers(frac, vel, sigmas: list[tuple[float, float, float]]) -> list[
     return out_layers
 
 
-def _model_tables_with_noise(full, best, measured, lags, noise: float) -> NDArray[np.float64]:
-    """The fitted model tables, with the white noise on the zero-lag, zero-displacement xx and yy entries."""
-    c = (measured.shape[-1] - 1) // 2
-    model_tab = full.full_model(best.vel, best.a, best.L0, measured)
-    i0 = int(np.nonzero(np.asarray(lags) == 0)[0][0])
-    model_tab[i0, 0, c, c] += noise
-    model_tab[i0, 3, c, c] += noise
-    return model_tab
-
-
 
 def _checked_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """The slopes as float64 ``(T, n_slopes)`` and the valid (dropout-free) frames; a ``ValueError`` otherwise."""
     slopes = np.asarray(slopes, dtype=np.float64)
     if slopes.ndim != 2 or slopes.shape[1] != wfs.n_slopes:
         raise ValueError(f"slopes must be (T, {wfs.n_slopes}) for this sensor, got shape {slopes.shape}")
-    ok = ~np.isnan(slopes).any(axis=1)
+    ok = np.asarray(~np.isnan(slopes).any(axis=1), dtype=bool)
     if not ok.any():
         raise ValueError("the telemetry holds no valid frame: every frame is a dropout (NaN)")
     return slopes, ok

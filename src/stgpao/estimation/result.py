@@ -65,7 +65,8 @@ class FitResult:
     noise_variance_rad2_per_m2, noise_sigma_rad2_per_m2 : float
         White slope-noise variance (rad²/m²) and its 1-σ: the jackknife or bootstrap spread and, in
         quadrature, how far the estimate moves between two models of the turbulence's decorrelation (the
-        chosen layers each with its own amplitude, or their sum with one).
+        chosen layers each with its own amplitude, or their sum with one) and the model floor
+        (``noise_sigma_terms``).
     noise_note : str
         ``"estimated"`` (the estimate exceeds twice its 1-σ) or ``"not resolved (...)"``: then the reported
         variance is an upper level, the larger of the estimate and its 1-σ.
@@ -74,8 +75,14 @@ class FitResult:
     noise_sigma_terms : dict
         The parts of the noise 1-σ (rad²/m², added in quadrature): ``replicas`` (the jackknife or bootstrap
         spread), ``shape`` (two models of the turbulence's decorrelation) and ``model_floor``
-        (:data:`NOISE_MODEL_FLOOR` times ``noise_decorrelation_rad2_per_m2``, the fitted turbulence's
-        one-frame slope structure function at zero displacement, which the noise is read against).
+        (:data:`stgpao.estimation.noise.NOISE_MODEL_FLOOR` times ``noise_decorrelation_rad2_per_m2``).
+    noise_decorrelation_rad2_per_m2 : float
+        The fitted turbulence's one-frame slope structure function at zero displacement (mean of the axes,
+        rad²/m²): what the noise is read against.
+    uncertainty_inflation : float
+        The factor on the replicas' spread in every 1-σ (:data:`stgpao.estimation.uncertainty.INFLATION`).
+    registration : RegistrationFit or None
+        The DM registration and sensor gain fitted on the file's interaction matrix, if it holds one.
     noise_per_slope : ndarray or None
         Per-slope noise variances (rad²/m²) when requested.
     frames_used, dropouts : int
