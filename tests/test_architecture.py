@@ -18,17 +18,12 @@ MAX_PARAMS = 10
 # ---- today's long or wide functions (module pattern, function): remove an entry when the function is fixed
 LONG_FUNCTIONS = {
     ("stgpao.telemetry.simulate", "simulate_telemetry"),  # 163 lines
-    ("stgpao.experiments.compare", "run_compare"),  # 119
 }
 WIDE_FUNCTIONS = {
-    ("stgpao.experiments.compare", "_open_loop"),  # 20 parameters
-    ("stgpao.experiments.compare", "run_compare"),  # 17
-    ("stgpao.experiments.compare", "_sliding"),  # 14
     ("stgpao.telemetry.simulate", "simulate_telemetry"),  # 14
     ("stgpao.endtoend.closed_loop", "run_closed_loop"),  # 13
     ("stgpao.telemetry.*", "simulate_phase"),  # 13
     ("stgpao.posterior", "__init__"),  # 12
-    ("stgpao.experiments.compare", "_closed_loop"),  # 11
 }
 
 

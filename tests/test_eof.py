@@ -219,3 +219,20 @@ def test_compare_cli_refuses_bad_input(small_telemetry, tmp_path, capsys):
     write_telemetry(tmp_path / "real.h5", Telemetry(slopes=tel.slopes, dt=tel.dt, config=tel.config))
     rc, err = _cli(capsys, "compare", "--train", str(d / "train.h5"), "--test", str(tmp_path / "real.h5"), "--out", str(tmp_path / "o3"))
     assert rc == 2 and "truth" in err
+
+
+def test_compare_settings_are_checked_before_any_file_is_read(tmp_path):
+    from stgpao.experiments.compare import CompareSettings, run_compare
+
+    cs = CompareSettings(train_seconds=(2.0, 0.5), order=3.0, window=1).checked()
+    assert cs.train_seconds == (0.5, 2.0) and cs.order == 3 and isinstance(cs.order, int) and cs.window == 1.0
+    for bad, name in ((dict(order=0), "order"), (dict(train_seconds=()), "train_seconds"), (dict(regressors="x"), "regressors"),
+                      (dict(closed_loop_frames=0), "closed_loop_frames"), (dict(n_modes=-2), "n_modes")):
+        with pytest.raises(ValueError, match=name):
+            CompareSettings(**bad).checked()
+    missing = tmp_path / "none.h5"
+    with pytest.raises(ValueError, match="unknown compare option"):
+        run_compare(missing, missing, tmp_path / "o", colour="blue")
+    with pytest.raises(ValueError, match="not both"):
+        run_compare(missing, missing, tmp_path / "o", CompareSettings(), order=3)
+    assert not (tmp_path / "o").exists()

@@ -33,8 +33,10 @@ training file: the case of a wind that turns during the test.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +46,7 @@ from numpy.typing import NDArray
 from ..atmosphere import rad_to_nm
 from ..files import atomic_path, run_folder, save_figure, software_version, write_json
 
-__all__ = ["DEFAULT_TRAIN_SECONDS", "run_compare", "parse_seconds", "markdown_tables"]
+__all__ = ["DEFAULT_TRAIN_SECONDS", "CompareSettings", "run_compare", "parse_seconds", "markdown_tables"]
 
 #: Training lengths (s) of the EOF curve.
 DEFAULT_TRAIN_SECONDS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
@@ -158,36 +160,18 @@ def _train_eofs(slopes, R0, basis, seconds, dt, order, delay, regressors, progre
     return out
 
 
-def run_compare(
-    train: str | Path,
-    test: str | Path,
-    out: str | Path,
-    train_seconds: tuple[float, ...] = DEFAULT_TRAIN_SECONDS,
-    order: int = 5,
-    delay: int = 2,
-    n_modes: int | None = None,
-    regressors: str = "modal",
-    fit_seconds: float = 2.0,
-    fit_layers: int | str = "auto",
-    window: float | None = None,
-    closed_loop: bool = False,
-    closed_loop_frames: int = 200,
-    progress: bool = True,
-    overwrite: bool = False,
-    command: str = "stgpao compare",
-    wfs: str | None = None,
-) -> dict[str, Any]:
-    """Run the comparison (module notes); write ``results.json``, ``results.md`` and figures into ``out``.
+@dataclass(frozen=True)
+class CompareSettings:
+    """What :func:`run_compare` runs (``stgpao compare``'s options).
 
     Parameters
     ----------
-    train, test : path
-        Telemetry files of the same system (:func:`stgpao.telemetry.read_telemetry`);
-        the test file must hold ``truth/dm_coefficients``.
     train_seconds : tuple of float
         EOF training lengths (s); lengths beyond the training file are reported as skipped.
-    order, delay : int
-        Past frames ``p`` and frames ahead ``d`` of every predictor.
+    order : int
+        Past frames ``p`` of every predictor.
+    delay : int
+        Frames ahead ``d`` of every predictor.
     n_modes : int or None
         KL modes of the EOF filter (default: all).
     regressors : "modal" or "slopes"
@@ -202,13 +186,82 @@ def run_compare(
         Also run the HCIPy closed loop (needs ``stgpao[hcipy]``), ``closed_loop_frames`` scored frames
         after 50 of warm-up, for the best integrator (the better one in open loop), FF-GP fitted and of
         the truth, and EOF trained on the longest length.
+    closed_loop_frames : int
+        Scored frames of the closed loop.
     """
-    from ..controllers.modes import kl_basis, surface_metric
-    from ..telemetry import interaction_matrix, pseudo_open_loop_slopes, read_telemetry
 
-    t_start = time.time()
-    order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames = _checked(
-        order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames, regressors)
+    train_seconds: tuple[float, ...] = DEFAULT_TRAIN_SECONDS
+    order: int = 5
+    delay: int = 2
+    n_modes: int | None = None
+    regressors: str = "modal"
+    fit_seconds: float = 2.0
+    fit_layers: int | str = "auto"
+    window: float | None = None
+    closed_loop: bool = False
+    closed_loop_frames: int = 200
+
+    def checked(self) -> "CompareSettings":
+        """The same settings as plain numbers, training lengths sorted (ValueError naming the setting)."""
+        from ..checks import check_int, check_positive
+
+        if self.regressors not in ("modal", "slopes"):
+            raise ValueError(f"regressors must be 'modal' or 'slopes', got {self.regressors!r}")
+        if not self.train_seconds:
+            raise ValueError("train_seconds must list at least one training length (s)")
+        return dataclasses.replace(
+            self,
+            order=check_int("order", self.order, 1),
+            delay=check_int("delay", self.delay, 1),
+            fit_seconds=check_positive("fit_seconds", self.fit_seconds),
+            train_seconds=tuple(sorted(check_positive("train_seconds", s) for s in self.train_seconds)),
+            window=None if self.window is None else check_positive("window", self.window),
+            n_modes=None if self.n_modes is None else check_int("n_modes", self.n_modes, 1),
+            closed_loop_frames=check_int("closed_loop_frames", self.closed_loop_frames, 1),
+        )
+
+
+@dataclass
+class _Run:
+    """One comparison: its settings, the two telemetry files, their slopes and the parts every controller shares."""
+
+    cs: CompareSettings
+    tr: Any
+    te: Any
+    s_tr: NDArray[np.float64]
+    s_te: NDArray[np.float64]
+    n_fit: int
+    progress: bool
+    timings: dict[str, float] = field(default_factory=dict)
+    fitted: Any = None
+    truth_system: Any = None
+    scorer: Any = None
+    R0: Any = None
+    D: Any = None
+    W: Any = None
+    basis: Any = None
+    basis_full: Any = None
+
+
+def _settings(settings: CompareSettings | None, options: dict[str, Any]) -> CompareSettings:
+    """The checked settings: ``settings``, or a :class:`CompareSettings` of the keyword ``options``."""
+    if settings is not None and options:
+        raise ValueError(f"give either settings or the options {sorted(options)}, not both")
+    if settings is None:
+        known = {f.name for f in dataclasses.fields(CompareSettings)}
+        bad = sorted(set(options) - known)
+        if bad:
+            raise ValueError(f"unknown compare option(s) {bad}; accepted: {sorted(known)}")
+        settings = CompareSettings(**options)
+    elif not isinstance(settings, CompareSettings):
+        raise ValueError(f"settings must be a CompareSettings, got {type(settings).__name__}")
+    return settings.checked()
+
+
+def _read_pair(train: str | Path, test: str | Path, wfs: str | None) -> tuple[Any, Any]:
+    """The training and test telemetry, checked to come from one system, the test file with its truth."""
+    from ..telemetry import read_telemetry
+
     tr, te = read_telemetry(train, wfs=wfs), read_telemetry(test, wfs=wfs)  # wfs: an AOT file's sensor
     if tr.n_slopes != te.n_slopes or not math.isclose(tr.dt, te.dt, rel_tol=1e-9) or tr.config != te.config:
         raise ValueError(f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
@@ -216,60 +269,80 @@ def run_compare(
     if te.truth_dm is None or te.truth is None:
         raise ValueError(f"test telemetry {str(test)!r} has no truth group with dm_coefficients: the DM-space residual "
                          "cannot be measured (use simulated telemetry)")
-    dt = tr.dt
+    return tr, te
+
+
+def run_compare(
+    train: str | Path,
+    test: str | Path,
+    out: str | Path,
+    settings: CompareSettings | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+    command: str = "stgpao compare",
+    wfs: str | None = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """Run the comparison (module notes); write ``results.json``, ``results.md`` and figures into ``out``.
+
+    Parameters
+    ----------
+    train : path
+        Training telemetry file (:func:`stgpao.telemetry.read_telemetry`).
+    test : path
+        Test telemetry of the same system, with ``truth/dm_coefficients``.
+    out : path
+        The run folder (:func:`stgpao.files.run_folder`).
+    settings : CompareSettings, optional
+        What to run; default :class:`CompareSettings` of ``options``.
+    progress : bool
+        Progress bars.
+    overwrite : bool
+        Replace a folder holding another run.
+    command : str
+        The command line recorded in the manifest.
+    wfs : str, optional
+        The Shack-Hartmann of AOT files that hold several.
+    **options :
+        :class:`CompareSettings` fields by name (``order=5, window=2.0``), instead of ``settings``.
+    """
+    from ..telemetry import pseudo_open_loop_slopes
+
+    t_start = time.time()
+    cs = _settings(settings, options)
+    tr, te = _read_pair(train, test, wfs)
     placeholder = tr.system()
-    s_tr = pseudo_open_loop_slopes(tr, placeholder)
-    s_te = pseudo_open_loop_slopes(te, placeholder)
-    n_fit = min(int(round(fit_seconds / dt)), tr.n_frames)
-    settings = {
-        "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": dt,
-        "train_seconds": list(train_seconds), "order": order, "delay": delay, "n_modes": n_modes, "regressors": regressors,
-        "fit_seconds": n_fit * dt, "fit_layers": fit_layers, "window_s": window, "closed_loop": closed_loop,
-        "closed_loop_frames": closed_loop_frames, "warmup_frames": _WARMUP,
-        "config": tr.config, "truth": te.truth,
+    run = _Run(cs, tr, te, pseudo_open_loop_slopes(tr, placeholder), pseudo_open_loop_slopes(te, placeholder),
+               min(int(round(cs.fit_seconds / tr.dt)), tr.n_frames), progress)
+    record = {
+        "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": tr.dt,
+        "train_seconds": list(cs.train_seconds), "order": cs.order, "delay": cs.delay, "n_modes": cs.n_modes,
+        "regressors": cs.regressors, "fit_seconds": run.n_fit * tr.dt, "fit_layers": cs.fit_layers,
+        "window_s": cs.window, "closed_loop": cs.closed_loop, "closed_loop_frames": cs.closed_loop_frames,
+        "warmup_frames": _WARMUP, "config": tr.config, "truth": te.truth,
     }
-    with run_folder(out, settings, overwrite=overwrite, command=command):
-        steps = []
-        timings: dict[str, float] = {}
-        t0 = time.time()
-        fitted, fit_record = _fitted_system(tr, slice(0, n_fit), progress, fit_layers)
-        timings["gp_fit_s"] = time.time() - t0
-        truth_system = te.truth_system()
-        scorer = _Scorer(fitted, s_te, te.truth_dm, order, delay)
-        hold = fitted.hold_baseline(delay=float(delay))
-        R0 = hold.reconstructor_dm()
-        basis_full = kl_basis(hold.spatial.prior_covariance_dm, fitted.dm_least_squares())
-        basis = basis_full if n_modes is None else basis_full.truncated(n_modes)
-        W = surface_metric(fitted.dm_least_squares())
-        D = interaction_matrix(placeholder)
-
-        open_loop, integ, modal, gps, truth_gps, eofs = _open_loop(
-            tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis, basis_full, n_fit, dt, order, delay,
-            train_seconds, regressors, progress, timings)
-        steps.append("open loop")
-
+    with run_folder(out, record, overwrite=overwrite, command=command):
+        fit_record = _prepare(run, placeholder)
+        open_loop, integ, modal, gps, truth_gps, eofs = _open_loop(run)
         results: dict[str, Any] = {
             "open_loop": open_loop,
             "fit": fit_record,
             "integrator": {"gain": integ.info["gain"], "leak": integ.leak, "scan": integ.info["scan"]},
             "modal_integrator": {"gains": modal.info["gains"], "noise": modal.info["noise"]},
-            "n_modes": basis.n_modes,
+            "n_modes": run.basis.n_modes,
         }
         trained = [(k, v[0]) for k, v in eofs.items() if v is not None]
-        best_eof = trained[-1][1]
-        if window is not None:
+        if cs.window is not None:
             t0 = time.time()
-            results["sliding_window"] = _sliding(te, s_te, fitted, R0, basis, best_eof, gps, truth_gps, float(window),
-                                                 order, delay, regressors, fit_layers, progress)
-            timings["sliding_window_s"] = time.time() - t0
+            results["sliding_window"] = _sliding(run, trained[-1][1], gps, truth_gps)
+            run.timings["sliding_window_s"] = time.time() - t0
         cl_curves = None
-        if closed_loop:
+        if cs.closed_loop:
             t0 = time.time()
-            results["closed_loop"], cl_curves = _closed_loop(open_loop, integ, modal, R0, gps, truth_gps, trained,
-                                                            truth_system, closed_loop_frames, delay, progress)
-            timings["closed_loop_s"] = time.time() - t0
-        timings["total_s"] = time.time() - t_start
-        results.update({"settings": settings, "timings": timings, "version": software_version()})
+            results["closed_loop"], cl_curves = _closed_loop(run, open_loop, (integ, modal), gps, truth_gps, trained)
+            run.timings["closed_loop_s"] = time.time() - t0
+        run.timings["total_s"] = time.time() - t_start
+        results.update({"settings": record, "timings": run.timings, "version": software_version()})
         write_json(Path(out) / "results.json", results)
         md = markdown_tables(results)
         with atomic_path(Path(out) / "results.md") as tmp:
@@ -279,24 +352,45 @@ def run_compare(
     return results
 
 
-def _open_loop(tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis, basis_full, n_fit, dt, order, delay,
-               train_seconds, regressors, progress, timings):
-    """Open-loop scores on the test telemetry of every controller; ``timings`` gains the training times."""
+def _prepare(run: _Run, placeholder: Any) -> dict[str, Any]:
+    """Fit the training telemetry and build the shared parts (R₀, the KL modes, the metric, D); the fit's record."""
+    from ..controllers.modes import kl_basis, surface_metric
+    from ..telemetry import interaction_matrix
+
+    t0 = time.time()
+    run.fitted, fit_record = _fitted_system(run.tr, slice(0, run.n_fit), run.progress, run.cs.fit_layers)
+    run.timings["gp_fit_s"] = time.time() - t0
+    run.truth_system = run.te.truth_system()
+    run.scorer = _Scorer(run.fitted, run.s_te, run.te.truth_dm, run.cs.order, run.cs.delay)
+    hold = run.fitted.hold_baseline(delay=float(run.cs.delay))
+    run.R0 = hold.reconstructor_dm()
+    run.basis_full = kl_basis(hold.spatial.prior_covariance_dm, run.fitted.dm_least_squares())
+    run.basis = run.basis_full if run.cs.n_modes is None else run.basis_full.truncated(run.cs.n_modes)
+    run.W = surface_metric(run.fitted.dm_least_squares())
+    run.D = interaction_matrix(placeholder)
+    return fit_record
+
+
+def _open_loop(run: _Run):
+    """Open-loop scores on the test telemetry of every controller; ``run.timings`` gains the training times."""
     from ..controllers.eof import modal_series
     from ..controllers.integrator import run_integrator, tune_integrator, tune_modal_integrator
 
+    tr, te, s_tr, s_te, scorer, R0 = run.tr, run.te, run.s_tr, run.s_te, run.scorer, run.R0
+    order, delay, dt = run.cs.order, run.cs.delay, tr.dt
     open_loop: dict[str, Any] = {}
     t0 = time.time()
     n_int = min(tr.n_frames, _INTEGRATOR_TUNING_FRAMES)
-    integ = tune_integrator(s_tr[:n_int], R0, D, W, delay)
-    modal_tr = modal_series(s_tr[: max(n_int, n_fit)], R0, basis_full)
-    modal = tune_modal_integrator(modal_tr, basis_full, dt, delay, noise_variance=_modal_noise(fitted, R0, basis_full))
-    timings["integrator_tuning_s"] = time.time() - t0
+    integ = tune_integrator(s_tr[:n_int], R0, run.D, run.W, delay)
+    modal_tr = modal_series(s_tr[: max(n_int, run.n_fit)], R0, run.basis_full)
+    modal = tune_modal_integrator(modal_tr, run.basis_full, dt, delay,
+                                  noise_variance=_modal_noise(run.fitted, R0, run.basis_full))
+    run.timings["integrator_tuning_s"] = time.time() - t0
     for name, st in (("integrator", integ), ("modal_integrator", modal)):
-        c, _ = run_integrator(s_te, R0, D, st.gain_matrix, st.leak, delay)
+        c, _ = run_integrator(s_te, R0, run.D, st.gain_matrix, st.leak, delay)
         open_loop[name] = {**scorer.commands(c), **({"gain": st.info["gain"], "leak": st.leak} if name == "integrator"
                                                     else {"gain_median": float(np.median(st.info["gains"]))})}
-    gps = _gp_reconstructors(fitted, order, delay)
+    gps = _gp_reconstructors(run.fitted, order, delay)
     for name, key in (("sgp", "sgp"), ("waff_fit", "waff"), ("ff_fit", "ff")):
         open_loop[name] = scorer.predictor(*gps[key])
     # the latest frame's reconstruction error (delay 0, measured): what EOF, trained to predict the
@@ -304,11 +398,11 @@ def _open_loop(tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis
     t_now = scorer.frames + delay
     rec = s_te[t_now] @ R0.T
     open_loop["reconstruction"] = scorer.entry(float(np.mean(scorer.fit.surface(te.truth_dm[t_now] - rec) ** 2)))
-    truth_gps = _gp_reconstructors(truth_system, order, delay)
+    truth_gps = _gp_reconstructors(run.truth_system, order, delay)
     open_loop["ff_truth"] = scorer.predictor(*truth_gps["ff"])
     t0 = time.time()
-    eofs = _train_eofs(s_tr, R0, basis, train_seconds, dt, order, delay, regressors, progress)
-    timings["eof_training_s"] = time.time() - t0
+    eofs = _train_eofs(s_tr, R0, run.basis, run.cs.train_seconds, dt, order, delay, run.cs.regressors, run.progress)
+    run.timings["eof_training_s"] = time.time() - t0
     open_loop["eof"] = {}
     for key, val in eofs.items():
         if val is None:
@@ -322,50 +416,34 @@ def _open_loop(tr, s_tr, s_te, te, fitted, truth_system, scorer, R0, D, W, basis
     return open_loop, integ, modal, gps, truth_gps, eofs
 
 
-def _checked(order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames, regressors):
-    """The comparison's scalar settings, checked (ValueError naming the parameter)."""
-    from ..checks import check_int, check_positive
-
-    order = check_int("order", order, 1)
-    delay = check_int("delay", delay, 1)
-    fit_seconds = check_positive("fit_seconds", fit_seconds)
-    if not train_seconds:
-        raise ValueError("train_seconds must list at least one training length (s)")
-    train_seconds = tuple(sorted(check_positive("train_seconds", s) for s in train_seconds))
-    if window is not None:
-        window = check_positive("window", window)
-    if n_modes is not None:
-        n_modes = check_int("n_modes", n_modes, 1)
-    closed_loop_frames = check_int("closed_loop_frames", closed_loop_frames, 1)
-    if regressors not in ("modal", "slopes"):
-        raise ValueError(f"regressors must be 'modal' or 'slopes', got {regressors!r}")
-    return order, delay, fit_seconds, train_seconds, window, n_modes, closed_loop_frames
-
-
-def _closed_loop(open_loop, integ, modal, R0, gps, truth_gps, trained, truth_system, frames, delay, progress):
+def _closed_loop(run: _Run, open_loop, integrators, gps, truth_gps, trained):
     """The best of each kind in the HCIPy closed loop: the integrator that did better in open loop,
     FF-GP fitted and of the truth, and EOF trained on the longest length."""
     from ..controllers.integrator import IntegratorController
     from ..endtoend.closed_loop import PseudoOpenLoop
     from .compare_closed_loop import run_closed_loop_comparison
 
+    integ, modal = integrators
     best_int = min(("integrator", "modal_integrator"), key=lambda k: open_loop[k]["residual_nm"])
     best_eof = trained[-1][1]
     controllers = {
-        best_int: IntegratorController(integ if best_int == "integrator" else modal, R0),
+        best_int: IntegratorController(integ if best_int == "integrator" else modal, run.R0),
         "ff_fit": PseudoOpenLoop(*gps["ff"]),
         "ff_truth": PseudoOpenLoop(*truth_gps["ff"]),
         "eof": PseudoOpenLoop(best_eof.reconstructor_dm(), best_eof.lags),
     }
-    record, curves = run_closed_loop_comparison(truth_system, controllers, frames, delay=delay, progress=progress)
+    record, curves = run_closed_loop_comparison(run.truth_system, controllers, run.cs.closed_loop_frames,
+                                                delay=run.cs.delay, progress=run.progress)
     record["eof"]["training_seconds"] = float(trained[-1][0])
     return record, curves
 
 
-def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, order, delay, regressors, fit_layers, progress) -> dict[str, Any]:
+def _sliding(run: _Run, static_eof, gps, truth_gps) -> dict[str, Any]:
     """EOF retrained and GP refitted on the preceding ``window`` s of the test telemetry, scored segment by segment."""
     from ..controllers.eof import train_eof
 
+    te, s_te, cs = run.te, run.s_te, run.cs
+    order, delay, window = cs.order, cs.delay, float(cs.window)
     n_w = int(round(window / te.dt))
     step = max(n_w // 2, order + delay + 1)
     if n_w + step > te.n_frames:
@@ -374,9 +452,9 @@ def _sliding(te, s_te, fitted, R0, basis, static_eof, gps, truth_gps, window, or
     rows = []
     for a in range(0, te.n_frames - n_w - step + 1, step):
         seg = (a + n_w, a + n_w + step)
-        sc = _Scorer(fitted, s_te, te.truth_dm, order, delay, start=seg[0], stop=seg[1])
-        refit, rec = _fitted_system(te, slice(a, a + n_w), progress, fit_layers)
-        eof = train_eof(s_te[a : a + n_w], R0, basis, order=order, delay=delay, regressors=regressors)
+        sc = _Scorer(run.fitted, s_te, te.truth_dm, order, delay, start=seg[0], stop=seg[1])
+        refit, rec = _fitted_system(te, slice(a, a + n_w), run.progress, cs.fit_layers)
+        eof = train_eof(s_te[a : a + n_w], run.R0, run.basis, order=order, delay=delay, regressors=cs.regressors)
         re_gps = _gp_reconstructors(refit, order, delay)
         row = {
             "train_frames": [a, a + n_w], "score_frames": list(seg),
