@@ -49,6 +49,7 @@ __all__ = [
     "software_version",
     "MANIFEST",
     "check_output_file",
+    "check_output_folder",
     "run_folder",
     "read_manifest",
     "verify_manifest",
@@ -387,13 +388,20 @@ def check_output_file(path: str | os.PathLike) -> Path:
     return path
 
 
-def _prepare_folder(out: Path) -> None:
+def check_output_folder(out: str | os.PathLike, name: str = "output folder (--out)") -> Path:
+    """Refuse a folder path that is, or lies under, an existing file (``name`` opens the message)."""
+    out = Path(out)
     for parent in [out, *out.parents]:
         if parent.exists() and not parent.is_dir():
             what = "is an existing file" if parent == out else f"lies under {str(parent)!r}, which is a file"
-            raise ValueError(f"output folder (--out) {str(out)!r} {what}; give a folder path")
+            raise ValueError(f"{name} {str(out)!r} {what}; give a folder path")
         if parent.exists():
             break
+    return out
+
+
+def _prepare_folder(out: Path) -> None:
+    check_output_folder(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

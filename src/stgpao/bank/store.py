@@ -25,7 +25,7 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..files import config_hash, read_hdf5, software_version, write_json
+from ..files import check_output_folder, config_hash, read_hdf5, software_version, write_json
 from .grid import CIRCULAR_AXES, LOG_AXES, BankGrid, entry_id
 
 __all__ = ["BANK_FILE", "INDEX_FILE", "ENTRIES_DIR", "BANK_FORMAT", "BANK_FORMAT_VERSION", "BankEntry", "Bank",
@@ -199,12 +199,7 @@ def bank_record(config: dict[str, Any], grid: BankGrid, n_entries: int, command:
 
 def open_store(out: Path, record: dict[str, Any]) -> None:
     """Create the bank folder with its ``bank.json``, or check that an existing one is this bank."""
-    for parent in [out, *out.parents]:
-        if parent.exists() and not parent.is_dir():
-            what = "is an existing file" if parent == out else f"lies under {str(parent)!r}, which is a file"
-            raise ValueError(f"bank folder (--out) {str(out)!r} {what}; give a folder path")
-        if parent.exists():
-            break
+    check_output_folder(out, "bank folder (--out)")
     meta_path = out / BANK_FILE
     if meta_path.is_file():
         try:
