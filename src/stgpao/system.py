@@ -311,10 +311,12 @@ class AOSystem:
         Notes
         -----
         Cost: one FF-GP factorization plus one WAFF-GP predictor (tables,
-        factorization, reconstructor) per evaluation, typically 10–20
-        evaluations: about 15× a WAFF-GP predictor (≈ 10 s for the paper's
-        16×16 system at S = 4, p = 5 on two cores).  Large systems may
-        prefer a closed-form reading.
+        factorization, reconstructor) per evaluation, 9–14 evaluations on the
+        profiles of ``benchmarks/waff_readings.py``: 6–18× one WAFF-GP
+        predictor, 37–70 s for the paper's 16×16 system at S = 4, p = 5 on a
+        loaded two-core machine.  It is paid once per system (cached), so
+        again for every condition of a bank; large systems may prefer a
+        closed-form reading.
         """
         check_choice("prior", prior, ("waff", "mix"))
         key = ("waff_optimal", prior)
