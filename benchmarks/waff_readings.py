@@ -61,14 +61,20 @@ PROFILES: dict[str, tuple[str, list[tuple[float, float, float]] | None]] = {
 
 LAGS, DELAY = 5, 2.0
 
+#: The system of the measurement (the paper's at S = 4, p = 5), and the smoke-test size of ``--tiny``.
+SYSTEM: dict[str, Any] = {"telescope": {}, "wfs": {"S": 4}, "model": {"history": LAGS, "delay": DELAY}}
+TINY: dict[str, Any] = {"telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"S": 2},
+                        "model": {"history": 3, "delay": DELAY, "n_angles": 8}}
 
-def config_for(layers: list[tuple[float, float, float]] | None, snr: float, speed: str) -> dict[str, Any]:
-    """The validated configuration of the paper's system with these layers, S/N and WAFF-GP speed reading."""
+
+def config_for(layers: list[tuple[float, float, float]] | None, snr: float, speed: str,
+               system: dict[str, Any] = SYSTEM) -> dict[str, Any]:
+    """The validated configuration of ``system`` with these layers, S/N and WAFF-GP speed reading."""
     atm: dict[str, Any] = {}
     if layers is not None:
         atm = {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in layers]}
-    return validate_config({"wfs": {"S": 4, "snr": snr}, "atmosphere": atm,
-                            "model": {"history": LAGS, "delay": DELAY, "speed": speed}})
+    return validate_config({"telescope": dict(system["telescope"]), "wfs": {**system["wfs"], "snr": snr},
+                            "atmosphere": atm, "model": {**system["model"], "speed": speed}})
 
 
 def nm(system: AOSystem, variance_map: np.ndarray) -> float:
@@ -76,10 +82,11 @@ def nm(system: AOSystem, variance_map: np.ndarray) -> float:
     return rms_nm(variance_map, system.atmosphere)
 
 
-def one_case(layers: list[tuple[float, float, float]] | None, snr: float) -> dict[str, Any]:
+def one_case(layers: list[tuple[float, float, float]] | None, snr: float, system: dict[str, Any] = SYSTEM) -> dict[str, Any]:
     """Every reading's speed, expected error and claim, with hold and FF-GP, for one profile and S/N."""
-    base = build_system(config_for(layers, snr, "vector_mean"))
-    truth = base.predictor("ff", lags=LAGS, delay=DELAY, phase_space=False)
+    base = build_system(config_for(layers, snr, "vector_mean", system))
+    lags = system["model"]["history"]
+    truth = base.predictor("ff", lags=lags, delay=DELAY, phase_space=False)
     hold = base.hold_baseline(delay=DELAY)
     out: dict[str, Any] = {
         "hold_nm": nm(base, hold.exact_variance_dm),
@@ -88,14 +95,14 @@ def one_case(layers: list[tuple[float, float, float]] | None, snr: float) -> dic
         "readings": {},
     }
     for reading in WAFF_SPEED_READINGS:
-        sysm = build_system(config_for(layers, snr, reading))
+        sysm = build_system(config_for(layers, snr, reading, system))
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # the low vector-mean warning: recorded as the speed
             speed = sysm.waff_speed_m_s
         resolve_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        pred = sysm.predictor("waff", lags=LAGS, delay=DELAY, phase_space=False)
+        pred = sysm.predictor("waff", lags=lags, delay=DELAY, phase_space=False)
         R = pred.reconstructor_dm()
         build_s = time.perf_counter() - t0
         expected = expected_variance_dm(truth, R)
@@ -133,7 +140,7 @@ def table(results: dict[str, Any]) -> str:
     lines = [
         "WAFF-GP speed readings: speed (m/s) / expected error (nm RMS, under the configured atmosphere) / "
         "own-posterior claim (nm RMS); '!' = expected error above S-GP hold's",
-        f"paper's 16x16 system, S = 4, p = {LAGS}, delay {DELAY:g}; hold = S-GP reconstruct-and-hold exact error; "
+        f"system {results['system']}; hold = S-GP reconstruct-and-hold exact error; "
         "FF-GP = its posterior (= its expected error)",
         " | ".join(h.ljust(w) for h, w in zip(head, widths)),
         "-|-".join("-" * w for w in widths),
@@ -151,7 +158,7 @@ def table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def summarise(cases: dict[str, Any], started: str, elapsed: float) -> dict[str, Any]:
+def summarise(cases: dict[str, Any], started: str, elapsed: float, system: dict[str, Any]) -> dict[str, Any]:
     """The results record: the cases, the mean expected error per reading and the cases worse than hold."""
     readings = list(WAFF_SPEED_READINGS)
     mean = {r: float(np.mean([c["readings"][r]["expected_nm"] for c in cases.values()])) for r in readings}
@@ -163,6 +170,7 @@ def summarise(cases: dict[str, Any], started: str, elapsed: float) -> dict[str, 
 
     return {
         "date_utc": started,
+        "system": system,
         "cases": cases,
         "summary": {
             "mean_expected_nm": mean,
@@ -175,16 +183,21 @@ def summarise(cases: dict[str, Any], started: str, elapsed: float) -> dict[str, 
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--snr", type=float, nargs="+", default=[100.0, 10.0], help="slope S/N values")
     ap.add_argument("--profiles", nargs="+", default=list(PROFILES), choices=list(PROFILES))
     ap.add_argument("--json", default=None, help="write the results here (after every case)")
     ap.add_argument("--txt", default=None, help="write the printed table here (after every case)")
-    args = ap.parse_args()
+    ap.add_argument("--tiny", action="store_true", help="smoke-test size: 8x8 lenslets at S = 2, p = 3, two profiles")
+    args = ap.parse_args(argv)
+    system = TINY if args.tiny else SYSTEM
+    if args.tiny:
+        args.snr, args.profiles = [100.0], ["crossing_8_15_25", "single"]
     C.git_commit()  # the commit when the run started
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    config = {"system": "paper's 16x16 (stgpao config defaults), S = 4", "lags": LAGS, "delay_frames": DELAY,
+    config = {"system": system, "base": "stgpao config defaults (the paper's 16x16 system)",
+              "lags": system["model"]["history"], "delay_frames": DELAY,
               "snr": args.snr, "profiles": {n: PROFILES[n] for n in args.profiles},
               "units": "nm RMS over the DM-space nodes at the r0 wavelength; speeds m/s"}
     t0 = time.perf_counter()
@@ -192,16 +205,17 @@ def main() -> None:
     for snr in args.snr:
         for name in args.profiles:
             t = time.perf_counter()
-            case = one_case(PROFILES[name][1], snr)
+            case = one_case(PROFILES[name][1], snr, system)
             cases[f"{name}/snr{snr:g}"] = {"profile": name, "snr": snr, "description": PROFILES[name][0],
                                            **case, "seconds": time.perf_counter() - t}
             print(f"{name} S/N {snr:g}: {time.perf_counter() - t:.0f} s", flush=True)
-            results = summarise(cases, started, time.perf_counter() - t0)
+            results = summarise(cases, started, time.perf_counter() - t0, system)
             if args.json:  # after every case: a run cut short keeps what it measured
                 C.write_results(args.json, results, config)
             C.write_text(args.txt, table(results))
     print(table(results))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -91,3 +91,12 @@ def test_geometry_smoke(tmp_path: Path) -> None:
         for k in ("total_s", "peak_gb", "n_slopes", "stages"):
             assert k in r[name]
     assert r["eris"]["n_slopes"] == r["square"]["n_slopes"]  # the tiny map is the square's, renumbered
+
+
+@pytest.mark.slow
+def test_waff_readings_smoke(tmp_path: Path) -> None:
+    r = _run("waff_readings", tmp_path)
+    case = r["cases"]["crossing_8_15_25/snr100"]
+    assert set(case["readings"]) == {"vector_mean", "mean_speed", "moment_53", "optimal"}
+    best = min(x["expected_nm"] for x in case["readings"].values())
+    assert case["readings"]["optimal"]["expected_nm"] <= best * (1 + 1e-9)
