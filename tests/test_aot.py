@@ -85,6 +85,11 @@ def test_round_trip_hdf5_aot_hdf5(tmp_path, closed):
     np.testing.assert_allclose(back.dm_commands, closed.dm_commands, rtol=4.5e-16, atol=0)
     assert back.truth == closed.truth and np.array_equal(back.truth_dm, closed.truth_dm)
     assert back.metadata["format"] == "AOT" and back.metadata["written_by_stgpao"]
+    # the file's atmospheric parameters are metadata (AOT's wind direction converted back to stgpao's)
+    atm = back.metadata["atmosphere"][0]
+    dirs = [lay["direction"] % 360 for lay in closed.truth["atmosphere"]["layers"]]
+    np.testing.assert_allclose(atm["layers_wind_direction_deg_stgpao"][0], dirs, atol=1e-9)
+    assert atm["r0_m"] == [closed.truth["atmosphere"]["r0"]]
 
 
 def test_aot_file_is_standard_and_commands_are_as_sent(tmp_path, closed):
