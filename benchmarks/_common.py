@@ -243,3 +243,17 @@ def header(name: str) -> None:
     """Print a one-line banner with the load average, and note the commit the run starts from (:func:`git_commit`)."""
     git_commit()
     print(f"== {name} · load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} · {os.cpu_count()} cores", flush=True)
+
+
+def time_outputs(pred: Any, stages: dict[str, float]) -> tuple[Any, Any]:
+    """The float32 DM-space reconstructor and the DM-space posterior variance map of a factorised predictor.
+
+    Their wall times go into ``stages`` as ``reconstructor_s`` and ``variance_map_s``.
+    """
+    t0 = time.perf_counter()
+    R = pred.reconstructor_dm(np.float32)
+    stages["reconstructor_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    var = pred.posterior_variance_dm
+    stages["variance_map_s"] = time.perf_counter() - t0
+    return R, var

@@ -127,12 +127,7 @@ def run(size: str, p: int) -> dict:
         stages["factorize_s"] = time.perf_counter() - t0
         print(f"  factorized in {stages['factorize_s']:.1f} s (peak so far {C.peak_rss_gb():.2f} GB): "
               f"{ {k: round(v, 1) if isinstance(v, float) else v for k, v in pred.refinement.items()} }", flush=True)
-        t0 = time.perf_counter()
-        R = pred.reconstructor_dm(np.float32)
-        stages["reconstructor_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        var = pred.posterior_variance_dm
-        stages["variance_map_s"] = time.perf_counter() - t0
+        R, var = C.time_outputs(pred, stages)
     t0 = time.perf_counter()
     cond = pred.condition_bound
     cond_s = time.perf_counter() - t0

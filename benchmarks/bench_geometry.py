@@ -88,12 +88,7 @@ def time_build(tel: Telescope, p: int, actuators: tuple[np.ndarray, float] | Non
         t0 = time.perf_counter()
         pred.factorize()
         stages["fit_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        R = pred.reconstructor_dm(np.float32)
-        stages["reconstructor_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        var = pred.posterior_variance_dm
-        stages["variance_map_s"] = time.perf_counter() - t0
+        R, var = C.time_outputs(pred, stages)
     return {
         "total_s": ph.seconds, "peak_gb": ph.peak_gb, "stages": stages,
         "n_slopes": pred.wfs.n_slopes, "n_actuators": pred.dm_ls.n_actuators, "n_nodes": pred.wfs.grid.n_nodes,

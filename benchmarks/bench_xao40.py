@@ -64,12 +64,7 @@ def run_stgpao(
         t0 = time.perf_counter()
         pred.factorize()
         stages["fit_s"] = time.perf_counter() - t0  # tables, C_WW, Cholesky, B = GΠC_*W, Z = L⁻¹Bᵀ
-        t0 = time.perf_counter()
-        R = pred.reconstructor_dm(np.float32)
-        stages["reconstructor_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        var = pred.posterior_variance_dm
-        stages["variance_map_s"] = time.perf_counter() - t0
+        R, var = C.time_outputs(pred, stages)
     info = {
         "total_s": ph.seconds,
         "peak_gb": ph.peak_gb,
