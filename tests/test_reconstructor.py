@@ -66,3 +66,17 @@ def test_bad_requests_are_refused(system):
         system.reconstructor("hold")
     with pytest.raises(ValueError, match="precision"):
         system.reconstructor("sgp", precision="float32")
+
+
+@pytest.mark.parametrize("prior", ["ff", "sgp"])
+def test_a_given_noise_variance_replaces_the_systems(system, prior):
+    nv = np.linspace(0.5, 2.0, system.wfs().n_slopes) * system.noise_variance  # one variance per slope
+    r = system.reconstructor(prior, lags=2, delay=2.0, noise_variance=nv)
+    lags = (0,) if prior == "sgp" else (0, 1)
+    kernel = system.kernel(prior)
+    direct = Predictor(system.wfs(), kernel, lags=lags, delay=0.0 if prior == "sgp" else 2.0, dt=system.atmosphere.dt,
+                       noise_variance=nv, dm=system.dm)
+    np.testing.assert_allclose(r.reconstructor_dm(), direct.reconstructor_dm(), rtol=1e-10, atol=1e-14)
+    own = system.reconstructor(prior, lags=2, delay=2.0)
+    # more noise on average (1.25x): a larger own error claim
+    assert np.mean(r.variance_dm) > np.mean(own.variance_dm)

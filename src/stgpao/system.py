@@ -8,6 +8,7 @@ from functools import cached_property
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
 from .atmosphere import Atmosphere, paper_atmosphere
@@ -398,6 +399,7 @@ class AOSystem:
         phase_space: bool | None = None,
         force: bool = False,
         precision: str = "float64",
+        noise_variance: float | NDArray[np.float64] | None = None,
     ) -> Predictor:
         """A predictor for ``prior`` with past frames ``lags`` and ``delay`` frames.
 
@@ -405,6 +407,8 @@ class AOSystem:
         would not fit in the memory available is refused with a ``ValueError``
         unless ``force``.  ``precision="float32"`` factors the data covariance
         in float32 with float64 refinement (:class:`Predictor`; DM space only).
+        ``noise_variance`` (rad²/m², the mean or one per slope of a frame)
+        replaces the system's :attr:`noise_variance`, e.g. a measured noise.
         """
         S = self.S if S is None else parse_discretization(S)
         est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes,
@@ -416,7 +420,7 @@ class AOSystem:
             lags=lags,
             delay=delay,
             dt=self.atmosphere.dt,
-            noise_variance=self.noise_variance,
+            noise_variance=self.noise_variance if noise_variance is None else noise_variance,
             dm=self.dm,
             dm_ls=self.dm_least_squares(S),
             tables=self.tables(prior, S),
@@ -435,6 +439,7 @@ class AOSystem:
         phase_space: bool | None = None,
         force: bool = False,
         precision: str = "float64",
+        noise_variance: float | NDArray[np.float64] | None = None,
     ) -> Reconstructor:
         """The reconstructor of any prior of :data:`PRIORS`, behind one interface.
 
@@ -464,6 +469,8 @@ class AOSystem:
             Build a GP predictor even if its estimated memory does not fit.
         precision : "float64" or "float32"
             Of a GP predictor's factorization (:meth:`predictor`); S-GP hold is float64 only.
+        noise_variance : float or ndarray (2M,), optional
+            Slope-noise variance (rad²/m²) instead of the system's :attr:`noise_variance`.
 
         Returns
         -------
@@ -472,13 +479,17 @@ class AOSystem:
         check_choice("prior", prior, PRIORS)
         if prior != "sgp":
             return self.predictor(prior, lags=lags, delay=delay, S=S, phase_space=phase_space, force=force,
-                                  precision=precision)
+                                  precision=precision, noise_variance=noise_variance)
         if precision != "float64":
             raise ValueError(f"precision must be 'float64' for prior 'sgp' (one frame of data), got {precision!r}")
-        return self.hold_baseline(delay=delay, S=S, phase_space=phase_space)
+        return self.hold_baseline(delay=delay, S=S, phase_space=phase_space, noise_variance=noise_variance)
 
-    def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None) -> HoldBaseline:
-        """The S-GP reconstruct-and-hold baseline under the true (FF) atmosphere."""
+    def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None,
+                      noise_variance: float | NDArray[np.float64] | None = None) -> HoldBaseline:
+        """The S-GP reconstruct-and-hold baseline under the true (FF) atmosphere.
+
+        ``noise_variance`` (rad²/m²) replaces the system's :attr:`noise_variance`, as in :meth:`predictor`.
+        """
         S = self.S if S is None else parse_discretization(S)
         return HoldBaseline(
             self.wfs(S),
@@ -486,7 +497,7 @@ class AOSystem:
             self.true_kernel,
             delay=delay,
             dt=self.atmosphere.dt,
-            noise_variance=self.noise_variance,
+            noise_variance=self.noise_variance if noise_variance is None else noise_variance,
             dm=self.dm,
             phase_space=phase_space,
         )

@@ -17,7 +17,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..atmosphere import Atmosphere, Layer
-from ..baseline import HoldBaseline
 from ..dm import DMLeastSquares
 from ..kernels import FrozenFlowKernel
 from ..lags import stack_history  # re-exported: also importable from here
@@ -90,27 +89,20 @@ def dm_residual_variance(
 
 def truth_predictor(system: AOSystem, noise_variance: float, lags=5, delay: float = 2.0) -> Predictor:
     """FF-GP of the true atmosphere: its ``error_covariance_dm(R)`` is the true error of any ``R``."""
-    return Predictor(
-        system.wfs(), system.true_kernel, lags=lags, delay=delay, dt=system.atmosphere.dt,
-        noise_variance=noise_variance, dm=system.dm, dm_ls=system.dm_least_squares(), tables=system.tables("ff"),
-    )
+    return system.predictor("ff", lags=lags, delay=delay, noise_variance=noise_variance)
 
 
 def paper_predictors(system: AOSystem, noise_variance: float, p: int = 5, delay: float = 2.0) -> dict[str, PredictorSpec]:
     """S-GP + hold, WAFF-GP and FF-GP (``p`` latest frames, ``delay`` frames) at noise ``σ²`` (rad²/m²)."""
-    wfs, fit, dt = system.wfs(), system.dm_least_squares(), system.atmosphere.dt
-    hold = HoldBaseline(wfs, system.kernel("sgp"), system.true_kernel, delay=delay, dt=dt,
-                        noise_variance=noise_variance, dm=system.dm)
-    out = {
-        "sgp": PredictorSpec("sgp", hold.spatial.reconstructor_dm(), (0,), hold.exact_variance_dm, hold.exact_variance_dm)
-    }
+    fit = system.dm_least_squares()
+    hold = system.hold_baseline(delay=delay, noise_variance=noise_variance)
+    out = {"sgp": PredictorSpec("sgp", hold.reconstructor_dm(), hold.lags, hold.exact_variance_dm, hold.exact_variance_dm)}
     truth = truth_predictor(system, noise_variance, p, delay)
     for prior in ("waff", "ff"):
-        pr = Predictor(wfs, system.kernel(prior), lags=p, delay=delay, dt=dt, noise_variance=noise_variance,
-                       dm=system.dm, dm_ls=fit, tables=system.tables(prior))
+        pr = system.reconstructor(prior, lags=p, delay=delay, noise_variance=noise_variance)
         R = pr.reconstructor_dm()
-        tmap = fit.surface_variance(truth.error_covariance_dm(R)) if prior != "ff" else pr.posterior_variance_dm
-        out[prior] = PredictorSpec(prior, R, pr.lags, pr.posterior_variance_dm, tmap)
+        tmap = fit.surface_variance(truth.error_covariance_dm(R)) if prior != "ff" else pr.variance_dm
+        out[prior] = PredictorSpec(prior, R, pr.lags, pr.variance_dm, tmap)
     return out
 
 

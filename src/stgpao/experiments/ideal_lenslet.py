@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 
 from ..baseline import HoldBaseline
-from ..posterior import Predictor
 from ..system import AOSystem
 
 __all__ = ["ideal_lenslet_ratios"]
@@ -96,20 +95,15 @@ def ideal_lenslet_ratios(
             nv = ftab.slope_variance() / snr**2  # white noise of the ideal slopes, the same for the model
             key = f"{snr:g}"
             for prior in ("sgp", "waff", "ff"):
-                if prior == "sgp":
-                    hold = HoldBaseline(msys.wfs(), msys.kernel("sgp"), msys.true_kernel, delay=delay, dt=dt,
-                                        noise_variance=nv, dm=msys.dm)
-                    R, lags = hold.spatial.reconstructor_dm(), [0]
-                    predicted = float(np.mean(hold.exact_variance_dm))
+                r = msys.reconstructor(prior, lags=history, delay=delay, noise_variance=nv)
+                R, lags = r.reconstructor_dm(), list(r.lags)
+                if isinstance(r, HoldBaseline):
+                    predicted = float(np.mean(r.exact_variance_dm))
+                elif prior == "ff":
+                    predicted = float(np.mean(r.variance_dm))
                 else:
-                    common = dict(lags=history, delay=delay, dt=dt, noise_variance=nv, dm=msys.dm, dm_ls=fit)
-                    pm = Predictor(msys.wfs(), msys.kernel(prior), tables=msys.tables(prior), **common)
-                    R, lags = pm.reconstructor_dm(), list(pm.lags)
-                    if prior == "ff":
-                        predicted = float(np.mean(pm.posterior_variance_dm))
-                    else:
-                        tm = Predictor(msys.wfs(), msys.true_kernel, tables=msys.tables("ff"), **common)
-                        predicted = float(np.mean(fit.surface_variance(tm.error_covariance_dm(R))))
+                    tm = msys.predictor("ff", lags=history, delay=delay, noise_variance=nv)
+                    predicted = float(np.mean(fit.surface_variance(tm.error_covariance_dm(R))))
                 times = -np.asarray(lags, dtype=float) * dt
                 Cw = ftab.data_covariance(times, nv, lower_only=False)
                 B = np.concatenate(
