@@ -21,16 +21,23 @@ import numpy as np
 
 import stgpao
 from stgpao.design import DesignEvaluator, greedy_selection
+from stgpao.expected import expected_variance_dm
 from stgpao.files import save_figure
 from stgpao.geometry import Telescope
 from stgpao.plotting import map_panels
 
 
 def build_system(quick: bool) -> stgpao.AOSystem:
-    """The paper's system at S = 4 and S/N 100, or a reduced 8 × 8-lenslet copy of it."""
+    """The paper's system at S = 4 and S/N 100, or a reduced 8 × 8-lenslet copy of it.
+
+    WAFF-GP takes the paper's speed, the magnitude of the Cn²-weighted mean wind
+    velocity (``waff_speed="vector_mean"``), so that its gain compares with the
+    paper's; stgpao's own default for users is the 5/3-moment speed.
+    """
     if quick:
-        return stgpao.AOSystem(telescope=Telescope(diameter=1.6, obstruction=0.14, n_lenslets=8), S=4, snr=100, n_angles=16)
-    return stgpao.paper_system(S=4, snr=100)
+        return stgpao.AOSystem(telescope=Telescope(diameter=1.6, obstruction=0.14, n_lenslets=8), S=4, snr=100, n_angles=16,
+                               waff_speed="vector_mean")
+    return stgpao.paper_system(S=4, snr=100, waff_speed="vector_mean")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -64,6 +71,15 @@ def main(argv: list[str] | None = None) -> dict:
         else:
             print(f"sgp   DM-space residual {rms_nm:.1f} nm RMS (budget); exact hold "
                   f"{float(atm.to_nm(np.sqrt(hold.exact_variance_dm.mean()))):.1f} nm")
+
+    # 3b. What a model claims is its own posterior; what its reconstructor delivers under the true
+    #     (frozen-flow) atmosphere is the expected error. They agree for FF-GP, whose model is the truth;
+    #     WAFF-GP, which does not know the wind directions, claims less than it delivers.
+    truth = predictors["ff"]
+    for prior, p in predictors.items():
+        expected_map = expected_variance_dm(truth, p.reconstructor_dm())
+        print(f"{prior:5s} expected {float(atm.to_nm(np.sqrt(expected_map.mean()))):.1f} nm RMS under the true atmosphere, "
+              f"its own posterior claims {float(atm.to_nm(np.sqrt(p.posterior_variance_dm.mean()))):.1f} nm")
 
     # 4. The reconstructor for real time: stacked slopes [rad/m] -> DM coefficients [rad].
     R = predictors["ff"].reconstructor_dm(np.float32)
