@@ -133,16 +133,57 @@ def run(frames: int, fit_frames: int, seed: int, tiny: bool = False) -> dict[str
     }
 
 
+def run_gain(frames: int, fit_frames: int, seed: int, gains: tuple[float, float], tiny: bool = False) -> dict[str, Any]:
+    """Open loop with a sensor of per-axis gains ``gains`` against the model: r0 and noise fitted with and without the matrix.
+
+    The slopes and the file's (noiseless) interaction matrix of a well-registered DM are multiplied by ``g_x`` on
+    the x block and ``g_y`` on the y block (a sensor whose response is not the model's).
+    """
+    from stgpao.config import validate_config
+    from stgpao.estimation import fit_telemetry
+    from stgpao.registration import Registration
+    from stgpao.telemetry import simulate_telemetry
+
+    user: dict[str, Any] = {"wfs": {"snr": 100.0}}
+    if tiny:
+        user["telescope"] = {"n_lenslets": 8, "diameter": 1.6, "obstruction": 0.0}
+    cfg = validate_config(user)
+    tel = simulate_telemetry(cfg, frames, seed=seed, progress=False, dm_registration=Registration())  # the identity: the file holds the matrix
+    scale = np.repeat(np.asarray(gains, float), tel.n_slopes // 2)
+    tel = dataclasses.replace(tel, slopes=tel.slopes * scale, interaction_matrix=tel.interaction_matrix * scale[:, None])
+    fit_kw = dict(layers="auto", fix={"L0": 20.0}, frames=slice(0, fit_frames), progress=False)
+    r0_t, nv_t = float(tel.truth["atmosphere"]["r0"]), float(tel.truth["noise_variance"])
+    out: dict[str, Any] = {"gains": list(gains), "frames": frames, "fit_frames": [0, fit_frames], "seed": seed}
+    for name, t in {"with_matrix": tel, "without_matrix": dataclasses.replace(tel, interaction_matrix=None)}.items():
+        t0 = time.perf_counter()
+        f = fit_telemetry(t, **fit_kw)
+        out[name] = {"r0_rel_error": f.r0_m / r0_t - 1, "noise_rel_error": f.noise_variance / nv_t - 1,
+                     "noise_note": f.noise_note, "K": len(f.layers), "fit_s": time.perf_counter() - t0,
+                     **({"wfs_gain": f.registration.to_json_dict()["wfs_gain"]} if f.registration is not None else {})}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--fit-frames", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=14)
     ap.add_argument("--tiny", action="store_true", help="8x8 lenslets, 300 frames: a smoke test of the script")
+    ap.add_argument("--gain", type=float, nargs=2, default=None, metavar=("GX", "GY"),
+                    help="instead: open loop with a sensor of these per-axis gains, fitted with and without the matrix")
     ap.add_argument("--json", default=None, help="write the results here (JSON)")
     a = ap.parse_args(argv)
     frames, fit_frames = (300, 150) if a.tiny else (a.frames, a.fit_frames)
     C.header("acceptance_registration")
+    if a.gain is not None:
+        g = run_gain(frames, fit_frames, a.seed, tuple(a.gain), a.tiny)
+        C.print_table(["fit", "K", "r0 error", "noise error", "gain x", "gain y", "fit s"],
+                      [[k, g[k]["K"], g[k]["r0_rel_error"], g[k]["noise_rel_error"],
+                        g[k].get("wfs_gain", {}).get("x"), g[k].get("wfs_gain", {}).get("y"), g[k]["fit_s"]]
+                       for k in ("with_matrix", "without_matrix")], title=f"open loop, sensor gains {a.gain}")
+        if a.json:
+            C.write_results(a.json, g, {"frames": frames, "fit_frames": fit_frames, "seed": a.seed, "gain": a.gain})
+        return 0
     r = run(frames, fit_frames, a.seed, a.tiny)
     f, e = r["registration_fit"], r["registration_error"]
     m, w = f["dm_misregistration"], f["wfs_gain"]
