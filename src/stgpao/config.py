@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import copy
 import math
+import stat
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
+from .checks import shown
 from .dm import DeformableMirror, check_actuator_xy
 from .geometry import PhaseGrid, Telescope, check_subaperture_map, parse_discretization
 from .kernels import check_waff_speed
@@ -45,6 +47,8 @@ from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 __all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml", "estimate_prediction",
            "build_telescope", "build_dm", "inline_geometry"]
 
+#: Largest configuration file read (bytes): a TOML configuration is a few kB.
+MAX_CONFIG_BYTES: int = 1_000_000
 #: The built-in default (the paper's system), read from the packaged ``default.toml``.
 DEFAULT_TOML: str = resources.files("stgpao").joinpath("data/default.toml").read_text()
 DEFAULT_CONFIG: dict[str, dict[str, Any]] = tomllib.loads(DEFAULT_TOML)
@@ -95,20 +99,20 @@ def _number(path: str, v: Any) -> float:
         return v  # L0 = inf: Kolmogorov turbulence
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
         also = " (or inf: Kolmogorov)" if path.endswith("L0") else ""
-        raise ValueError(f"config key '{path}' must be a finite number{also}, got {v!r}")
+        raise ValueError(f"config key '{path}' must be a finite number{also}, got {shown(v)}")
     return float(v)
 
 
 def _integer(path: str, v: Any) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
-        raise ValueError(f"config key '{path}' must be an integer, got {v!r}")
+        raise ValueError(f"config key '{path}' must be an integer, got {shown(v)}")
     return int(v)
 
 
 def _check_range(path: str, v: float) -> None:
     low, high, unit, why = _RANGES[path]
     if not (low <= v <= high):
-        raise ValueError(f"config key '{path}' must be between {low:g} and {high:g} {unit}, got {v!r} ({why})")
+        raise ValueError(f"config key '{path}' must be between {low:g} and {high:g} {unit}, got {shown(v)} ({why})")
 
 
 def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -127,7 +131,7 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         if section not in cfg:
             raise ValueError(f"unknown config section '{section}'; accepted: {sorted(cfg)}")
         if not isinstance(values, dict):
-            raise ValueError(f"config section '{section}' must be a table, got {values!r}")
+            raise ValueError(f"config section '{section}' must be a table, got {shown(values)}")
         for key, v in values.items():
             path = f"{section}.{key}"
             if key not in cfg[section]:
@@ -143,22 +147,22 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     cfg["wfs"]["S"] = _parse_S(cfg["wfs"]["S"])
     for key, accepted in (("model", WFS_MODELS), ("noise", WFS_NOISE)):
         if cfg["wfs"][key] not in accepted:
-            raise ValueError(f"config key 'wfs.{key}' must be one of {list(accepted)}, got {cfg['wfs'][key]!r}")
+            raise ValueError(f"config key 'wfs.{key}' must be one of {list(accepted)}, got {shown(cfg['wfs'][key])}")
     if cfg["wfs"]["gain"] <= 0:
-        raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {cfg['wfs']['gain']!r}")
+        raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {shown(cfg['wfs']['gain'])}")
     _check_geometry(cfg, user)
     if not isinstance(cfg["wfs"]["edge_rows"], str):
         raise ValueError(f"config key 'wfs.edge_rows' must be \"\" (none) or the path of an edge-rows HDF5 file, "
-                         f"got {cfg['wfs']['edge_rows']!r}")
+                         f"got {shown(cfg['wfs']['edge_rows'])}")
     preset = cfg["atmosphere"]["preset"]
     if preset not in ("paper", "none"):
-        raise ValueError(f"config key 'atmosphere.preset' must be 'paper' or 'none', got {preset!r}")
+        raise ValueError(f"config key 'atmosphere.preset' must be 'paper' or 'none', got {shown(preset)}")
     layers = cfg["atmosphere"]["layers"]
     if not isinstance(layers, list):
         raise ValueError("config key 'atmosphere.layers' must be an array of tables")
     for i, lay in enumerate(layers):
         if not isinstance(lay, dict):
-            raise ValueError(f"config key 'atmosphere.layers[{i}]' must be a table, got {lay!r}")
+            raise ValueError(f"config key 'atmosphere.layers[{i}]' must be a table, got {shown(lay)}")
         for k in lay:
             if k not in _LAYER_KEYS:
                 raise ValueError(f"unknown config key 'atmosphere.layers[{i}].{k}'; accepted: {sorted(_LAYER_KEYS)}")
@@ -167,11 +171,11 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
                 raise ValueError(f"config key 'atmosphere.layers[{i}].{k}' is required")
             lay[k] = _number(f"atmosphere.layers[{i}].{k}", lay[k])
         if not lay["cn2"] > 0:
-            raise ValueError(f"config key 'atmosphere.layers[{i}].cn2' must be > 0, got {lay['cn2']!r}")
+            raise ValueError(f"config key 'atmosphere.layers[{i}].cn2' must be > 0, got {shown(lay['cn2'])}")
         if not 0 <= lay["speed"] <= MAX_WIND_SPEED:
             raise ValueError(
                 f"config key 'atmosphere.layers[{i}].speed' must be between 0 and {MAX_WIND_SPEED:g} m/s, "
-                f"got {lay['speed']!r} (no atmospheric wind is faster)"
+                f"got {shown(lay['speed'])} (no atmospheric wind is faster)"
             )
         if "L0" in lay:
             lay["L0"] = _number(f"atmosphere.layers[{i}].L0", lay["L0"])
@@ -184,17 +188,17 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         raise ValueError(f"config key 'model.priors' must be a non-empty list drawn from {list(PRIORS)}")
     for p in priors:
         if p not in PRIORS:
-            raise ValueError(f"config key 'model.priors' has unknown prior {p!r}; accepted: {list(PRIORS)}")
+            raise ValueError(f"config key 'model.priors' has unknown prior {shown(p)}; accepted: {list(PRIORS)}")
     lags = cfg["model"]["lags"]
     if not isinstance(lags, list):
-        raise ValueError(f"config key 'model.lags' must be a list of integers >= 0, got {lags!r}")
+        raise ValueError(f"config key 'model.lags' must be a list of integers >= 0, got {shown(lags)}")
     for lag in lags:
         if isinstance(lag, bool) or not isinstance(lag, int):
-            raise ValueError(f"config key 'model.lags' must be a list of integers >= 0 (frames back), got {lags!r}")
+            raise ValueError(f"config key 'model.lags' must be a list of integers >= 0 (frames back), got {shown(lags)}")
     user_model = user.get("model", {})
     if lags and "history" in user_model:
         raise ValueError(
-            f"config keys 'model.lags' ({lags!r}) and 'model.history' ({user_model['history']!r}) are both given: "
+            f"config keys 'model.lags' ({shown(lags)}) and 'model.history' ({shown(user_model['history'])}) are both given: "
             "they are two ways to choose the past frames; keep one of them"
         )
     try:
@@ -206,7 +210,7 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     except ValueError as exc:
         raise ValueError(f"config key 'model.speed': {exc}") from None
     if cfg["model"]["delay"] < 0:
-        raise ValueError(f"config key 'model.delay' must be >= 0 frames, got {cfg['model']['delay']!r}")
+        raise ValueError(f"config key 'model.delay' must be >= 0 frames, got {shown(cfg['model']['delay'])}")
     if lags:
         del cfg["model"]["history"]  # record only the design that is used
     return cfg
@@ -218,7 +222,7 @@ def _read_array(path: str, key: str, dataset: str):
 
     p = Path(path)
     if not p.is_file():
-        raise ValueError(f"config key '{key}': file {path!r} does not exist")
+        raise ValueError(f"config key '{key}': file {shown(path, 240)} does not exist")
     name = p.name.lower()
     try:
         if name.endswith((".fits", ".fit", ".fts", ".fits.gz")):
@@ -229,7 +233,7 @@ def _read_array(path: str, key: str, dataset: str):
             with fits.open(p) as hdul:
                 data = next((h.data for h in hdul if h.data is not None and getattr(h, "is_image", True)), None)
                 if data is None:
-                    raise ValueError(f"config key '{key}': FITS file {path!r} holds no image")
+                    raise ValueError(f"config key '{key}': FITS file {shown(path, 240)} holds no image")
                 return np.array(data)
         if name.endswith(".npy"):
             return np.load(p, allow_pickle=False)
@@ -238,11 +242,11 @@ def _read_array(path: str, key: str, dataset: str):
 
             with h5py.File(p, "r") as f:
                 if dataset not in f:
-                    raise ValueError(f"config key '{key}': HDF5 file {path!r} has no dataset {dataset!r}")
+                    raise ValueError(f"config key '{key}': HDF5 file {shown(path, 240)} has no dataset {shown(dataset)}")
                 return np.asarray(f[dataset][()])
     except (OSError, KeyError, TypeError) as exc:
-        raise ValueError(f"config key '{key}': cannot read {path!r}: {exc}") from None
-    raise ValueError(f"config key '{key}': {path!r} is not a .fits, .npy or HDF5 (.h5, .hdf5) file")
+        raise ValueError(f"config key '{key}': cannot read {shown(path, 240)}: {exc}") from None
+    raise ValueError(f"config key '{key}': {shown(path, 240)} is not a .fits, .npy or HDF5 (.h5, .hdf5) file")
 
 
 def _geometry_array(cfg: dict[str, dict[str, Any]], section: str, key: str, check):
@@ -288,7 +292,7 @@ def _check_geometry(cfg: dict[str, dict[str, Any]], user: dict[str, Any]) -> Non
     if xy is not None and isinstance(cfg["dm"]["actuators"], list):
         cfg["dm"]["actuators"] = xy.tolist()
     if cfg["dm"]["pitch"] < 0:
-        raise ValueError(f"config key 'dm.pitch' must be >= 0 m (0: the lenslet pitch), got {cfg['dm']['pitch']!r}")
+        raise ValueError(f"config key 'dm.pitch' must be >= 0 m (0: the lenslet pitch), got {shown(cfg['dm']['pitch'])}")
 
 
 def inline_geometry(cfg: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -331,25 +335,56 @@ def _parse_S(S: Any) -> Any:
 
 
 def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
-    """Read and validate a TOML configuration file."""
+    """Read and validate a TOML configuration file.
+
+    Only a regular file of at most :data:`MAX_CONFIG_BYTES` is read (a FIFO,
+    a device such as ``/dev/zero`` or a directory is refused before it is
+    opened); a message that echoes a value cuts it (:func:`stgpao.checks.shown`).
+    """
     path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"config file {str(path)!r} is a directory; give a TOML file (see `stgpao config`)")
-    if not path.exists():
-        raise ValueError(f"config file {str(path)!r} does not exist")
+    where = f"config file {shown(str(path), 240)}"
     try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"config file {str(path)!r} is not UTF-8 text (byte {exc.start}: {exc.reason}); give a TOML file"
-        ) from None
+        st = path.stat()
+    except FileNotFoundError:
+        raise ValueError(f"{where} does not exist") from None
     except OSError as exc:
-        raise ValueError(f"config file {str(path)!r} cannot be read: {exc.strerror or exc}") from None
+        raise ValueError(f"{where} cannot be read: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ValueError(f"{where} is a directory; give a TOML file (see `stgpao config`)")
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{where} is not a regular file (a FIFO, socket or device); give a TOML file")
+    if st.st_size > MAX_CONFIG_BYTES:
+        raise ValueError(f"{where} is {st.st_size / 1e6:.3g} MB; a configuration is at most "
+                         f"{MAX_CONFIG_BYTES / 1e6:g} MB of TOML")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ValueError(f"{where} cannot be read: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:  # grew while it was read
+        raise ValueError(f"{where} holds more than {MAX_CONFIG_BYTES / 1e6:g} MB; a configuration is at most that")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{where} is not UTF-8 text (byte {exc.start}: {exc.reason}); give a TOML file") from None
     try:
         user = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
-    return validate_config(user)
+        raise ValueError(f"{where} is not valid TOML: {shown(str(exc), 240)}") from None
+    except RecursionError:
+        raise ValueError(f"{where} nests tables or arrays too deeply to be read; a configuration is a few "
+                         "levels deep (sections, layers)") from None
+    try:
+        return validate_config(user)
+    except RecursionError:
+        raise ValueError(f"{where} nests tables or arrays too deeply; a configuration is a few levels deep") from None
+    except ValueError as exc:
+        raise ValueError(_cut_message(str(exc))) from None
+
+
+def _cut_message(text: str, limit: int = 2000) -> str:
+    """``text`` cut to about ``limit`` characters (its start and end kept): a message stays one readable line."""
+    return text if len(text) <= limit else f"{text[: limit - 200]}… {text[-150:]}"
 
 
 def _wrap(path: str, fn, *args, **kwargs):
@@ -374,7 +409,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
     nlay = len(layers)
     ff_layers = m["ff_layers"]
     if not isinstance(ff_layers, list) or any(not isinstance(i, int) or i < 0 or i >= nlay for i in ff_layers):
-        raise ValueError(f"config key 'model.ff_layers' must list layer indices in 0..{nlay - 1}, got {ff_layers!r}")
+        raise ValueError(f"config key 'model.ff_layers' must list layer indices in 0..{nlay - 1}, got {shown(ff_layers)}")
     system = _wrap(
         "wfs/dm/model",
         AOSystem,
@@ -468,13 +503,13 @@ def _toml_value(path: str, v: Any) -> str:
         return str(v)
     if isinstance(v, float):
         if not math.isfinite(v):
-            raise ValueError(f"config key '{path}' must be finite to be written as TOML, got {v!r}")
+            raise ValueError(f"config key '{path}' must be finite to be written as TOML, got {shown(v)}")
         return repr(v)
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)) and not any(isinstance(x, dict) for x in v):
         return "[" + ", ".join(_toml_value(path, x) for x in v) + "]"
-    raise ValueError(f"config key '{path}' has a value TOML cannot hold here: {v!r}")
+    raise ValueError(f"config key '{path}' has a value TOML cannot hold here: {shown(v)}")
 
 
 def dumps_toml(cfg: dict[str, dict[str, Any]], header: str = "") -> str:
@@ -487,7 +522,7 @@ def dumps_toml(cfg: dict[str, dict[str, Any]], header: str = "") -> str:
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
     for section, values in cfg.items():
         if not isinstance(values, dict):
-            raise ValueError(f"config section '{section}' must be a table, got {values!r}")
+            raise ValueError(f"config section '{section}' must be a table, got {shown(values)}")
         lines.append(f"\n[{section}]")
         tables = {}
         for key, v in values.items():

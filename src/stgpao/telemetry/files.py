@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..atmosphere import Atmosphere
+from ..checks import shown
 from ..files import atomic_path, jsonable, set_dataset_info, software_version
 from ..system import AOSystem
 
@@ -82,10 +83,16 @@ def _counts(config: dict[str, dict[str, Any]]) -> tuple[int, int]:
     return 2 * tel.n_valid, build_dm(config, tel).n_actuators
 
 
+#: Largest slope magnitude accepted, rad/m: beyond it the covariance sums overflow float64.
+MAX_SLOPE = 1e100
+
+
 def _frames_array(name: str, value: Any, n_frames: int | None, width: int, unit: str) -> NDArray[np.float64]:
+    if np.iscomplexobj(value):
+        raise ValueError(f"{name} holds complex numbers; it must be real")
     try:
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"{name} must be a numeric array, got {type(value).__name__}") from None
     if arr.ndim != 2:
         raise ValueError(f"{name} must be 2-D (frames, {unit}), got shape {arr.shape}")
@@ -156,6 +163,13 @@ class Telemetry:
         self.slopes = _frames_array("slopes", self.slopes, None, n_slopes, "slopes")
         if self.slopes.shape[0] < 1:
             raise ValueError("slopes must hold at least one frame, got 0")
+        with np.errstate(invalid="ignore"):
+            bad = np.flatnonzero((np.abs(self.slopes) > MAX_SLOPE).any(axis=1))  # inf too; NaN (a dropout) is not
+        if bad.size:
+            k = int(bad[0])
+            v = self.slopes[k][np.abs(self.slopes[k]) > MAX_SLOPE][0]
+            raise ValueError(f"slopes of frame {k} hold {v:g} ({bad.size} frame(s) in all); slopes must be finite "
+                             f"and below {MAX_SLOPE:g} rad/m in magnitude (a dropout is a row of NaN)")
         T = self.slopes.shape[0]
         if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float, np.floating, np.integer)):
             raise ValueError(f"dt must be a frame period > 0 in seconds, got {self.dt!r}")
@@ -174,14 +188,22 @@ class Telemetry:
             if not np.all(np.isfinite(self.dm_commands)):
                 raise ValueError("dm_commands must be finite (a dropout is marked in slopes only)")
         if self.delay_frames is not None:
-            d = float(self.delay_frames)
+            if isinstance(self.delay_frames, (str, bytes, bool)):
+                raise ValueError(f"delay_frames must be a number of frames >= 0, got {shown(self.delay_frames)}")
+            try:
+                d = float(self.delay_frames)
+            except (TypeError, ValueError):
+                raise ValueError(f"delay_frames must be a number of frames >= 0, got {shown(self.delay_frames)}") from None
             if not (math.isfinite(d) and d >= 0):
                 raise ValueError(f"delay_frames must be a number of frames >= 0, got {self.delay_frames!r}")
             self.delay_frames = d
         if self.truth is not None:
             if not isinstance(self.truth, dict) or not {"atmosphere", "wfs", "noise_variance"} <= set(self.truth):
                 raise ValueError("truth must be a dict with keys 'atmosphere', 'wfs' and 'noise_variance'")
-            nv = float(self.truth["noise_variance"])
+            nv = self.truth["noise_variance"]
+            if isinstance(nv, (str, bytes, bool)) or not isinstance(nv, (int, float, np.integer, np.floating)):
+                raise ValueError(f"truth noise_variance must be a number >= 0 rad²/m², got {shown(nv)}")
+            nv = float(nv)
             if not (math.isfinite(nv) and nv >= 0):
                 raise ValueError(f"truth noise_variance must be >= 0 rad²/m², got {self.truth['noise_variance']!r}")
         if self.truth_dm is not None:
@@ -330,23 +352,95 @@ def _attr_json(name: str, raw: Any) -> Any:
         raise ValueError(f"attribute '{name}' is not valid JSON") from None
 
 
+def _attr_number(attrs: Any, name: str, label: str | None = None) -> float:
+    """The attribute ``name`` as a float, refused (naming it, or ``label``) unless it is one real number."""
+    raw = attrs[name]
+    arr = np.asarray(raw)
+    if arr.size != 1 or arr.dtype.kind not in "iuf":
+        what = f"an array of shape {arr.shape}" if arr.size != 1 else f"{shown(raw)} ({arr.dtype})"
+        raise ValueError(f"attribute '{label or name}' must be one real number, got {what}")
+    return float(arr.reshape(()))
+
+
+def _source_problem(ds: Any, folder: Path) -> str | None:
+    """What is wrong with the sources of a virtual dataset (a missing or non-HDF5 file), or ``None``."""
+    import h5py
+
+    for src in ds.virtual_sources():
+        name = src.file_name
+        if name == ".":
+            continue
+        f = Path(name) if Path(name).is_absolute() else folder / name
+        if not f.is_file():
+            return f"its source file {shown(name, 240)} does not exist (it would read as fill values)"
+        if not h5py.is_hdf5(f):
+            return f"its source file {shown(name, 240)} is not an HDF5 file"
+    return None
+
+
+def _datasets(f: Any, folder: Path, names: tuple[str, ...]) -> dict[str, Any]:
+    """The datasets ``names`` present in ``f``, each checked before it is read (links, sources, type, memory)."""
+    import h5py
+
+    from ..resources import available_memory
+
+    found: dict[str, Any] = {}
+    for name in names:
+        link = f.get(name, getlink=True)
+        if link is None:
+            continue
+        try:
+            ds = f[name]
+        except (KeyError, OSError) as exc:
+            target = f" to {link.filename!r}:{link.path!r}" if isinstance(link, h5py.ExternalLink) else ""
+            kind = "an external link" if target else "a link"
+            raise ValueError(f"dataset '{name}' is {kind}{target} that cannot be resolved "
+                             f"({shown(str(exc), 120)}); store the data in the file") from None
+        if not isinstance(ds, h5py.Dataset):
+            raise ValueError(f"'{name}' must be a dataset, got a {type(ds).__name__}")
+        if ds.is_virtual:
+            problem = _source_problem(ds, folder)
+            if problem:
+                raise ValueError(f"dataset '{name}' is a virtual dataset and {problem}")
+        kind = ds.dtype.kind
+        if kind == "c":
+            raise ValueError(f"dataset '{name}' holds complex numbers ({ds.dtype}); it must be real (float64)")
+        if kind not in "iuf":
+            raise ValueError(f"dataset '{name}' must hold real numbers, got dtype {ds.dtype}")
+        found[name] = ds
+    need = sum(8 * int(np.prod(ds.shape, dtype=np.float64)) for ds in found.values())
+    avail = available_memory()
+    if need > avail:
+        shapes = ", ".join(f"'{k}' {ds.shape}" for k, ds in found.items())
+        raise ValueError(f"reading it needs about {need / 1e9:.3g} GB as float64 ({shapes}) but "
+                         f"{avail / 1e9:.3g} GB is available; read fewer frames (cut the file)")
+    return found
+
+
 def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
     """Read and validate a telemetry file written by :func:`write_telemetry_hdf5` (or by hand in its layout).
 
     Raises
     ------
     ValueError
-        Naming the file and the problem: missing or not HDF5, a missing
-        dataset or attribute, a bad ``loop``, a closed-loop file without
-        ``dm_commands``/``delay_frames``, shapes that do not match the
-        config's system (slope or actuator count, frame count).
+        Naming the file and the problem: missing, not a regular file or not
+        HDF5, a missing dataset or attribute (or one of the wrong type), a
+        dataset behind an unresolvable link or a virtual dataset with a
+        missing source, complex data, more data than the memory available,
+        a bad ``loop``, a closed-loop file without ``dm_commands``/``delay_frames``,
+        non-finite slopes other than NaN dropouts, shapes that do not match
+        the config's system (slope or actuator count, frame count).
     """
     import h5py
 
     p = Path(path)
-    where = f"telemetry file {str(p)!r}"
-    if not p.is_file():
+    where = f"telemetry file {shown(str(p), 240)}"
+    if not p.exists():
         raise ValueError(f"{where} does not exist")
+    if p.is_dir():
+        raise ValueError(f"{where} is a directory; give a telemetry file (HDF5 or AOT FITS)")
+    if not p.is_file():
+        raise ValueError(f"{where} is not a regular file (a FIFO, socket or device); give a telemetry file")
     if not h5py.is_hdf5(p):
         raise ValueError(f"{where} is not an HDF5 file")
     try:
@@ -354,29 +448,30 @@ def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
             for name in ("dt_s", "config", "loop"):
                 if name not in f.attrs:
                     raise ValueError(f"missing root attribute '{name}'")
-            if "slopes" not in f or not isinstance(f["slopes"], h5py.Dataset):
+            ds = _datasets(f, p.parent, ("slopes", "dm_commands", "interaction_matrix", "truth/dm_coefficients"))
+            if "slopes" not in ds:
                 raise ValueError("missing dataset 'slopes'")
             loop = f.attrs["loop"]
             loop = loop.decode() if isinstance(loop, bytes) else str(loop)
             if loop not in LOOPS:
-                raise ValueError(f"attribute 'loop' must be one of {list(LOOPS)}, got {loop!r}")
+                raise ValueError(f"attribute 'loop' must be one of {list(LOOPS)}, got {shown(loop)}")
             kw: dict[str, Any] = {
-                "slopes": f["slopes"][()],
-                "dt": f.attrs["dt_s"].item() if hasattr(f.attrs["dt_s"], "item") else f.attrs["dt_s"],
+                "slopes": ds["slopes"][()],
+                "dt": _attr_number(f.attrs, "dt_s"),
                 "config": _attr_json("config", f.attrs["config"]),
                 "loop": loop,
             }
             if loop == "closed":
-                if "dm_commands" not in f:
+                if "dm_commands" not in ds:
                     raise ValueError("closed-loop file without dataset 'dm_commands' (the DM command at each frame)")
                 if "delay_frames" not in f.attrs:
                     raise ValueError("closed-loop file without attribute 'delay_frames'")
-            if "dm_commands" in f:
-                kw["dm_commands"] = f["dm_commands"][()]
+            if "dm_commands" in ds:
+                kw["dm_commands"] = ds["dm_commands"][()]
             if "delay_frames" in f.attrs:
-                kw["delay_frames"] = float(f.attrs["delay_frames"])
-            if "interaction_matrix" in f:
-                kw["interaction_matrix"] = f["interaction_matrix"][()]
+                kw["delay_frames"] = _attr_number(f.attrs, "delay_frames")
+            if "interaction_matrix" in ds:
+                kw["interaction_matrix"] = ds["interaction_matrix"][()]
             if "metadata" in f.attrs:
                 kw["metadata"] = _attr_json("metadata", f.attrs["metadata"])
             if "truth" in f:
@@ -387,15 +482,15 @@ def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
                 kw["truth"] = {
                     "atmosphere": _attr_json("truth/atmosphere", g.attrs["atmosphere"]),
                     "wfs": _attr_json("truth/wfs", g.attrs["wfs"]),
-                    "noise_variance": float(g.attrs["noise_variance"]),
+                    "noise_variance": _attr_number(g.attrs, "noise_variance", "truth/noise_variance"),
                 }
-                if "dm_coefficients" in g:
-                    kw["truth_dm"] = g["dm_coefficients"][()]
+                if "truth/dm_coefficients" in ds:
+                    kw["truth_dm"] = ds["truth/dm_coefficients"][()]
         return Telemetry(**kw)
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
     except OSError as exc:
-        raise ValueError(f"{where} cannot be read as HDF5: {exc}") from None
+        raise ValueError(f"{where} cannot be read as HDF5: {shown(str(exc), 240)}") from None
 
 
 def system_from_telemetry(
