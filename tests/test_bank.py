@@ -153,9 +153,11 @@ def test_bank_select_maps_a_fit_to_the_axes(tmp_path):
     assert q["direction_offset"] == pytest.approx(50.0, abs=1e-9)
     assert bank.nearest(q).conditions == {"r0": 0.1, "snr": 10.0, "speed_scale": 2.0, "direction_offset": 90.0, "model.delay": 1.0}
     (tmp_path / "fit.json").write_text(json.dumps(fit))
-    assert main(["bank-select", str(tmp_path), "--fit", str(tmp_path / "fit.json"), "--out", str(tmp_path / "sel.json")]) == 0
-    sel = json.loads((tmp_path / "sel.json").read_text())
-    assert sel["entry"] == bank.nearest(q).id and sel["not_measured"] == ["model.delay"]
+    # this bank's entries have no files: bank-select never prints an entry whose file is gone
+    with pytest.raises(ValueError, match="is missing"):
+        bank.nearest(q).reconstructor("ff")
+    assert main(["bank-select", str(tmp_path), "--fit", str(tmp_path / "fit.json"), "--out", str(tmp_path / "sel.json")]) == 2
+    assert not (tmp_path / "sel.json").exists()
 
 
 # --------------------------------------------------------------------------- building: cluster, crash, resume

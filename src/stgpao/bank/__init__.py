@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from .build import BuildReport, build_bank, compute_entry
 from .grid import NAMED_AXES, BankGrid, condition_config, entry_id, load_grid, parse_grid
-from .select import conditions_from_fit
+from .select import conditions_from_fit, fit_system_config
 from .store import BANK_FILE as BANK_FILE, ENTRIES_DIR as ENTRIES_DIR, INDEX_FILE as INDEX_FILE, Bank, BankEntry
 
 __all__ = [
@@ -57,4 +57,5 @@ __all__ = [
     "compute_entry",
     "build_bank",
     "conditions_from_fit",
+    "fit_system_config",
 ]

@@ -25,11 +25,14 @@ from numpy.typing import NDArray
 
 from ..config import build_system, model_settings, validate_config
 from ..expected import prior_errors
-from ..files import COMMON_DATASETS, stale_temporaries, write_hdf5
+from ..files import COMMON_DATASETS, check_output_folder, stale_temporaries, write_hdf5
 from .grid import NAMED_AXES, BankGrid, condition_config, entry_id
-from .store import ENTRIES_DIR, bank_record, open_store, write_index
+from .store import ENTRIES_DIR, INDEX_FILE, bank_record, check_entry, entry_record, open_store, reconstructor_shape, write_index
 
-__all__ = ["BuildReport", "compute_entry", "build_bank", "local_cluster"]
+__all__ = ["BuildReport", "compute_entry", "build_bank", "local_cluster", "estimate_bank", "MAX_POINTS"]
+
+#: Grid points a bank builds without ``force``: every point is validated and computed (seconds each).
+MAX_POINTS = 10_000
 
 
 def compute_entry(config: Mapping[str, Any], blas_threads: int = 1) -> dict[str, Any]:
@@ -111,6 +114,82 @@ class BuildReport:
     worker_peak_rss_gb: float = float("nan")
 
 
+def estimate_bank(config: Mapping[str, Any], n_points: int) -> dict[str, float]:
+    """The work of a bank of ``n_points`` entries: bytes of one entry's reconstructors and of all of them.
+
+    One entry stores a float32 reconstructor ``n_actuators × 2M p`` per prior
+    (:func:`~stgpao.bank.store.reconstructor_shape`); its variance maps are
+    small beside it.  Each entry is also a covariance build and a solve,
+    seconds on one core.
+    """
+    n_act, n_slopes = reconstructor_shape(config)
+    ms = model_settings(dict(config))
+    n_cols, n_priors = n_slopes * len(ms["lags"]), len(ms["priors"])
+    per_entry = 4.0 * n_act * n_cols * n_priors
+    return {"points": float(n_points), "entry_bytes": per_entry, "total_bytes": per_entry * n_points}
+
+
+def _check_size(config: Mapping[str, Any], grid: BankGrid, out: Path, force: bool) -> None:
+    """Refuse a grid beyond :data:`MAX_POINTS` points, or larger than the free disk, unless ``force``."""
+    import shutil
+
+    n = len(grid)
+    est = estimate_bank(config, n)
+    parent = next((p for p in [out, *out.parents] if p.exists()), Path("."))
+    free = shutil.disk_usage(parent).free
+    if est["total_bytes"] > free:
+        raise ValueError(f"the bank grid has {n} points of about {est['entry_bytes'] / 1e6:.3g} MB each "
+                         f"({est['total_bytes'] / 1e9:.3g} GB in all) but {str(parent)!r} has {free / 1e9:.3g} GB free; "
+                         "use fewer grid values or another --out")
+    if n > MAX_POINTS and not force:
+        raise ValueError(f"the bank grid has {n} points (at most {MAX_POINTS} without --force): each is a covariance "
+                         f"build and a solve of seconds, and {est['total_bytes'] / 1e9:.3g} GB of reconstructors in all; "
+                         "use fewer grid values, or give --force")
+
+
+def _check_scheduler(scheduler: str) -> None:
+    """Refuse an address where no server listens (before the bank folder is written)."""
+    from urllib.parse import urlsplit
+
+    addr = scheduler if "://" in scheduler else f"tcp://{scheduler}"
+    try:
+        parts = urlsplit(addr)
+        host, port = parts.hostname, parts.port or 8786
+    except ValueError:
+        host, port = None, None
+    if not host:
+        raise ValueError(f"--scheduler {scheduler!r} is not a scheduler address; give tcp://host:port")
+    try:
+        with socket.create_connection((host, port), timeout=5.0):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--scheduler {scheduler!r}: cannot connect to a Dask scheduler there "
+                         f"({exc.strerror or exc})") from None
+
+
+def _finished(out: Path, ids: list[str], entry_path: dict[str, Path], shape: tuple[int, int]) -> dict[str, dict[str, Any]]:
+    """The entries already finished and intact (their records); an edited, truncated or unrecorded one is removed."""
+    import json
+
+    try:
+        index = json.loads((out / INDEX_FILE).read_text())
+        records = {e["id"]: e.get("record") for e in index.get("entries", [])}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        records = {}
+    done: dict[str, dict[str, Any]] = {}
+    for i in ids:
+        path = entry_path[i]
+        if not path.is_file():
+            continue
+        try:
+            # an entry written but not yet indexed (killed in between): its content is checked, then recorded
+            check_entry(path, records.get(i), shape)
+            done[i] = records.get(i) or entry_record(path)
+        except ValueError:
+            path.unlink(missing_ok=True)  # recomputed below
+    return done
+
+
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
@@ -177,6 +256,7 @@ def build_bank(
     progress: bool = True,
     echo: Callable[[str], None] | None = None,
     command: str = "build_bank",
+    force: bool = False,
 ) -> BuildReport:
     """Build (or finish) the bank of ``config`` over ``grid`` in the folder ``out``.
 
@@ -205,6 +285,16 @@ def build_bank(
         A tqdm bar over the finished tasks.
     echo : callable, optional
         Called with one line of text: the cluster and its dashboard address.
+    command : str
+        The command line recorded in ``bank.json``.
+    force : bool
+        Build a grid of more than :data:`MAX_POINTS` points (refused
+        otherwise, before any point is validated; a grid larger than the free
+        disk is always refused).
+
+    On resume every finished entry is checked against its index record
+    (SHA-256, array shapes and dtypes) and the bank's system (reconstructor
+    shape, finite values); an entry that fails is recomputed.
 
     Returns
     -------
@@ -217,16 +307,20 @@ def build_bank(
     if not isinstance(grid, BankGrid):
         raise ValueError(f"grid must be a BankGrid (parse_grid or load_grid), got {type(grid).__name__}")
     config = validate_config(dict(config))
+    out = Path(out)
+    check_output_folder(out, "bank folder (--out)")
+    _check_size(config, grid, out, force)
+    if scheduler is not None:
+        _check_scheduler(scheduler)
     points = _normalised(grid, lambda cond: condition_config(config, cond))
     ids = [entry_id(c) for c, _ in points]
     if len(set(ids)) != len(ids):  # pragma: no cover - distinct values give distinct keys
         raise ValueError("two grid points have the same conditions")
-    out = Path(out)
     open_store(out, bank_record(config, grid, len(points), command))
     for tmp in stale_temporaries(out):
         tmp.unlink(missing_ok=True)
     entry_path = {i: out / ENTRIES_DIR / f"{i}.h5" for i in ids}
-    done = {i for i in ids if entry_path[i].is_file()}
+    done = _finished(out, ids, entry_path, reconstructor_shape(config))
     write_index(out, points, done)
     todo = [(i, cond, cfg) for i, (cond, cfg) in zip(ids, points) if i not in done]
     report = BuildReport(len(points), 0, len(done), 0.0, n_workers if scheduler is None else 0, blas_threads,
@@ -238,7 +332,7 @@ def build_bank(
         result["conditions"] = cond
         result["task"] = task
         write_hdf5(entry_path[i], result, cfg, describe=COMMON_DATASETS)
-        done.add(i)
+        done[i] = entry_record(entry_path[i])
         write_index(out, points, done)
         report.computed += 1
         report.task_seconds.append(float(task["seconds"]))

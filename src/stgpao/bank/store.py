@@ -3,12 +3,16 @@
 The store, a folder::
 
     BANK/bank.json          the configuration, the grid, the stgpao version (written first)
-    BANK/index.json         the finished entries in grid order: id, file, conditions
+    BANK/index.json         the finished entries in grid order: id, file, conditions, and the file's
+                            SHA-256, size and the shape and dtype of each stored array
     BANK/entries/<id>.h5    one entry: reconstructors, variance maps, its full configuration
 
 :func:`open_store` creates the folder or checks that it holds the same bank,
 :func:`write_index` rewrites the index as entries finish (atomically, like
-every file), and :class:`Bank` reads a store: ``len``, iteration over the
+every file) with each entry's record (:func:`entry_record`), and
+:class:`Bank` reads a store; every entry read back is checked against its
+record and the bank's system (:func:`check_entry`: checksum, shapes,
+finiteness): ``len``, iteration over the
 entries, and :meth:`Bank.nearest`.
 """
 
@@ -25,11 +29,15 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..files import check_output_folder, config_hash, read_hdf5, software_version, write_json
+from ..files import check_output_folder, config_hash, read_hdf5, sha256_file, software_version, write_json
 from .grid import CIRCULAR_AXES, LOG_AXES, BankGrid, entry_id
 
 __all__ = ["BANK_FILE", "INDEX_FILE", "ENTRIES_DIR", "BANK_FORMAT", "BANK_FORMAT_VERSION", "BankEntry", "Bank",
-           "bank_record", "open_store", "write_index"]
+           "bank_record", "open_store", "write_index", "entry_record", "check_entry", "reconstructor_shape",
+           "ARRAY_GROUPS"]
+
+#: The groups of an entry file whose arrays are recorded and checked (prior -> array).
+ARRAY_GROUPS = ("reconstructor_dm", "variance_dm_rad2", "variance_dm_expected_rad2")
 
 #: The bank's description, its index of finished entries, and the folder of the entries' HDF5 files.
 BANK_FILE = "bank.json"
@@ -45,16 +53,94 @@ def _now() -> str:
 
 
 
+def reconstructor_shape(config: Mapping[str, Any]) -> tuple[int, int]:
+    """``(n_actuators, 2M)`` of a bank of ``config``: every reconstructor is ``n_actuators × 2M p`` (``p`` past frames).
+
+    ``p`` may change along a grid axis (``model.history``), so a check
+    takes the columns as a whole multiple of ``2M``.
+    """
+    from ..config import build_system, validate_config
+
+    cfg = validate_config(dict(config))
+    system = build_system(cfg)
+    return system.dm.n_actuators, 2 * system.telescope.n_valid
+
+
+def entry_record(path: Path) -> dict[str, Any]:
+    """The record of an entry file kept in the index: SHA-256, bytes, and each array's shape and dtype."""
+    import h5py
+
+    arrays: dict[str, dict[str, Any]] = {}
+    with h5py.File(path, "r") as f:
+        for group in ARRAY_GROUPS:
+            if group in f:
+                for prior, ds in f[group].items():
+                    arrays[f"{group}/{prior}"] = {"shape": list(ds.shape), "dtype": str(ds.dtype)}
+    return {"sha256": sha256_file(path), "bytes": path.stat().st_size, "arrays": arrays}
+
+
+def check_entry(path: Path, record: Mapping[str, Any] | None, shape: tuple[int, int] | None) -> None:
+    """Refuse (``ValueError``) an entry file that is gone, edited, truncated, of the wrong shape or not finite.
+
+    ``record`` is the entry's index record (:func:`entry_record`; ``None``: no
+    record, only the content is checked); ``shape`` the reconstructor shape of
+    the bank's system, ``(n_actuators, 2M)`` (:func:`reconstructor_shape`; ``None``: not checked).
+    """
+    import h5py
+
+    where = f"bank entry {str(path)!r}"
+    if not path.is_file():
+        raise ValueError(f"{where} is missing; rerun `stgpao bank` with the same configuration and grid to recompute it")
+    if record is not None:
+        if not isinstance(record, Mapping) or "sha256" not in record:
+            raise ValueError(f"{where} has no checksum in the bank's index; rerun `stgpao bank` to check and record it")
+        if sha256_file(path) != record["sha256"]:
+            raise ValueError(f"{where} does not match its SHA-256 in the bank's index (edited or truncated); "
+                             "rerun `stgpao bank` to recompute it")
+    try:
+        with h5py.File(path, "r") as f:
+            if "reconstructor_dm" not in f or not len(f["reconstructor_dm"]):
+                raise ValueError(f"{where} holds no reconstructor_dm")
+            for group in ARRAY_GROUPS:
+                for prior, ds in (f[group].items() if group in f else ()):
+                    name = f"{group}/{prior}"
+                    rec = (record or {}).get("arrays", {}).get(name)
+                    if rec is not None and (list(ds.shape) != list(rec["shape"]) or str(ds.dtype) != rec["dtype"]):
+                        raise ValueError(f"{where}: {name} is {ds.dtype}{list(ds.shape)}, the index records "
+                                         f"{rec['dtype']}{rec['shape']}")
+                    if group == "reconstructor_dm" and shape is not None and not (
+                            len(ds.shape) == 2 and ds.shape[0] == shape[0] and ds.shape[1] > 0 and ds.shape[1] % shape[1] == 0):
+                        raise ValueError(f"{where}: {name} has shape {tuple(ds.shape)}, the bank's system needs "
+                                         f"({shape[0]} actuators, a multiple of {shape[1]} stacked slopes)")
+                    if not np.all(np.isfinite(ds[()])):
+                        raise ValueError(f"{where}: {name} holds non-finite values")
+                    if group == "reconstructor_dm" and np.max(np.abs(ds[()]), initial=0.0) > 1e20:
+                        raise ValueError(f"{where}: {name} holds values beyond 1e20 (not a reconstructor)")
+    except OSError as exc:
+        raise ValueError(f"{where} cannot be read as HDF5 ({exc}); rerun `stgpao bank` to recompute it") from None
+
+
 @dataclass(frozen=True)
 class BankEntry:
-    """One finished entry of a bank: its conditions and its HDF5 file."""
+    """One finished entry of a bank: its conditions, its HDF5 file and the file's record in the index.
+
+    Every read (:meth:`load`, :meth:`reconstructor`, :meth:`variance_dm`)
+    first checks the file (:meth:`verify`).
+    """
 
     id: str
     conditions: dict[str, Any]
     path: Path
+    record: dict[str, Any] | None = None
+    shape: tuple[int, int] | None = None
+
+    def verify(self) -> None:
+        """Refuse a file that is gone, does not match its checksum, or holds arrays of the wrong shape or non-finite."""
+        check_entry(self.path, self.record if self.record is not None else {}, self.shape)
 
     def load(self) -> dict[str, Any]:
         """Everything in the entry's file (:func:`stgpao.files.read_hdf5`), ``config`` included."""
+        self.verify()
         return read_hdf5(self.path)
 
     def reconstructor(self, prior: str) -> NDArray[np.float32]:
@@ -68,6 +154,7 @@ class BankEntry:
     def _array(self, group: str, prior: str) -> NDArray[Any]:
         import h5py
 
+        self.verify()
         with h5py.File(self.path, "r") as f:
             if prior not in f[group]:
                 raise ValueError(f"prior {prior!r} is not in this bank; accepted: {sorted(f[group])}")
@@ -103,8 +190,14 @@ class Bank:
         self.config: dict[str, Any] = meta["config"]
         self.version: str = meta["version"]
         self.grid = BankGrid({k: tuple(v) for k, v in meta["grid"].items()})
+        try:
+            shape = reconstructor_shape(self.config) if self.config else None
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise ValueError(f"bank {str(self.path)!r}: the configuration in {BANK_FILE} is not a valid stgpao "
+                             "configuration") from None
         self.entries: list[BankEntry] = [
-            BankEntry(e["id"], dict(e["conditions"]), self.path / e["file"]) for e in index["entries"]
+            BankEntry(e["id"], dict(e["conditions"]), self.path / e["file"], e.get("record"), shape)
+            for e in index["entries"]
         ]
 
     def __len__(self) -> int:
@@ -185,7 +278,7 @@ class Bank:
         i = int(np.argmin(d))
         if not math.isfinite(d[i]):
             raise ValueError(f"no entry of bank {str(self.path)!r} matches {q} on its non-numeric axes")
-        return self.entries[i]
+        return self.entries[i]  # its file is checked when it is read (BankEntry.verify)
 
 
 def bank_record(config: dict[str, Any], grid: BankGrid, n_entries: int, command: str) -> dict[str, Any]:
@@ -222,12 +315,12 @@ def open_store(out: Path, record: dict[str, Any]) -> None:
     write_json(meta_path, record)
 
 
-def write_index(out: Path, points: Sequence[tuple[dict[str, Any], dict]], done: set[str]) -> None:
-    """Write ``index.json``: the finished entries (ids in ``done``) of the grid ``points`` in grid order."""
+def write_index(out: Path, points: Sequence[tuple[dict[str, Any], dict]], done: Mapping[str, dict[str, Any]]) -> None:
+    """Write ``index.json``: the finished entries (``done``: id -> :func:`entry_record`) of the grid ``points`` in grid order."""
     entries = []
     for cond, _ in points:
         i = entry_id(cond)
         if i in done:
-            entries.append({"id": i, "file": f"{ENTRIES_DIR}/{i}.h5", "conditions": cond})
+            entries.append({"id": i, "file": f"{ENTRIES_DIR}/{i}.h5", "conditions": cond, "record": done[i]})
     write_json(out / INDEX_FILE, {"n_grid": len(points), "complete": len(entries) == len(points), "updated_utc": _now(),
                                   "entries": entries})

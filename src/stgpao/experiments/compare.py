@@ -311,7 +311,12 @@ def run_compare(
     t_start = time.time()
     cs = _settings(settings, options)
     tr, te = _read_pair(train, test, wfs)
-    placeholder = tr.system()
+    held = tr.n_frames * tr.dt
+    if all(int(round(sec / tr.dt)) > tr.n_frames for sec in cs.train_seconds):
+        raise ValueError(f"train_seconds {list(cs.train_seconds)} s: every EOF training length exceeds the training "
+                         f"telemetry {str(train)!r}, which holds {held:g} s ({tr.n_frames} frames); give at least one "
+                         f"length <= {held:g} s")
+    placeholder = tr.system()  # the file's own system: its DM forms the pseudo-open-loop slopes
     run = _Run(cs, tr, te, pseudo_open_loop_slopes(tr, placeholder), pseudo_open_loop_slopes(te, placeholder),
                min(int(round(cs.fit_seconds / tr.dt)), tr.n_frames), progress)
     record = {

@@ -167,18 +167,31 @@ _NOTE_NO_TRUTH = ("no true DM coefficients in the file: measured_reconstructed a
 
 def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: slice | None = None,
                  progress: bool = True, overwrite: bool = False, command: str = "stgpao evaluate",
-                 wfs: str | None = None) -> dict[str, Any]:
+                 wfs: str | None = None, allow_model_mismatch: bool = False) -> dict[str, Any]:
     """``stgpao evaluate``: write ``evaluate.json`` into ``out`` and return its content.
 
     ``out`` is owned by this run (:func:`stgpao.files.run_folder`) and touched
-    only once the evaluation has succeeded.
+    only once the evaluation has succeeded.  The telemetry file's system and
+    the configuration's must agree field by field
+    (:func:`stgpao.system_match.check_same_system`: telescope, subaperture
+    map, sensor, DM and frame period); ``allow_model_mismatch`` accepts a
+    deliberately different sensor model or discretization
+    (:data:`stgpao.system_match.MODEL_FIELDS`, a model-error study) and records
+    the differing fields in ``settings.model_mismatch``.  Closed-loop
+    pseudo-open-loop slopes are formed with the file's interaction matrix, or
+    the file's own system, never the configuration's DM.
     """
     from ..config import load_config, model_settings, build_system
     from ..telemetry import pseudo_open_loop_slopes, read_telemetry
 
+    from ..system_match import MODEL_FIELDS, check_same_system
+
     tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     cfg = load_config(config)
     system = build_system(cfg)
+    file_system = tel.system()
+    mismatch = check_same_system(file_system, system, f"the telemetry {str(path)!r}", f"config {str(config)!r}",
+                                 allow=MODEL_FIELDS if allow_model_mismatch else (), skip=("atmosphere.dt",))
     if system.wfs().n_slopes != tel.n_slopes:
         raise ValueError(f"config {str(config)!r} has {system.wfs().n_slopes} slopes per frame but the telemetry {tel.n_slopes}")
     if not math.isclose(system.atmosphere.dt, tel.dt, rel_tol=1e-9):
@@ -190,7 +203,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     start, stop, step = sl.indices(tel.n_frames)
     if step != 1 or stop <= start:
         raise ValueError(f"frames {frames!r} select no contiguous frames of the {tel.n_frames} in the telemetry")
-    slopes = pseudo_open_loop_slopes(tel, system)
+    slopes = pseudo_open_loop_slopes(tel, file_system)  # the file's DM (or its measured matrix), not the config's
     res: dict[str, Any] = {}
     res.update(evaluate_predictors(system, slopes, tel.truth_dm, ms["priors"], ms["lags"], ms["delay"], start, stop, progress))
     record: dict[str, Any] = dict(res)
@@ -201,7 +214,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     record["settings"] = {
         "telemetry": str(path), "config": str(config), "frames": [start, stop], "lags": list(ms["lags"]), "delay": ms["delay"],
         "loop": tel.loop, "noise_variance_config_rad2_per_m2": system.noise_variance,
-        "truth_dm": tel.truth_dm is not None,
+        "truth_dm": tel.truth_dm is not None, "model_mismatch": mismatch,
         "note": _NOTE_TRUTH if tel.truth_dm is not None else _NOTE_NO_TRUTH,
     }
     from ..files import run_folder, software_version
