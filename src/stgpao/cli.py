@@ -189,7 +189,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .experiments.evaluate import run_evaluate
 
     res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress,
-                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
+                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]), wfs=args.wfs,
+                       allow_model_mismatch=args.allow_model_mismatch)
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
@@ -246,14 +247,15 @@ def _cmd_bank(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     grid = load_grid(args.grid)
     rep = build_bank(cfg, grid, args.out, scheduler=args.scheduler, workers=args.workers, blas_threads=args.blas_threads,
-                     progress=not args.no_progress, echo=print, command=" ".join(["stgpao", *args.argv]))
+                     progress=not args.no_progress, echo=print, command=" ".join(["stgpao", *args.argv]),
+                     force=args.force)
     print(f"stgpao bank {args.config} --grid {args.grid} -> {args.out}: {rep.n_entries} entries, {rep.computed} computed, "
           f"{rep.skipped} finished before ({rep.elapsed_s:.1f} s)")
     return 0
 
 
 def _cmd_bank_select(args: argparse.Namespace) -> int:
-    from .bank import Bank, conditions_from_fit
+    from .bank import Bank, conditions_from_fit, fit_system_config
     from .files import check_output_file, software_version, write_json
 
     if args.out:
@@ -268,11 +270,12 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
         raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not JSON; give the fit.json written by `stgpao fit`") from None
     if not isinstance(fit, dict):
         raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not a fit.json record")
-    query, missing = conditions_from_fit(bank, fit)
+    query, missing = conditions_from_fit(bank, fit, fit_config=fit_system_config(fit_path))
     if not query:
         raise ValueError(f"the fit measures none of the bank's axes {bank.grid.names}")
     entry = bank.nearest(query)
     dist = bank.distance(query, entry)
+    entry.verify()  # never print an entry whose file is gone or edited
     print(f"stgpao bank-select {args.bank} --fit {args.fit}: entry {entry.id} at distance {dist:.3f} (grid steps)")
     for axis in bank.grid.names:
         measured = f"{query[axis]:.4g}" if axis in query else "not measured by the fit"
@@ -416,6 +419,9 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ev.set_defaults(func=_cmd_evaluate)
 
+    ev.add_argument("--allow-model-mismatch", action="store_true",
+                    help="accept a sensor model or discretization (wfs S, model, noise) other than the file's, for a "
+                         "model-error study; the differing fields are recorded in evaluate.json")
 
 def _add_file_commands(sub: argparse._SubParsersAction) -> None:
     """Subcommands on files: convert (telemetry layouts), export (the controller for an RTC)."""
@@ -474,6 +480,8 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     bk.set_defaults(func=_cmd_bank)
 
     bs = sub.add_parser("bank-select", help="the bank entry nearest to the conditions of a telemetry fit (fit.json)")
+    bk.add_argument("--force", action="store_true",
+                    help="build a grid of more points than the default limit (each point is seconds of work)")
     bs.add_argument("bank", help="bank folder (stgpao bank)")
     bs.add_argument("--fit", required=True, help="fit.json written by `stgpao fit`")
     bs.add_argument("--out", help="also write the choice as JSON")

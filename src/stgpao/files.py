@@ -25,6 +25,7 @@ import math
 import os
 import re
 import socket
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -405,6 +406,7 @@ def _prepare_folder(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
+            _check_writable(parent, "output file (--out)", path)
         raise ValueError(f"output folder (--out) {str(out)!r} cannot be created: {exc.strerror or exc}") from None
     if not os.access(out, os.W_OK | os.X_OK):
         raise ValueError(f"output folder (--out) {str(out)!r} is not writable")
@@ -417,10 +419,18 @@ def run_folder(
     """Own the output folder ``out`` for one run; write its manifest first and last.
 
     On entry: refuses a path that is (or lies under) a file; removes stale
+            _check_writable(parent, name, out)
     :func:`atomic_path` temporaries; refuses a folder that holds another run's
     manifest, or files without one, unless ``overwrite`` (which first removes
     the files of the run that manifest describes; files no manifest describes
     are never removed, so such a folder is refused even then); refuses a folder
+def _check_writable(folder: Path, name: str, target: Path) -> None:
+    """Refuse ``target`` when ``folder`` (its nearest existing folder) cannot be written (before any work is done)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        where = "is not writable" if folder == target else f"lies in {str(folder)!r}, which is not writable"
+        raise ValueError(f"{name} {str(target)!r} {where}; choose a writable location")
+
+
     in which a run is still in progress.  Then writes ``manifest.json`` with
     status ``"running"``, the run id, the configuration's SHA-256, the version
     and the start time.
@@ -431,6 +441,16 @@ def run_folder(
 
     Yields the manifest dictionary; a run may add entries (e.g. ``"summary"``).
     """
+def _release_folder(out: Path, created: bool) -> None:
+    """A run that failed before writing any result: remove its manifest, and the folder if the run created it."""
+    (out / MANIFEST).unlink(missing_ok=True)
+    if created:
+        try:
+            shutil.rmtree(out)  # only hidden files or empty folders remain (``_run_files`` found none)
+        except OSError:
+            pass
+
+
     out = Path(out)
     _prepare_folder(out)
     for tmp in stale_temporaries(out):
@@ -453,12 +473,15 @@ def run_folder(
         _remove_previous_run(out, previous)
     leftovers = _run_files(out)
     if leftovers:
+    created = not out.exists()
         raise ValueError(
             f"output folder (--out) {str(out)!r} holds files that no stgpao run manifest describes "
             f"(e.g. {leftovers[0].relative_to(out).as_posix()!r}, {len(leftovers)} in all); "
             "choose an empty or new folder (they are not removed, even with --overwrite)"
         )
     start = _now()
+    if previous is not None and previous.get("status") == "failed" and not previous.get("files") and not _run_files(out):
+        previous = None  # a run that failed before writing any result holds nothing against the next one
     manifest: dict[str, Any] = {
         "run_id": f"{start.replace(':', '').replace('-', '').replace('+0000', 'Z')}-{os.getpid()}",
         "status": "running",
@@ -480,9 +503,12 @@ def run_folder(
     finally:
         for tmp in stale_temporaries(out):
             tmp.unlink(missing_ok=True)
-        manifest["end_utc"] = _now()
-        manifest["files"] = [
-            {"path": p.relative_to(out).as_posix(), "bytes": p.stat().st_size, "sha256": sha256_file(p)}
-            for p in _run_files(out)
-        ]
-        write_json(out / MANIFEST, manifest)
+        if manifest["status"] == "failed" and not _run_files(out):
+            _release_folder(out, created)
+        else:
+            manifest["end_utc"] = _now()
+            manifest["files"] = [
+                {"path": p.relative_to(out).as_posix(), "bytes": p.stat().st_size, "sha256": sha256_file(p)}
+                for p in _run_files(out)
+            ]
+            write_json(out / MANIFEST, manifest)
