@@ -274,8 +274,8 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
     if not query:
         raise ValueError(f"the fit measures none of the bank's axes {bank.grid.names}")
     entry = bank.nearest(query)
-    dist = bank.distance(query, entry)
     entry.verify()  # never print an entry whose file is gone or edited
+    dist = bank.distance(query, entry)
     print(f"stgpao bank-select {args.bank} --fit {args.fit}: entry {entry.id} at distance {dist:.3f} (grid steps)")
     for axis in bank.grid.names:
         measured = f"{query[axis]:.4g}" if axis in query else "not measured by the fit"
@@ -415,13 +415,13 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", required=True, help="output folder: evaluate.json")
     ev.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
+    ev.add_argument("--allow-model-mismatch", action="store_true",
+                    help="accept a sensor model or discretization (wfs S, model, noise) other than the file's, for a "
+                         "model-error study; the differing fields are recorded in evaluate.json")
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ev.set_defaults(func=_cmd_evaluate)
 
-    ev.add_argument("--allow-model-mismatch", action="store_true",
-                    help="accept a sensor model or discretization (wfs S, model, noise) other than the file's, for a "
-                         "model-error study; the differing fields are recorded in evaluate.json")
 
 def _add_file_commands(sub: argparse._SubParsersAction) -> None:
     """Subcommands on files: convert (telemetry layouts), export (the controller for an RTC)."""
@@ -476,12 +476,12 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     bk.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
     bk.add_argument("--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)")
     bk.add_argument("--blas-threads", type=int, help="BLAS threads per task (default: cores // workers; 1 on a scheduler)")
+    bk.add_argument("--force", action="store_true",
+                    help="build a grid of more points than the default limit (each point is seconds of work)")
     bk.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     bk.set_defaults(func=_cmd_bank)
 
     bs = sub.add_parser("bank-select", help="the bank entry nearest to the conditions of a telemetry fit (fit.json)")
-    bk.add_argument("--force", action="store_true",
-                    help="build a grid of more points than the default limit (each point is seconds of work)")
     bs.add_argument("bank", help="bank folder (stgpao bank)")
     bs.add_argument("--fit", required=True, help="fit.json written by `stgpao fit`")
     bs.add_argument("--out", help="also write the choice as JSON")

@@ -24,8 +24,8 @@ import json
 import math
 import os
 import re
-import socket
 import shutil
+import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -385,6 +385,7 @@ def check_output_file(path: str | os.PathLike) -> Path:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"output file (--out) {str(path)!r} lies under {str(parent)!r}, which is a file")
         if parent.exists():
+            _check_writable(parent, "output file (--out)", path)
             break
     return path
 
@@ -397,33 +398,11 @@ def check_output_folder(out: str | os.PathLike, name: str = "output folder (--ou
             what = "is an existing file" if parent == out else f"lies under {str(parent)!r}, which is a file"
             raise ValueError(f"{name} {str(out)!r} {what}; give a folder path")
         if parent.exists():
+            _check_writable(parent, name, out)
             break
     return out
 
 
-def _prepare_folder(out: Path) -> None:
-    check_output_folder(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-            _check_writable(parent, "output file (--out)", path)
-        raise ValueError(f"output folder (--out) {str(out)!r} cannot be created: {exc.strerror or exc}") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"output folder (--out) {str(out)!r} is not writable")
-
-
-@contextmanager
-def run_folder(
-    out: str | os.PathLike, config: Mapping[str, Any], overwrite: bool = False, command: str = ""
-) -> Iterator[dict[str, Any]]:
-    """Own the output folder ``out`` for one run; write its manifest first and last.
-
-    On entry: refuses a path that is (or lies under) a file; removes stale
-            _check_writable(parent, name, out)
-    :func:`atomic_path` temporaries; refuses a folder that holds another run's
-    manifest, or files without one, unless ``overwrite`` (which first removes
-    the files of the run that manifest describes; files no manifest describes
-    are never removed, so such a folder is refused even then); refuses a folder
 def _check_writable(folder: Path, name: str, target: Path) -> None:
     """Refuse ``target`` when ``folder`` (its nearest existing folder) cannot be written (before any work is done)."""
     if not os.access(folder, os.W_OK | os.X_OK):
@@ -431,16 +410,16 @@ def _check_writable(folder: Path, name: str, target: Path) -> None:
         raise ValueError(f"{name} {str(target)!r} {where}; choose a writable location")
 
 
-    in which a run is still in progress.  Then writes ``manifest.json`` with
-    status ``"running"``, the run id, the configuration's SHA-256, the version
-    and the start time.
+def _prepare_folder(out: Path) -> None:
+    check_output_folder(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"output folder (--out) {str(out)!r} cannot be created: {exc.strerror or exc}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"output folder (--out) {str(out)!r} is not writable")
 
-    On exit writes the manifest again with status ``"complete"`` (or
-    ``"failed"`` and the error), the end time and every file of the folder
-    with its size and SHA-256, and removes this run's temporaries.
 
-    Yields the manifest dictionary; a run may add entries (e.g. ``"summary"``).
-    """
 def _release_folder(out: Path, created: bool) -> None:
     """A run that failed before writing any result: remove its manifest, and the folder if the run created it."""
     (out / MANIFEST).unlink(missing_ok=True)
@@ -451,13 +430,37 @@ def _release_folder(out: Path, created: bool) -> None:
             pass
 
 
+@contextmanager
+def run_folder(
+    out: str | os.PathLike, config: Mapping[str, Any], overwrite: bool = False, command: str = ""
+) -> Iterator[dict[str, Any]]:
+    """Own the output folder ``out`` for one run; write its manifest first and last.
+
+    On entry: refuses a path that is (or lies under) a file; removes stale
+    :func:`atomic_path` temporaries; refuses a folder that holds another run's
+    manifest, or files without one, unless ``overwrite`` (which first removes
+    the files of the run that manifest describes; files no manifest describes
+    are never removed, so such a folder is refused even then); refuses a folder
+    in which a run is still in progress.  Then writes ``manifest.json`` with
+    status ``"running"``, the run id, the configuration's SHA-256, the version
+    and the start time.
+
+    On exit writes the manifest again with status ``"complete"`` (or
+    ``"failed"`` and the error), the end time and every file of the folder
+    with its size and SHA-256, and removes this run's temporaries.
+
+    Yields the manifest dictionary; a run may add entries (e.g. ``"summary"``).
+    """
     out = Path(out)
+    created = not out.exists()
     _prepare_folder(out)
     for tmp in stale_temporaries(out):
         tmp.unlink(missing_ok=True)
     previous = read_manifest(out)
     if previous is None and (out / MANIFEST).exists():
         previous = {"run_id": "unreadable manifest", "status": "unknown"}
+    if previous is not None and previous.get("status") == "failed" and not previous.get("files") and not _run_files(out):
+        previous = None  # a run that failed before writing any result holds nothing against the next one
     if previous is not None:
         if previous.get("status") == "running" and _pid_alive(previous.get("pid"), previous.get("host")):
             raise ValueError(
@@ -473,15 +476,12 @@ def _release_folder(out: Path, created: bool) -> None:
         _remove_previous_run(out, previous)
     leftovers = _run_files(out)
     if leftovers:
-    created = not out.exists()
         raise ValueError(
             f"output folder (--out) {str(out)!r} holds files that no stgpao run manifest describes "
             f"(e.g. {leftovers[0].relative_to(out).as_posix()!r}, {len(leftovers)} in all); "
             "choose an empty or new folder (they are not removed, even with --overwrite)"
         )
     start = _now()
-    if previous is not None and previous.get("status") == "failed" and not previous.get("files") and not _run_files(out):
-        previous = None  # a run that failed before writing any result holds nothing against the next one
     manifest: dict[str, Any] = {
         "run_id": f"{start.replace(':', '').replace('-', '').replace('+0000', 'Z')}-{os.getpid()}",
         "status": "running",
