@@ -617,3 +617,349 @@ def test_msg_predictor_snr_extremes(snr):
     tel = Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4)
     with pytest.raises(ValueError, match="snr"):
         Predictor(ShackHartmann(tel, 4), FrozenFlowKernel.from_atmosphere(paper_atmosphere()), lags=2, snr=snr)
+
+
+# ------------------------------------------------------------------ telemetry file against config, banks, run folders
+def _tiny_cfg(**sections) -> dict:
+    """TINY as a validated configuration with ``sections`` merged in (an open-loop telemetry system)."""
+    import tomllib
+
+    user = tomllib.loads(TINY)
+    user["atmosphere"] = {"preset": "none", "layers": [{"cn2": 1.0, "speed": 5.0, "direction": 30.0}]}
+    for sec, kv in sections.items():
+        user.setdefault(sec, {}).update(kv)
+    return validate_config(user)
+
+
+@pytest.fixture(scope="module")
+def tiny_telemetry(tmp_path_factory):
+    """A 300-frame open-loop telemetry file of the TINY system (with truth)."""
+    from stgpao.telemetry import simulate_telemetry, write_telemetry
+
+    d = tmp_path_factory.mktemp("tel")
+    return write_telemetry(d / "tel.h5", simulate_telemetry(_tiny_cfg(), 300, seed=3, progress=False))
+
+
+def _toml(d: Path, cfg: dict, name: str = "c.toml") -> Path:
+    from stgpao.config import dumps_toml
+
+    p = d / name
+    p.write_text(dumps_toml(cfg))
+    return p
+
+
+EVALUATE_MISMATCH = [
+    ("msg-evaluate-diameter", {"telescope": {"diameter": 1.0}}, "telescope.diameter"),
+    ("msg-evaluate-obstruction", {"telescope": {"obstruction": 0.1}}, "telescope.obstruction"),
+    ("msg-evaluate-n_lenslets", {"telescope": {"n_lenslets": 5}}, "telescope.n_lenslets"),
+    ("msg-evaluate-threshold", {"telescope": {"illumination_threshold": 0.9}}, "telescope.illumination_threshold"),
+    ("msg-evaluate-wfs-S", {"wfs": {"S": 2}}, "wfs.S.*--allow-model-mismatch"),
+    ("msg-evaluate-wfs-model", {"wfs": {"model": "lit"}}, "wfs.model"),
+    ("msg-evaluate-wfs-gain", {"wfs": {"gain": 0.8}}, "wfs.gain"),
+    ("msg-evaluate-wfs-exposure", {"wfs": {"exposure_time": 0.001}}, "wfs.exposure_time"),
+    ("msg-evaluate-dm-coupling", {"dm": {"coupling": 0.3}}, "dm.coupling"),
+    ("msg-evaluate-dm-cutoff", {"dm": {"cutoff": 3.0}}, "dm.cutoff"),
+    ("msg-evaluate-dm-pitch", {"dm": {"pitch": 0.25}}, "dm.pitch"),
+    ("msg-evaluate-dm-shift", {"dm": {"shift_x": 0.01}}, "dm.shift_x"),
+    ("msg-evaluate-dm-rotation", {"dm": {"rotation": 2.0}}, "dm.rotation"),
+    ("msg-evaluate-dt", {"atmosphere": {"dt": 0.003}}, "dt"),
+]
+
+
+@pytest.mark.parametrize("change, match", [c[1:] for c in EVALUATE_MISMATCH], ids=[c[0] for c in EVALUATE_MISMATCH])
+def test_evaluate_refuses_a_config_of_another_system(tmp_path, capsys, tiny_telemetry, change, match):
+    cfg = _tiny_cfg(**change)
+    rc, out, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
+                         "--no-progress"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and err.startswith("stgpao: error:")
+    import re
+
+    assert re.search(match, err), err
+    assert not (tmp_path / "ev").exists()
+
+
+def test_ok_evaluate_allow_model_mismatch_records_the_fields(tmp_path, capsys, tiny_telemetry):
+    cfg = _tiny_cfg(wfs={"S": 2})
+    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
+                       "--no-progress", "--allow-model-mismatch"], capsys)
+    assert rc == 0, err
+    rec = json.loads((tmp_path / "ev" / "evaluate.json").read_text())
+    assert "wfs.S" in rec["settings"]["model_mismatch"]
+    assert "telescope.diameter" not in rec["settings"]["model_mismatch"]
+
+
+def test_msg_evaluate_allow_model_mismatch_does_not_allow_another_telescope(tmp_path, capsys, tiny_telemetry):
+    cfg = _tiny_cfg(wfs={"S": 2}, telescope={"diameter": 1.0})
+    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
+                       "--no-progress", "--allow-model-mismatch"], capsys)
+    assert rc == 2 and "telescope.diameter" in err and err.count("\n") == 1
+    assert not (tmp_path / "ev").exists()
+
+
+def test_ok_evaluate_same_system_records_no_mismatch(tmp_path, capsys, tiny_telemetry):
+    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, _tiny_cfg()), "--out", tmp_path / "ev",
+                       "--no-progress"], capsys)
+    assert rc == 0, err
+    assert json.loads((tmp_path / "ev" / "evaluate.json").read_text())["settings"]["model_mismatch"] == []
+
+
+def test_ok_system_differences_lists_each_changed_field():
+    import dataclasses
+
+    from stgpao.system_match import system_differences
+
+    a = build_system(_tiny_cfg())
+    b = dataclasses.replace(a, coupling=0.3, wfs_gain=0.9)
+    assert [f for f, *_ in system_differences(a, b)] == ["wfs.gain", "dm.coupling"]
+    assert system_differences(a, a) == []
+
+
+# ------------------------------------------------------------------ banks: checksums, shapes, size, scheduler, select
+@pytest.fixture
+def tiny_bank(tmp_path):
+    """A 2-entry bank of the TINY system built in this process; returns (config, grid, folder)."""
+    from stgpao.bank import build_bank, parse_grid
+
+    cfg = _tiny_cfg()
+    grid = parse_grid({"r0": [0.1, 0.2]})
+    out = tmp_path / "bank"
+    rep = build_bank(cfg, grid, out, workers=0, blas_threads=1, progress=False)
+    assert rep.computed == 2
+    return cfg, grid, out
+
+
+def _corrupt(path: Path, how: str) -> None:
+    import h5py
+
+    if how == "truncate":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "delete":
+        path.unlink()
+    else:
+        with h5py.File(path, "r+") as f:
+            ds = f["reconstructor_dm/ff"]
+            if how == "3x3":
+                del f["reconstructor_dm/ff"]
+                f["reconstructor_dm/ff"] = np.zeros((3, 3), dtype=np.float32)
+            elif how == "1e30":
+                ds[...] = np.float32(1e30)
+            elif how == "nan":
+                ds[0, 0] = np.nan
+
+
+CORRUPTIONS = ["3x3", "1e30", "nan", "truncate", "delete"]
+
+
+@pytest.mark.parametrize("how", CORRUPTIONS, ids=[f"msg-bank-entry-{h}" for h in CORRUPTIONS])
+def test_bank_entry_edited_or_gone_is_refused_on_read(tiny_bank, how):
+    from stgpao.bank import Bank
+
+    _, _, out = tiny_bank
+    bank = Bank(out)
+    entry = bank.nearest({"r0": 0.1})
+    _corrupt(entry.path, how)
+    with pytest.raises(ValueError, match="bank entry"):
+        Bank(out).nearest({"r0": 0.1}).reconstructor("ff")
+
+
+@pytest.mark.parametrize("how", CORRUPTIONS, ids=[f"ok-bank-resume-recomputes-{h}" for h in CORRUPTIONS])
+def test_ok_bank_resume_recomputes_an_edited_entry(tiny_bank, how):
+    from stgpao.bank import Bank, build_bank
+
+    cfg, grid, out = tiny_bank
+    before = Bank(out).nearest({"r0": 0.1}).reconstructor("ff")
+    other = Bank(out).nearest({"r0": 0.2}).path.read_bytes()
+    _corrupt(Bank(out).nearest({"r0": 0.1}).path, how)
+    rep = build_bank(cfg, grid, out, workers=0, blas_threads=1, progress=False)
+    assert (rep.computed, rep.skipped) == (1, 1)
+    after = Bank(out).nearest({"r0": 0.1}).reconstructor("ff")
+    np.testing.assert_array_equal(after, before)
+    assert Bank(out).nearest({"r0": 0.2}).path.read_bytes() == other  # the intact entry is not rewritten
+
+
+def test_ok_bank_index_records_checksum_shape_and_dtype(tiny_bank):
+    import hashlib
+
+    _, _, out = tiny_bank
+    index = json.loads((out / "index.json").read_text())
+    for e in index["entries"]:
+        rec = e["record"]
+        assert rec["sha256"] == hashlib.sha256((out / e["file"]).read_bytes()).hexdigest()
+        assert rec["arrays"]["reconstructor_dm/ff"]["dtype"] == "float32"
+        n_act = build_system(_tiny_cfg()).dm.n_actuators
+        assert rec["arrays"]["reconstructor_dm/ff"]["shape"][0] == n_act
+
+
+def test_msg_cli_bank_grid_of_a_million_points_needs_force(tmp_path, capsys):
+    vals = lambda a, b: "[" + ", ".join(f"{a + (b - a) * i / 99:.6g}" for i in range(100)) + "]"  # noqa: E731
+    grid = _write(tmp_path, "grid.toml", f"[grid]\nr0 = {vals(0.05, 0.3)}\nsnr = {vals(5, 500)}\n"
+                                         f"speed_scale = {vals(0.5, 2.0)}\n")
+    rc, _, err = _cli(["bank", _toml(tmp_path, _tiny_cfg()), "--grid", grid, "--out", tmp_path / "b", "--workers", "0",
+                       "--no-progress"], capsys)
+    assert rc == 2 and "1000000 points" in err and "--force" in err and err.count("\n") == 1
+    assert not (tmp_path / "b").exists()
+
+
+def test_msg_cli_bank_unreachable_scheduler_writes_nothing(tmp_path, capsys):
+    grid = _write(tmp_path, "grid.toml", "[grid]\nr0 = [0.1, 0.2]\n")
+    rc, _, err = _cli(["bank", _toml(tmp_path, _tiny_cfg()), "--grid", grid, "--out", tmp_path / "b",
+                       "--scheduler", "tcp://127.0.0.1:1", "--no-progress"], capsys)
+    assert rc == 2 and "--scheduler" in err and err.count("\n") == 1
+    assert not (tmp_path / "b").exists()
+
+
+def _fit_record(**kw) -> dict:
+    base = {"layers": [{"cn2_fraction": 1.0, "speed_ms": 5.0, "direction_deg": 30.0}], "r0_m": 0.15,
+            "wavelength_m": 500e-9, "L0_m": 20.0, "noise_variance_rad2_per_m2": 0.01, "dt_s": 0.002}
+    return base | kw
+
+
+BANK_SELECT_FITS = [
+    ("msg-bank-select-noise-zero", {"noise_variance_rad2_per_m2": 0.0}, "noise_variance_rad2_per_m2"),
+    ("msg-bank-select-noise-negative", {"noise_variance_rad2_per_m2": -1.0}, "noise_variance_rad2_per_m2"),
+    ("msg-bank-select-r0-zero", {"r0_m": 0.0}, "r0_m"),
+    ("msg-bank-select-wavelength-str", {"wavelength_m": "500e-9"}, "wavelength_m"),
+    ("msg-bank-select-layers-not-list", {"layers": 3}, "layers"),
+]
+
+
+@pytest.mark.parametrize("change, match", [c[1:] for c in BANK_SELECT_FITS], ids=[c[0] for c in BANK_SELECT_FITS])
+def test_cli_bank_select_refuses_a_bad_fit_record(tmp_path, capsys, change, match):
+    from stgpao.bank import BankGrid
+    from stgpao.files import write_json
+
+    grid = BankGrid({"r0": (0.1, 0.2), "snr": (10.0, 100.0)})  # the noise enters through the snr axis
+    write_json(tmp_path / "bank.json", {"format": "stgpao-bank", "version": "0", "config": _tiny_cfg(),
+                                        "grid": grid.to_dict()})
+    write_json(tmp_path / "index.json", {"entries": []})
+    (tmp_path / "fit.json").write_text(json.dumps(_fit_record(**change)))
+    rc, so, err = _cli(["bank-select", tmp_path, "--fit", tmp_path / "fit.json"], capsys)
+    assert rc == 2 and match in err and err.count("\n") == 1 and so == ""
+
+
+def test_msg_cli_bank_select_fit_of_another_telescope(tiny_bank, tmp_path, capsys):
+    cfg, _, out = tiny_bank
+    fitdir = tmp_path / "fit"
+    fitdir.mkdir()
+    (fitdir / "fit.json").write_text(json.dumps(_fit_record()))
+    _toml(fitdir, _tiny_cfg(telescope={"diameter": 1.6}), "fitted.toml")
+    rc, so, err = _cli(["bank-select", out, "--fit", fitdir / "fit.json", "--out", tmp_path / "sel.json"], capsys)
+    assert rc == 2 and "telescope.diameter" in err and err.count("\n") == 1 and so == ""
+    assert not (tmp_path / "sel.json").exists()
+
+
+def test_ok_cli_bank_select_fit_of_the_same_system(tiny_bank, tmp_path, capsys):
+    cfg, _, out = tiny_bank
+    fitdir = tmp_path / "fit"
+    fitdir.mkdir()
+    (fitdir / "fit.json").write_text(json.dumps(_fit_record(r0_m=0.19)))
+    _toml(fitdir, _tiny_cfg(), "fitted.toml")
+    rc, so, err = _cli(["bank-select", out, "--fit", fitdir / "fit.json"], capsys)
+    assert rc == 0, err
+    assert "r0" in so and "0.2" in so  # nearest in log r0: 0.19 is nearer 0.2 than 0.1
+
+
+def test_msg_cli_bank_select_entry_file_gone_prints_no_entry(tiny_bank, tmp_path, capsys):
+    from stgpao.bank import Bank
+
+    _, _, out = tiny_bank
+    Bank(out).nearest({"r0": 0.2}).path.unlink()
+    (tmp_path / "fit.json").write_text(json.dumps(_fit_record(r0_m=0.19)))
+    rc, so, err = _cli(["bank-select", out, "--fit", tmp_path / "fit.json"], capsys)
+    assert rc == 2 and "is missing" in err and so == "" and err.count("\n") == 1
+
+
+# ------------------------------------------------------------------ run folders after a failure
+def test_ok_failed_run_without_results_releases_the_folder_it_created(tmp_path):
+    out = tmp_path / "o"
+    with pytest.raises(ValueError):
+        with run_folder(out, {}):
+            raise ValueError("bad input")
+    assert not out.exists()
+    with run_folder(out, {}):
+        (out / "r.json").write_text("{}")
+    assert read_manifest(out)["status"] == "complete"
+
+
+def test_ok_failed_run_without_results_leaves_an_existing_folder_reusable(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    with pytest.raises(ValueError):
+        with run_folder(out, {}):
+            raise ValueError("bad input")
+    assert out.is_dir() and not (out / MANIFEST).exists()
+    with run_folder(out, {}):
+        pass
+
+
+def test_ok_an_old_failed_manifest_without_files_does_not_block(tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / MANIFEST).write_text(json.dumps({"run_id": "x", "status": "failed", "start_utc": "2026-01-01T00:00:00+00:00"}))
+    with run_folder(out, {}):
+        pass
+    assert read_manifest(out)["status"] == "complete"
+
+
+def test_ok_cli_run_after_an_input_error_reruns_without_overwrite(tmp_path, capsys, monkeypatch):
+    import stgpao.experiments.prediction as prediction
+
+    def boom(*a, **k):
+        raise ValueError("config key 'model.x': bad")
+
+    out = tmp_path / "o"
+    with monkeypatch.context() as m:
+        m.setattr(prediction, "_run", boom)
+        rc, _, err = _cli(["run", _tiny(tmp_path), "--out", out, "--no-progress"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and not out.exists()
+    assert _cli(["run", _tiny(tmp_path), "--out", out, "--no-progress"], capsys)[0] == 0
+
+
+@pytest.mark.parametrize("kind", ["folder", "file"], ids=["msg-out-parent-read-only-folder", "msg-out-parent-read-only-file"])
+def test_msg_read_only_out_parent_is_found_up_front(tmp_path, monkeypatch, kind):
+    from stgpao.files import check_output_file, check_output_folder
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p) == ro else real(p, mode, **k))
+    check = check_output_folder if kind == "folder" else check_output_file
+    with pytest.raises(ValueError, match="not writable"):
+        check(ro / "sub" / "out")
+
+
+def test_msg_cli_run_read_only_out_parent_writes_nothing(tmp_path, capsys, monkeypatch):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p) == ro else real(p, mode, **k))
+    rc, _, err = _cli(["run", _tiny(tmp_path), "--out", ro / "o", "--no-progress"], capsys)
+    assert rc == 2 and "not writable" in err and err.count("\n") == 1
+    assert not (ro / "o").exists()
+
+
+def test_msg_cli_compare_train_seconds_beyond_the_file(tmp_path, capsys, tiny_telemetry):
+    rc, _, err = _cli(["compare", "--train", tiny_telemetry, "--test", tiny_telemetry, "--out", tmp_path / "c",
+                       "--train-seconds", "5", "--no-progress"], capsys)
+    assert rc == 2 and "train_seconds" in err and "0.6 s" in err and err.count("\n") == 1
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("how, match", [("3x3", "shape"), ("1e30", "beyond 1e20"), ("nan", "non-finite")],
+                         ids=["msg-bank-entry-3x3-reindexed", "msg-bank-entry-1e30-reindexed", "msg-bank-entry-nan-reindexed"])
+def test_bank_entry_edited_with_its_index_is_refused_by_content(tiny_bank, how, match):
+    from stgpao.bank import Bank
+    from stgpao.bank.store import entry_record
+    from stgpao.files import write_json
+
+    _, _, out = tiny_bank
+    entry = Bank(out).nearest({"r0": 0.1})
+    _corrupt(entry.path, how)
+    index = json.loads((out / "index.json").read_text())
+    for e in index["entries"]:
+        if e["id"] == entry.id:
+            e["record"] = entry_record(entry.path)  # the checksum agrees: the content must be checked as well
+    write_json(out / "index.json", index)
+    with pytest.raises(ValueError, match=match):
+        Bank(out).nearest({"r0": 0.1}).reconstructor("ff")
