@@ -963,3 +963,46 @@ def test_bank_entry_edited_with_its_index_is_refused_by_content(tiny_bank, how, 
     write_json(out / "index.json", index)
     with pytest.raises(ValueError, match=match):
         Bank(out).nearest({"r0": 0.1}).reconstructor("ff")
+
+
+def _read_only(monkeypatch, folder: Path) -> None:
+    """``os.access`` says ``folder`` is not writable (tests may run as root, for whom a chmod changes nothing)."""
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p) == folder else real(p, mode, **k))
+
+
+READ_ONLY_CLI = [
+    ("msg-fit-out-parent-read-only", lambda t, c, o: ["fit", t, "--out", o, "--no-progress"]),
+    ("msg-evaluate-out-parent-read-only", lambda t, c, o: ["evaluate", t, "--config", c, "--out", o, "--no-progress"]),
+    ("msg-compare-out-parent-read-only", lambda t, c, o: ["compare", "--train", t, "--test", t, "--out", o, "--no-progress"]),
+]
+
+
+@pytest.mark.parametrize("argv", [c[1] for c in READ_ONLY_CLI], ids=[c[0] for c in READ_ONLY_CLI])
+def test_cli_read_only_out_parent_is_refused_before_the_work(tmp_path, capsys, monkeypatch, tiny_telemetry, argv):
+    import stgpao.telemetry as telemetry
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    cfg = _toml(tmp_path, _tiny_cfg())
+    _read_only(monkeypatch, ro)
+    monkeypatch.setattr(telemetry, "read_telemetry", lambda *a, **k: pytest.fail("the telemetry was read first"))
+    rc, _, err = _cli(argv(tiny_telemetry, cfg, ro / "o"), capsys)
+    assert rc == 2 and "not writable" in err and err.count("\n") == 1
+    assert not (ro / "o").exists()
+
+
+def test_ok_evaluate_closed_loop_pol_slopes_use_the_files_system(tmp_path, capsys, monkeypatch):
+    import stgpao.telemetry as telemetry
+    from stgpao.telemetry import simulate_telemetry, write_telemetry
+
+    tel = write_telemetry(tmp_path / "cl.h5", simulate_telemetry(_tiny_cfg(), 200, seed=4, loop="closed", progress=False))
+    used = []
+    real = telemetry.pseudo_open_loop_slopes
+    monkeypatch.setattr(telemetry, "pseudo_open_loop_slopes", lambda t, s, *a, **k: used.append(s) or real(t, s, *a, **k))
+    # a model-error study with another discretization: the commands' slopes still come from the file's system
+    rc, _, err = _cli(["evaluate", tel, "--config", _toml(tmp_path, _tiny_cfg(wfs={"S": 2})), "--out", tmp_path / "ev",
+                       "--no-progress", "--allow-model-mismatch"], capsys)
+    assert rc == 0, err
+    assert [str(s.S) for s in used] == ["4"]
+    assert str(build_system(_tiny_cfg(wfs={"S": 2})).S) == "2"

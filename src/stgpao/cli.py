@@ -164,7 +164,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_fit(args: argparse.Namespace) -> int:
     from .estimation.report import parse_fix, parse_frames, run_fit
+    from .files import check_output_folder
 
+    check_output_folder(args.out)  # a read-only or file parent is found before the fit, not after it
     layers = args.layers if args.layers == "auto" else _layers_arg(args.layers)
     res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
                   progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,

@@ -97,6 +97,8 @@ def conditions_from_fit(bank: Bank, fit: Mapping[str, Any],
                        for l in layers)
     except (KeyError, TypeError) as exc:
         raise ValueError(f"fit file 'layers' entries need cn2_fraction, speed_ms and direction_deg ({exc})") from None
+    except ValueError as exc:
+        raise ValueError(f"fit file 'layers': {exc}") from None
     base = build_system(bank.config).atmosphere
     r0 = positive("r0_m") * (base.wavelength / positive("wavelength_m")) ** (6 / 5)
     L0 = num("L0_m")

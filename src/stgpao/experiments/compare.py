@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..atmosphere import rad_to_nm
-from ..files import atomic_path, run_folder, save_figure, software_version, write_json
+from ..files import atomic_path, check_output_folder, run_folder, save_figure, software_version, write_json
 
 __all__ = ["DEFAULT_TRAIN_SECONDS", "CompareSettings", "run_compare", "parse_seconds", "markdown_tables"]
 
@@ -310,6 +310,7 @@ def run_compare(
 
     t_start = time.time()
     cs = _settings(settings, options)
+    check_output_folder(out)  # a read-only or file parent is found before the work, not after it
     tr, te = _read_pair(train, test, wfs)
     held = tr.n_frames * tr.dt
     if all(int(round(sec / tr.dt)) > tr.n_frames for sec in cs.train_seconds):

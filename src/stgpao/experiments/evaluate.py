@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 from ..atmosphere import rad_to_nm
 from ..dm import DMLeastSquares
 from ..expected import prior_errors
-from ..files import save_figure, write_json
+from ..files import check_output_folder, save_figure, write_json
 from ..endtoend.open_loop import PredictorSpec, dm_residual_variance
 from ..lags import evaluable_frames, stack_history  # evaluable_frames: also importable from here
 from ..plotting import residual_bars
@@ -186,6 +186,7 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
 
     from ..system_match import MODEL_FIELDS, check_same_system
 
+    check_output_folder(out)  # before the work, not after it
     tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     cfg = load_config(config)
     system = build_system(cfg)
