@@ -232,10 +232,11 @@ CALIBRATION_TARGET = 0.92
 
 
 def noise_label(nz: dict[str, Any], inflation: float, floor: float) -> dict[str, Any]:
-    """The noise's 1-σ, label and coverage with the replicas' spread times ``inflation`` and the model floor
-    ``floor`` × the fitted turbulence's one-frame decorrelation (the fit's rule: estimated above 2 σ)."""
+    """The noise's 1-σ, label and coverage with the replicas' raw spread times ``inflation`` (the fit takes 1) and
+    the model floor ``floor`` × the fitted turbulence's one-frame decorrelation (the fit's rule: estimated above
+    2 σ)."""
     t = nz["sigma_terms"]
-    rep_raw = t["replicas"] / nz["inflation"]
+    rep_raw = t["replicas"]  # the fit records the noise replicas' raw spread
     sig = math.sqrt((inflation * rep_raw) ** 2 + t["shape"] ** 2 + (floor * nz["decorrelation"]) ** 2)
     est = nz["estimate"]
     estimated = bool(est > 2 * sig)
@@ -257,7 +258,7 @@ def coverage_with(records: list[dict[str, Any]], inflation: float, floor: float)
             sig = e["sigma"] / e["inflation"] * (inflation if jk else 1.0)
             cov += abs(e["error"]) <= 2 * sig
             n += 1
-        lab = noise_label(r["compare"]["noise"], inflation if jk else 1.0, floor)
+        lab = noise_label(r["compare"]["noise"], 1.0, floor)  # the noise takes the raw spread and the floor
         cov += lab["covered"]
         n += 1
         if lab["estimated"] and abs(lab["z"]) > 3:
@@ -270,20 +271,44 @@ def calibrate(records: list[dict[str, Any]]) -> dict[str, float]:
 
     The inflation: the :data:`CALIBRATION_TARGET` quantile of ``|error| / (2 σ)`` over the jackknife's layer
     (groups of ≥ 10 % of the Cn², not merged), r0 and L0 estimates, rounded up to 0.05: the factor whose 2-σ
-    intervals cover that fraction of them.  The floor: the same quantile of ``|estimate − truth| / (2 d1)``
-    over the noise estimates (``d1`` the fitted turbulence's one-frame decorrelation), rounded up to 0.0025:
-    a 2-σ floor alone would cover that fraction of the noise errors, whatever the replicas' spread.
+    intervals cover that fraction of them.  The floor: the largest ``|estimate − truth| / d1`` over the noise
+    estimates (``d1`` the fitted turbulence's one-frame decorrelation), rounded up to 0.0025: a 1-σ floor as
+    large as the worst model error of the calibration records, whatever the replicas' spread.
     """
     z = [abs(e["error"]) / (2 * e["sigma"] / e["inflation"]) for r in records if r["fit"]["uncertainty"] == "jackknife"
          for e in r["compare"]["estimates"] if not e["merged"] and math.isfinite(e["sigma"]) and e["sigma"] > 0]
     infl = max(1.0, math.ceil(float(np.quantile(z, CALIBRATION_TARGET)) / 0.05 - 1e-9) * 0.05) if z else 1.0
     w = [abs(r["compare"]["noise"]["estimate"] - r["compare"]["noise"]["truth"]) / (2 * r["compare"]["noise"]["decorrelation"])
          for r in records]
-    floor = math.ceil(float(np.quantile(w, CALIBRATION_TARGET)) / 0.0025 - 1e-9) * 0.0025 if w else 0.0
+    floor = math.ceil(2 * max(w) / 0.0025 - 1e-9) * 0.0025 if w else 0.0
     return {"jackknife_inflation": round(infl, 2), "noise_model_floor": round(floor, 4)}
 
 
-def calibration_report(results: dict[str, Any], calibration_seeds: list[int]) -> dict[str, Any]:
+def legacy_noise(r: dict[str, Any]) -> dict[str, Any]:
+    """The noise entry of a record written before the fit recorded its noise terms: the estimate (from the
+    note), the reported 1-σ as the replicas' part, and the one-frame decorrelation of the fitted layers."""
+    from stgpao.config import build_system
+    from stgpao.estimation import LayerTables
+    from stgpao.estimation.model import Solution
+    from stgpao.estimation.noise import decorrelation
+
+    n, fj = dict(r["compare"]["noise"]), r["fit"]
+    system = build_system(profile_config(r["profile"], r.get("wfs_model")))
+    wfs = system.wfs()
+    use = np.ones(wfs.n_lenslets, dtype=bool)
+    use[np.asarray(getattr(wfs, "edge_lenslets", np.zeros(0, dtype=np.intp)), dtype=np.intp)] = False
+    w = np.asarray(getattr(wfs, "noise_weights", np.ones(wfs.n_slopes)), dtype=float)
+    scale = 1.0 / float(np.mean(np.concatenate([w[: wfs.n_lenslets][use], w[wfs.n_lenslets:][use]])))
+    vel = np.array([_vel(l["speed_ms"], l["direction_deg"]) for l in fj["layers"]])
+    a = np.array([l["cn2_fraction"] for l in fj["layers"]]) * fj["r0_m"] ** (-5 / 3)
+    d1 = scale * decorrelation(LayerTables(wfs, [0, 1], system.atmosphere.dt), Solution(vel, a, fj["L0_m"], 0.0))
+    est = n["fit"] if n["note"] == "estimated" else float(n["note"].split("estimate ")[1].split(" ")[0])
+    n.update(estimate=est, decorrelation=d1, sigma_terms={"replicas": n["sigma"], "shape": 0.0}, inflation=1.0)
+    return n
+
+
+def calibration_report(results: dict[str, Any], calibration_seeds: list[int], legacy: dict[str, Any] | None = None
+                       ) -> dict[str, Any]:
     """Calibrate on the records of ``calibration_seeds`` (seed offsets), verify on the others; a table per record
     (noise with the calibrated 1-σ and label) and the coverage and noise labels before and after."""
     recs = [v for v in results.values() if isinstance(v, dict) and "compare" in v]
@@ -294,7 +319,7 @@ def calibration_report(results: dict[str, Any], calibration_seeds: list[int]) ->
     rows = []
     for r in sorted(recs, key=lambda r: (r["seed_offset"] not in calibration_seeds, r["profile"], r["seed"])):
         nz = r["compare"]["noise"]
-        lab = noise_label(nz, c if r["fit"]["uncertainty"] == "jackknife" else 1.0, e)
+        lab = noise_label(nz, 1.0, e)
         raw = noise_label(nz, 1.0, 0.0)
         rows.append([r["profile"], r["seed"], "calibration" if r["seed_offset"] in calibration_seeds else "verification",
                      r["snr"], r["K"], f"{r['fit_s']:.0f}", "held" if r["compare"]["L0"]["fixed"] else f"{r['compare']['L0']['fit_m']:.3g}",
@@ -325,6 +350,26 @@ def calibration_report(results: dict[str, Any], calibration_seeds: list[int]) ->
     head = ["profile", "seed", "set", "S/N", "K", "fit s", "L0", "noise truth", "estimate", "estimate − truth (%)",
             "label before", "z before", "σ after", "label after", "z after", "covered"]
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+    if legacy:
+        # records of earlier runs (bootstrap or raw jackknife σ): their noise labels with the floor
+        lrows, bad_before, bad_after = [], [], []
+        for k, r in legacy.items():
+            nz = legacy_noise(r)
+            before, after = noise_label(nz, 1.0, 0.0), noise_label(nz, 1.0, e)
+            bad_before += [k] if before["estimated"] and abs(before["z"]) > 3 else []
+            bad_after += [k] if after["estimated"] and abs(after["z"]) > 3 else []
+            lrows.append([k, r["fit"].get("uncertainty"), f"{nz['truth']:.4g}", f"{nz['estimate']:.4g}",
+                          f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}", f"{nz['decorrelation']:.3g}",
+                          "estimated" if before["estimated"] else "not resolved", f"{before['z']:+.1f}",
+                          f"{after['sigma']:.3g}", "estimated" if after["estimated"] else "not resolved", f"{after['z']:+.1f}"])
+        lhead = ["record", "sigma from", "noise truth", "estimate", "est. %", "d1", "label before", "z before",
+                 "sigma after", "label after", "z after"]
+        summary["legacy"] = {"records": len(legacy), "estimated_off_by_3_sigma_before": bad_before,
+                             "estimated_off_by_3_sigma_after": bad_after}
+        lines.append(f"earlier records ({len(legacy)}, noise labels only): labelled estimated but off by > 3 sigma "
+                     f"before {len(bad_before)} {bad_before}, after {len(bad_after)} {bad_after}")
+        md += ["", "| " + " | ".join(lhead) + " |", "|" + "---|" * len(lhead)]
+        md += ["| " + " | ".join(str(x) for x in row) + " |" for row in lrows]
     return {"summary": summary, "text": "\n".join(lines), "markdown": "\n".join(md + [""] + lines[1:])}
 
 
@@ -350,6 +395,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="run nothing: read the records of these results files (e.g. of runs side by side) and "
                          "calibrate and verify on them (--calibration-seeds)")
     ap.add_argument("--txt", help="also write the calibration table here")
+    ap.add_argument("--legacy", nargs="*", default=[], metavar="JSON",
+                    help="with --merge: results files of earlier runs whose noise labels are re-checked with the floor")
     args = ap.parse_args(argv)
     if args.merge:
         import json
@@ -357,7 +404,11 @@ def main(argv: list[str] | None = None) -> int:
         results = {}
         for path in args.merge:
             results.update({k: v for k, v in json.loads(Path(path).read_text())["results"].items() if "compare" in v})
-        report = calibration_report(results, args.calibration_seeds)
+        legacy: dict[str, Any] = {}
+        for path in args.legacy:
+            legacy.update({f"{Path(path).stem}:{k}": v for k, v in json.loads(Path(path).read_text())["results"].items()
+                           if "compare" in v and v.get("engine", "stgpao") == "stgpao" and v.get("loop") == "open"})
+        report = calibration_report(results, args.calibration_seeds, legacy)
         results["calibration"] = report["summary"]
         C.write_results(args.json, results, vars(args))
         print(report["text"])

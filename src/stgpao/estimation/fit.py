@@ -90,7 +90,7 @@ from .noise import NOISE_MODEL_FLOOR, decorrelation, label_noise, noise_per_slop
 from .problem import HIGHPASS_LENSLETS, MAX_SPEED, TableData, cropper
 from .result import FitResult, FittedLayer
 from .settings import FitOptions, FitPlan, check_settings, default_lags
-from .uncertainty import INFLATION, UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, sigma
+from .uncertainty import INFLATION, UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, sigma, spread
 
 # HIGHPASS_LENSLETS and MAX_SPEED (now in .problem) stay importable from here, where they were defined
 __all__ = ["FittedLayer", "FitResult", "FitOptions", "fit_telemetry", "fit_slopes", "default_lags", "HIGHPASS_LENSLETS",
@@ -239,7 +239,8 @@ def fit_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, layer
         bar.close()
     method = uncertainty
     d1 = data.noise_scale * decorrelation(data.model, best)
-    terms = {"replicas": sigma([r.noise_variance for r in reps], method), "shape": shape_error,
+    # the noise's replica part is the raw spread: its calibration is the model floor (noise.NOISE_MODEL_FLOOR)
+    terms = {"replicas": spread([r.noise_variance for r in reps], method), "shape": shape_error,
              "model_floor": NOISE_MODEL_FLOOR * d1}
     noise_value, noise_sigma, noise_note = label_noise(sigma2, terms)
     return FitResult(

@@ -30,8 +30,9 @@ NOISE_DETECTION = 2.0
 #: noise 1-σ: the noise is what is left of the zero-displacement temporal structure function at lags 1–3 once
 #: the modelled turbulence's decorrelation is taken off, and that model is not known to better than this
 #: (the layers' shapes at 1–3 frames, the sampling of the finest scales in a few seconds).  Calibrated on
-#: simulated records (``benchmarks/acceptance_fit.py``, ``docs/telemetry-fit.md``).
-NOISE_MODEL_FLOOR = 0.0
+#: simulated records: the largest ``|estimate − truth| / decorrelation`` of 11 calibration records (1.8 %),
+#: rounded up (``benchmarks/acceptance_fit.py --merge``, ``docs/telemetry-fit.md``).
+NOISE_MODEL_FLOOR = 0.02
 
 
 def decorrelation(model: LayerTables, sol: Solution) -> float:

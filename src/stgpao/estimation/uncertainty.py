@@ -46,9 +46,12 @@ UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
 #: Factor on the spread of each method that the fit reports as 1-σ (:func:`sigma`).  The block jackknife's
 #: blocks share the slow layers' large-scale modes and its five blocks give a spread with four degrees of
 #: freedom: its raw spread is a lower bound, and the factor is calibrated so that 2-σ intervals cover the
-#: truth on simulated records (``benchmarks/acceptance_fit.py``, calibration seeds apart from the seeds that
-#: verify it; ``docs/telemetry-fit.md``).  The bootstrap's spread is used as it is.
-INFLATION: dict[str, float] = {"jackknife": 1.0, "bootstrap": 1.0}
+#: truth on simulated records (``benchmarks/acceptance_fit.py --merge``: the 92 % quantile of
+#: ``|error| / (2 σ)`` on 11 calibration records; 301 of 308 estimates covered on 40 other records;
+#: ``docs/telemetry-fit.md``).  The bootstrap's spread is used as it is.  It applies to the layers, r0 and
+#: L0; the noise's 1-σ takes the raw spread, and its calibration is the model floor
+#: (:data:`stgpao.estimation.noise.NOISE_MODEL_FLOOR`).
+INFLATION: dict[str, float] = {"jackknife": 3.1, "bootstrap": 1.0}
 
 
 class Replica(NamedTuple):
