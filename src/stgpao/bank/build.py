@@ -260,6 +260,10 @@ def build_bank(
 ) -> BuildReport:
     """Build (or finish) the bank of ``config`` over ``grid`` in the folder ``out``.
 
+    On resume every finished entry is checked against its index record
+    (SHA-256, array shapes and dtypes) and the bank's system (reconstructor
+    shape, finite values); an entry that fails is recomputed.
+
     Parameters
     ----------
     config : dict
@@ -291,10 +295,6 @@ def build_bank(
         Build a grid of more than :data:`MAX_POINTS` points (refused
         otherwise, before any point is validated; a grid larger than the free
         disk is always refused).
-
-    On resume every finished entry is checked against its index record
-    (SHA-256, array shapes and dtypes) and the bank's system (reconstructor
-    shape, finite values); an entry that fails is recomputed.
 
     Returns
     -------
