@@ -1006,3 +1006,17 @@ def test_ok_evaluate_closed_loop_pol_slopes_use_the_files_system(tmp_path, capsy
     assert rc == 0, err
     assert [str(s.S) for s in used] == ["4"]
     assert str(build_system(_tiny_cfg(wfs={"S": 2})).S) == "2"
+
+
+def test_ok_compare_crash_before_any_result_leaves_no_folder(tmp_path, capsys, monkeypatch, tiny_telemetry):
+    import stgpao.experiments.compare as compare
+
+    def crash(*a, **k):
+        raise IndexError("list index out of range")
+
+    out = tmp_path / "c"
+    monkeypatch.setattr(compare, "_prepare", crash)
+    rc, _, err = _cli(["compare", "--train", tiny_telemetry, "--test", tiny_telemetry, "--out", out,
+                       "--train-seconds", "0.2", "--no-progress"], capsys)
+    assert rc != 0 and err.count("\n") == 1
+    assert not out.exists()  # the corrected rerun is not blocked by a failed manifest
