@@ -1020,3 +1020,11 @@ def test_ok_compare_crash_before_any_result_leaves_no_folder(tmp_path, capsys, m
                        "--train-seconds", "0.2", "--no-progress"], capsys)
     assert rc != 0 and err.count("\n") == 1
     assert not out.exists()  # the corrected rerun is not blocked by a failed manifest
+
+
+def test_ok_cli_bank_select_says_when_the_fit_system_was_not_compared(tiny_bank, tmp_path, capsys):
+    _, _, out = tiny_bank
+    (tmp_path / "fit.json").write_text(json.dumps(_fit_record(r0_m=0.11)))
+    rc, so, err = _cli(["bank-select", out, "--fit", tmp_path / "fit.json"], capsys)
+    assert rc == 0, err
+    assert "not compared" in so and "fitted.toml" in so

@@ -258,6 +258,7 @@ def _cmd_bank(args: argparse.Namespace) -> int:
 
 def _cmd_bank_select(args: argparse.Namespace) -> int:
     from .bank import Bank, conditions_from_fit, fit_system_config
+    from .bank.select import FITTED_CONFIG
     from .files import check_output_file, software_version, write_json
 
     if args.out:
@@ -272,13 +273,17 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
         raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not JSON; give the fit.json written by `stgpao fit`") from None
     if not isinstance(fit, dict):
         raise ValueError(f"fit file (--fit) {str(fit_path)!r} is not a fit.json record")
-    query, missing = conditions_from_fit(bank, fit, fit_config=fit_system_config(fit_path))
+    fit_config = fit_system_config(fit_path)
+    query, missing = conditions_from_fit(bank, fit, fit_config=fit_config)
     if not query:
         raise ValueError(f"the fit measures none of the bank's axes {bank.grid.names}")
     entry = bank.nearest(query)
     entry.verify()  # never print an entry whose file is gone or edited
     dist = bank.distance(query, entry)
     print(f"stgpao bank-select {args.bank} --fit {args.fit}: entry {entry.id} at distance {dist:.3f} (grid steps)")
+    if fit_config is None:
+        print(f"  note: no {FITTED_CONFIG} beside the fit file, so the fit's telescope, sensor and DM were not "
+              "compared with the bank's")
     for axis in bank.grid.names:
         measured = f"{query[axis]:.4g}" if axis in query else "not measured by the fit"
         print(f"  {axis:18s} entry {entry.conditions[axis]!s:>10}   fit {measured}")

@@ -11,7 +11,7 @@ from ..atmosphere import Atmosphere, Layer
 from ..config import build_system, validate_config
 from .store import Bank
 
-__all__ = ["conditions_from_fit", "fit_system_config"]
+__all__ = ["conditions_from_fit", "fit_system_config", "FITTED_CONFIG"]
 
 #: The configuration ``stgpao fit`` writes beside ``fit.json``: the telemetry's telescope, sensor and DM.
 FITTED_CONFIG = "fitted.toml"
