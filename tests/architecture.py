@@ -52,6 +52,7 @@ LAYERS: dict[str, int] = {
     "stgpao.design": 8,
     "stgpao.config": 8,
     "stgpao.expected": 8,
+    "stgpao.system_match": 8,
     "stgpao.plotting": 8,
     "stgpao.telemetry": 9,
     "stgpao.endtoend": 9,

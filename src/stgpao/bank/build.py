@@ -306,22 +306,8 @@ def build_bank(
     n_workers, blas_threads = _workers_and_threads(scheduler, workers, blas_threads)
     if not isinstance(grid, BankGrid):
         raise ValueError(f"grid must be a BankGrid (parse_grid or load_grid), got {type(grid).__name__}")
-    config = validate_config(dict(config))
     out = Path(out)
-    check_output_folder(out, "bank folder (--out)")
-    _check_size(config, grid, out, force)
-    if scheduler is not None:
-        _check_scheduler(scheduler)
-    points = _normalised(grid, lambda cond: condition_config(config, cond))
-    ids = [entry_id(c) for c, _ in points]
-    if len(set(ids)) != len(ids):  # pragma: no cover - distinct values give distinct keys
-        raise ValueError("two grid points have the same conditions")
-    open_store(out, bank_record(config, grid, len(points), command))
-    for tmp in stale_temporaries(out):
-        tmp.unlink(missing_ok=True)
-    entry_path = {i: out / ENTRIES_DIR / f"{i}.h5" for i in ids}
-    done = _finished(out, ids, entry_path, reconstructor_shape(config))
-    write_index(out, points, done)
+    points, ids, entry_path, done = _open_bank(validate_config(dict(config)), grid, out, scheduler, command, force)
     todo = [(i, cond, cfg) for i, (cond, cfg) in zip(ids, points) if i not in done]
     report = BuildReport(len(points), 0, len(done), 0.0, n_workers if scheduler is None else 0, blas_threads,
                          scheduler or ("local" if n_workers else "serial"))
@@ -355,6 +341,29 @@ def build_bank(
     report.elapsed_s = time.perf_counter() - t0
     report.worker_peak_rss_gb = max(peaks) if peaks else float("nan")
     return report
+
+
+def _open_bank(config: dict, grid: BankGrid, out: Path, scheduler: str | None, command: str, force: bool):
+    """Check the folder, the size and the scheduler, validate every point, open the store and read what is done.
+
+    Returns the points ``(conditions, config)``, their entry ids, the entry paths and the finished entries'
+    index records (entries that fail their check are left out, so they are recomputed).
+    """
+    check_output_folder(out, "bank folder (--out)")
+    _check_size(config, grid, out, force)
+    if scheduler is not None:
+        _check_scheduler(scheduler)
+    points = _normalised(grid, lambda cond: condition_config(config, cond))
+    ids = [entry_id(c) for c, _ in points]
+    if len(set(ids)) != len(ids):  # pragma: no cover - distinct values give distinct keys
+        raise ValueError("two grid points have the same conditions")
+    open_store(out, bank_record(config, grid, len(points), command))
+    for tmp in stale_temporaries(out):
+        tmp.unlink(missing_ok=True)
+    entry_path = {i: out / ENTRIES_DIR / f"{i}.h5" for i in ids}
+    done = _finished(out, ids, entry_path, reconstructor_shape(config))
+    write_index(out, points, done)
+    return points, ids, entry_path, done
 
 
 def _run_dask(todo, finish, bar, scheduler, n_workers, blas_threads, echo, report) -> None:
