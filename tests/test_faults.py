@@ -1028,3 +1028,429 @@ def test_ok_cli_bank_select_says_when_the_fit_system_was_not_compared(tiny_bank,
     rc, so, err = _cli(["bank-select", out, "--fit", tmp_path / "fit.json"], capsys)
     assert rc == 0, err
     assert "not compared" in so and "fitted.toml" in so
+
+
+# ================================================================== reading configs and telemetry, memory, caches
+# Cases: "msg-" a one-line refusal naming the file or parameter, "ok-" a correct result.
+import tomllib  # noqa: E402
+
+from stgpao.checks import shown  # noqa: E402
+from stgpao.config import MAX_CONFIG_BYTES, build_dm, build_telescope  # noqa: E402
+from stgpao.files import remove_stale_temporaries  # noqa: E402
+from stgpao.resources import available_memory, cgroup_available  # noqa: E402
+from stgpao.telemetry import simulate_telemetry  # noqa: E402
+from stgpao.telemetry.files import Telemetry, read_telemetry_hdf5, write_telemetry_hdf5  # noqa: E402
+
+_TINY_SYSTEM = {"telescope": {"diameter": 0.8, "obstruction": 0.0, "n_lenslets": 4}}
+
+
+def _fifo(d: Path) -> Path:
+    p = d / "pipe.toml"
+    os.mkfifo(p)
+    return p
+
+
+def _deep_array(d: Path) -> Path:
+    return _write(d, "deep.toml", "x = " + "[" * 3000 + "]" * 3000 + "\n")
+
+
+def _deep_table(d: Path) -> Path:
+    return _write(d, "deept.toml", "x = " + "{a = " * 3000 + "1" + "}" * 3000 + "\n")
+
+
+def _oversized(d: Path) -> Path:
+    p = d / "big.toml"
+    p.write_text("# padding\n" * (MAX_CONFIG_BYTES // 10 + 1))
+    return p
+
+
+CONFIG_FILE_CASES = [
+    ("msg-config-fifo", _fifo, "pipe.toml' is not a regular file"),
+    ("msg-config-dev-zero", lambda d: Path("/dev/zero"), "/dev/zero' is not a regular file"),
+    ("msg-config-dev-null", lambda d: Path("/dev/null"), "/dev/null' is not a regular file"),
+    ("msg-config-over-1-MB", _oversized, "big.toml' is 1 MB; a configuration is at most 1 MB"),
+    ("msg-config-deep-array", _deep_array, "deep.toml' nests tables or arrays too deeply"),
+    ("msg-config-deep-inline-table", _deep_table, "deept.toml' nests tables or arrays too deeply"),
+]
+
+
+@pytest.mark.parametrize("make, match", [c[1:] for c in CONFIG_FILE_CASES], ids=[c[0] for c in CONFIG_FILE_CASES])
+def test_msg_config_file_that_cannot_be_a_config_is_refused_without_reading(tmp_path, make, match):
+    with pytest.raises(ValueError, match=match) as info:
+        load_config(make(tmp_path))
+    assert "\n" not in str(info.value)
+
+
+HUGE = "x" * 10_000_000  # 10 MB: echoing it whole would make a 10-million-character line
+
+HUGE_VALUE_CASES = [
+    ("msg-huge-string-wfs-model", f'[wfs]\nmodel = "{HUGE}"\n', "wfs.model"),
+    ("msg-huge-string-preset", f'[atmosphere]\npreset = "{HUGE}"\n', "atmosphere.preset"),
+    ("msg-huge-string-r0", f'[atmosphere]\nr0 = "{HUGE}"\n', "atmosphere.r0"),
+    ("msg-huge-string-prior", f'[model]\npriors = ["{HUGE}"]\n', "model.priors"),
+    ("msg-huge-string-subapertures-path", f'[wfs]\nsubapertures = "{HUGE}.npy"\n', "wfs.subapertures"),
+    ("msg-huge-list-lags", "[model]\nlags = [" + ", ".join(['"1"'] * 100_000) + "]\n", "model.lags"),
+]
+
+
+@pytest.mark.parametrize("text, match", [c[1:] for c in HUGE_VALUE_CASES], ids=[c[0] for c in HUGE_VALUE_CASES])
+def test_msg_huge_values_are_cut_in_the_message(tmp_path, monkeypatch, text, match):
+    monkeypatch.setattr("stgpao.config.MAX_CONFIG_BYTES", 50_000_000)  # the cut, not the size limit, is tested
+    p = _write(tmp_path, "c.toml", text)
+    with pytest.raises(ValueError, match=match) as info:
+        load_config(p)
+    msg = str(info.value)
+    assert len(msg) < 700 and "\n" not in msg, len(msg)
+
+
+def test_ok_config_just_under_the_size_limit_is_read(tmp_path):
+    p = _write(tmp_path, "c.toml", TINY + "#" * (MAX_CONFIG_BYTES - len(TINY) - 10) + "\n")
+    assert load_config(p)["telescope"]["n_lenslets"] == 4
+
+
+@pytest.mark.parametrize("value, expect", [
+    ("short", "'short'"), ("y" * 200, "'" + "y" * 80 + "'… (200 characters)"), (list(range(500)), "list of 500 items"),
+    (np.zeros((30, 30)), "array of shape (30, 30)"), (3.5, "3.5"),
+], ids=["ok-shown-short", "ok-shown-long-string", "ok-shown-long-list", "ok-shown-array", "ok-shown-number"])
+def test_ok_shown_cuts_only_what_is_long(value, expect):
+    assert shown(value) == expect
+
+
+def test_msg_cli_fifo_config_exits_2_without_blocking(tmp_path, capsys):
+    rc, _, err = _cli(["run", _fifo(tmp_path), "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "pipe.toml' is not a regular file" in err
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------ the turning wind
+DIRECTION_RATE_CASES = [
+    ("msg-layer-direction-rate-1e12", lambda: _layer(direction_rate=1e12), "direction_rate must be between -360 and 360"),
+    ("msg-layer-direction-rate-minus-1e12", lambda: _layer(direction_rate=-1e12), "direction_rate"),
+    ("msg-toml-direction-rate-1e12", lambda: validate_config({"atmosphere": {"preset": "none", "layers": [
+        {"cn2": 1.0, "speed": 5.0, "direction": 0.0, "direction_rate": 1e12}]}}),
+     r"atmosphere.layers\[0\].direction_rate' must be between -360 and 360 deg/s"),
+]
+
+
+@pytest.mark.parametrize("make, match", [c[1:] for c in DIRECTION_RATE_CASES], ids=[c[0] for c in DIRECTION_RATE_CASES])
+def test_msg_direction_rate_outside_its_range(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_ok_direction_rate_in_range_is_kept():
+    assert _layer(direction_rate=-12.5).direction_rate == -12.5
+
+
+# ------------------------------------------------------------------ telemetry files
+def _n_slopes() -> int:
+    return 2 * build_telescope(validate_config(_TINY_SYSTEM)).n_valid
+
+
+def _tel_file(d: Path, frames: int = 6, name: str = "t.h5") -> Path:
+    slopes = np.random.default_rng(1).standard_normal((frames, _n_slopes()))
+    return write_telemetry_hdf5(d / name, Telemetry(slopes=slopes, dt=1e-3, config=_TINY_SYSTEM))
+
+
+def _edit(d: Path, change) -> Path:
+    import h5py
+
+    p = _tel_file(d)
+    with h5py.File(p, "r+") as f:
+        change(f, d)
+    return p
+
+
+def _replace_slopes(f, data):
+    del f["slopes"]
+    f["slopes"] = data
+
+
+def _external(target: str):
+    import h5py
+
+    def change(f, d):
+        del f["slopes"]
+        f["slopes"] = h5py.ExternalLink(target, "/slopes")
+    return change
+
+
+def _text_target(f, d):
+    (d / "notes.txt").write_text("not HDF5\n")
+    _external("notes.txt")(f, d)
+
+
+def _virtual(f, d):
+    import h5py
+
+    shape = f["slopes"].shape
+    layout = h5py.VirtualLayout(shape=shape, dtype="f8")
+    layout[:] = h5py.VirtualSource("gone.h5", "slopes", shape=shape)
+    del f["slopes"]
+    f.create_virtual_dataset("slopes", layout, fillvalue=0.0)
+
+
+def _bad_row(value):
+    def change(f, d):
+        s = f["slopes"][()]
+        s[3, 2] = value
+        _replace_slopes(f, s)
+    return change
+
+
+def _claims_1e9_frames(f, d):
+    del f["slopes"]
+    f.create_dataset("slopes", shape=(10**9, _n_slopes()), dtype="f8", chunks=(1024, _n_slopes()))
+
+
+def _attr(name, value, group=""):
+    def change(f, d):
+        (f[group] if group else f).attrs[name] = value
+    return change
+
+
+def _truth(f, d):
+    g = f.create_group("truth")
+    g.attrs["atmosphere"] = json.dumps({"preset": "paper"})
+    g.attrs["wfs"] = json.dumps({"snr": 100.0})
+    g.attrs["noise_variance"] = "small"
+
+
+TELEMETRY_FILE_CASES = [
+    ("msg-tel-directory", lambda d: d, "is a directory"),
+    ("msg-tel-fifo", lambda d: _fifo(d), "is not a regular file"),
+    ("msg-tel-external-link-dangling", lambda d: _edit(d, _external("gone.h5")),
+     "t.h5': dataset 'slopes' is an external link to 'gone.h5'"),
+    ("msg-tel-external-link-not-hdf5", lambda d: _edit(d, _text_target),
+     "t.h5': dataset 'slopes' is an external link to 'notes.txt'"),
+    ("msg-tel-virtual-source-missing", lambda d: _edit(d, _virtual),
+     "t.h5': dataset 'slopes' is a virtual dataset and its source file 'gone.h5' does not exist"),
+    ("msg-tel-complex-slopes", lambda d: _edit(d, lambda f, d: _replace_slopes(f, f["slopes"][()] * (1 + 1j))),
+     "t.h5': dataset 'slopes' holds complex numbers"),
+    ("msg-tel-string-slopes", lambda d: _edit(d, lambda f, d: _replace_slopes(f, np.array([["a"] * 4] * 2, dtype="S1"))),
+     "t.h5': dataset 'slopes' must hold real numbers"),
+    ("msg-tel-inf-slope", lambda d: _edit(d, _bad_row(np.inf)), "t.h5': slopes of frame 3 hold inf"),
+    ("msg-tel-minus-inf-slope", lambda d: _edit(d, _bad_row(-np.inf)), "t.h5': slopes of frame 3 hold -inf"),
+    ("msg-tel-overflowing-slope", lambda d: _edit(d, _bad_row(1e300)), "t.h5': slopes of frame 3 hold 1e[+]300"),
+    ("msg-tel-float128-overflow", lambda d: _edit(d, _bad_row(np.longdouble("1e400") if np.finfo(np.longdouble).max > 1e400
+                                                              else np.inf)), "t.h5': slopes of frame 3"),
+    ("msg-tel-dt-array", lambda d: _edit(d, _attr("dt_s", np.array([1e-3, 2e-3]))), "attribute 'dt_s' must be one real number"),
+    ("msg-tel-dt-string", lambda d: _edit(d, _attr("dt_s", "1e-3")), "attribute 'dt_s' must be one real number"),
+    ("msg-tel-delay-string", lambda d: _edit(d, _attr("delay_frames", "two")), "attribute 'delay_frames' must be one real number"),
+    ("msg-tel-noise-variance-string", lambda d: _edit(d, _truth), "attribute 'truth/noise_variance' must be one real number"),
+    ("msg-tel-claims-1e9-frames", lambda d: _edit(d, _claims_1e9_frames), r"t.h5': reading it needs about .* GB as float64"),
+]
+
+
+@pytest.mark.parametrize("make, match", [c[1:] for c in TELEMETRY_FILE_CASES], ids=[c[0] for c in TELEMETRY_FILE_CASES])
+def test_msg_telemetry_file_faults_name_the_file_and_item(tmp_path, make, match):
+    path = make(tmp_path)
+    with _no_warning(), pytest.raises(ValueError, match=match) as info:
+        read_telemetry_hdf5(path)
+    assert "\n" not in str(info.value)
+
+
+class _no_warning:
+    """Fail on any warning (numpy's ComplexWarning or overflow RuntimeWarning in place of a message)."""
+
+    def __enter__(self):
+        import warnings
+
+        self._ctx = warnings.catch_warnings()
+        self._ctx.__enter__()
+        warnings.simplefilter("error")
+
+    def __exit__(self, *exc):
+        return self._ctx.__exit__(*exc)
+
+
+def test_ok_tel_external_link_to_a_good_file_reads_its_slopes(tmp_path):
+    import h5py
+
+    src = _tel_file(tmp_path, name="src.h5")
+    p = _edit(tmp_path, _external("src.h5"))
+    with h5py.File(src, "r") as f:
+        expect = f["slopes"][()]
+    np.testing.assert_array_equal(read_telemetry_hdf5(p).slopes, expect)
+
+
+def test_ok_tel_virtual_dataset_with_its_source_reads_the_source(tmp_path):
+    import h5py
+
+    src = _tel_file(tmp_path, name="src.h5")
+    with h5py.File(src, "r") as f:
+        expect = f["slopes"][()]
+    p = _tel_file(tmp_path)
+    with h5py.File(p, "r+") as f:
+        layout = h5py.VirtualLayout(shape=expect.shape, dtype="f8")
+        layout[:] = h5py.VirtualSource("src.h5", "slopes", shape=expect.shape)
+        del f["slopes"]
+        f.create_virtual_dataset("slopes", layout, fillvalue=0.0)
+    np.testing.assert_array_equal(read_telemetry_hdf5(p).slopes, expect)
+
+
+def test_ok_tel_nan_frames_stay_dropouts(tmp_path):
+    p = _edit(tmp_path, _bad_row(np.nan))
+    tel = read_telemetry_hdf5(p)
+    assert np.flatnonzero(tel.dropouts).tolist() == [3]
+
+
+def test_msg_api_complex_slopes_are_refused_without_a_cast():
+    s = np.ones((4, _n_slopes()), dtype=complex)
+    with _no_warning(), pytest.raises(ValueError, match="slopes holds complex numbers"):
+        Telemetry(slopes=s, dt=1e-3, config=_TINY_SYSTEM)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"delay_frames": "2", "loop": "closed"}, "delay_frames must be a number"),
+    ({"truth": {"atmosphere": {}, "wfs": {}, "noise_variance": "1e-3"}}, "truth noise_variance must be a number"),
+], ids=["msg-api-delay-frames-string", "msg-api-noise-variance-string"])
+def test_msg_api_telemetry_strings_name_the_field(kw, match):
+    n = _n_slopes()
+    cfg = validate_config(_TINY_SYSTEM)
+    n_act = build_dm(cfg, build_telescope(cfg)).n_actuators
+    extra = {"dm_commands": np.zeros((4, n_act))} if kw.get("loop") == "closed" else {}
+    with pytest.raises(ValueError, match=match):
+        Telemetry(slopes=np.zeros((4, n)), dt=1e-3, config=_TINY_SYSTEM, **kw, **extra)
+
+
+def _folder(d: Path) -> Path:
+    (d / "in").mkdir()
+    return d / "in"
+
+
+@pytest.mark.parametrize("make, match", [(_folder, "is a directory"), (_fifo, "is not a regular file")],
+                         ids=["msg-cli-fit-telemetry-directory", "msg-cli-fit-telemetry-fifo"])
+def test_msg_cli_fit_on_a_directory_or_fifo(tmp_path, capsys, make, match):
+    target = make(tmp_path)
+    rc, _, err = _cli(["fit", target, "--out", tmp_path / "f", "--no-progress"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and match in err and "does not exist" not in err
+    assert not (tmp_path / "f").exists()
+
+
+# ------------------------------------------------------------------ memory: cgroups and estimates
+def _cg(d: Path, **files: str) -> Path:
+    for name, text in files.items():
+        p = d / name.replace("__", "/")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text + "\n")
+    return d
+
+
+@pytest.mark.parametrize("files, expect", [
+    ({"memory.max": "2000000000", "memory.current": "500000000"}, 1_500_000_000),
+    ({"memory.max": "max", "memory.current": "500000000"}, None),
+    ({"memory__memory.limit_in_bytes": "1000000000", "memory__memory.usage_in_bytes": "250000000"}, 750_000_000),
+    ({"memory__memory.limit_in_bytes": "9223372036854771712", "memory__memory.usage_in_bytes": "1"}, None),
+    ({"memory.max": "100", "memory.current": "400"}, 0),
+    ({}, None),
+], ids=["ok-cgroup-v2-limit", "ok-cgroup-v2-max", "ok-cgroup-v1-limit", "ok-cgroup-v1-unlimited", "ok-cgroup-over-limit",
+        "ok-cgroup-none"])
+def test_ok_cgroup_available(tmp_path, files, expect):
+    assert cgroup_available(_cg(tmp_path, **files)) == expect
+
+
+def test_ok_available_memory_takes_the_cgroup_limit(monkeypatch):
+    import stgpao.resources
+
+    free = available_memory()
+    monkeypatch.setattr(stgpao.resources, "cgroup_available", lambda: 12345)
+    assert stgpao.resources.available_memory() == min(free, 12345) == 12345
+
+
+def _sim_cfg():
+    return validate_config(tomllib.loads(TINY))
+
+
+SIMULATE_MEMORY_CASES = [
+    ("msg-simulate-1e9-frames", {"frames": 10**9}, r"needs an estimated .* GiB .*limit is .*GiB.*fewer frames"),
+    ("msg-simulate-1e9-features", {"frames": 4, "remainder_features": 10**9},
+     r"largest part: remainder features.*--remainder-features"),
+    ("msg-simulate-max-memory-tiny", {"frames": 4, "max_memory_gb": 1e-9}, r"max_memory_gb = 1e-09"),
+    ("msg-simulate-max-memory-negative", {"frames": 4, "max_memory_gb": -1.0}, "max_memory_gb must be > 0"),
+    ("msg-simulate-white-hcipy", {"frames": 4, "engine": "hcipy", "remainder": "white"}, "remainder='white'.*'stgpao' engine"),
+]
+
+
+@pytest.mark.parametrize("kw, match", [c[1:] for c in SIMULATE_MEMORY_CASES], ids=[c[0] for c in SIMULATE_MEMORY_CASES])
+def test_msg_simulate_is_estimated_before_it_allocates(kw, match):
+    kw = dict(kw)
+    with pytest.raises(ValueError, match=match):
+        simulate_telemetry(_sim_cfg(), kw.pop("frames"), progress=False, **kw)
+
+
+def test_ok_simulate_max_memory_gb_is_an_option_and_the_screen_limit(monkeypatch):
+    cfg = _sim_cfg()
+    tel = simulate_telemetry(cfg, 4, progress=False, max_memory_gb=1.0)
+    assert tel.n_frames == 4 and np.all(np.isfinite(tel.slopes))
+    import stgpao.resources
+
+    # the screen check uses the memory actually available (here 50 MB) below the option's 8 GiB
+    monkeypatch.setattr(stgpao.resources, "available_memory", lambda: 50 * 2**20)
+    with pytest.raises(ValueError, match=r"screen needs about .*but only 0.0488 GiB is available"):
+        simulate_telemetry(cfg, 20_000, progress=False, max_memory_gb=8.0, remainder="none")
+
+
+SIMULATE_CLI_CASES = [
+    ("msg-cli-simulate-1e9-frames", ["--frames", "1000000000"], "fewer frames"),
+    ("msg-cli-simulate-1e9-features", ["--frames", "4", "--remainder-features", "1000000000"], "--remainder-features"),
+    ("msg-cli-simulate-max-memory", ["--frames", "4", "--max-memory-gb", "1e-9"], "max_memory_gb = 1e-09"),
+    ("msg-cli-simulate-white-hcipy", ["--frames", "4", "--engine", "hcipy", "--remainder", "white"], "remainder='white'"),
+]
+
+
+@pytest.mark.parametrize("extra, match", [c[1:] for c in SIMULATE_CLI_CASES], ids=[c[0] for c in SIMULATE_CLI_CASES])
+def test_msg_cli_simulate_refusals_leave_nothing(tmp_path, capsys, extra, match):
+    out = tmp_path / "run" / "t.h5"
+    rc, _, err = _cli(["simulate", _tiny(tmp_path), "--out", out, "--no-progress", *extra], capsys)
+    assert rc == 2 and err.count("\n") == 1 and match in err, err
+    assert not out.parent.exists() or list(out.parent.iterdir()) == []
+
+
+# ------------------------------------------------------------------ cached arrays are read-only
+@pytest.fixture(scope="module")
+def tiny_predictor():
+    return _tiny_system(20.0).predictor("ff", lags=2, delay=2.0)
+
+
+@pytest.mark.parametrize("name", ["posterior_variance_dm", "prior_variance_dm", "posterior_covariance_dm",
+                                  "prior_covariance_dm", "variance_dm"],
+                         ids=lambda n: f"msg-predictor-{n}-read-only")
+def test_msg_predictor_cached_arrays_cannot_be_edited_in_place(tiny_predictor, name):
+    arr = getattr(tiny_predictor, name)
+    before = arr.copy()
+    with pytest.raises(ValueError, match="read-only"):
+        arr *= 2.0
+    np.testing.assert_array_equal(getattr(tiny_predictor, name), before)
+    assert getattr(tiny_predictor, name) is arr  # still the cached value, computed once
+
+
+def test_msg_hold_baseline_cached_arrays_are_read_only():
+    hold = _tiny_system(20.0).hold_baseline() if hasattr(AOSystem, "hold_baseline") else None
+    if hold is None:
+        pytest.skip("no hold baseline on AOSystem")
+    for name in ("budget_variance_dm", "temporal_variance_dm", "exact_variance_dm"):
+        arr = getattr(hold, name)
+        with pytest.raises(ValueError, match="read-only"):
+            arr[0] = -1.0
+        assert np.all(getattr(hold, name) >= 0)
+
+
+# ------------------------------------------------------------------ temporaries of a killed writer
+def test_ok_remove_stale_temporaries_of_one_file_only(tmp_path):
+    names = [".t.h5.abcd1234.h5", ".t.h5.zz_9yy8x.h5", ".other.h5.abcd1234.h5", ".t.h5.notes", "t.h5"]
+    for n in names:
+        (tmp_path / n).write_text("x")
+    removed = remove_stale_temporaries(tmp_path / "t.h5")
+    assert sorted(p.name for p in removed) == [".t.h5.abcd1234.h5", ".t.h5.zz_9yy8x.h5"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.h5.abcd1234.h5", ".t.h5.notes", "t.h5"]
+
+
+def test_ok_cli_simulate_removes_the_temporary_of_a_killed_write(tmp_path, capsys):
+    out = tmp_path / "t.h5"
+    stale = tmp_path / ".t.h5.k1ll3d00.h5"
+    stale.write_bytes(b"half an HDF5 file")
+    rc, _, err = _cli(["simulate", _tiny(tmp_path), "--frames", "4", "--out", out, "--no-progress"], capsys)
+    assert rc == 0, err
+    assert not stale.exists() and read_telemetry_hdf5(out).n_frames == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.h5", "tiny.toml"]

@@ -55,6 +55,8 @@ R0_RANGE: tuple[float, float] = (1e-4, 1e3)
 WAVELENGTH_RANGE: tuple[float, float] = (1e-9, 1e-3)
 DT_RANGE: tuple[float, float] = (1e-7, 100.0)
 MAX_WIND_SPEED: float = 1000.0
+#: Largest turning rate of a layer's wind direction accepted, deg/s (:class:`Layer`).
+MAX_DIRECTION_RATE: float = 360.0
 
 
 #: Beyond ``x = 2πr/L0 = 700`` the shape ``x^(5/6) K_(5/6)(x) < 1e-300``: zero, not tabulated.
@@ -316,7 +318,8 @@ class Layer:
             self, "speed", check_range("layer speed", self.speed, 0.0, MAX_WIND_SPEED, "m/s", "no atmospheric wind is faster")
         )
         object.__setattr__(self, "direction", check_finite("layer direction", self.direction))
-        check_finite("layer direction_rate", self.direction_rate)
+        check_range("layer direction_rate", self.direction_rate, -MAX_DIRECTION_RATE, MAX_DIRECTION_RATE, "deg/s",
+                    "a full turn of the wind per second at most")
         if self.speed < 0:
             raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
         if self.L0 is not None:

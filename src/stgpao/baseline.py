@@ -13,7 +13,6 @@ Two error measures (docs/method.md, "The S-GP baseline"):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Any, ClassVar
 
 import numpy as np
@@ -21,7 +20,7 @@ from numpy.typing import NDArray
 
 from .dm import DeformableMirror, DMLeastSquares
 from .kernels import Kernel
-from .posterior import Predictor
+from .posterior import Predictor, cached_array
 from .wfs import ShackHartmann
 
 __all__ = ["HoldBaseline"]
@@ -117,7 +116,7 @@ class HoldBaseline:
         return self.delay * self.dt
 
     # ---------------------------------------------------------------- DM space
-    @cached_property
+    @cached_array
     def temporal_covariance_dm(self) -> NDArray[np.float64]:
         """DM-coefficient covariance of ``φ(t + τ) − φ(t)`` under the true kernel."""
         proj = self.truth.projection
@@ -126,28 +125,28 @@ class HoldBaseline:
         C = 2 * P0 - Q - Q.T
         return 0.5 * (C + C.T)
 
-    @cached_property
+    @cached_array
     def temporal_variance_dm(self) -> NDArray[np.float64]:
         """DM-space temporal variance map (rad²)."""
         return self.truth.dm_ls.surface_variance(self.temporal_covariance_dm)
 
-    @cached_property
+    @cached_array
     def budget_variance_dm(self) -> NDArray[np.float64]:
         """The paper's budget in DM space: spatial posterior + temporal variance (rad²)."""
         return self.spatial.posterior_variance_dm + self.temporal_variance_dm
 
-    @cached_property
+    @cached_array
     def exact_covariance_dm(self) -> NDArray[np.float64]:
         """Exact DM-coefficient error covariance of reconstruct-and-hold (rad²)."""
         return self.truth.error_covariance_dm(self.spatial.reconstructor_dm())
 
-    @cached_property
+    @cached_array
     def exact_variance_dm(self) -> NDArray[np.float64]:
         """Exact DM-space error variance map of reconstruct-and-hold (rad²)."""
         return self.truth.dm_ls.surface_variance(self.exact_covariance_dm)
 
     # ------------------------------------------------------------- phase space
-    @cached_property
+    @cached_array
     def temporal_variance_phase(self) -> NDArray[np.float64]:
         """Piston-free ``Var(φ(t + τ) − φ(t))`` at the nodes (rad²)."""
         t = self.truth.tables
@@ -155,12 +154,12 @@ class HoldBaseline:
         kt, rt, ct, gt = t.node_diagonal_stats(self.tau)
         return 2 * (k0 - r0 - c0 + g0) - 2 * (kt - rt - ct + gt)
 
-    @cached_property
+    @cached_array
     def budget_variance_phase(self) -> NDArray[np.float64]:
         """The paper's budget in phase space (rad²)."""
         return self.spatial.posterior_variance_phase + self.temporal_variance_phase
 
-    @cached_property
+    @cached_array
     def exact_variance_phase(self) -> NDArray[np.float64]:
         """Exact phase-space error variance of reconstruct-and-hold (rad²)."""
         return self.truth.error_variance_phase(self.spatial.reconstructor_phase())

@@ -136,7 +136,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import time
 
     from .config import load_config
-    from .files import check_output_file
+    from .files import check_output_file, remove_stale_temporaries
     from .telemetry import simulate_telemetry, write_telemetry
     from .telemetry.screens import N_FEATURES
 
@@ -147,10 +147,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {str(out)!r} exists; pass --overwrite to replace it")
     check_output_file(out)  # before the simulation, not after it
     cfg = load_config(args.config)
+    remove_stale_temporaries(out)  # of a killed earlier write of this file
     t0 = time.perf_counter()
     tel = simulate_telemetry(
         cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
-        progress=not args.no_progress, remainder=args.remainder,
+        progress=not args.no_progress, remainder=args.remainder, max_memory_gb=args.max_memory_gb,
         remainder_features=N_FEATURES if args.remainder_features is None else args.remainder_features,
     )
     path = write_telemetry(args.out, tel, args.format)
@@ -393,6 +394,9 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--remainder-features", type=int, default=None, metavar="M",
                     help="random Fourier features per layer of the frozen remainder (default 1024; more: finer-scale "
                          "statistics closer to von Karman, at a cost linear in M)")
+    sm.add_argument("--max-memory-gb", type=float, default=None, metavar="GIB",
+                    help="refuse a simulation estimated above this memory (GiB; default: the memory available, "
+                         "cgroup limits included)")
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     sm.set_defaults(func=_cmd_simulate)

@@ -32,7 +32,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .atmosphere import DT_RANGE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
+from .atmosphere import DT_RANGE, MAX_DIRECTION_RATE, MAX_WIND_SPEED, PAPER_LAYERS, R0_RANGE, WAVELENGTH_RANGE, Atmosphere, Layer
 from .checks import shown
 from .dm import DeformableMirror, check_actuator_xy
 from .geometry import PhaseGrid, Telescope, check_subaperture_map, parse_discretization
@@ -180,7 +180,11 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         if "L0" in lay:
             lay["L0"] = _number(f"atmosphere.layers[{i}].L0", lay["L0"])
         if "direction_rate" in lay:
-            lay["direction_rate"] = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
+            lay["direction_rate"] = rate = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
+            if abs(rate) > MAX_DIRECTION_RATE:
+                raise ValueError(f"config key 'atmosphere.layers[{i}].direction_rate' must be between "
+                                 f"{-MAX_DIRECTION_RATE:g} and {MAX_DIRECTION_RATE:g} deg/s, got {shown(rate)} "
+                                 "(a full turn of the wind per second at most)")
     if preset == "none" and not layers:
         raise ValueError("config key 'atmosphere.layers' must list at least one layer when atmosphere.preset = 'none'")
     priors = cfg["model"]["priors"]
@@ -221,7 +225,11 @@ def _read_array(path: str, key: str, dataset: str):
     import numpy as np
 
     p = Path(path)
-    if not p.is_file():
+    try:
+        exists = p.is_file()
+    except OSError as exc:  # e.g. a name too long for the file system
+        raise ValueError(f"config key '{key}': file {shown(path, 240)} cannot be read: {exc.strerror or exc}") from None
+    if not exists:
         raise ValueError(f"config key '{key}': file {shown(path, 240)} does not exist")
     name = p.name.lower()
     try:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import fnmatch
+import glob
 import hashlib
 import json
 import math
@@ -55,6 +56,7 @@ __all__ = [
     "read_manifest",
     "verify_manifest",
     "stale_temporaries",
+    "remove_stale_temporaries",
     "config_hash",
     "sha256_file",
 ]
@@ -286,6 +288,25 @@ def stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.rglob(".*") if p.is_file() and _is_temporary(p.name))
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the :func:`atomic_path` temporaries of the file ``path`` left beside it by a killed writer.
+
+    For a command that is about to write ``path`` itself (e.g. ``stgpao
+    simulate --out``): a writer of the same file running at the same time
+    would lose its temporary.  Returns the paths removed.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    removed = []
+    for p in path.parent.glob(f".{glob.escape(path.name)}.*"):
+        m = _TMP_RE.match(p.name)
+        if m and m.group("name") == path.name and p.is_file() and _is_temporary(p.name):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return sorted(removed)
 
 
 def sha256_file(path: str | os.PathLike) -> str:

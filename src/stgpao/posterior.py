@@ -46,7 +46,26 @@ from .checks import check_nonnegative, check_positive, check_range
 from .lags import parse_lags
 from .wfs import ShackHartmann
 
-__all__ = ["Predictor", "Reconstructor"]
+__all__ = ["Predictor", "Reconstructor", "cached_array", "read_only"]
+
+
+def read_only(array: NDArray) -> NDArray:
+    """A read-only view of ``array``: what a cached property returns cannot be edited in place by its reader."""
+    view = np.asarray(array).view()
+    view.setflags(write=False)
+    return view
+
+
+class cached_array(cached_property):
+    """A :func:`functools.cached_property` whose array is computed once and returned read-only (:func:`read_only`)."""
+
+    def __get__(self, instance, owner=None):  # type: ignore[override]
+        if instance is None:
+            return self
+        cache = instance.__dict__
+        if self.attrname not in cache:
+            cache[self.attrname] = read_only(self.func(instance))
+        return cache[self.attrname]
 
 #: Phase-space products are kept by default while n_nodes × n_data stays below this.
 PHASE_SPACE_LIMIT = 40_000_000
@@ -371,12 +390,12 @@ class Predictor:
         return self.factorize().factor.jitter
 
     # ------------------------------------------------------------- DM space
-    @cached_property
+    @cached_array
     def prior_covariance_dm(self) -> NDArray[np.float64]:
         """Prior covariance of the DM coefficients of the (piston-free) target frame, rad²."""
         return self.projection.covariance(0.0)
 
-    @cached_property
+    @cached_array
     def posterior_covariance_dm(self) -> NDArray[np.float64]:
         """Posterior covariance of the DM coefficients of the predicted frame, rad²."""
         self.factorize()
@@ -386,7 +405,7 @@ class Predictor:
             C = self.prior_covariance_dm - self._Zdm.T @ self._Zdm
         return 0.5 * (C + C.T)
 
-    @cached_property
+    @cached_array
     def posterior_variance_dm(self) -> NDArray[np.float64]:
         """DM-space posterior variance map at the grid nodes (piston-free), rad²."""
         return self.dm_ls.surface_variance(self.posterior_covariance_dm)
@@ -396,7 +415,7 @@ class Predictor:
         """The model's own DM-space error claim: :attr:`posterior_variance_dm` (rad², :class:`Reconstructor`)."""
         return self.posterior_variance_dm
 
-    @cached_property
+    @cached_array
     def prior_variance_dm(self) -> NDArray[np.float64]:
         """DM-space prior variance map at the grid nodes, rad²."""
         return self.dm_ls.surface_variance(self.prior_covariance_dm)
@@ -436,13 +455,13 @@ class Predictor:
             raise ValueError("this Predictor was built with phase_space=False; rebuild with phase_space=True")
         self.factorize()
 
-    @cached_property
+    @cached_array
     def prior_variance_phase(self) -> NDArray[np.float64]:
         """Piston-free prior variance at the grid nodes (rad²)."""
         k0, rows, cols, grand = self.tables.node_diagonal_stats(0.0)
         return k0 - rows - cols + grand
 
-    @cached_property
+    @cached_array
     def posterior_variance_phase(self) -> NDArray[np.float64]:
         """Piston-free posterior variance of the predicted phase at the grid nodes (rad²)."""
         self._require_phase()

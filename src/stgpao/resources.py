@@ -39,6 +39,7 @@ solves at :data:`FLOP_RATE_FLOAT32` and as many data-operator products at
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -58,6 +59,7 @@ __all__ = [
     "OPERATOR_RATE",
     "CROSS_BUILD_ARRAYS",
     "available_memory",
+    "cgroup_available",
     "check_memory",
 ]
 
@@ -213,19 +215,58 @@ def estimate_sizes(
     return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
 
 
+def cgroup_available(root: str | os.PathLike = "/sys/fs/cgroup") -> int | None:
+    """Memory the control group under ``root`` still allows, bytes, or ``None`` without a limit.
+
+    cgroup v2: ``memory.max`` − ``memory.current``; v1:
+    ``memory/memory.limit_in_bytes`` (or ``memory.limit_in_bytes``) −
+    ``memory.usage_in_bytes``.  "max", absent files and v1's "no limit"
+    (about 2⁶³) mean no limit.
+    """
+    root = Path(root)
+    pairs = [(root / "memory.max", root / "memory.current")]
+    pairs += [(d / "memory.limit_in_bytes", d / "memory.usage_in_bytes") for d in (root / "memory", root)]
+    for limit_file, usage_file in pairs:
+        try:
+            text = limit_file.read_text().strip()
+        except (OSError, ValueError):
+            continue
+        if text == "max":
+            return None
+        try:
+            limit = int(text)
+        except ValueError:
+            continue
+        if limit >= 1 << 60:  # v1 reports "no limit" as a page-rounded 2**63 - 1
+            return None
+        try:
+            used = int(usage_file.read_text().strip())
+        except (OSError, ValueError):
+            used = 0
+        return max(limit - used, 0)
+    return None
+
+
 def available_memory() -> int:
-    """Memory available to a new allocation, bytes (``MemAvailable`` of /proc/meminfo, else sysconf)."""
+    """Memory available to a new allocation, bytes.
+
+    The smaller of ``MemAvailable`` of /proc/meminfo (else sysconf) and what
+    the process's control group still allows (:func:`cgroup_available`).
+    """
+    avail = 1 << 62  # unknown: do not refuse
     try:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+                    avail = int(line.split()[1]) * 1024
+                    break
     except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 1 << 62  # unknown: do not refuse
+        try:
+            avail = int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            pass
+    group = cgroup_available()
+    return avail if group is None else min(avail, group)
 
 
 def check_memory(estimate: RunEstimate, force: bool = False, available: int | None = None) -> None:

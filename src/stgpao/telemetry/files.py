@@ -44,7 +44,7 @@ from ..checks import shown
 from ..files import atomic_path, jsonable, set_dataset_info, software_version
 from ..system import AOSystem
 
-__all__ = ["Telemetry", "write_telemetry_hdf5", "read_telemetry_hdf5", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
+__all__ = ["Telemetry", "write_telemetry_hdf5", "read_telemetry_hdf5", "check_telemetry_path", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
 
 #: ``(units, description)`` attributes of the datasets of a telemetry file (the layout above).
 TELEMETRY_DATASETS: dict[str, tuple[str, str]] = {
@@ -417,6 +417,19 @@ def _datasets(f: Any, folder: Path, names: tuple[str, ...]) -> dict[str, Any]:
     return found
 
 
+def check_telemetry_path(path: str | os.PathLike) -> Path:
+    """``path`` as a Path, refused unless it is an existing regular file (a directory or FIFO is named as such)."""
+    p = Path(path)
+    where = f"telemetry file {shown(str(p), 240)}"
+    if not p.exists():
+        raise ValueError(f"{where} does not exist")
+    if p.is_dir():
+        raise ValueError(f"{where} is a directory; give a telemetry file (HDF5 or AOT FITS)")
+    if not p.is_file():
+        raise ValueError(f"{where} is not a regular file (a FIFO, socket or device); give a telemetry file")
+    return p
+
+
 def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
     """Read and validate a telemetry file written by :func:`write_telemetry_hdf5` (or by hand in its layout).
 
@@ -433,14 +446,8 @@ def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
     """
     import h5py
 
-    p = Path(path)
+    p = check_telemetry_path(path)
     where = f"telemetry file {shown(str(p), 240)}"
-    if not p.exists():
-        raise ValueError(f"{where} does not exist")
-    if p.is_dir():
-        raise ValueError(f"{where} is a directory; give a telemetry file (HDF5 or AOT FITS)")
-    if not p.is_file():
-        raise ValueError(f"{where} is not a regular file (a FIFO, socket or device); give a telemetry file")
     if not h5py.is_hdf5(p):
         raise ValueError(f"{where} is not an HDF5 file")
     try:

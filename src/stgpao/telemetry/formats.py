@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 from .aot import AotReadOptions, is_fits, read_telemetry_aot, write_telemetry_aot
-from .files import Telemetry, read_telemetry_hdf5, write_telemetry_hdf5
+from .files import Telemetry, check_telemetry_path, read_telemetry_hdf5, write_telemetry_hdf5
 
 __all__ = ["FORMATS", "telemetry_format", "read_telemetry", "write_telemetry", "convert_telemetry"]
 
@@ -44,9 +44,7 @@ def read_telemetry(path: str | os.PathLike, wfs: str | None = None,
         AOT: how to read it (r0 wavelength, a unit the file lacks, ...);
         ``wfs`` given here too must agree.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"telemetry file {str(p)!r} does not exist")
+    p = check_telemetry_path(path)
     if is_fits(p):
         opts = AotReadOptions() if options is None else options
         if wfs is not None:

@@ -49,7 +49,7 @@ def simulate_phase(
     oversample: float = 2.0,
     margin: float = 2.0,
     eps: float = 1e-8,
-    max_memory_gb: float = 4.0,
+    max_memory_gb: float | None = None,
     progress: bool = True,
     points: NDArray[np.float64] | None = None,
     spacing: float | None = None,
@@ -65,7 +65,9 @@ def simulate_phase(
     Screen pixel ``spacing / oversample`` (``spacing`` defaults to the node
     spacing ``h``); torus margin ``margin · L0``.  ``points`` (m, ``(n, 2)``)
     replaces the nodes (e.g. a physical simulation's pupil pixels).  Refuses
-    (``ValueError``) when a layer would need more than ``max_memory_gb``.
+    (``ValueError``) when a layer would need more than ``max_memory_gb`` (GiB)
+    or the memory available (:func:`stgpao.resources.available_memory`,
+    cgroup limits included); ``None``: the memory available.
 
     ``remainder``, the power beyond the screens' band (one of :data:`REMAINDERS`):
 
@@ -99,6 +101,16 @@ def simulate_phase(
     chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
     # the frozen remainder's working memory (its features themselves are a few kB)
     rem_bytes = FrozenRemainder.blocks(xy.shape[0], times.size, n_features)[2] if remainder == "frozen" else 0
+    from ..resources import available_memory
+
+    avail = available_memory()
+    if max_memory_gb is None:
+        limit, limit_words = avail, "the memory available"
+    else:
+        given = check_positive("max_memory_gb", max_memory_gb) * 2**30
+        limit = min(given, avail)
+        limit_words = (f"max_memory_gb = {max_memory_gb:g}" if given <= avail else
+                       f"max_memory_gb = {max_memory_gb:g}, but only {avail / 2**30:.3g} GiB is available")
     plan = []
     for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
         s = layer_translation(layer, times)
@@ -108,11 +120,12 @@ def simulate_phase(
         size = screen_size(lo + s.min(0), hi + s.max(0), L0, margin)
         # the screen, the phase array and one call's points (coordinates, angles, complex values)
         need = screen_memory_bytes(size, pixel) + 8 * times.size * xy.shape[0] + 64 * chunk * xy.shape[0] + rem_bytes
-        if need > max_memory_gb * 2**30:
+        if need > limit:
             raise ValueError(
-                f"layer {l}'s screen needs about {need / 2**30:.1f} GB ({size[0]:.0f} m x {size[1]:.0f} m at "
+                f"layer {l}'s screen needs about {need / 2**30:.1f} GiB ({size[0]:.0f} m x {size[1]:.0f} m at "
                 f"{pixel * 1e3:.1f} mm pixels: pupil travel {float(np.ptp(s, axis=0).max()):.0f} m plus {margin:g} L0 margins), "
-                f"more than max_memory_gb = {max_memory_gb:g}; use fewer frames, a smaller oversample, or raise max_memory_gb"
+                f"more than the limit of {limit / 2**30:.3g} GiB ({limit_words}); use fewer frames, a smaller "
+                "oversample, or a larger max_memory_gb (simulate --max-memory-gb) where the memory is there"
             )
         plan.append((s, size, L0, w))
     phase = np.zeros((times.size, xy.shape[0]))

@@ -38,7 +38,7 @@ PHYSICAL_SETTINGS: dict[str, Any] = {"pixels_per_lenslet": 8, "spot_sampling": 2
 
 
 def simulate_physical_telemetry(
-    cfg: dict, frames: int, seed: int = 0, progress: bool = True, max_memory_gb: float = 4.0, loop: str = "open",
+    cfg: dict, frames: int, seed: int = 0, progress: bool = True, max_memory_gb: float | None = None, loop: str = "open",
     gain: float = 0.5, delay: int = 2,
 ) -> Telemetry:
     """Open- or closed-loop telemetry of HCIPy's physical SH on exact translating screens (module docstring).

@@ -56,7 +56,7 @@ from .screens import N_FEATURES
 
 __all__ = [
     "simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "screen_band", "node_remainder",
-    "ENGINES", "REMAINDERS",
+    "ENGINES", "REMAINDERS", "simulate_memory_bytes", "check_simulation_memory", "FEATURE_BYTES",
 ]
 
 #: Telemetry engines.
@@ -81,7 +81,7 @@ def simulate_telemetry(
     delay: int = 2,
     progress: bool = True,
     oversample: float = 2.0,
-    max_memory_gb: float = 4.0,
+    max_memory_gb: float | None = None,
     remainder: str = "frozen",
     remainder_features: int = N_FEATURES,
     dm_registration: Registration | None = None,
@@ -110,8 +110,11 @@ def simulate_telemetry(
     progress : bool
         Show progress bars.
     oversample, max_memory_gb :
-        Screen pixel ``h / oversample``; refuse screens above this memory
-        (:func:`simulate_phase`).
+        Screen pixel ``h / oversample``; refuse a run whose estimated memory
+        (the frame arrays, :func:`simulate_memory_bytes`, then each layer's
+        screen, :func:`simulate_phase`) exceeds ``max_memory_gb`` GiB or the
+        memory available (cgroup limits included); ``None``: the memory
+        available.
     remainder : "frozen", "white" or "none"
         The power beyond the screens' band (at ``oversample = 2`` and
         h = 5 cm about 0.1 % of the lit-area model's slope variance, 0.2 % of
@@ -169,13 +172,22 @@ def simulate_telemetry(
         gain = check_positive("gain", gain)
         delay = check_int("delay", delay, 1)
     if engine == "hcipy":
+        if remainder == "white":
+            raise ValueError("remainder='white' is drawn by the 'stgpao' engine only; the 'hcipy' engine takes the "
+                             "screens alone: leave remainder out (or 'none') with engine='hcipy'")
         if dm_registration is not None:
             raise ValueError("dm_registration (a misregistered true DM) is simulated by the 'stgpao' engine only")
         from .physical import simulate_physical_telemetry
 
-        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay)
+        # a lower bound (the pupil pixels add more): refuse the clearly too large before any allocation
+        check_simulation_memory(simulate_memory_bytes(_config_system(cfg), frames), max_memory_gb)
+
+        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay,
+                                           max_memory_gb=max_memory_gb)
     system = _config_system(cfg)
     wfs = system.wfs()
+    check_simulation_memory(simulate_memory_bytes(system, frames, remainder_features if remainder == "frozen" else 0),
+                            max_memory_gb)
     dt = system.atmosphere.dt
     seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 2)  # layers, noise, remainder
     rngs = [np.random.default_rng(s) for s in seeds]
@@ -234,6 +246,45 @@ def simulate_telemetry(
         truth_dm=dm_ls.project_phase(phase),
         **kw,
     )
+
+
+#: Bytes per remainder feature while the features are drawn (rejection sampling: proposals and their tests).
+FEATURE_BYTES = 160
+
+
+def simulate_memory_bytes(system: AOSystem, frames: int, remainder_features: int = 0) -> dict[str, int]:
+    """Estimated bytes of the arrays a ``stgpao``-engine simulation of ``frames`` frames holds at once, by part.
+
+    The phase at the nodes at every sensed instant, the slopes and their
+    noise, the DM fit of the truth (float64), and the frozen remainder's
+    features drawn per layer (:data:`FEATURE_BYTES` each while drawn); the
+    screens are estimated layer by layer by :func:`simulate_phase`.
+    """
+    wfs = system.wfs()
+    n_times = frames * (1 + (wfs.exposure_offsets.size if wfs.exposure_time > 0 else 0))
+    n_act = system.dm.n_actuators
+    return {
+        "phase at the nodes (instants x nodes)": 8 * n_times * wfs.grid.n_nodes,
+        "slopes, noise and truth (frames x slopes, actuators)": 8 * frames * (3 * wfs.n_slopes + 2 * n_act),
+        "remainder features": FEATURE_BYTES * int(remainder_features),
+    }
+
+
+def check_simulation_memory(parts: dict[str, int], max_memory_gb: float | None = None) -> None:
+    """Refuse a simulation whose estimated memory (``parts``, bytes) exceeds ``max_memory_gb`` GiB or what is available."""
+    from ..resources import available_memory
+
+    avail = available_memory()
+    limit = avail if max_memory_gb is None else min(check_positive("max_memory_gb", max_memory_gb) * 2**30, avail)
+    need = sum(parts.values())
+    if need > limit:
+        big = max(parts, key=parts.__getitem__)
+        words = "the memory available" if max_memory_gb is None or limit == avail else f"max_memory_gb = {max_memory_gb:g}"
+        raise ValueError(
+            f"this simulation needs an estimated {need / 2**30:.3g} GiB before its screens (largest part: {big}, "
+            f"{parts[big] / 2**30:.3g} GiB) but the limit is {limit / 2**30:.3g} GiB ({words}); "
+            "simulate fewer frames (frames / --frames) or fewer remainder features (--remainder-features)"
+        )
 
 
 def _closed_loop(
