@@ -194,8 +194,8 @@ def test_bad_simulation_input():
         simulate_telemetry(cfg, 5, loop="half", progress=False)
     with pytest.raises(ValueError, match="delay"):
         simulate_telemetry(cfg, 5, loop="closed", delay=0, progress=False)
-    with pytest.raises(ValueError, match="max_memory_gb"):
-        simulate_telemetry(cfg, 10**6, progress=False)
+    with pytest.raises(ValueError, match="max_memory_gb = 4"):
+        simulate_telemetry(cfg, 10**6, progress=False, max_memory_gb=4.0)
     with pytest.raises(ValueError, match="validated configuration"):
         simulate_telemetry({"telescope": {}}, 5, progress=False)
 

@@ -115,6 +115,34 @@ def _check_range(path: str, v: float) -> None:
         raise ValueError(f"config key '{path}' must be between {low:g} and {high:g} {unit}, got {shown(v)} ({why})")
 
 
+def _check_layer(i: int, lay: Any) -> None:
+    """Check (and normalise in place) the table ``atmosphere.layers[i]``."""
+    if not isinstance(lay, dict):
+        raise ValueError(f"config key 'atmosphere.layers[{i}]' must be a table, got {shown(lay)}")
+    for k in lay:
+        if k not in _LAYER_KEYS:
+            raise ValueError(f"unknown config key 'atmosphere.layers[{i}].{k}'; accepted: {sorted(_LAYER_KEYS)}")
+    for k in ("cn2", "speed", "direction"):
+        if k not in lay:
+            raise ValueError(f"config key 'atmosphere.layers[{i}].{k}' is required")
+        lay[k] = _number(f"atmosphere.layers[{i}].{k}", lay[k])
+    if not lay["cn2"] > 0:
+        raise ValueError(f"config key 'atmosphere.layers[{i}].cn2' must be > 0, got {shown(lay['cn2'])}")
+    if not 0 <= lay["speed"] <= MAX_WIND_SPEED:
+        raise ValueError(
+            f"config key 'atmosphere.layers[{i}].speed' must be between 0 and {MAX_WIND_SPEED:g} m/s, "
+            f"got {shown(lay['speed'])} (no atmospheric wind is faster)"
+        )
+    if "L0" in lay:
+        lay["L0"] = _number(f"atmosphere.layers[{i}].L0", lay["L0"])
+    if "direction_rate" in lay:
+        lay["direction_rate"] = rate = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
+        if abs(rate) > MAX_DIRECTION_RATE:
+            raise ValueError(f"config key 'atmosphere.layers[{i}].direction_rate' must be between "
+                             f"{-MAX_DIRECTION_RATE:g} and {MAX_DIRECTION_RATE:g} deg/s, got {shown(rate)} "
+                             "(a full turn of the wind per second at most)")
+
+
 def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Merge ``user`` over the defaults, refusing unknown keys and ill-typed values.
 
@@ -161,30 +189,7 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
     if not isinstance(layers, list):
         raise ValueError("config key 'atmosphere.layers' must be an array of tables")
     for i, lay in enumerate(layers):
-        if not isinstance(lay, dict):
-            raise ValueError(f"config key 'atmosphere.layers[{i}]' must be a table, got {shown(lay)}")
-        for k in lay:
-            if k not in _LAYER_KEYS:
-                raise ValueError(f"unknown config key 'atmosphere.layers[{i}].{k}'; accepted: {sorted(_LAYER_KEYS)}")
-        for k in ("cn2", "speed", "direction"):
-            if k not in lay:
-                raise ValueError(f"config key 'atmosphere.layers[{i}].{k}' is required")
-            lay[k] = _number(f"atmosphere.layers[{i}].{k}", lay[k])
-        if not lay["cn2"] > 0:
-            raise ValueError(f"config key 'atmosphere.layers[{i}].cn2' must be > 0, got {shown(lay['cn2'])}")
-        if not 0 <= lay["speed"] <= MAX_WIND_SPEED:
-            raise ValueError(
-                f"config key 'atmosphere.layers[{i}].speed' must be between 0 and {MAX_WIND_SPEED:g} m/s, "
-                f"got {shown(lay['speed'])} (no atmospheric wind is faster)"
-            )
-        if "L0" in lay:
-            lay["L0"] = _number(f"atmosphere.layers[{i}].L0", lay["L0"])
-        if "direction_rate" in lay:
-            lay["direction_rate"] = rate = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
-            if abs(rate) > MAX_DIRECTION_RATE:
-                raise ValueError(f"config key 'atmosphere.layers[{i}].direction_rate' must be between "
-                                 f"{-MAX_DIRECTION_RATE:g} and {MAX_DIRECTION_RATE:g} deg/s, got {shown(rate)} "
-                                 "(a full turn of the wind per second at most)")
+        _check_layer(i, lay)
     if preset == "none" and not layers:
         raise ValueError("config key 'atmosphere.layers' must list at least one layer when atmosphere.preset = 'none'")
     priors = cfg["model"]["priors"]

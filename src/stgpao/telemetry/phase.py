@@ -29,7 +29,7 @@ from .screens import (
     screen_size,
 )
 
-__all__ = ["simulate_phase", "truth_section", "screen_band", "node_remainder", "REMAINDERS"]
+__all__ = ["simulate_phase", "truth_section", "screen_band", "node_remainder", "memory_limit", "REMAINDERS"]
 
 #: What the phase carries of the power beyond the screens' band (:func:`simulate_phase`).
 REMAINDERS = ("frozen", "white", "none")
@@ -40,6 +40,22 @@ def truth_section(system: AOSystem) -> dict[str, Any]:
     """The ``[atmosphere]`` config section (explicit layers, preset ``"none"``) of a system's atmosphere."""
     atm = system.atmosphere.to_dict()
     return {"preset": "none", **atm}
+
+
+def memory_limit(max_memory_gb: float | None) -> tuple[int, str]:
+    """(bytes, words for a message) of a simulation's memory limit: ``max_memory_gb`` GiB, at most what is available.
+
+    ``None``: the memory available (:func:`stgpao.resources.available_memory`, cgroup limits included).
+    """
+    from ..resources import available_memory
+
+    avail = available_memory()
+    if max_memory_gb is None:
+        return avail, "the memory available"
+    given = check_positive("max_memory_gb", max_memory_gb) * 2**30
+    if given <= avail:
+        return int(given), f"max_memory_gb = {max_memory_gb:g}"
+    return avail, f"max_memory_gb = {max_memory_gb:g}, but only {avail / 2**30:.3g} GiB is available"
 
 
 def simulate_phase(
@@ -101,16 +117,7 @@ def simulate_phase(
     chunk = max(1, _POINTS_PER_CALL // xy.shape[0])
     # the frozen remainder's working memory (its features themselves are a few kB)
     rem_bytes = FrozenRemainder.blocks(xy.shape[0], times.size, n_features)[2] if remainder == "frozen" else 0
-    from ..resources import available_memory
-
-    avail = available_memory()
-    if max_memory_gb is None:
-        limit, limit_words = avail, "the memory available"
-    else:
-        given = check_positive("max_memory_gb", max_memory_gb) * 2**30
-        limit = min(given, avail)
-        limit_words = (f"max_memory_gb = {max_memory_gb:g}" if given <= avail else
-                       f"max_memory_gb = {max_memory_gb:g}, but only {avail / 2**30:.3g} GiB is available")
+    limit, limit_words = memory_limit(max_memory_gb)
     plan = []
     for l, (layer, L0, w) in enumerate(zip(atm.layers, atm.outer_scales, atm.weights)):
         s = layer_translation(layer, times)

@@ -51,7 +51,7 @@ from ..system import AOSystem
 from .files import SYSTEM_SECTIONS, Telemetry
 from .pseudo_open_loop import interaction_matrix
 from ..controllers.integrator import integrator_reconstructor  # re-exported: also importable from here
-from .phase import REMAINDERS, node_remainder, screen_band, simulate_phase, truth_section  # re-exported as well
+from .phase import REMAINDERS, memory_limit, node_remainder, screen_band, simulate_phase, truth_section  # re-exported as well
 from .screens import N_FEATURES
 
 __all__ = [
@@ -272,14 +272,10 @@ def simulate_memory_bytes(system: AOSystem, frames: int, remainder_features: int
 
 def check_simulation_memory(parts: dict[str, int], max_memory_gb: float | None = None) -> None:
     """Refuse a simulation whose estimated memory (``parts``, bytes) exceeds ``max_memory_gb`` GiB or what is available."""
-    from ..resources import available_memory
-
-    avail = available_memory()
-    limit = avail if max_memory_gb is None else min(check_positive("max_memory_gb", max_memory_gb) * 2**30, avail)
+    limit, words = memory_limit(max_memory_gb)
     need = sum(parts.values())
     if need > limit:
         big = max(parts, key=parts.__getitem__)
-        words = "the memory available" if max_memory_gb is None or limit == avail else f"max_memory_gb = {max_memory_gb:g}"
         raise ValueError(
             f"this simulation needs an estimated {need / 2**30:.3g} GiB before its screens (largest part: {big}, "
             f"{parts[big] / 2**30:.3g} GiB) but the limit is {limit / 2**30:.3g} GiB ({words}); "
