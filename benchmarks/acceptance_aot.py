@@ -63,8 +63,12 @@ def eris_config(tiny: bool, profile: str) -> dict:
     else:
         m, diameter = eris_map(), 8.0
     base = A.profile_config(profile, None)
-    user = {"telescope": {"diameter": diameter, "obstruction": 0.0}, "wfs": {"subapertures": m.tolist(),
-            "snr": base["wfs"]["snr"]}, "atmosphere": base["atmosphere"], "model": {"priors": ["ff"]}}
+    user = {
+        "telescope": {"diameter": diameter, "obstruction": 0.0},
+        "wfs": {"subapertures": m.tolist(), "snr": base["wfs"]["snr"]},
+        "atmosphere": base["atmosphere"],
+        "model": {"priors": ["ff"]},
+    }
     return validate_config(user)
 
 
@@ -84,18 +88,32 @@ def synthetic_file(path: Path, frames: int, mask: np.ndarray, n_act: int, workdi
     src = aotpy.NaturalGuideStar("star")
     det = aotpy.Detector("HO detector", pixel_scale=0.5 * math.pi / 648000)
     t = aotpy.Time("frames", frame_numbers=list(range(frames)))
-    wfs = aotpy.ShackHartmann(uid="HO WFS", source=src, n_valid_subapertures=M, detector=det,
-                              measurements=aotpy.Image("HO GRADIENTS", meas, unit="pix", time=t),
-                              subaperture_mask=aotpy.Image("HO MASK", mask))
+    wfs = aotpy.ShackHartmann(
+        uid="HO WFS",
+        source=src,
+        n_valid_subapertures=M,
+        detector=det,
+        measurements=aotpy.Image("HO GRADIENTS", meas, unit="pix", time=t),
+        subaperture_mask=aotpy.Image("HO MASK", mask),
+    )
     s = mask.shape[0]
     ax = (np.arange(s + 1) - s / 2) * (8.0 / s)
     xy = [(float(x), float(y)) for y in ax for x in ax][:n_act]
-    dm = aotpy.DeformableMirror("DM", telescope=tel, n_valid_actuators=n_act,
-                                actuator_coordinates=[aotpy.Coordinates(x, y) for x, y in xy])
-    loop = aotpy.ControlLoop(uid="HO loop", commanded_corrector=dm, input_sensor=wfs, framerate=1000.0, delay=2.0,
-                             time=t, commands=aotpy.Image("HO COMMANDS", cmds, unit="m"))
-    aotpy.AOSystem(ao_mode="SCAO", main_telescope=tel, sources=[src], wavefront_sensors=[wfs],
-                   wavefront_correctors=[dm], loops=[loop]).write_to_file(path, overwrite=True)
+    dm = aotpy.DeformableMirror(
+        "DM", telescope=tel, n_valid_actuators=n_act, actuator_coordinates=[aotpy.Coordinates(x, y) for x, y in xy]
+    )
+    loop = aotpy.ControlLoop(
+        uid="HO loop",
+        commanded_corrector=dm,
+        input_sensor=wfs,
+        framerate=1000.0,
+        delay=2.0,
+        time=t,
+        commands=aotpy.Image("HO COMMANDS", cmds, unit="m"),
+    )
+    aotpy.AOSystem(
+        ao_mode="SCAO", main_telescope=tel, sources=[src], wavefront_sensors=[wfs], wavefront_correctors=[dm], loops=[loop]
+    ).write_to_file(path, overwrite=True)
     return {"frames": frames, "subapertures": M, "actuators": n_act, "bytes": path.stat().st_size}
 
 
@@ -121,7 +139,7 @@ def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
                 sec = hdus["HO GRADIENTS"].section
                 total = 0.0
                 for a in range(0, frames, 4096):
-                    total += float(np.asarray(sec[a:a + 4096], dtype=np.float64).sum())
+                    total += float(np.asarray(sec[a : a + 4096], dtype=np.float64).sum())
         with C.Phase("whole") as ph_a:
             tel = read_telemetry(path, wfs="HO WFS")
             n_drop = int(tel.dropouts.sum())
@@ -135,15 +153,33 @@ def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
                 windows.append(time.perf_counter() - t0)
                 del part
     return {
-        **info, "window": window, "output_gb_whole": out_gb, "dropouts_whole": n_drop,
+        **info,
+        "window": window,
+        "output_gb_whole": out_gb,
+        "dropouts_whole": n_drop,
         "write_s": ph_w.seconds,
-        "baseline_astropy_blocks": {"seconds": ph_b.seconds, "peak_gb": ph_b.peak_gb, "start_gb": ph_b.start_gb,
-                                    "added_gb": ph_b.peak_gb - ph_b.start_gb, "frames_per_s": frames / ph_b.seconds},
-        "whole": {"seconds": ph_a.seconds, "peak_gb": ph_a.peak_gb, "start_gb": ph_a.start_gb,
-                  "added_gb": ph_a.peak_gb - ph_a.start_gb, "frames_per_s": frames / ph_a.seconds},
-        "windows": {"seconds": ph_win.seconds, "peak_gb": ph_win.peak_gb, "start_gb": ph_win.start_gb,
-                    "added_gb": ph_win.peak_gb - ph_win.start_gb, "frames_per_s": frames / ph_win.seconds,
-                    "per_window_s": windows},
+        "baseline_astropy_blocks": {
+            "seconds": ph_b.seconds,
+            "peak_gb": ph_b.peak_gb,
+            "start_gb": ph_b.start_gb,
+            "added_gb": ph_b.peak_gb - ph_b.start_gb,
+            "frames_per_s": frames / ph_b.seconds,
+        },
+        "whole": {
+            "seconds": ph_a.seconds,
+            "peak_gb": ph_a.peak_gb,
+            "start_gb": ph_a.start_gb,
+            "added_gb": ph_a.peak_gb - ph_a.start_gb,
+            "frames_per_s": frames / ph_a.seconds,
+        },
+        "windows": {
+            "seconds": ph_win.seconds,
+            "peak_gb": ph_win.peak_gb,
+            "start_gb": ph_win.start_gb,
+            "added_gb": ph_win.peak_gb - ph_win.start_gb,
+            "frames_per_s": frames / ph_win.seconds,
+            "per_window_s": windows,
+        },
         "peak_reset": ph_win.peak_reset,
     }
 
@@ -171,10 +207,15 @@ def dead_config(cfg: dict, fraction: float, n_dead_act: int, seed: int) -> tuple
     user["wfs"]["subapertures"] = out.reshape(m.shape).tolist()
     user["telescope"].pop("n_lenslets", None)
     user["dm"] = {**user.get("dm", {}), "actuators": np.delete(xy, dead_act, axis=0).tolist()}
-    info = {"seed": seed, "subapertures_before": int(valid.size), "subapertures_dead": int(dead.size),
-            "dead_subaperture_indices_before": [int(i) for i in m.ravel()[dead]],
-            "actuators_before": int(xy.shape[0]), "actuators_dead": n_dead_act,
-            "dead_actuator_xy_m": xy[dead_act].tolist()}
+    info = {
+        "seed": seed,
+        "subapertures_before": int(valid.size),
+        "subapertures_dead": int(dead.size),
+        "dead_subaperture_indices_before": [int(i) for i in m.ravel()[dead]],
+        "actuators_before": int(xy.shape[0]),
+        "actuators_dead": n_dead_act,
+        "dead_actuator_xy_m": xy[dead_act].tolist(),
+    }
     return validate_config(user), info
 
 
@@ -195,12 +236,24 @@ def layer_score(cmp: dict[str, Any]) -> dict[str, Any]:
         sp = np.array([f["speed_ms"]] + [t["speed_ms"] for t in ts])
         th = np.radians([f["direction_deg"]] + [t["direction_deg"] for t in ts])
         v = sp[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)  # the fit's velocity, then the true layers'
-        layers = [{**t, "index": i, "distance_ms": float(np.hypot(*(v[k + 1] - v[0])))}
-                  for k, (i, t) in enumerate(zip(g["truth_layers"], ts))]
-        merged.append({"fit": f, "truth_mean": g["truth"], "errors": g["errors"],
-                       "within_tolerance": g["within_tolerance"], "truth_layers": layers})
-    return {"resolved_ok": [sum(bool(g["within_tolerance"]) for g in res), len(res)],
-            "merged_ok": [sum(bool(g["within_tolerance"]) for g in mer), len(mer)], "merged_groups": merged}
+        layers = [
+            {**t, "index": i, "distance_ms": float(np.hypot(*(v[k + 1] - v[0])))}
+            for k, (i, t) in enumerate(zip(g["truth_layers"], ts))
+        ]
+        merged.append(
+            {
+                "fit": f,
+                "truth_mean": g["truth"],
+                "errors": g["errors"],
+                "within_tolerance": g["within_tolerance"],
+                "truth_layers": layers,
+            }
+        )
+    return {
+        "resolved_ok": [sum(bool(g["within_tolerance"]) for g in res), len(res)],
+        "merged_ok": [sum(bool(g["within_tolerance"]) for g in mer), len(mer)],
+        "merged_groups": merged,
+    }
 
 
 @dataclass
@@ -219,8 +272,13 @@ def fit_part(run: FitRun) -> dict[str, Any]:
     from stgpao.config import build_system, model_settings
     from stgpao.estimation import fit_telemetry
     from stgpao.experiments.evaluate import evaluate_predictors
-    from stgpao.telemetry import (pseudo_open_loop_slopes, read_telemetry, simulate_telemetry, system_from_telemetry,
-                                  write_telemetry)
+    from stgpao.telemetry import (
+        pseudo_open_loop_slopes,
+        read_telemetry,
+        simulate_telemetry,
+        system_from_telemetry,
+        write_telemetry,
+    )
 
     cfg, frames, fit_frames = run.cfg, run.frames, run.fit_frames
     load = {"start": list(os.getloadavg())}
@@ -254,15 +312,28 @@ def fit_part(run: FitRun) -> dict[str, Any]:
     ratio = ev_fit["measured_rad2"] / ev_truth["measured_rad2"]
     score = layer_score(cmp)
     return {
-        "case": run.label, "seed": run.seed, "frames": frames, "fit_frames": [0, fit_frames],
-        "subapertures": tel.n_slopes // 2, "actuators": int(fsys.dm.n_actuators),
-        "aot_round_trip_identical": same, "simulate_s": sim_s, "write_read_aot_s": io_s, "fit_s": fit_s,
-        "evaluate_s": eval_s, "loadavg": load, "K": len(fit.layers),
+        "case": run.label,
+        "seed": run.seed,
+        "frames": frames,
+        "fit_frames": [0, fit_frames],
+        "subapertures": tel.n_slopes // 2,
+        "actuators": int(fsys.dm.n_actuators),
+        "aot_round_trip_identical": same,
+        "simulate_s": sim_s,
+        "write_read_aot_s": io_s,
+        "fit_s": fit_s,
+        "evaluate_s": eval_s,
+        "loadavg": load,
+        "K": len(fit.layers),
         "layers_ok": [score["resolved_ok"][0] + score["merged_ok"][0], score["resolved_ok"][1] + score["merged_ok"][1]],
         "layer_score": score,
-        "r0_rel_error": cmp["r0"]["rel_error"], "r0_within_5pct": cmp["r0"]["within_5pct"],
-        "ff_fit_over_truth": ratio, "ff_within_5pct": bool(abs(ratio - 1) <= A.REL_TOL),
-        "evaluate": {"fit": ev_fit, "truth": ev_truth}, "compare": cmp, "fit": fit.to_json_dict(),
+        "r0_rel_error": cmp["r0"]["rel_error"],
+        "r0_within_5pct": cmp["r0"]["within_5pct"],
+        "ff_fit_over_truth": ratio,
+        "ff_within_5pct": bool(abs(ratio - 1) <= A.REL_TOL),
+        "evaluate": {"fit": ev_fit, "truth": ev_truth},
+        "compare": cmp,
+        "fit": fit.to_json_dict(),
     }
 
 
@@ -291,13 +362,19 @@ def main(argv: list[str] | None = None) -> int:
     if "read" in args.parts:
         r = results["read"] = read_part(args.read_frames, args.window, args.tiny)
         C.write_results(args.json, results, vars(args))
-        C.print_table(["phase", "s", "frames/s", "peak GB", "added GB"], [
-            [what, r[key]["seconds"], r[key]["frames_per_s"], r[key]["peak_gb"], r[key]["added_gb"]]
-            for what, key in (("baseline: astropy blocks (measurements only)", "baseline_astropy_blocks"),
-                              (f"stgpao: whole file (slopes + commands, float64; {r['output_gb_whole']:.2f} GB)", "whole"),
-                              (f"stgpao: windows of {args.window} frames", "windows"))
-        ], title=f"reading {r['frames']} frames x {r['subapertures']} subapertures ({r['bytes'] / 1e9:.2f} GB AOT file), "
-                 "this machine")
+        C.print_table(
+            ["phase", "s", "frames/s", "peak GB", "added GB"],
+            [
+                [what, r[key]["seconds"], r[key]["frames_per_s"], r[key]["peak_gb"], r[key]["added_gb"]]
+                for what, key in (
+                    ("baseline: astropy blocks (measurements only)", "baseline_astropy_blocks"),
+                    (f"stgpao: whole file (slopes + commands, float64; {r['output_gb_whole']:.2f} GB)", "whole"),
+                    (f"stgpao: windows of {args.window} frames", "windows"),
+                )
+            ],
+            title=f"reading {r['frames']} frames x {r['subapertures']} subapertures ({r['bytes'] / 1e9:.2f} GB AOT file), "
+            "this machine",
+        )
     for part in ("fit", "dead"):
         if part not in args.parts:
             continue
@@ -316,20 +393,48 @@ def main(argv: list[str] | None = None) -> int:
 def print_fit(f: dict[str, Any], part: str) -> None:
     """The table of one fit case and its merged groups."""
     sc = f["layer_score"]
-    C.print_table(["case", "frames fit/held", "K", "resolved ok (>=10%)", "merged ok (>=10%)", "r0 err %",
-                   "FF fit/truth", "simulate s", "fit s", "AOT identical"],
-                  [[part, f"{f['fit_frames'][1]}/{f['frames'] - f['fit_frames'][1]}", f["K"],
-                    "{}/{}".format(*sc["resolved_ok"]), "{}/{}".format(*sc["merged_ok"]), 100 * f["r0_rel_error"],
-                    f["ff_fit_over_truth"], f["simulate_s"], f["fit_s"], f["aot_round_trip_identical"]]],
-                  title=f"{part}: map of {f['subapertures']} subapertures, {f['actuators']} actuators: simulated, "
-                        "written as AOT, read, fitted, this machine")
+    C.print_table(
+        [
+            "case",
+            "frames fit/held",
+            "K",
+            "resolved ok (>=10%)",
+            "merged ok (>=10%)",
+            "r0 err %",
+            "FF fit/truth",
+            "simulate s",
+            "fit s",
+            "AOT identical",
+        ],
+        [
+            [
+                part,
+                f"{f['fit_frames'][1]}/{f['frames'] - f['fit_frames'][1]}",
+                f["K"],
+                "{}/{}".format(*sc["resolved_ok"]),
+                "{}/{}".format(*sc["merged_ok"]),
+                100 * f["r0_rel_error"],
+                f["ff_fit_over_truth"],
+                f["simulate_s"],
+                f["fit_s"],
+                f["aot_round_trip_identical"],
+            ]
+        ],
+        title=f"{part}: map of {f['subapertures']} subapertures, {f['actuators']} actuators: simulated, "
+        "written as AOT, read, fitted, this machine",
+    )
     for g in sc["merged_groups"]:
-        print(f"  merged group: fit {g['fit']['speed_ms']:.2f} m/s {g['fit']['direction_deg']:.1f} deg, Cn2 "
-              f"{g['fit']['cn2_fraction']:.3f}; weighted truth {g['truth_mean']['speed_ms']:.2f} m/s "
-              f"{g['truth_mean']['direction_deg']:.1f} deg, Cn2 {g['truth_mean']['cn2_fraction']:.3f}; ok "
-              f"{g['within_tolerance']}; true layers " + ", ".join(
-                  f"{t['speed_ms']:g} m/s {t['direction_deg']:g} deg ({100 * t['cn2_fraction']:.1f} %, "
-                  f"{t['distance_ms']:.1f} m/s away)" for t in g["truth_layers"]))
+        print(
+            f"  merged group: fit {g['fit']['speed_ms']:.2f} m/s {g['fit']['direction_deg']:.1f} deg, Cn2 "
+            f"{g['fit']['cn2_fraction']:.3f}; weighted truth {g['truth_mean']['speed_ms']:.2f} m/s "
+            f"{g['truth_mean']['direction_deg']:.1f} deg, Cn2 {g['truth_mean']['cn2_fraction']:.3f}; ok "
+            f"{g['within_tolerance']}; true layers "
+            + ", ".join(
+                f"{t['speed_ms']:g} m/s {t['direction_deg']:g} deg ({100 * t['cn2_fraction']:.1f} %, "
+                f"{t['distance_ms']:.1f} m/s away)"
+                for t in g["truth_layers"]
+            )
+        )
 
 
 def rescore(path: str) -> int:

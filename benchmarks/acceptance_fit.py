@@ -69,8 +69,7 @@ def profile_config(name: str, wfs_model: str | None, telescope: dict | None = No
         wfs["model"] = wfs_model
     user: dict[str, Any] = {"wfs": wfs, "telescope": dict(telescope or {})}
     if p["layers"] is not None:
-        user["atmosphere"] = {"preset": "none",
-                              "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in p["layers"]]}
+        user["atmosphere"] = {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in p["layers"]]}
     return validate_config(user)
 
 
@@ -94,8 +93,13 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
     rows = []
     for i, l in enumerate(tl):
         g = fit.layers[nearest[i]]
-        rows.append({"truth": {"cn2_fraction": float(tw[i]), "speed_ms": l["speed"], "direction_deg": l["direction"] % 360.0},
-                     "group": nearest[i], "fit": g.to_dict()})
+        rows.append(
+            {
+                "truth": {"cn2_fraction": float(tw[i]), "speed_ms": l["speed"], "direction_deg": l["direction"] % 360.0},
+                "group": nearest[i],
+                "fit": g.to_dict(),
+            }
+        )
     groups = []
     estimates: list[dict[str, Any]] = []  # every checked estimate: error, reported 1-σ, the method's inflation
     infl = float(getattr(fit, "uncertainty_inflation", 1.0))
@@ -112,15 +116,20 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
             rec["truth"] = {"cn2_fraction": float(w), "speed_ms": spd, "direction_deg": ang}
             rec["errors"] = {"cn2_fraction": d_w, "speed_ms": d_s, "direction_deg": d_a}
             rec["within_tolerance"] = bool(abs(d_s) <= SPEED_TOL and abs(d_a) <= DIRECTION_TOL) if w >= MIN_SHARE else None
-            cov = {"cn2_fraction": abs(d_w) <= 2 * g.cn2_fraction_sigma, "speed_ms": abs(d_s) <= 2 * g.speed_sigma_ms,
-                   "direction_deg": abs(d_a) <= 2 * g.direction_sigma_deg}
+            cov = {
+                "cn2_fraction": abs(d_w) <= 2 * g.cn2_fraction_sigma,
+                "speed_ms": abs(d_s) <= 2 * g.speed_sigma_ms,
+                "direction_deg": abs(d_a) <= 2 * g.direction_sigma_deg,
+            }
             rec["covered_2sigma"] = cov
             rec["merged"] = len(mine) > 1
             if w >= MIN_SHARE:
                 sig = {"cn2_fraction": g.cn2_fraction_sigma, "speed_ms": g.speed_sigma_ms, "direction_deg": g.direction_sigma_deg}
                 err = {"cn2_fraction": d_w, "speed_ms": d_s, "direction_deg": d_a}
-                estimates += [{"what": k, "error": float(err[k]), "sigma": float(sig[k]), "inflation": infl,
-                               "merged": len(mine) > 1} for k in err]
+                estimates += [
+                    {"what": k, "error": float(err[k]), "sigma": float(sig[k]), "inflation": infl, "merged": len(mine) > 1}
+                    for k in err
+                ]
                 coverage += list(cov.values())
                 if len(mine) == 1:
                     resolved_cov += list(cov.values())
@@ -128,7 +137,9 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
     r0_t, nv_t = float(truth["atmosphere"]["r0"]), float(truth["noise_variance"])
     r0_cov = abs(fit.r0_m - r0_t) <= 2 * fit.r0_sigma_m
     resolved = fit.noise_note == "estimated"
-    nv_cov = abs(fit.noise_variance - nv_t) <= 2 * fit.noise_sigma_rad2_per_m2 if resolved else bool(nv_t <= 2 * fit.noise_variance)
+    nv_cov = (
+        abs(fit.noise_variance - nv_t) <= 2 * fit.noise_sigma_rad2_per_m2 if resolved else bool(nv_t <= 2 * fit.noise_variance)
+    )
     coverage += [bool(r0_cov), bool(nv_cov)]
     resolved_cov += [bool(r0_cov), bool(nv_cov)]
     estimates.append({"what": "r0_m", "error": fit.r0_m - r0_t, "sigma": fit.r0_sigma_m, "inflation": infl, "merged": False})
@@ -137,17 +148,32 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
         L0_cov = abs(fit.L0_m - L0_t) <= 2 * fit.L0_sigma_m
         coverage.append(bool(L0_cov))
         resolved_cov.append(bool(L0_cov))
-        estimates.append({"what": "L0_m", "error": fit.L0_m - L0_t, "sigma": fit.L0_sigma_m, "inflation": infl,
-                          "merged": False})
+        estimates.append({"what": "L0_m", "error": fit.L0_m - L0_t, "sigma": fit.L0_sigma_m, "inflation": infl, "merged": False})
     return {
-        "layers": rows, "groups": groups,
-        "r0": {"truth_m": r0_t, "fit_m": fit.r0_m, "sigma_m": fit.r0_sigma_m, "rel_error": fit.r0_m / r0_t - 1,
-               "within_5pct": bool(abs(fit.r0_m / r0_t - 1) <= REL_TOL), "covered_2sigma": bool(r0_cov)},
-        "noise": {"truth": nv_t, "fit": fit.noise_variance, "sigma": fit.noise_sigma_rad2_per_m2, "note": fit.noise_note,
-                  "rel_error": fit.noise_variance / nv_t - 1, "within_5pct": bool(abs(fit.noise_variance / nv_t - 1) <= REL_TOL),
-                  "covered_2sigma": bool(nv_cov), "estimate": fit.noise_estimate_rad2_per_m2,
-                  "decorrelation": fit.noise_decorrelation_rad2_per_m2, "sigma_terms": dict(fit.noise_sigma_terms),
-                  "inflation": infl, "z": (fit.noise_variance - nv_t) / fit.noise_sigma_rad2_per_m2},
+        "layers": rows,
+        "groups": groups,
+        "r0": {
+            "truth_m": r0_t,
+            "fit_m": fit.r0_m,
+            "sigma_m": fit.r0_sigma_m,
+            "rel_error": fit.r0_m / r0_t - 1,
+            "within_5pct": bool(abs(fit.r0_m / r0_t - 1) <= REL_TOL),
+            "covered_2sigma": bool(r0_cov),
+        },
+        "noise": {
+            "truth": nv_t,
+            "fit": fit.noise_variance,
+            "sigma": fit.noise_sigma_rad2_per_m2,
+            "note": fit.noise_note,
+            "rel_error": fit.noise_variance / nv_t - 1,
+            "within_5pct": bool(abs(fit.noise_variance / nv_t - 1) <= REL_TOL),
+            "covered_2sigma": bool(nv_cov),
+            "estimate": fit.noise_estimate_rad2_per_m2,
+            "decorrelation": fit.noise_decorrelation_rad2_per_m2,
+            "sigma_terms": dict(fit.noise_sigma_terms),
+            "inflation": infl,
+            "z": (fit.noise_variance - nv_t) / fit.noise_sigma_rad2_per_m2,
+        },
         "L0": {"truth_m": L0_t, "fit_m": fit.L0_m, "sigma_m": fit.L0_sigma_m, "fixed": bool(fit.L0_fixed), "note": fit.L0_note},
         "estimates": estimates,
         "coverage": {"covered": int(sum(coverage)), "estimates": len(coverage)},
@@ -155,8 +181,16 @@ def compare(fit, truth: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames: int = 1000, wfs_model: str | None = None,
-                telescope: dict | None = None, fit_kw: dict | None = None, evaluate: bool = True) -> dict[str, Any]:
+def run_profile(
+    name: str,
+    seed_offset: int = 0,
+    frames: int = 2000,
+    fit_frames: int = 1000,
+    wfs_model: str | None = None,
+    telescope: dict | None = None,
+    fit_kw: dict | None = None,
+    evaluate: bool = True,
+) -> dict[str, Any]:
     """Simulate, fit and evaluate one profile (see the module notes); ``evaluate=False`` skips the predictors."""
     from stgpao.config import build_system, model_settings
     from stgpao.estimation import fit_telemetry
@@ -167,16 +201,37 @@ def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames:
     cfg = profile_config(name, wfs_model, telescope)
     seed = p["seed"] + 100 * seed_offset
     t0 = time.perf_counter()
-    tel = simulate_telemetry(cfg, frames, engine=p.get("engine", "stgpao"), seed=seed, loop=p.get("loop", "open"),
-                             gain=p.get("gain", 0.5), delay=p.get("delay", 2), progress=False)
+    tel = simulate_telemetry(
+        cfg,
+        frames,
+        engine=p.get("engine", "stgpao"),
+        seed=seed,
+        loop=p.get("loop", "open"),
+        gain=p.get("gain", 0.5),
+        delay=p.get("delay", 2),
+        progress=False,
+    )
     sim_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     fit = fit_telemetry(tel, layers="auto", frames=slice(0, fit_frames), progress=False, **{"fix": None, **(fit_kw or {})})
     fit_s = time.perf_counter() - t0
-    common = {"profile": name, "seed": seed, "frames": frames, "fit_frames": [0, fit_frames],
-              "wfs_model": cfg["wfs"]["model"], "noise_model": cfg["wfs"]["noise"], "engine": p.get("engine", "stgpao"),
-              "loop": p.get("loop", "open"), "snr": p["snr"], "K": len(fit.layers), "criterion": fit.criterion,
-              "simulate_s": sim_s, "fit_s": fit_s, "compare": compare(fit, tel.truth), "fit": fit.to_json_dict()}
+    common = {
+        "profile": name,
+        "seed": seed,
+        "frames": frames,
+        "fit_frames": [0, fit_frames],
+        "wfs_model": cfg["wfs"]["model"],
+        "noise_model": cfg["wfs"]["noise"],
+        "engine": p.get("engine", "stgpao"),
+        "loop": p.get("loop", "open"),
+        "snr": p["snr"],
+        "K": len(fit.layers),
+        "criterion": fit.criterion,
+        "simulate_s": sim_s,
+        "fit_s": fit_s,
+        "compare": compare(fit, tel.truth),
+        "fit": fit.to_json_dict(),
+    }
     if not evaluate:
         return common
     ms = model_settings(cfg)
@@ -190,15 +245,31 @@ def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames:
     eval_s = time.perf_counter() - t0
     ratios = {k: ev_fit[k]["measured_rad2"] / ev_truth[k]["measured_rad2"] for k in ev_fit}
     out = {
-        "profile": name, "seed": seed, "frames": frames, "fit_frames": [0, fit_frames], "heldout_frames": [fit_frames, frames],
-        "wfs_model": cfg["wfs"]["model"], "noise_model": cfg["wfs"]["noise"], "engine": p.get("engine", "stgpao"),
-        "loop": p.get("loop", "open"), "snr": p["snr"], "K": len(fit.layers), "criterion": fit.criterion,
-        "simulate_s": sim_s, "fit_s": fit_s, "evaluate_s": eval_s,
+        "profile": name,
+        "seed": seed,
+        "frames": frames,
+        "fit_frames": [0, fit_frames],
+        "heldout_frames": [fit_frames, frames],
+        "wfs_model": cfg["wfs"]["model"],
+        "noise_model": cfg["wfs"]["noise"],
+        "engine": p.get("engine", "stgpao"),
+        "loop": p.get("loop", "open"),
+        "snr": p["snr"],
+        "K": len(fit.layers),
+        "criterion": fit.criterion,
+        "simulate_s": sim_s,
+        "fit_s": fit_s,
+        "evaluate_s": eval_s,
         "compare": compare(fit, tel.truth),
-        "evaluate": {"fit": ev_fit, "truth": ev_truth, "ratio_fit_over_truth": ratios,
-                     "ff_within_5pct": bool(abs(ratios["ff"] - 1) <= REL_TOL) if "ff" in ratios else None,
-                     "ff_beats_others": bool(all(ev_fit["ff"]["measured_rad2"] < ev_fit[k]["measured_rad2"]
-                                                 for k in ev_fit if k != "ff")) if "ff" in ev_fit else None},
+        "evaluate": {
+            "fit": ev_fit,
+            "truth": ev_truth,
+            "ratio_fit_over_truth": ratios,
+            "ff_within_5pct": bool(abs(ratios["ff"] - 1) <= REL_TOL) if "ff" in ratios else None,
+            "ff_beats_others": bool(all(ev_fit["ff"]["measured_rad2"] < ev_fit[k]["measured_rad2"] for k in ev_fit if k != "ff"))
+            if "ff" in ev_fit
+            else None,
+        },
         "fit": fit.to_json_dict(),
     }
     return out
@@ -207,21 +278,32 @@ def run_profile(name: str, seed_offset: int = 0, frames: int = 2000, fit_frames:
 def markdown(r: dict[str, Any]) -> str:
     """The docs table of one run."""
     c, e = r["compare"], r["evaluate"]
-    lines = [f"### Profile {r['profile']} (seed {r['seed']}, {r['loop']} loop, {r['engine']} engine, S/N {r['snr']:g}): "
-             f"fit on frames 0-{r['fit_frames'][1] - 1} ({r['fit_s']:.1f} s), K = {r['K']}",
-             "| truth layer (Cn², m/s, deg) | nearest fitted group: Cn² ± σ | speed ± σ (m/s) | direction ± σ (deg) |",
-             "|---|---|---|---|"]
+    lines = [
+        f"### Profile {r['profile']} (seed {r['seed']}, {r['loop']} loop, {r['engine']} engine, S/N {r['snr']:g}): "
+        f"fit on frames 0-{r['fit_frames'][1] - 1} ({r['fit_s']:.1f} s), K = {r['K']}",
+        "| truth layer (Cn², m/s, deg) | nearest fitted group: Cn² ± σ | speed ± σ (m/s) | direction ± σ (deg) |",
+        "|---|---|---|---|",
+    ]
     for row in c["layers"]:
         t, f = row["truth"], row["fit"]
-        lines.append(f"| {t['cn2_fraction']:.3f}, {t['speed_ms']:.2f}, {t['direction_deg']:.1f} | "
-                     f"{f['cn2_fraction']:.3f} ± {f['cn2_fraction_sigma']:.3f} | {f['speed_ms']:.2f} ± {f['speed_sigma_ms']:.2f} | "
-                     f"{f['direction_deg']:.1f} ± {f['direction_sigma_deg']:.1f} |")
+        lines.append(
+            f"| {t['cn2_fraction']:.3f}, {t['speed_ms']:.2f}, {t['direction_deg']:.1f} | "
+            f"{f['cn2_fraction']:.3f} ± {f['cn2_fraction_sigma']:.3f} | {f['speed_ms']:.2f} ± {f['speed_sigma_ms']:.2f} | "
+            f"{f['direction_deg']:.1f} ± {f['direction_sigma_deg']:.1f} |"
+        )
     r0, nz = c["r0"], c["noise"]
-    lines += ["", f"r0: truth {r0['truth_m']:.4f} m, fit {r0['fit_m']:.4f} ± {r0['sigma_m']:.4f} m ({100 * r0['rel_error']:+.1f} %); "
-              f"noise: truth {nz['truth']:.4g}, fit {nz['fit']:.4g} ± {nz['sigma']:.2g} rad²/m² ({100 * nz['rel_error']:+.1f} %; {nz['note']})",
-              "", "| held-out frames | " + " | ".join(e["fit"]) + " |", "|---|" + "---|" * len(e["fit"])]
+    lines += [
+        "",
+        f"r0: truth {r0['truth_m']:.4f} m, fit {r0['fit_m']:.4f} ± {r0['sigma_m']:.4f} m ({100 * r0['rel_error']:+.1f} %); "
+        f"noise: truth {nz['truth']:.4g}, fit {nz['fit']:.4g} ± {nz['sigma']:.2g} rad²/m² ({100 * nz['rel_error']:+.1f} %; {nz['note']})",
+        "",
+        "| held-out frames | " + " | ".join(e["fit"]) + " |",
+        "|---|" + "---|" * len(e["fit"]),
+    ]
     lines.append("| from the fit, measured (rad²) | " + " | ".join(f"{v['measured_rad2']:.4f}" for v in e["fit"].values()) + " |")
-    lines.append("| from the truth, measured (rad²) | " + " | ".join(f"{v['measured_rad2']:.4f}" for v in e["truth"].values()) + " |")
+    lines.append(
+        "| from the truth, measured (rad²) | " + " | ".join(f"{v['measured_rad2']:.4f}" for v in e["truth"].values()) + " |"
+    )
     lines.append("| ratio fit / truth | " + " | ".join(f"{v:.3f}" for v in e["ratio_fit_over_truth"].values()) + " |")
     return "\n".join(lines)
 
@@ -242,8 +324,14 @@ def noise_label(nz: dict[str, Any], inflation: float, floor: float) -> dict[str,
     estimated = bool(est > 2 * sig)
     value = est if estimated else max(est, sig)
     covered = abs(value - nz["truth"]) <= 2 * sig if estimated else bool(nz["truth"] <= 2 * value)
-    return {"sigma": sig, "estimated": estimated, "value": value, "covered": bool(covered),
-            "z": (value - nz["truth"]) / sig, "rel_error": value / nz["truth"] - 1}
+    return {
+        "sigma": sig,
+        "estimated": estimated,
+        "value": value,
+        "covered": bool(covered),
+        "z": (value - nz["truth"]) / sig,
+        "rel_error": value / nz["truth"] - 1,
+    }
 
 
 def coverage_with(records: list[dict[str, Any]], inflation: float, floor: float) -> dict[str, Any]:
@@ -275,11 +363,18 @@ def calibrate(records: list[dict[str, Any]]) -> dict[str, float]:
     estimates (``d1`` the fitted turbulence's one-frame decorrelation), rounded up to 0.0025: a 1-σ floor as
     large as the worst model error of the calibration records, whatever the replicas' spread.
     """
-    z = [abs(e["error"]) / (2 * e["sigma"] / e["inflation"]) for r in records if r["fit"]["uncertainty"] == "jackknife"
-         for e in r["compare"]["estimates"] if not e["merged"] and math.isfinite(e["sigma"]) and e["sigma"] > 0]
+    z = [
+        abs(e["error"]) / (2 * e["sigma"] / e["inflation"])
+        for r in records
+        if r["fit"]["uncertainty"] == "jackknife"
+        for e in r["compare"]["estimates"]
+        if not e["merged"] and math.isfinite(e["sigma"]) and e["sigma"] > 0
+    ]
     infl = max(1.0, math.ceil(float(np.quantile(z, CALIBRATION_TARGET)) / 0.05 - 1e-9) * 0.05) if z else 1.0
-    w = [abs(r["compare"]["noise"]["estimate"] - r["compare"]["noise"]["truth"]) / (2 * r["compare"]["noise"]["decorrelation"])
-         for r in records]
+    w = [
+        abs(r["compare"]["noise"]["estimate"] - r["compare"]["noise"]["truth"]) / (2 * r["compare"]["noise"]["decorrelation"])
+        for r in records
+    ]
     floor = math.ceil(2 * max(w) / 0.0025 - 1e-9) * 0.0025 if w else 0.0
     return {"jackknife_inflation": round(infl, 2), "noise_model_floor": round(floor, 4)}
 
@@ -298,7 +393,7 @@ def legacy_noise(r: dict[str, Any]) -> dict[str, Any]:
     use = np.ones(wfs.n_lenslets, dtype=bool)
     use[np.asarray(getattr(wfs, "edge_lenslets", np.zeros(0, dtype=np.intp)), dtype=np.intp)] = False
     w = np.asarray(getattr(wfs, "noise_weights", np.ones(wfs.n_slopes)), dtype=float)
-    scale = 1.0 / float(np.mean(np.concatenate([w[: wfs.n_lenslets][use], w[wfs.n_lenslets:][use]])))
+    scale = 1.0 / float(np.mean(np.concatenate([w[: wfs.n_lenslets][use], w[wfs.n_lenslets :][use]])))
     vel = np.array([_vel(l["speed_ms"], l["direction_deg"]) for l in fj["layers"]])
     a = np.array([l["cn2_fraction"] for l in fj["layers"]]) * fj["r0_m"] ** (-5 / 3)
     d1 = scale * decorrelation(LayerTables(wfs, [0, 1], system.atmosphere.dt), Solution(vel, a, fj["L0_m"], 0.0))
@@ -307,8 +402,9 @@ def legacy_noise(r: dict[str, Any]) -> dict[str, Any]:
     return n
 
 
-def calibration_report(results: dict[str, Any], calibration_seeds: list[int], legacy: dict[str, Any] | None = None
-                       ) -> dict[str, Any]:
+def calibration_report(
+    results: dict[str, Any], calibration_seeds: list[int], legacy: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Calibrate on the records of ``calibration_seeds`` (seed offsets), verify on the others; a table per record
     (noise with the calibrated 1-σ and label) and the coverage and noise labels before and after."""
     recs = [v for v in results.values() if isinstance(v, dict) and "compare" in v]
@@ -321,35 +417,91 @@ def calibration_report(results: dict[str, Any], calibration_seeds: list[int], le
         nz = r["compare"]["noise"]
         lab = noise_label(nz, 1.0, e)
         raw = noise_label(nz, 1.0, 0.0)
-        rows.append([r["profile"], r["seed"], "calibration" if r["seed_offset"] in calibration_seeds else "verification",
-                     r["snr"], r["K"], f"{r['fit_s']:.0f}", "held" if r["compare"]["L0"]["fixed"] else f"{r['compare']['L0']['fit_m']:.3g}",
-                     f"{nz['truth']:.4g}", f"{nz['estimate']:.4g}", f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}",
-                     "estimated" if raw["estimated"] else "not resolved", f"{raw['z']:+.1f}",
-                     f"{lab['sigma']:.3g}", "estimated" if lab["estimated"] else "not resolved", f"{lab['z']:+.1f}",
-                     "yes" if lab["covered"] else "NO"])
-    summary = {**f, "calibration_seed_offsets": calibration_seeds, "calibration_records": len(cal),
-               "verification_records": len(ver),
-               "before": {"calibration": coverage_with(cal, 1.0, 0.0), "verification": coverage_with(ver, 1.0, 0.0)},
-               "after": {"calibration": coverage_with(cal, c, e), "verification": coverage_with(ver, c, e)}}
+        rows.append(
+            [
+                r["profile"],
+                r["seed"],
+                "calibration" if r["seed_offset"] in calibration_seeds else "verification",
+                r["snr"],
+                r["K"],
+                f"{r['fit_s']:.0f}",
+                "held" if r["compare"]["L0"]["fixed"] else f"{r['compare']['L0']['fit_m']:.3g}",
+                f"{nz['truth']:.4g}",
+                f"{nz['estimate']:.4g}",
+                f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}",
+                "estimated" if raw["estimated"] else "not resolved",
+                f"{raw['z']:+.1f}",
+                f"{lab['sigma']:.3g}",
+                "estimated" if lab["estimated"] else "not resolved",
+                f"{lab['z']:+.1f}",
+                "yes" if lab["covered"] else "NO",
+            ]
+        )
+    summary = {
+        **f,
+        "calibration_seed_offsets": calibration_seeds,
+        "calibration_records": len(cal),
+        "verification_records": len(ver),
+        "before": {"calibration": coverage_with(cal, 1.0, 0.0), "verification": coverage_with(ver, 1.0, 0.0)},
+        "after": {"calibration": coverage_with(cal, c, e), "verification": coverage_with(ver, c, e)},
+    }
     import io
     from contextlib import redirect_stdout
 
     buf = io.StringIO()
     with redirect_stdout(buf):
-        C.print_table(["profile", "seed", "set", "S/N", "K", "fit s", "L0", "noise truth", "estimate", "est. %",
-                       "label before", "z before", "sigma after", "label after", "z after", "covered"], rows,
-                      title=f"noise labels and 2-sigma coverage: jackknife x {c:g}, noise model floor {e:g} x the "
-                            "one-frame decorrelation")
+        C.print_table(
+            [
+                "profile",
+                "seed",
+                "set",
+                "S/N",
+                "K",
+                "fit s",
+                "L0",
+                "noise truth",
+                "estimate",
+                "est. %",
+                "label before",
+                "z before",
+                "sigma after",
+                "label after",
+                "z after",
+                "covered",
+            ],
+            rows,
+            title=f"noise labels and 2-sigma coverage: jackknife x {c:g}, noise model floor {e:g} x the one-frame decorrelation",
+        )
     lines = [buf.getvalue().rstrip()]
     for when, cc, ee in (("before (jackknife x 1, no floor)", 1.0, 0.0), (f"after (jackknife x {c:g}, floor {e:g})", c, e)):
         for name, part in (("calibration", cal), ("verification", ver)):
             cw = coverage_with(part, cc, ee)
-            lines.append(f"{when}, {name} records ({len(part)}): 2-sigma coverage less merged groups {cw['covered']}/"
-                         f"{cw['estimates']} = {cw['fraction']:.3f}; noise labelled estimated but off by > 3 sigma: "
-                         f"{len(cw['noise_estimated_off_by_3_sigma'])} {cw['noise_estimated_off_by_3_sigma']}")
-    head = ["profile", "seed", "set", "S/N", "K", "fit s", "L0", "noise truth", "estimate", "estimate − truth (%)",
-            "label before", "z before", "σ after", "label after", "z after", "covered"]
-    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+            lines.append(
+                f"{when}, {name} records ({len(part)}): 2-sigma coverage less merged groups {cw['covered']}/"
+                f"{cw['estimates']} = {cw['fraction']:.3f}; noise labelled estimated but off by > 3 sigma: "
+                f"{len(cw['noise_estimated_off_by_3_sigma'])} {cw['noise_estimated_off_by_3_sigma']}"
+            )
+    head = [
+        "profile",
+        "seed",
+        "set",
+        "S/N",
+        "K",
+        "fit s",
+        "L0",
+        "noise truth",
+        "estimate",
+        "estimate − truth (%)",
+        "label before",
+        "z before",
+        "σ after",
+        "label after",
+        "z after",
+        "covered",
+    ]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+        "| " + " | ".join(str(x) for x in row) + " |" for row in rows
+    ]
     if legacy:
         # records of earlier runs (bootstrap or raw jackknife σ): their noise labels with the floor
         lrows, bad_before, bad_after = [], [], []
@@ -358,16 +510,43 @@ def calibration_report(results: dict[str, Any], calibration_seeds: list[int], le
             before, after = noise_label(nz, 1.0, 0.0), noise_label(nz, 1.0, e)
             bad_before += [k] if before["estimated"] and abs(before["z"]) > 3 else []
             bad_after += [k] if after["estimated"] and abs(after["z"]) > 3 else []
-            lrows.append([k, r["fit"].get("uncertainty"), f"{nz['truth']:.4g}", f"{nz['estimate']:.4g}",
-                          f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}", f"{nz['decorrelation']:.3g}",
-                          "estimated" if before["estimated"] else "not resolved", f"{before['z']:+.1f}",
-                          f"{after['sigma']:.3g}", "estimated" if after["estimated"] else "not resolved", f"{after['z']:+.1f}"])
-        lhead = ["record", "sigma from", "noise truth", "estimate", "est. %", "d1", "label before", "z before",
-                 "sigma after", "label after", "z after"]
-        summary["legacy"] = {"records": len(legacy), "estimated_off_by_3_sigma_before": bad_before,
-                             "estimated_off_by_3_sigma_after": bad_after}
-        lines.append(f"earlier records ({len(legacy)}, noise labels only): labelled estimated but off by > 3 sigma "
-                     f"before {len(bad_before)} {bad_before}, after {len(bad_after)} {bad_after}")
+            lrows.append(
+                [
+                    k,
+                    r["fit"].get("uncertainty"),
+                    f"{nz['truth']:.4g}",
+                    f"{nz['estimate']:.4g}",
+                    f"{100 * (nz['estimate'] / nz['truth'] - 1):+.0f}",
+                    f"{nz['decorrelation']:.3g}",
+                    "estimated" if before["estimated"] else "not resolved",
+                    f"{before['z']:+.1f}",
+                    f"{after['sigma']:.3g}",
+                    "estimated" if after["estimated"] else "not resolved",
+                    f"{after['z']:+.1f}",
+                ]
+            )
+        lhead = [
+            "record",
+            "sigma from",
+            "noise truth",
+            "estimate",
+            "est. %",
+            "d1",
+            "label before",
+            "z before",
+            "sigma after",
+            "label after",
+            "z after",
+        ]
+        summary["legacy"] = {
+            "records": len(legacy),
+            "estimated_off_by_3_sigma_before": bad_before,
+            "estimated_off_by_3_sigma_after": bad_after,
+        }
+        lines.append(
+            f"earlier records ({len(legacy)}, noise labels only): labelled estimated but off by > 3 sigma "
+            f"before {len(bad_before)} {bad_before}, after {len(bad_after)} {bad_after}"
+        )
         md += ["", "| " + " | ".join(lhead) + " |", "|" + "---|" * len(lhead)]
         md += ["| " + " | ".join(str(x) for x in row) + " |" for row in lrows]
     return {"summary": summary, "text": "\n".join(lines), "markdown": "\n".join(md + [""] + lines[1:])}
@@ -382,21 +561,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wfs-model", choices=["stencil", "lit"], default=None, help="sensor model (default: the configuration's)")
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--fit-frames", type=int, default=1000)
-    ap.add_argument("--uncertainty", choices=["jackknife", "bootstrap"], default="bootstrap",
-                    help="the fit's 1-sigma: parametric bootstrap (default here) or block jackknife")
+    ap.add_argument(
+        "--uncertainty",
+        choices=["jackknife", "bootstrap"],
+        default="bootstrap",
+        help="the fit's 1-sigma: parametric bootstrap (default here) or block jackknife",
+    )
     ap.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ap.add_argument("--tiny", action="store_true", help="smoke test: 8×8 system, 400 frames, profile A")
     ap.add_argument("--no-evaluate", action="store_true", help="fit only: no predictors on the held-out frames")
     ap.add_argument("--fix-L0", type=float, default=None, help="hold L0 at this value (m); default: the fit decides")
-    ap.add_argument("--calibration-seeds", nargs="*", type=int, default=[],
-                    help="seed offsets whose records calibrate the jackknife inflation and the noise model floor; "
-                         "the other records verify them")
-    ap.add_argument("--merge", nargs="+", metavar="JSON",
-                    help="run nothing: read the records of these results files (e.g. of runs side by side) and "
-                         "calibrate and verify on them (--calibration-seeds)")
+    ap.add_argument(
+        "--calibration-seeds",
+        nargs="*",
+        type=int,
+        default=[],
+        help="seed offsets whose records calibrate the jackknife inflation and the noise model floor; "
+        "the other records verify them",
+    )
+    ap.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="JSON",
+        help="run nothing: read the records of these results files (e.g. of runs side by side) and "
+        "calibrate and verify on them (--calibration-seeds)",
+    )
     ap.add_argument("--txt", help="also write the calibration table here")
-    ap.add_argument("--legacy", nargs="*", default=[], metavar="JSON",
-                    help="with --merge: results files of earlier runs whose noise labels are re-checked with the floor")
+    ap.add_argument(
+        "--legacy",
+        nargs="*",
+        default=[],
+        metavar="JSON",
+        help="with --merge: results files of earlier runs whose noise labels are re-checked with the floor",
+    )
     args = ap.parse_args(argv)
     if args.merge:
         import json
@@ -406,8 +603,13 @@ def main(argv: list[str] | None = None) -> int:
             results.update({k: v for k, v in json.loads(Path(path).read_text())["results"].items() if "compare" in v})
         legacy: dict[str, Any] = {}
         for path in args.legacy:
-            legacy.update({f"{Path(path).stem}:{k}": v for k, v in json.loads(Path(path).read_text())["results"].items()
-                           if "compare" in v and v.get("engine", "stgpao") == "stgpao" and v.get("loop") == "open"})
+            legacy.update(
+                {
+                    f"{Path(path).stem}:{k}": v
+                    for k, v in json.loads(Path(path).read_text())["results"].items()
+                    if "compare" in v and v.get("engine", "stgpao") == "stgpao" and v.get("loop") == "open"
+                }
+            )
         report = calibration_report(results, args.calibration_seeds, legacy)
         results["calibration"] = report["summary"]
         C.write_results(args.json, results, vars(args))
@@ -428,8 +630,9 @@ def main(argv: list[str] | None = None) -> int:
     cov_tot, res_tot = [0, 0], [0, 0]
     for off in args.seeds:
         for name in args.profiles:
-            r = run_profile(name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw,
-                            evaluate=not args.no_evaluate)
+            r = run_profile(
+                name, off, args.frames, args.fit_frames, args.wfs_model, telescope, fit_kw, evaluate=not args.no_evaluate
+            )
             r["seed_offset"] = off
             results[f"{name}/seed{r['seed']}"] = r
             c, e = r["compare"], r.get("evaluate", {}).get("ratio_fit_over_truth", {})
@@ -438,38 +641,84 @@ def main(argv: list[str] | None = None) -> int:
             cov_tot[1] += c["coverage"]["estimates"]
             res_tot[0] += c["coverage_resolved"]["covered"]
             res_tot[1] += c["coverage_resolved"]["estimates"]
-            rows.append([name, r["seed"], r["K"], r["fit_s"], e.get("ff"), e.get("waff"), e.get("sgp"),
-                         r.get("evaluate", {}).get("ff_beats_others"), 100 * c["r0"]["rel_error"],
-                         "held" if c["L0"]["fixed"] else f"{c['L0']['fit_m']:.3g}", 100 * c["noise"]["rel_error"],
-                         c["noise"]["note"] == "estimated", f"{c['noise']['z']:+.1f}",
-                         f"{sum(bool(g['within_tolerance']) for g in big)}/{len(big)}",
-                         f"{c['coverage']['covered']}/{c['coverage']['estimates']}"])
+            rows.append(
+                [
+                    name,
+                    r["seed"],
+                    r["K"],
+                    r["fit_s"],
+                    e.get("ff"),
+                    e.get("waff"),
+                    e.get("sgp"),
+                    r.get("evaluate", {}).get("ff_beats_others"),
+                    100 * c["r0"]["rel_error"],
+                    "held" if c["L0"]["fixed"] else f"{c['L0']['fit_m']:.3g}",
+                    100 * c["noise"]["rel_error"],
+                    c["noise"]["note"] == "estimated",
+                    f"{c['noise']['z']:+.1f}",
+                    f"{sum(bool(g['within_tolerance']) for g in big)}/{len(big)}",
+                    f"{c['coverage']['covered']}/{c['coverage']['estimates']}",
+                ]
+            )
             if "evaluate" in r:
                 md.append(markdown(r))
-            results["coverage_2sigma"] = {"covered": cov_tot[0], "estimates": cov_tot[1],
-                                          "fraction": cov_tot[0] / max(cov_tot[1], 1)}
-            results["coverage_2sigma_resolved"] = {"covered": res_tot[0], "estimates": res_tot[1],
-                                                   "fraction": res_tot[0] / max(res_tot[1], 1)}
+            results["coverage_2sigma"] = {
+                "covered": cov_tot[0],
+                "estimates": cov_tot[1],
+                "fraction": cov_tot[0] / max(cov_tot[1], 1),
+            }
+            results["coverage_2sigma_resolved"] = {
+                "covered": res_tot[0],
+                "estimates": res_tot[1],
+                "fraction": res_tot[0] / max(res_tot[1], 1),
+            }
             C.write_results(args.json, results, vars(args))
-            print(f"  {name} seed {r['seed']}: K={r['K']} fit {r['fit_s']:.1f} s, FF ratio {e.get('ff', math.nan):.3f}",
-                  flush=True)
-    C.print_table(["profile", "seed", "K", "fit s", "FF fit/truth", "WAFF", "S-GP", "FF best", "r0 %", "L0", "noise %",
-                   "noise resolved", "noise z", "groups ok (>=10%)", "2σ covers"], rows,
-                  title=f"telemetry fit acceptance (fit {args.fit_frames} frames, held out to {args.frames}), this machine")
-    print(f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}; "
-          f"less merged groups: {res_tot[0]}/{res_tot[1]} = {res_tot[0] / max(res_tot[1], 1):.2f}")
+            print(
+                f"  {name} seed {r['seed']}: K={r['K']} fit {r['fit_s']:.1f} s, FF ratio {e.get('ff', math.nan):.3f}", flush=True
+            )
+    C.print_table(
+        [
+            "profile",
+            "seed",
+            "K",
+            "fit s",
+            "FF fit/truth",
+            "WAFF",
+            "S-GP",
+            "FF best",
+            "r0 %",
+            "L0",
+            "noise %",
+            "noise resolved",
+            "noise z",
+            "groups ok (>=10%)",
+            "2σ covers",
+        ],
+        rows,
+        title=f"telemetry fit acceptance (fit {args.fit_frames} frames, held out to {args.frames}), this machine",
+    )
+    print(
+        f"2-sigma coverage over all estimates: {cov_tot[0]}/{cov_tot[1]} = {cov_tot[0] / max(cov_tot[1], 1):.2f}; "
+        f"less merged groups: {res_tot[0]}/{res_tot[1]} = {res_tot[0] / max(res_tot[1], 1):.2f}"
+    )
     if args.calibration_seeds:
         recs = [v for v in results.values() if isinstance(v, dict) and "compare" in v]
         cal = [v for v in recs if v["seed_offset"] in args.calibration_seeds]
         ver = [v for v in recs if v["seed_offset"] not in args.calibration_seeds]
         factors = calibrate(cal)
-        results["calibration"] = {"seed_offsets": args.calibration_seeds, **factors,
-                                  "calibration_records": len(cal), "verification_records": len(ver),
-                                  "on_calibration": coverage_with(cal, factors["jackknife_inflation"], factors["noise_model_floor"]),
-                                  "on_verification": coverage_with(ver, factors["jackknife_inflation"], factors["noise_model_floor"])}
+        results["calibration"] = {
+            "seed_offsets": args.calibration_seeds,
+            **factors,
+            "calibration_records": len(cal),
+            "verification_records": len(ver),
+            "on_calibration": coverage_with(cal, factors["jackknife_inflation"], factors["noise_model_floor"]),
+            "on_verification": coverage_with(ver, factors["jackknife_inflation"], factors["noise_model_floor"]),
+        }
         C.write_results(args.json, results, vars(args))
-        print(f"calibrated on {len(cal)} records: {factors}; verification on {len(ver)} records: "
-              f"{results['calibration']['on_verification']}")
+        print(
+            f"calibrated on {len(cal)} records: {factors}; verification on {len(ver)} records: "
+            f"{results['calibration']['on_verification']}"
+        )
     C.write_text(args.md, "\n\n".join(md))
     return 0
 

@@ -105,20 +105,33 @@ def main(argv: list[str] | None = None) -> int:
     t = cfg["telescope"]
     C.header(f"bench_bank {t['n_lenslets']}x{t['n_lenslets']} {len(grid)} entries, {args.workers} workers")
     tmp = Path(tempfile.mkdtemp(prefix="stgpao-bench-bank-"))
-    rows, results = [], {"entries": len(grid), "workers": args.workers, "grid": grid.to_dict(),
-                         "system": f"{t['n_lenslets']}x{t['n_lenslets']} lenslets, {t['diameter']:g} m",
-                         "priors": cfg["model"]["priors"]}
+    rows, results = (
+        [],
+        {
+            "entries": len(grid),
+            "workers": args.workers,
+            "grid": grid.to_dict(),
+            "system": f"{t['n_lenslets']}x{t['n_lenslets']} lenslets, {t['diameter']:g} m",
+            "priors": cfg["model"]["priors"],
+        },
+    )
     try:
         results["cluster_start_s"] = cluster_start(args.workers)
         runs = {}
         for mode, workers in (("serial", 0), ("parallel", args.workers)):
             with C.Phase(mode) as ph:
-                rep = build_bank(cfg, grid, tmp / mode, workers=workers, blas_threads=1, progress=args.progress,
-                                 command=f"bench_bank {mode}")
+                rep = build_bank(
+                    cfg, grid, tmp / mode, workers=workers, blas_threads=1, progress=args.progress, command=f"bench_bank {mode}"
+                )
             runs[mode] = {
-                "wall_s": ph.seconds, "computed": rep.computed, "task_median_s": float(np.median(rep.task_seconds)),
-                "task_sum_s": float(np.sum(rep.task_seconds)), "worker_peak_gb": rep.worker_peak_rss_gb,
-                "blas_threads": rep.blas_threads, "process_peak_gb": ph.peak_gb, "loadavg_1min_start_end": list(ph.load),
+                "wall_s": ph.seconds,
+                "computed": rep.computed,
+                "task_median_s": float(np.median(rep.task_seconds)),
+                "task_sum_s": float(np.sum(rep.task_seconds)),
+                "worker_peak_gb": rep.worker_peak_rss_gb,
+                "blas_threads": rep.blas_threads,
+                "process_peak_gb": ph.peak_gb,
+                "loadavg_1min_start_end": list(ph.load),
             }
             print(f"  {mode}: {ph.seconds:.1f} s", flush=True)
         results.update(runs)
@@ -130,14 +143,24 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     for mode, r in runs.items():
         w = 1 if mode == "serial" else args.workers
-        rows.append([mode, w, r["computed"], r["wall_s"], r["task_median_s"], r["worker_peak_gb"],
-                     ts / (w * r["wall_s"]), r["loadavg_1min_start_end"][1]])
+        rows.append(
+            [
+                mode,
+                w,
+                r["computed"],
+                r["wall_s"],
+                r["task_median_s"],
+                r["worker_peak_gb"],
+                ts / (w * r["wall_s"]),
+                r["loadavg_1min_start_end"][1],
+            ]
+        )
     C.print_table(
         ["mode", "workers", "entries", "wall_s", "task_median_s", "worker_peak_gb", "efficiency", "load"],
         rows,
         title=f"bank of {len(grid)} entries ({results['system']}, p = 5, priors {', '.join(results['priors'])}); "
-              f"efficiency = T_serial / (workers x T); LocalCluster start+close alone {results['cluster_start_s']:.1f} s; "
-              f"entries identical: {results['identical']}",
+        f"efficiency = T_serial / (workers x T); LocalCluster start+close alone {results['cluster_start_s']:.1f} s; "
+        f"entries identical: {results['identical']}",
     )
     C.write_results(args.json, results, vars(args))
     print(f"wrote {args.json}")

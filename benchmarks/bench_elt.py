@@ -66,16 +66,27 @@ ACCURACY_FOR = {"elt": "xao40", "xao40": "xao40", "24": "xao40", "16": "16", "ti
 def system(size: str, snr: float = 100.0) -> AOSystem:
     """``SIZES[size]`` telescope, ``(N+1)²`` DM at κ = 0.4, S = 4, paper atmosphere, stencil slopes, uniform noise."""
     d, obs, n = SIZES[size]
-    return AOSystem(telescope=Telescope(d, obs, n), atmosphere=paper_atmosphere(), S=4, snr=snr,
-                    wfs_model="stencil", wfs_noise="uniform")
+    return AOSystem(
+        telescope=Telescope(d, obs, n), atmosphere=paper_atmosphere(), S=4, snr=snr, wfs_model="stencil", wfs_noise="uniform"
+    )
 
 
 def predictor(sysm: AOSystem, p: int, precision: str, delay: float = 2.0) -> Predictor:
     """FF-GP predictor of ``sysm`` (DM space only) in ``precision``."""
     wfs = sysm.wfs()
-    return Predictor(wfs, sysm.kernel("ff"), lags=p, delay=delay, dt=sysm.atmosphere.dt,
-                     noise_variance=sysm.noise_variance, dm=sysm.dm, dm_ls=sysm.dm_least_squares(),
-                     tables=sysm.tables("ff"), phase_space=False, precision=precision)
+    return Predictor(
+        wfs,
+        sysm.kernel("ff"),
+        lags=p,
+        delay=delay,
+        dt=sysm.atmosphere.dt,
+        noise_variance=sysm.noise_variance,
+        dm=sysm.dm,
+        dm_ls=sysm.dm_least_squares(),
+        tables=sysm.tables("ff"),
+        phase_space=False,
+        precision=precision,
+    )
 
 
 def accuracy(size: str, p: int, n_draws: int = 200, seed: int = 2026) -> dict:
@@ -100,11 +111,19 @@ def accuracy(size: str, p: int, n_draws: int = 200, seed: int = 2026) -> dict:
     rel_r = np.linalg.norm(Y32 - Y64, axis=1) / np.linalg.norm(Y64, axis=1)
     rel_v = np.abs(v32 - v64) / v64
     return {
-        "system": size, "n_data": p32.n_data, "n_actuators": p32.dm_ls.n_actuators, "n_draws": n_draws, "seed": seed,
-        "float64_s": t64, "float32_s": t32,
-        "posterior_variance_max_rel": float(rel_v.max()), "posterior_variance_median_rel": float(np.median(rel_v)),
-        "R_telemetry_max_rel": float(rel_r.max()), "R_telemetry_median_rel": float(np.median(rel_r)),
-        "refinement": p32.refinement, "condition_bound": p32.condition_bound,
+        "system": size,
+        "n_data": p32.n_data,
+        "n_actuators": p32.dm_ls.n_actuators,
+        "n_draws": n_draws,
+        "seed": seed,
+        "float64_s": t64,
+        "float32_s": t32,
+        "posterior_variance_max_rel": float(rel_v.max()),
+        "posterior_variance_median_rel": float(np.median(rel_v)),
+        "R_telemetry_max_rel": float(rel_r.max()),
+        "R_telemetry_median_rel": float(np.median(rel_r)),
+        "refinement": p32.refinement,
+        "condition_bound": p32.condition_bound,
         "prior_over_posterior_median": float(np.median(p64.prior_variance_dm / v64)),
         "goals": {"variance<=1e-3": bool(rel_v.max() <= 1e-3), "R<=1e-3": bool(rel_r.max() <= 1e-3)},
     }
@@ -120,32 +139,56 @@ def run(size: str, p: int) -> dict:
         est = estimate_sizes(pred.wfs.n_lenslets, p, pred.dm_ls.n_actuators, pred.wfs.grid.n_nodes, precision="float32")
         check_memory(est)  # refused before anything large is allocated if it cannot fit
         stages["setup_s"] = time.perf_counter() - t0
-        print(f"  {size}: 2pM = {pred.n_data}, {pred.dm_ls.n_actuators} actuators; estimated peak "
-              f"{est.peak_bytes / 1e9:.2f} GB, {est.seconds:.0f} s", flush=True)
+        print(
+            f"  {size}: 2pM = {pred.n_data}, {pred.dm_ls.n_actuators} actuators; estimated peak "
+            f"{est.peak_bytes / 1e9:.2f} GB, {est.seconds:.0f} s",
+            flush=True,
+        )
         t0 = time.perf_counter()
         pred.factorize()
         stages["factorize_s"] = time.perf_counter() - t0
-        print(f"  factorized in {stages['factorize_s']:.1f} s (peak so far {C.peak_rss_gb():.2f} GB): "
-              f"{ {k: round(v, 1) if isinstance(v, float) else v for k, v in pred.refinement.items()} }", flush=True)
+        print(
+            f"  factorized in {stages['factorize_s']:.1f} s (peak so far {C.peak_rss_gb():.2f} GB): "
+            f"{ {k: round(v, 1) if isinstance(v, float) else v for k, v in pred.refinement.items()} }",
+            flush=True,
+        )
         R, var = C.time_outputs(pred, stages)
     t0 = time.perf_counter()
     cond = pred.condition_bound
     cond_s = time.perf_counter() - t0
     info = {
-        "system": size, "total_s": ph.seconds, "peak_gb": ph.peak_gb, "stages": stages, "phase": ph.record(),
-        "refinement": pred.refinement, "condition_bound": cond, "condition_bound_s": cond_s,
+        "system": size,
+        "total_s": ph.seconds,
+        "peak_gb": ph.peak_gb,
+        "stages": stages,
+        "phase": ph.record(),
+        "refinement": pred.refinement,
+        "condition_bound": cond,
+        "condition_bound_s": cond_s,
         "condition_bound_times_eps32": cond * float(np.finfo(np.float32).eps),
-        "n_data": pred.n_data, "n_lenslets": pred.wfs.n_lenslets, "n_actuators": pred.dm_ls.n_actuators,
-        "n_nodes": pred.wfs.grid.n_nodes, "R_shape": list(R.shape), "R_dtype": str(R.dtype),
-        "c_ww_float32_gb": 4 * pred.n_data**2 / 1e9, "c_ww_float64_gb": 8 * pred.n_data**2 / 1e9,
+        "n_data": pred.n_data,
+        "n_lenslets": pred.wfs.n_lenslets,
+        "n_actuators": pred.dm_ls.n_actuators,
+        "n_nodes": pred.wfs.grid.n_nodes,
+        "R_shape": list(R.shape),
+        "R_dtype": str(R.dtype),
+        "c_ww_float32_gb": 4 * pred.n_data**2 / 1e9,
+        "c_ww_float64_gb": 8 * pred.n_data**2 / 1e9,
         "jitter": pred.jitter,
         "mean_posterior_variance_rad2": float(np.mean(var)),
         "mean_prior_variance_rad2": float(np.mean(pred.prior_variance_dm)),
-        "estimate": {"peak_gb": est.peak_bytes / 1e9, "seconds": est.seconds, "parts_gb": {k: v / 1e9 for k, v in est.parts.items()}},
+        "estimate": {
+            "peak_gb": est.peak_bytes / 1e9,
+            "seconds": est.seconds,
+            "parts_gb": {k: v / 1e9 for k, v in est.parts.items()},
+        },
     }
     info["peak_over_estimate"] = info["peak_gb"] / info["estimate"]["peak_gb"]
-    info["goals"] = {"total_s<1800": info["total_s"] < 1800, "peak_gb<20": info["peak_gb"] < 20,
-                     "estimate_within_20%": abs(info["peak_over_estimate"] - 1) <= 0.2}
+    info["goals"] = {
+        "total_s<1800": info["total_s"] < 1800,
+        "peak_gb<20": info["peak_gb"] < 20,
+        "estimate_within_20%": abs(info["peak_over_estimate"] - 1) <= 0.2,
+    }
     return info
 
 
@@ -160,8 +203,7 @@ def cholesky_floor(n: int, seed: int = 0) -> dict:
     s = time.perf_counter() - t0
     del a
     gc.collect()
-    return {"order": m, "n": n, "cholesky_s": s, "info": info, "scaled_to_n_s": s * (n / m) ** 3,
-            "gflops": m**3 / 3 / s / 1e9}
+    return {"order": m, "n": n, "cholesky_s": s, "info": info, "scaled_to_n_s": s * (n / m) ** 3, "gflops": m**3 / 3 / s / 1e9}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,25 +218,50 @@ def main(argv: list[str] | None = None) -> int:
     if args.tiny:
         args.size = "tiny"
     C.header(f"bench_elt size={args.size} p={args.p} · {available_memory() / 1e9:.1f} GB available")
-    results: dict = {"system": {"size": args.size, "diameter_m": SIZES[args.size][0], "obstruction": SIZES[args.size][1],
-                                "N": SIZES[args.size][2], "S": 4, "prior": "ff", "layers": 7, "delay": 2.0, "snr": 100.0,
-                                "dm": f"{SIZES[args.size][2] + 1}x{SIZES[args.size][2] + 1}, coupling 0.4",
-                                "sensor": "stencil:uniform"}}
+    results: dict = {
+        "system": {
+            "size": args.size,
+            "diameter_m": SIZES[args.size][0],
+            "obstruction": SIZES[args.size][1],
+            "N": SIZES[args.size][2],
+            "S": 4,
+            "prior": "ff",
+            "layers": 7,
+            "delay": 2.0,
+            "snr": 100.0,
+            "dm": f"{SIZES[args.size][2] + 1}x{SIZES[args.size][2] + 1}, coupling 0.4",
+            "sensor": "stencil:uniform",
+        }
+    }
     if not args.no_accuracy:
         acc = accuracy(ACCURACY_FOR[args.size], args.p)
         results["accuracy"] = acc
         C.print_table(
             ["system", "2pM", "float64_s", "float32_s", "var_max_rel", "R_w_max_rel", "steps", "contraction", "kappa_bound"],
-            [[acc["system"], acc["n_data"], acc["float64_s"], acc["float32_s"], acc["posterior_variance_max_rel"],
-              acc["R_telemetry_max_rel"], acc["refinement"]["steps"], acc["refinement"]["contraction"], acc["condition_bound"]]],
+            [
+                [
+                    acc["system"],
+                    acc["n_data"],
+                    acc["float64_s"],
+                    acc["float32_s"],
+                    acc["posterior_variance_max_rel"],
+                    acc["R_telemetry_max_rel"],
+                    acc["refinement"]["steps"],
+                    acc["refinement"]["contraction"],
+                    acc["condition_bound"],
+                ]
+            ],
             title="accuracy: float32 factor + float64 refinement vs the float64 path (goal <= 1e-3)",
         )
         gc.collect()
     info = run(args.size, args.p)
     results["run"] = info
     st, rf = info["stages"], info["refinement"]
-    print(f"  run: {info['total_s']:.1f} s, peak {info['peak_gb']:.2f} GB (estimate {info['estimate']['peak_gb']:.2f} GB), "
-          f"stages {st}", flush=True)
+    print(
+        f"  run: {info['total_s']:.1f} s, peak {info['peak_gb']:.2f} GB (estimate {info['estimate']['peak_gb']:.2f} GB), "
+        f"stages {st}",
+        flush=True,
+    )
     gc.collect()
     if not args.no_floor:
         fl = cholesky_floor(info["n_data"])
@@ -202,17 +269,50 @@ def main(argv: list[str] | None = None) -> int:
         info["ratio_to_floor"] = info["total_s"] / fl["scaled_to_n_s"]
     results["loadavg_1min"] = os.getloadavg()[0]
     C.print_table(
-        ["system", "2pM", "total_s", "cross_s", "C+chol_s", "refine_s", "R_s", "var_s", "steps", "residuals", "peak_GB",
-         "est_GB", "est_s", "floor_s", "x_floor", "load"],
-        [[args.size, info["n_data"], info["total_s"], rf["cross_covariance_s"], rf["data_covariance_cholesky_s"],
-          rf["refined_solve_s"], st["reconstructor_s"], st["variance_map_s"], rf["steps"],
-          " ".join(f"{r:.1e}" for r in rf["residual_history"]), info["peak_gb"], info["estimate"]["peak_gb"],
-          info["estimate"]["seconds"], results.get("floor", {}).get("scaled_to_n_s"), info.get("ratio_to_floor"),
-          results["loadavg_1min"]]],
+        [
+            "system",
+            "2pM",
+            "total_s",
+            "cross_s",
+            "C+chol_s",
+            "refine_s",
+            "R_s",
+            "var_s",
+            "steps",
+            "residuals",
+            "peak_GB",
+            "est_GB",
+            "est_s",
+            "floor_s",
+            "x_floor",
+            "load",
+        ],
+        [
+            [
+                args.size,
+                info["n_data"],
+                info["total_s"],
+                rf["cross_covariance_s"],
+                rf["data_covariance_cholesky_s"],
+                rf["refined_solve_s"],
+                st["reconstructor_s"],
+                st["variance_map_s"],
+                rf["steps"],
+                " ".join(f"{r:.1e}" for r in rf["residual_history"]),
+                info["peak_gb"],
+                info["estimate"]["peak_gb"],
+                info["estimate"]["seconds"],
+                results.get("floor", {}).get("scaled_to_n_s"),
+                info.get("ratio_to_floor"),
+                results["loadavg_1min"],
+            ]
+        ],
         title=f"{args.size}: float32 R_DM + DM-space posterior variance map (float32 Cholesky, float64 refinement)",
     )
-    print(f"condition bound lambda_max/sigma^2 = {info['condition_bound']:.3e} "
-          f"(x eps32 = {info['condition_bound_times_eps32']:.3g}); observed contraction {rf['contraction']:.2e} per step")
+    print(
+        f"condition bound lambda_max/sigma^2 = {info['condition_bound']:.3e} "
+        f"(x eps32 = {info['condition_bound_times_eps32']:.3g}); observed contraction {rf['contraction']:.2e} per step"
+    )
     C.write_results(args.json, results, vars(args))
     print(f"wrote {args.json}")
     return 0

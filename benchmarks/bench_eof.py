@@ -105,8 +105,19 @@ def main() -> None:
     C.write_results(args.json, {"eof": r}, vars(args))
     C.print_table(
         ["N", "frames", "modes x p", "train (CV) s", "train (fixed rho) s", "RLS ms/frame", "FF-GP build s", "target s", "ok"],
-        [[r["n_lenslets"], r["training_frames"], r["regressors"], r["train_cv_s"], r["train_fixed_s"], r["rls_ms_per_frame"],
-          r["ff_gp_s"], r["target_s"], r["within_target"]]],
+        [
+            [
+                r["n_lenslets"],
+                r["training_frames"],
+                r["regressors"],
+                r["train_cv_s"],
+                r["train_fixed_s"],
+                r["rls_ms_per_frame"],
+                r["ff_gp_s"],
+                r["target_s"],
+                r["within_target"],
+            ]
+        ],
         title="EOF training (5-fold CV over 19 strengths), this machine",
     )
 

@@ -108,8 +108,9 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=["paper16", "xao40"], choices=sorted(CASES))
     ap.add_argument("--tiny", action="store_true", help="smoke test: the 8x8 case only")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--replicas", type=int, default=10,
-                    help="also time the fit with this many bootstrap replicas on the 16x16 case (0: skip)")
+    ap.add_argument(
+        "--replicas", type=int, default=10, help="also time the fit with this many bootstrap replicas on the 16x16 case (0: skip)"
+    )
     args = ap.parse_args()
     cases = ["tiny"] if args.tiny else args.cases
     C.header("bench_fit")
@@ -117,14 +118,42 @@ def main() -> None:
     for name in cases:
         r = run_case(name, args.seed, args.replicas if name in ("paper16", "tiny") and not args.tiny else 0)
         results[name] = r
-        rows.append([name, r["n_lenslets"], r["frames"], r["lags"], r["simulate_s"], r["tables_s"], r["fit_s"], r["target_s"],
-                     r["within_target"], r["layers_fitted"], r["fit_bootstrap_s"] if r["fit_bootstrap_s"] else "-",
-                     r["model_tables_s"], r["covariance_tables_s"]])
+        rows.append(
+            [
+                name,
+                r["n_lenslets"],
+                r["frames"],
+                r["lags"],
+                r["simulate_s"],
+                r["tables_s"],
+                r["fit_s"],
+                r["target_s"],
+                r["within_target"],
+                r["layers_fitted"],
+                r["fit_bootstrap_s"] if r["fit_bootstrap_s"] else "-",
+                r["model_tables_s"],
+                r["covariance_tables_s"],
+            ]
+        )
         C.write_results(args.json, results, vars(args))  # after each case, so a long run leaves its part
     text = C.print_table(
-        ["case", "N", "frames", "lags", "simulate s", "tables s", "fit s", "target s", "ok", "K",
-         f"fit with {args.replicas} bootstrap replicas s", "model tables s", "CovarianceTables s"],
-        rows, title="telemetry fit (layers='auto', L0 fixed at 20 m), this machine",
+        [
+            "case",
+            "N",
+            "frames",
+            "lags",
+            "simulate s",
+            "tables s",
+            "fit s",
+            "target s",
+            "ok",
+            "K",
+            f"fit with {args.replicas} bootstrap replicas s",
+            "model tables s",
+            "CovarianceTables s",
+        ],
+        rows,
+        title="telemetry fit (layers='auto', L0 fixed at 20 m), this machine",
     )
     C.write_text(args.txt, text)
 

@@ -61,11 +61,17 @@ def telescopes(tiny: bool) -> dict[str, Telescope]:
     if tiny:
         sq = Telescope(1.6, 0.14, 8)
         m = column_major(sq.subaperture_map)
-        return {"square": sq, "eris": Telescope.from_subaperture_map(m, 1.6, 0.14),
-                "eris_rowmajor": Telescope.from_subaperture_map(row_major(m), 1.6, 0.14)}
+        return {
+            "square": sq,
+            "eris": Telescope.from_subaperture_map(m, 1.6, 0.14),
+            "eris_rowmajor": Telescope.from_subaperture_map(row_major(m), 1.6, 0.14),
+        }
     m = eris_map()
-    return {"square": Telescope(8.0, 0.14, 40), "eris": Telescope.from_subaperture_map(m, 8.0),
-            "eris_rowmajor": Telescope.from_subaperture_map(row_major(m), 8.0)}
+    return {
+        "square": Telescope(8.0, 0.14, 40),
+        "eris": Telescope.from_subaperture_map(m, 8.0),
+        "eris_rowmajor": Telescope.from_subaperture_map(row_major(m), 8.0),
+    }
 
 
 def misregistered(tel: Telescope) -> tuple[np.ndarray, float]:
@@ -90,9 +96,14 @@ def time_build(tel: Telescope, p: int, actuators: tuple[np.ndarray, float] | Non
         stages["fit_s"] = time.perf_counter() - t0
         R, var = C.time_outputs(pred, stages)
     return {
-        "total_s": ph.seconds, "peak_gb": ph.peak_gb, "stages": stages,
-        "n_slopes": pred.wfs.n_slopes, "n_actuators": pred.dm_ls.n_actuators, "n_nodes": pred.wfs.grid.n_nodes,
-        "n_data": pred.n_data, "R_shape": list(R.shape),
+        "total_s": ph.seconds,
+        "peak_gb": ph.peak_gb,
+        "stages": stages,
+        "n_slopes": pred.wfs.n_slopes,
+        "n_actuators": pred.dm_ls.n_actuators,
+        "n_nodes": pred.wfs.grid.n_nodes,
+        "n_data": pred.n_data,
+        "R_shape": list(R.shape),
         "interior_actuators": int(pred.dm_ls.interior.sum()),
         "mean_posterior_variance_rad2": float(np.mean(var)),
     }
@@ -112,19 +123,37 @@ def main(argv: list[str] | None = None) -> int:
     for name, (tel, actuators) in systems.items():
         r = time_build(tel, args.p, actuators)
         results[name] = r
-        rows.append([name, r["n_slopes"], r["n_actuators"], r["interior_actuators"], r["n_nodes"], r["stages"]["setup_s"],
-                     r["stages"]["fit_s"],
-                     r["stages"]["reconstructor_s"], r["stages"]["variance_map_s"], r["total_s"], r["peak_gb"]])
+        rows.append(
+            [
+                name,
+                r["n_slopes"],
+                r["n_actuators"],
+                r["interior_actuators"],
+                r["n_nodes"],
+                r["stages"]["setup_s"],
+                r["stages"]["fit_s"],
+                r["stages"]["reconstructor_s"],
+                r["stages"]["variance_map_s"],
+                r["total_s"],
+                r["peak_gb"],
+            ]
+        )
     sq = results["square"]
     for name in ("eris", "eris_rowmajor", "eris_misregistered"):
         results[name]["time_over_square"] = results[name]["total_s"] / sq["total_s"]
-        results[name]["time_over_square_per_slope3"] = results[name]["time_over_square"] / (
-            results[name]["n_data"] / sq["n_data"]) ** 3
-    text = C.print_table(["system", "slopes", "act", "interior", "nodes", "setup s", "fit s", "R s", "var s", "total s", "peak GB"], rows,
-                         title=f"FF-GP predictor build, S = 4, p = {args.p} (same process)")
-    ratio = (f"eris / square: {results['eris']['time_over_square']:.3f} (row-major map: "
-             f"{results['eris_rowmajor']['time_over_square']:.3f}, misregistered DM: "
-             f"{results['eris_misregistered']['time_over_square']:.3f})")
+        results[name]["time_over_square_per_slope3"] = (
+            results[name]["time_over_square"] / (results[name]["n_data"] / sq["n_data"]) ** 3
+        )
+    text = C.print_table(
+        ["system", "slopes", "act", "interior", "nodes", "setup s", "fit s", "R s", "var s", "total s", "peak GB"],
+        rows,
+        title=f"FF-GP predictor build, S = 4, p = {args.p} (same process)",
+    )
+    ratio = (
+        f"eris / square: {results['eris']['time_over_square']:.3f} (row-major map: "
+        f"{results['eris_rowmajor']['time_over_square']:.3f}, misregistered DM: "
+        f"{results['eris_misregistered']['time_over_square']:.3f})"
+    )
     print(ratio)
     C.write_results(args.json, results, {"p": args.p, "tiny": args.tiny})
     C.write_text(Path(args.json).with_suffix(".txt"), text + "\n" + ratio)

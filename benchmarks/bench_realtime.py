@@ -159,8 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(1)
     default_threads = max(d.get("num_threads", 1) for d in threadpool_info()) if threadpool_info() else 1
     results: dict = {
-        "R_shape": list(R.shape), "R_dtype": str(R.dtype), "R_mb": R.nbytes / 1e6, "slopes_per_frame": M2,
-        "reconstructor": rinfo, "thread_control": "threadpoolctl.threadpool_limits(n) around each measurement",
+        "R_shape": list(R.shape),
+        "R_dtype": str(R.dtype),
+        "R_mb": R.nbytes / 1e6,
+        "slopes_per_frame": M2,
+        "reconstructor": rinfo,
+        "thread_control": "threadpoolctl.threadpool_limits(n) around each measurement",
     }
     rows = []
     for threads in sorted({default_threads, 1}, reverse=True):
@@ -169,22 +173,65 @@ def main(argv: list[str] | None = None) -> int:
             cb = copy_bandwidth(R.nbytes, max(5, args.frames // 20), threads=threads)
             cb_best = copy_bandwidth(R.nbytes, max(5, args.frames // 20), best=True, threads=threads)
             bt = time_batch(R, args.batch, rng)
-        fr.update({"copy_bandwidth_gbs": cb, "fraction": fr["bandwidth_gbs"] / cb, "copy_bandwidth_best_gbs": cb_best,
-                   "fraction_best": fr["bandwidth_best_gbs"] / cb_best, **bt, "threads": threads,
-                   "loadavg_1min": os.getloadavg()[0]})
+        fr.update(
+            {
+                "copy_bandwidth_gbs": cb,
+                "fraction": fr["bandwidth_gbs"] / cb,
+                "copy_bandwidth_best_gbs": cb_best,
+                "fraction_best": fr["bandwidth_best_gbs"] / cb_best,
+                **bt,
+                "threads": threads,
+                "loadavg_1min": os.getloadavg()[0],
+            }
+        )
         results[f"threads_{threads}"] = fr
-        rows.append([threads, fr["frame_ms"], fr["frame_ms_p99"], fr["fps"], fr["bandwidth_gbs"], cb, fr["fraction"], fr["fraction_best"],
-                     fr["latency_after_frame_ms"], bt["batch_fps"], bt["batch_gflops"], fr["loadavg_1min"]])
+        rows.append(
+            [
+                threads,
+                fr["frame_ms"],
+                fr["frame_ms_p99"],
+                fr["fps"],
+                fr["bandwidth_gbs"],
+                cb,
+                fr["fraction"],
+                fr["fraction_best"],
+                fr["latency_after_frame_ms"],
+                bt["batch_fps"],
+                bt["batch_gflops"],
+                fr["loadavg_1min"],
+            ]
+        )
     big = max(1 << 30, 8 * R.nbytes)  # an array far beyond the last-level cache, for context
     results["copy_bandwidth_large_gbs"] = copy_bandwidth(big, 5, threads=default_threads)
     results["copy_bandwidth_large_bytes"] = big
     best = max((results[k] for k in results if k.startswith("threads_")), key=lambda d: d["fps"])
-    for k in ("frame_ms", "fps", "bandwidth_gbs", "copy_bandwidth_gbs", "fraction", "fraction_best", "latency_after_frame_ms",
-              "batch_fps", "threads"):
+    for k in (
+        "frame_ms",
+        "fps",
+        "bandwidth_gbs",
+        "copy_bandwidth_gbs",
+        "fraction",
+        "fraction_best",
+        "latency_after_frame_ms",
+        "batch_fps",
+        "threads",
+    ):
         results[k] = best[k]
     C.print_table(
-        ["threads", "frame_ms", "p99_ms", "fps", "R_GB/s", "copy_GB/s", "fraction", "frac_best", "lag0_ms", "batch_fps",
-         "batch_GF/s", "load"],
+        [
+            "threads",
+            "frame_ms",
+            "p99_ms",
+            "fps",
+            "R_GB/s",
+            "copy_GB/s",
+            "fraction",
+            "frac_best",
+            "lag0_ms",
+            "batch_fps",
+            "batch_GF/s",
+            "load",
+        ],
         rows,
         title=f"real time: R_DM {R.shape[0]}x{R.shape[1]} float32 ({R.nbytes / 1e6:.0f} MB), one frame at a time; batch {args.batch}",
     )

@@ -47,8 +47,11 @@ def sweep_point(N: int, p: int, floor: bool) -> dict:
         info.update(cholesky_floor(N, 0.2 * N, p))
         info["ratio_to_floor"] = info["total_s"] / info["cholesky_floor_s"]
     info.update({"N": N, "p": p, "loadavg_1min": os.getloadavg()[0]})
-    print(f"  N={N:3d} p={p:2d}: 2pM={info['n_data']:6d}  {info['total_s']:8.2f} s  peak {info['peak_gb']:.2f} GB"
-          f"  (load {info['loadavg_1min']:.2f})", flush=True)
+    print(
+        f"  N={N:3d} p={p:2d}: 2pM={info['n_data']:6d}  {info['total_s']:8.2f} s  peak {info['peak_gb']:.2f} GB"
+        f"  (load {info['loadavg_1min']:.2f})",
+        flush=True,
+    )
     return info
 
 
@@ -102,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.sweep in ("N", "both"):
         pts = [sweep_point(N, 5, floor=True) for N in args.N_list]
         results["N_sweep"] = {
-            "p": 5, "points": pts,
+            "p": 5,
+            "points": pts,
             "time_exponent": exponents([q["N"] for q in pts], [q["total_s"] for q in pts]),
             "time_exponent_vs_n_data": exponents([q["n_data"] for q in pts], [q["total_s"] for q in pts]),
             "peak_exponent": exponents([q["N"] for q in pts], [q["peak_gb"] for q in pts]),
@@ -121,9 +125,15 @@ def main(argv: list[str] | None = None) -> int:
             continue
         pts = results[key]["points"]
         cols = ["N", "p", "2pM", "total_s", "peak_GB", "load"] + (["floor_s", "x_floor"] if key == "N_sweep" else [])
-        C.print_table(cols, [[q["N"], q["p"], q["n_data"], q["total_s"], q["peak_gb"], q["loadavg_1min"]]
-                             + ([q["cholesky_floor_s"], q["ratio_to_floor"]] if key == "N_sweep" else []) for q in pts],
-                      title=f"{key}: time exponent in {var}: {results[key]['time_exponent']}")
+        C.print_table(
+            cols,
+            [
+                [q["N"], q["p"], q["n_data"], q["total_s"], q["peak_gb"], q["loadavg_1min"]]
+                + ([q["cholesky_floor_s"], q["ratio_to_floor"]] if key == "N_sweep" else [])
+                for q in pts
+            ],
+            title=f"{key}: time exponent in {var}: {results[key]['time_exponent']}",
+        )
     results["plot"] = str(png)
     plot(results, png)
     C.write_results(args.json, results, vars(args))

@@ -188,8 +188,11 @@ def main(argv: list[str] | None = None) -> int:
         info.update(compare(R_p, R_cmp))
         info.update({"N": N, "baseline_s": ph.seconds, "peak_gb": ph.peak_gb, "phase": ph.record()})
         runs.append(info)
-        print(f"  paper formula N={N}: n_state={info['n_state']}  {ph.seconds:.2f} s  peak {ph.peak_gb:.2f} GB  "
-              f"max rel diff {info['max_rel_diff_R']:.2e}  (load {os.getloadavg()[0]:.2f})", flush=True)
+        print(
+            f"  paper formula N={N}: n_state={info['n_state']}  {ph.seconds:.2f} s  peak {ph.peak_gb:.2f} GB  "
+            f"max rel diff {info['max_rel_diff_R']:.2e}  (load {os.getloadavg()[0]:.2f})",
+            flush=True,
+        )
         del R_p
 
     n_target = (args.p + 1) * target.wfs().grid.n_nodes
@@ -221,8 +224,17 @@ def main(argv: list[str] | None = None) -> int:
         max_rel = max(r["max_rel_diff_R"] for r in measured)
 
     results = {
-        "target": {"N": args.N, "S": args.S, "p": args.p, "delay": args.delay, "prior": "ff", "n_state": n_target,
-                   "n_nodes": target.wfs().grid.n_nodes, "n_data": pred.n_data, "n_actuators": pred.dm_ls.n_actuators},
+        "target": {
+            "N": args.N,
+            "S": args.S,
+            "p": args.p,
+            "delay": args.delay,
+            "prior": "ff",
+            "n_state": n_target,
+            "n_nodes": target.wfs().grid.n_nodes,
+            "n_data": pred.n_data,
+            "n_actuators": pred.dm_ls.n_actuators,
+        },
         "baseline_s": baseline_s,
         "baseline_extrapolated": extrapolated,
         "baseline_peak_gb": baseline_peak,
@@ -267,9 +279,11 @@ def main(argv: list[str] | None = None) -> int:
         title=f"vs paper: N={args.N}, S={args.S}, p={args.p}, FF-GP",
     )
     if extrapolated:
-        print(f"  extrapolation: build ∝ n^{fits['build_s']['exponent']:.2f}, inverses ∝ n^{fits['inverses_s']['exponent']:.2f} "
-              f"(fitted on N = {fits['sizes_used']}) to n_state = {n_target}; with the exponents 2 and 3 from the "
-              f"largest run: {fits['baseline_s_theoretical_exponents']:.0f} s")
+        print(
+            f"  extrapolation: build ∝ n^{fits['build_s']['exponent']:.2f}, inverses ∝ n^{fits['inverses_s']['exponent']:.2f} "
+            f"(fitted on N = {fits['sizes_used']}) to n_state = {n_target}; with the exponents 2 and 3 from the "
+            f"largest run: {fits['baseline_s_theoretical_exponents']:.0f} s"
+        )
     C.write_results(args.json, results, vars(args))
     print(f"wrote {args.json}")
     return 0

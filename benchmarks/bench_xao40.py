@@ -43,12 +43,22 @@ LAPACK_SAFE_N = 15000  # docs/method.md: one-call dpotrf/dsyrk crashed from n �
 
 
 def xao_system(
-    N: int = 40, diameter: float = 8.0, S: int = 4, snr: float = 100.0, wfs_model: str = "stencil",
+    N: int = 40,
+    diameter: float = 8.0,
+    S: int = 4,
+    snr: float = 100.0,
+    wfs_model: str = "stencil",
     wfs_noise: str = "uniform",
 ) -> AOSystem:
     """8 m telescope (14 % obstruction), ``N×N`` SH, ``(N+1)²`` DM at κ = 0.4, paper atmosphere."""
-    return AOSystem(telescope=Telescope(diameter, 0.14, N), atmosphere=paper_atmosphere(), S=S, snr=snr,
-                    wfs_model=wfs_model, wfs_noise=wfs_noise)
+    return AOSystem(
+        telescope=Telescope(diameter, 0.14, N),
+        atmosphere=paper_atmosphere(),
+        S=S,
+        snr=snr,
+        wfs_model=wfs_model,
+        wfs_noise=wfs_noise,
+    )
 
 
 def run_stgpao(
@@ -108,8 +118,14 @@ def cholesky_floor(N: int, diameter: float, p: int, delay: float = 2.0) -> dict:
             _, info2 = lapack.dpotrf(a.T, lower=0, overwrite_a=1, clean=0)
             lp_s = min(lp_s, time.perf_counter() - t0)
             del a
-    out = {"c_ww_build_s": build_s, "stgpao_cholesky_s": st_s, "stgpao_cholesky_info": info,
-           "lapack_dpotrf_s": lp_s if np.isfinite(lp_s) else None, "lapack_dpotrf_info": int(info2), "repeats": repeats}
+    out = {
+        "c_ww_build_s": build_s,
+        "stgpao_cholesky_s": st_s,
+        "stgpao_cholesky_info": info,
+        "lapack_dpotrf_s": lp_s if np.isfinite(lp_s) else None,
+        "lapack_dpotrf_info": int(info2),
+        "repeats": repeats,
+    }
     out["cholesky_floor_s"] = min(v for v in (st_s, out["lapack_dpotrf_s"]) if v is not None)
     return out
 
@@ -121,8 +137,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--N", type=int, default=40, help="lenslets across (default 40)")
     ap.add_argument("--diameter", type=float, default=8.0)
     ap.add_argument("--tiny", action="store_true", help="smoke test: N=8, D=1.6 m")
-    ap.add_argument("--sensors", nargs="+", default=["stencil:uniform"],
-                    help="slope model:noise pairs timed in the same run, e.g. stencil:uniform lit:photon")
+    ap.add_argument(
+        "--sensors",
+        nargs="+",
+        default=["stencil:uniform"],
+        help="slope model:noise pairs timed in the same run, e.g. stencil:uniform lit:photon",
+    )
     args = ap.parse_args(argv)
     sensors = [tuple(x.split(":")) for x in args.sensors]
     if any(len(x) != 2 for x in sensors):
@@ -130,8 +150,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.tiny:
         args.N, args.diameter = 8, 1.6
     C.header(f"bench_xao40 N={args.N} D={args.diameter} p={args.p}")
-    results: dict = {"system": {"N": args.N, "diameter_m": args.diameter, "obstruction": 0.14, "S": 4, "prior": "ff",
-                                "layers": 7, "delay": 2.0, "snr": 100.0, "dm": f"{args.N + 1}x{args.N + 1}, coupling 0.4"}}
+    results: dict = {
+        "system": {
+            "N": args.N,
+            "diameter_m": args.diameter,
+            "obstruction": 0.14,
+            "S": 4,
+            "prior": "ff",
+            "layers": 7,
+            "delay": 2.0,
+            "snr": 100.0,
+            "dm": f"{args.N + 1}x{args.N + 1}, coupling 0.4",
+        }
+    }
     rows = []
     for p in args.p:
         floor = None
@@ -147,14 +178,29 @@ def main(argv: list[str] | None = None) -> int:
             info["loadavg_1min"] = os.getloadavg()[0]
             info["goals"] = (
                 {"total_s<60": info["total_s"] < 60, "ratio<=3": info["ratio_to_floor"] <= 3, "peak_gb<6": info["peak_gb"] < 6}
-                if p <= 5 else {"total_s<600": info["total_s"] < 600, "peak_gb<24": info["peak_gb"] < 24}
+                if p <= 5
+                else {"total_s<600": info["total_s"] < 600, "peak_gb<24": info["peak_gb"] < 24}
             )
             key = f"p{p}" if sensor == ("stencil", "uniform") else f"p{p}_{sensor[0]}_{sensor[1]}"
             results[key] = info
             st = info["stages"]
-            rows.append([p, info["sensor"], info["n_data"], info["total_s"], st["fit_s"], st["reconstructor_s"],
-                         st["variance_map_s"], floor["stgpao_cholesky_s"], floor["lapack_dpotrf_s"],
-                         info["ratio_to_floor"], info["peak_gb"], info["c_ww_gb"], info["loadavg_1min"]])
+            rows.append(
+                [
+                    p,
+                    info["sensor"],
+                    info["n_data"],
+                    info["total_s"],
+                    st["fit_s"],
+                    st["reconstructor_s"],
+                    st["variance_map_s"],
+                    floor["stgpao_cholesky_s"],
+                    floor["lapack_dpotrf_s"],
+                    info["ratio_to_floor"],
+                    info["peak_gb"],
+                    info["c_ww_gb"],
+                    info["loadavg_1min"],
+                ]
+            )
             C.write_results(args.json, results, vars(args))  # after each run, so a long run leaves its part
         base = results.get(f"p{p}")
         for sensor in sensors:
@@ -163,8 +209,21 @@ def main(argv: list[str] | None = None) -> int:
                 results[key]["time_over_stencil_uniform"] = results[key]["total_s"] / base["total_s"]
         C.write_results(args.json, results, vars(args))
     C.print_table(
-        ["p", "sensor", "2pM", "total_s", "fit_s", "R_s", "var_s", "chol_st_s", "dpotrf_s", "x_floor", "peak_GB", "C_WW_GB",
-         "load"],
+        [
+            "p",
+            "sensor",
+            "2pM",
+            "total_s",
+            "fit_s",
+            "R_s",
+            "var_s",
+            "chol_st_s",
+            "dpotrf_s",
+            "x_floor",
+            "peak_GB",
+            "C_WW_GB",
+            "load",
+        ],
         rows,
         title=f"XAO {args.N}x{args.N}, {args.diameter} m, S=4, FF-GP 7 layers: R_DM (float32) + posterior variance map",
     )

@@ -153,8 +153,9 @@ def ml_noise_known_turbulence(slopes: np.ndarray, basis: tuple[np.ndarray, np.nd
         v = lam + math.exp(ls)
         return float(np.sum(np.log(v) + y2 / v))
 
-    res = minimize_scalar(nll, bounds=(math.log(reference) - 12, math.log(reference) + 8), method="bounded",
-                          options={"xatol": 1e-6})
+    res = minimize_scalar(
+        nll, bounds=(math.log(reference) - 12, math.log(reference) + 8), method="bounded", options={"xatol": 1e-6}
+    )
     return math.exp(res.x)
 
 
@@ -165,8 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profiles", nargs="+", default=["paper100", "A", "C", "paper10"], choices=sorted(PROFILES))
     ap.add_argument("--frames", type=int, default=1000, help="frames of the information bound and the records")
     ap.add_argument("--windows", type=int, nargs="+", default=[1, 4, 8])
-    ap.add_argument("--long-windows", type=int, nargs="+", default=[8, 16, 32],
-                    help="windows of the turbulence-known bound from eigenvalues alone (S/N 100 profiles)")
+    ap.add_argument(
+        "--long-windows",
+        type=int,
+        nargs="+",
+        default=[8, 16, 32],
+        help="windows of the turbulence-known bound from eigenvalues alone (S/N 100 profiles)",
+    )
     ap.add_argument("--seeds", type=int, default=6, help="records per profile and feature count (item 2)")
     ap.add_argument("--features", type=int, nargs="+", default=[1024, 8192])
     ap.add_argument("--mc-profiles", nargs="+", default=["paper100", "A"], choices=sorted(PROFILES))
@@ -192,14 +198,43 @@ def main(argv: list[str] | None = None) -> int:
             with C.Phase() as ph:
                 b = information_bound(system, n, args.frames)
             results["information_bound"][f"{name}/n={n}"] = {
-                **b, "snr": PROFILES[name]["snr"], "window_frames": n, "frames": args.frames,
-                "noise_variance": system.noise_variance, "n_slopes": system.wfs().n_slopes, **ph.record()}
-            rows.append([name, PROFILES[name]["snr"], n, b["known"], b["cn2_free"], b["cn2_velocity_free"],
-                         b["least_turbulence_over_noise"], ph.seconds])
+                **b,
+                "snr": PROFILES[name]["snr"],
+                "window_frames": n,
+                "frames": args.frames,
+                "noise_variance": system.noise_variance,
+                "n_slopes": system.wfs().n_slopes,
+                **ph.record(),
+            }
+            rows.append(
+                [
+                    name,
+                    PROFILES[name]["snr"],
+                    n,
+                    b["known"],
+                    b["cn2_free"],
+                    b["cn2_velocity_free"],
+                    b["least_turbulence_over_noise"],
+                    ph.seconds,
+                ]
+            )
             C.write_results(args.json, results, vars(args))
-    texts.append(C.print_table(["profile", "S/N", "window (frames)", "turbulence known", "Cn2 free", "Cn2, velocities free",
-                                "least turbulence / noise", "s"],
-                               rows, title=f"1-sigma of the noise variance / truth, {args.frames} frames (Cramer-Rao)"))
+    texts.append(
+        C.print_table(
+            [
+                "profile",
+                "S/N",
+                "window (frames)",
+                "turbulence known",
+                "Cn2 free",
+                "Cn2, velocities free",
+                "least turbulence / noise",
+                "s",
+            ],
+            rows,
+            title=f"1-sigma of the noise variance / truth, {args.frames} frames (Cramer-Rao)",
+        )
+    )
 
     # 1b. longer windows, turbulence known
     rows = []
@@ -214,8 +249,13 @@ def main(argv: list[str] | None = None) -> int:
         for r in long_rows:
             rows.append([name, r["window_frames"], r["independent_windows"], r.get("per_frame_increment", "-")])
         C.write_results(args.json, results, vars(args))
-    texts.append(C.print_table(["profile", "window (frames)", "independent windows", "per-frame increment"], rows,
-                               title=f"1-sigma of the noise variance / truth, turbulence known, {args.frames} frames, long windows"))
+    texts.append(
+        C.print_table(
+            ["profile", "window (frames)", "independent windows", "per-frame increment"],
+            rows,
+            title=f"1-sigma of the noise variance / truth, turbulence known, {args.frames} frames, long windows",
+        )
+    )
 
     # 2. known-turbulence ML on simulated records
     rows = []
@@ -227,17 +267,27 @@ def main(argv: list[str] | None = None) -> int:
             est, sim_s = [], 0.0
             for k in range(args.seeds):
                 t0 = time.perf_counter()
-                tel = simulate_telemetry(cfg, args.frames, seed=PROFILES[name]["seed"] + 100 * k, progress=False,
-                                         remainder_features=M)
+                tel = simulate_telemetry(
+                    cfg, args.frames, seed=PROFILES[name]["seed"] + 100 * k, progress=False, remainder_features=M
+                )
                 sim_s += time.perf_counter() - t0
                 est.append(ml_noise_known_turbulence(tel.slopes, basis, system.noise_variance) / system.noise_variance)
             e = np.array(est)
-            results["known_turbulence_ml"][f"{name}/M={M}"] = {"ratios": est, "mean": float(e.mean()), "sd": float(e.std(ddof=1)),
-                                                               "simulate_s_per_record": sim_s / args.seeds}
+            results["known_turbulence_ml"][f"{name}/M={M}"] = {
+                "ratios": est,
+                "mean": float(e.mean()),
+                "sd": float(e.std(ddof=1)),
+                "simulate_s_per_record": sim_s / args.seeds,
+            }
             rows.append([name, M, args.seeds, e.mean(), e.std(ddof=1), e.min(), e.max(), sim_s / args.seeds])
             C.write_results(args.json, results, vars(args))
-    texts.append(C.print_table(["profile", "remainder features", "records", "mean", "sd", "min", "max", "simulate s/record"],
-                               rows, title="ML noise variance / truth with the true turbulence known (window 8 frames)"))
+    texts.append(
+        C.print_table(
+            ["profile", "remainder features", "records", "mean", "sd", "min", "max", "simulate s/record"],
+            rows,
+            title="ML noise variance / truth with the true turbulence known (window 8 frames)",
+        )
+    )
 
     # 3. the predictor's sensitivity to the assumed noise
     rows = []
@@ -251,8 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         out = {}
         for f in (1.0, 0.25, 4.0, 16.0):
             s = dataclasses.replace(system, snr=system.snr / math.sqrt(f))
-            ev = evaluate_predictors(s, tel.slopes, tel.truth_dm, ["ff"], ms["lags"], ms["delay"], args.frames, 2 * args.frames,
-                                     progress=False)["ff"]["measured_rad2"]
+            ev = evaluate_predictors(
+                s, tel.slopes, tel.truth_dm, ["ff"], ms["lags"], ms["delay"], args.frames, 2 * args.frames, progress=False
+            )["ff"]["measured_rad2"]
             base = ev if base is None else base
             out[f"x{f:g}"] = {"measured_rad2": ev, "ratio": ev / base}
             if f != 1.0:
@@ -260,8 +311,13 @@ def main(argv: list[str] | None = None) -> int:
         results["predictor_noise_sensitivity"][name] = out
         rows.append(row)
         C.write_results(args.json, results, vars(args))
-    texts.append(C.print_table(["profile", "noise x0.25", "noise x4", "noise x16"], rows,
-                               title="FF-GP measured residual with a wrong noise variance / with the true one (held-out frames)"))
+    texts.append(
+        C.print_table(
+            ["profile", "noise x0.25", "noise x4", "noise x16"],
+            rows,
+            title="FF-GP measured residual with a wrong noise variance / with the true one (held-out frames)",
+        )
+    )
     C.write_text(args.txt, "\n\n".join(texts))
     return 0
 

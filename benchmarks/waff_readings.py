@@ -48,33 +48,45 @@ from stgpao.system import DEFAULT_WAFF_SPEED, AOSystem  # noqa: E402
 #: Wind profiles: name -> (description, layers as (cn2 fraction, speed m/s, direction deg)); None: the paper's.
 PROFILES: dict[str, tuple[str, list[tuple[float, float, float]] | None]] = {
     "paper": ("the paper's seven layers (table 2)", None),
-    "crossing_8_15_25": ("three layers 8/15/25 m/s crossing (0, 108, 252 deg)",
-                         [(0.60, 8.0, 0.0), (0.25, 15.0, 108.0), (0.15, 25.0, 252.0)]),
-    "crossing_6_17_29": ("three layers 6/17/29 m/s crossing (0, 90, 192 deg)",
-                         [(0.625, 6.0, 0.0), (0.25, 17.0, 90.0), (0.125, 29.0, 192.0)]),
-    "slow_fast": ("a slow (4 m/s, 70 %) and a fast (30 m/s, 30 %) layer, 40 deg apart",
-                  [(0.7, 4.0, 0.0), (0.3, 30.0, 40.0)]),
+    "crossing_8_15_25": (
+        "three layers 8/15/25 m/s crossing (0, 108, 252 deg)",
+        [(0.60, 8.0, 0.0), (0.25, 15.0, 108.0), (0.15, 25.0, 252.0)],
+    ),
+    "crossing_6_17_29": (
+        "three layers 6/17/29 m/s crossing (0, 90, 192 deg)",
+        [(0.625, 6.0, 0.0), (0.25, 17.0, 90.0), (0.125, 29.0, 192.0)],
+    ),
+    "slow_fast": ("a slow (4 m/s, 70 %) and a fast (30 m/s, 30 %) layer, 40 deg apart", [(0.7, 4.0, 0.0), (0.3, 30.0, 40.0)]),
     "single": ("one layer, 10 m/s", [(1.0, 10.0, 30.0)]),
-    "opposite": ("two equal layers, 10 and 12 m/s, nearly opposite (0, 175 deg)",
-                 [(0.5, 10.0, 0.0), (0.5, 12.0, 175.0)]),
+    "opposite": ("two equal layers, 10 and 12 m/s, nearly opposite (0, 175 deg)", [(0.5, 10.0, 0.0), (0.5, 12.0, 175.0)]),
 }
 
 LAGS, DELAY = 5, 2.0
 
 #: The system of the measurement (the paper's at S = 4, p = 5), and the smoke-test size of ``--tiny``.
 SYSTEM: dict[str, Any] = {"telescope": {}, "wfs": {"S": 4}, "model": {"history": LAGS, "delay": DELAY}}
-TINY: dict[str, Any] = {"telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"S": 2},
-                        "model": {"history": 3, "delay": DELAY, "n_angles": 8}}
+TINY: dict[str, Any] = {
+    "telescope": {"diameter": 1.6, "n_lenslets": 8},
+    "wfs": {"S": 2},
+    "model": {"history": 3, "delay": DELAY, "n_angles": 8},
+}
 
 
-def config_for(layers: list[tuple[float, float, float]] | None, snr: float, speed: str,
-               system: dict[str, Any] = SYSTEM) -> dict[str, Any]:
+def config_for(
+    layers: list[tuple[float, float, float]] | None, snr: float, speed: str, system: dict[str, Any] = SYSTEM
+) -> dict[str, Any]:
     """The validated configuration of ``system`` with these layers, S/N and WAFF-GP speed reading."""
     atm: dict[str, Any] = {}
     if layers is not None:
         atm = {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in layers]}
-    return validate_config({"telescope": dict(system["telescope"]), "wfs": {**system["wfs"], "snr": snr},
-                            "atmosphere": atm, "model": {**system["model"], "speed": speed}})
+    return validate_config(
+        {
+            "telescope": dict(system["telescope"]),
+            "wfs": {**system["wfs"], "snr": snr},
+            "atmosphere": atm,
+            "model": {**system["model"], "speed": speed},
+        }
+    )
 
 
 def nm(system: AOSystem, variance_map: np.ndarray) -> float:
@@ -115,8 +127,11 @@ def one_case(layers: list[tuple[float, float, float]] | None, snr: float, system
         }
         if reading == "optimal":
             search = sysm.optimal_waff_speed()
-            rec.update(search_s=resolve_s, evaluations=search["evaluations"],
-                       search_expected_nm=float(base.atmosphere.to_nm(np.sqrt(search["expected_variance_rad2"]))))
+            rec.update(
+                search_s=resolve_s,
+                evaluations=search["evaluations"],
+                search_expected_nm=float(base.atmosphere.to_nm(np.sqrt(search["expected_variance_rad2"]))),
+            )
         out["readings"][reading] = rec
     return out
 
@@ -133,27 +148,32 @@ def table(results: dict[str, Any]) -> str:
             cells.append(f"{r[name]['speed_m_s']:.1f} / {r[name]['expected_nm']:.1f}{mark} / {r[name]['claim_nm']:.1f}")
         opt = r["optimal"]
         ratio = opt["search_s"] / r["vector_mean"]["predictor_s"]
-        cells += [f"{case['hold_nm']:.1f}", f"{case['ff_nm']:.1f}",
-                  f"{opt['search_s']:.0f} s, {opt['evaluations']} evals, {ratio:.0f}x a predictor"]
+        cells += [
+            f"{case['hold_nm']:.1f}",
+            f"{case['ff_nm']:.1f}",
+            f"{opt['search_s']:.0f} s, {opt['evaluations']} evals, {ratio:.0f}x a predictor",
+        ]
         rows.append(cells)
     widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
     lines = [
         "WAFF-GP speed readings: speed (m/s) / expected error (nm RMS, under the configured atmosphere) / "
         "own-posterior claim (nm RMS); '!' = expected error above S-GP hold's",
-        f"system {results['system']}; hold = S-GP reconstruct-and-hold exact error; "
-        "FF-GP = its posterior (= its expected error)",
+        f"system {results['system']}; hold = S-GP reconstruct-and-hold exact error; FF-GP = its posterior (= its expected error)",
         " | ".join(h.ljust(w) for h, w in zip(head, widths)),
         "-|-".join("-" * w for w in widths),
     ]
     lines += [" | ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
     lines.append("")
-    lines.append("mean expected error over the cases (nm): " + ", ".join(
-        f"{r} {results['summary']['mean_expected_nm'][r]:.2f}" for r in readings))
-    lines.append("cases worse than hold: " + ", ".join(
-        f"{r} {results['summary']['worse_than_hold'][r]}" for r in readings))
+    lines.append(
+        "mean expected error over the cases (nm): "
+        + ", ".join(f"{r} {results['summary']['mean_expected_nm'][r]:.2f}" for r in readings)
+    )
+    lines.append("cases worse than hold: " + ", ".join(f"{r} {results['summary']['worse_than_hold'][r]}" for r in readings))
     choice = results["summary"]["choice"]
-    lines.append(f"never worse than hold, lowest mean expected error: {choice['lowest']}; "
-                 f"the same among the closed-form readings: {choice['best_closed_form']}")
+    lines.append(
+        f"never worse than hold, lowest mean expected error: {choice['lowest']}; "
+        f"the same among the closed-form readings: {choice['best_closed_form']}"
+    )
     lines.append(f"default reading of stgpao (AOSystem / config) in the code that ran: {DEFAULT_WAFF_SPEED}")
     return "\n".join(lines)
 
@@ -175,8 +195,11 @@ def summarise(cases: dict[str, Any], started: str, elapsed: float, system: dict[
         "summary": {
             "mean_expected_nm": mean,
             "worse_than_hold": worse,
-            "choice": {"lowest": best(safe), "best_closed_form": best([r for r in safe if r in WAFF_SPEED_CLOSED_FORM]),
-                       "rule": "never worse than hold on any case, then the lowest mean expected error"},
+            "choice": {
+                "lowest": best(safe),
+                "best_closed_form": best([r for r in safe if r in WAFF_SPEED_CLOSED_FORM]),
+                "rule": "never worse than hold on any case, then the lowest mean expected error",
+            },
             "default_reading": DEFAULT_WAFF_SPEED,
         },
         "elapsed_s": elapsed,
@@ -196,18 +219,28 @@ def main(argv: list[str] | None = None) -> int:
         args.snr, args.profiles = [100.0], ["crossing_8_15_25", "single"]
     C.git_commit()  # the commit when the run started
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    config = {"system": system, "base": "stgpao config defaults (the paper's 16x16 system)",
-              "lags": system["model"]["history"], "delay_frames": DELAY,
-              "snr": args.snr, "profiles": {n: PROFILES[n] for n in args.profiles},
-              "units": "nm RMS over the DM-space nodes at the r0 wavelength; speeds m/s"}
+    config = {
+        "system": system,
+        "base": "stgpao config defaults (the paper's 16x16 system)",
+        "lags": system["model"]["history"],
+        "delay_frames": DELAY,
+        "snr": args.snr,
+        "profiles": {n: PROFILES[n] for n in args.profiles},
+        "units": "nm RMS over the DM-space nodes at the r0 wavelength; speeds m/s",
+    }
     t0 = time.perf_counter()
     cases: dict[str, Any] = {}
     for snr in args.snr:
         for name in args.profiles:
             t = time.perf_counter()
             case = one_case(PROFILES[name][1], snr, system)
-            cases[f"{name}/snr{snr:g}"] = {"profile": name, "snr": snr, "description": PROFILES[name][0],
-                                           **case, "seconds": time.perf_counter() - t}
+            cases[f"{name}/snr{snr:g}"] = {
+                "profile": name,
+                "snr": snr,
+                "description": PROFILES[name][0],
+                **case,
+                "seconds": time.perf_counter() - t,
+            }
             print(f"{name} S/N {snr:g}: {time.perf_counter() - t:.0f} s", flush=True)
             results = summarise(cases, started, time.perf_counter() - t0, system)
             if args.json:  # after every case: a run cut short keeps what it measured

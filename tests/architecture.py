@@ -100,8 +100,9 @@ class Structure:
 
     def faces(self) -> set[str]:
         """Packages whose ``__init__`` imports from inside the package (a face that re-exports)."""
-        return {b for b, p in self.modules.items() if is_package(p)
-                and any(x == b and y.startswith(b + ".") for x, y in self.edges)}
+        return {
+            b for b, p in self.modules.items() if is_package(p) and any(x == b and y.startswith(b + ".") for x, y in self.edges)
+        }
 
     def upward(self) -> list[tuple[str, str]]:
         """Imports that run back up: to a package face above the importer, or to a higher floor."""

@@ -13,10 +13,19 @@ pytest.importorskip("astropy")
 from stgpao.cli import main  # noqa: E402
 from stgpao.config import validate_config  # noqa: E402
 from stgpao.controller_file import (  # noqa: E402
-    ControllerUnits, apply_controller, controller_from_predictor, read_controller, stack_windows, write_controller,
+    ControllerUnits,
+    apply_controller,
+    controller_from_predictor,
+    read_controller,
+    stack_windows,
+    write_controller,
 )
 from stgpao.telemetry import (  # noqa: E402
-    AotReadOptions, read_telemetry, simulate_telemetry, system_from_telemetry, write_telemetry,
+    AotReadOptions,
+    read_telemetry,
+    simulate_telemetry,
+    system_from_telemetry,
+    write_telemetry,
 )
 from stgpao.telemetry.aot import aot_wind_direction, command_scale, slope_scale, stgpao_wind_direction  # noqa: E402
 
@@ -60,12 +69,15 @@ def test_wind_direction_convention():
     assert stgpao_wind_direction(aot_wind_direction(37.0)) == pytest.approx(37.0)
 
 
-@pytest.mark.parametrize("unit,kw,match", [
-    (None, {}, "no unit"),
-    ("furlong", {}, "unknown measurement unit"),
-    ("pix", {}, "pixel_scale"),
-    ("rad/m", {}, "wavelength"),
-])
+@pytest.mark.parametrize(
+    "unit,kw,match",
+    [
+        (None, {}, "no unit"),
+        ("furlong", {}, "unknown measurement unit"),
+        ("pix", {}, "pixel_scale"),
+        ("rad/m", {}, "wavelength"),
+    ],
+)
 def test_bad_units_refused(unit, kw, match):
     with pytest.raises(ValueError, match=match):
         slope_scale(unit, 500e-9, **kw)
@@ -112,8 +124,22 @@ def test_aot_file_is_standard_and_commands_are_as_sent(tmp_path, closed):
     np.testing.assert_allclose(atm.layers_wind_direction.data[0], want)
 
 
-def _aot_file(tmp_path, *, unit="arcsec", m_order=None, n_frames=50, pixel_scale=None, two_sensors=False,
-              frame_numbers=None, im_shape=None, coords=True, closed=True, ref=False, no_mask=False, no_diameter=False):
+def _aot_file(
+    tmp_path,
+    *,
+    unit="arcsec",
+    m_order=None,
+    n_frames=50,
+    pixel_scale=None,
+    two_sensors=False,
+    frame_numbers=None,
+    im_shape=None,
+    coords=True,
+    closed=True,
+    ref=False,
+    no_mask=False,
+    no_diameter=False,
+):
     """An AOT file built with aotpy's own objects: an 8x8 map of 3.2 m, a 9x9 Fried DM."""
     rng = np.random.default_rng(0)
     s = 8
@@ -131,26 +157,46 @@ def _aot_file(tmp_path, *, unit="arcsec", m_order=None, n_frames=50, pixel_scale
     time = aotpy.Time("frames", frame_numbers=fn)
     meas = rng.standard_normal((len(fn), 2, M)) * 0.1
     sensors = []
-    for name in (["ho", "lo"] if two_sensors else ["ho"]):
-        sensors.append(aotpy.ShackHartmann(
-            uid=name, source=src, n_valid_subapertures=M, detector=det, wavelength=1.65e-6,
-            measurements=aotpy.Image(f"{name} gradients", meas, unit=unit, time=time),
-            ref_measurements=aotpy.Image(f"{name} ref", np.full((2, M), 0.05), unit=unit) if ref else None,
-            subaperture_mask=None if no_mask else aotpy.Image(f"{name} mask", mask)))
+    for name in ["ho", "lo"] if two_sensors else ["ho"]:
+        sensors.append(
+            aotpy.ShackHartmann(
+                uid=name,
+                source=src,
+                n_valid_subapertures=M,
+                detector=det,
+                wavelength=1.65e-6,
+                measurements=aotpy.Image(f"{name} gradients", meas, unit=unit, time=time),
+                ref_measurements=aotpy.Image(f"{name} ref", np.full((2, M), 0.05), unit=unit) if ref else None,
+                subaperture_mask=None if no_mask else aotpy.Image(f"{name} mask", mask),
+            )
+        )
     ax = (np.arange(s + 1) - s / 2) * 0.4
     xy = [(x, y) for y in ax for x in ax]
-    dm = aotpy.DeformableMirror("dm", telescope=tel, n_valid_actuators=len(xy),
-                                actuator_coordinates=[aotpy.Coordinates(x, y) for x, y in xy] if coords else [])
+    dm = aotpy.DeformableMirror(
+        "dm",
+        telescope=tel,
+        n_valid_actuators=len(xy),
+        actuator_coordinates=[aotpy.Coordinates(x, y) for x, y in xy] if coords else [],
+    )
     loops = []
     for w in sensors:
-        im = aotpy.Image(f"{w.uid} im", rng.standard_normal(im_shape or (M, 2, len(xy))),
-                          unit=f"{unit}/m" if unit else None)
-        loops.append(aotpy.ControlLoop(
-            uid=f"{w.uid} loop", commanded_corrector=dm, input_sensor=w, closed=closed, framerate=500.0, delay=1.5,
-            time=time, commands=aotpy.Image(f"{w.uid} cmd", rng.standard_normal((len(fn), len(xy))) * 1e-8, unit="m"),
-            interaction_matrix=im if coords or im_shape else None))
-    system = aotpy.AOSystem(ao_mode="SCAO", main_telescope=tel, sources=[src], wavefront_sensors=sensors,
-                            wavefront_correctors=[dm], loops=loops)
+        im = aotpy.Image(f"{w.uid} im", rng.standard_normal(im_shape or (M, 2, len(xy))), unit=f"{unit}/m" if unit else None)
+        loops.append(
+            aotpy.ControlLoop(
+                uid=f"{w.uid} loop",
+                commanded_corrector=dm,
+                input_sensor=w,
+                closed=closed,
+                framerate=500.0,
+                delay=1.5,
+                time=time,
+                commands=aotpy.Image(f"{w.uid} cmd", rng.standard_normal((len(fn), len(xy))) * 1e-8, unit="m"),
+                interaction_matrix=im if coords or im_shape else None,
+            )
+        )
+    system = aotpy.AOSystem(
+        ao_mode="SCAO", main_telescope=tel, sources=[src], wavefront_sensors=sensors, wavefront_correctors=[dm], loops=loops
+    )
     p = tmp_path / "made.fits"
     system.write_to_file(p, overwrite=True)
     return p, mask, meas, loops[0]
@@ -190,17 +236,20 @@ def test_permuted_order_permutes_the_slopes(tmp_path):
     np.testing.assert_allclose(tel.slopes[3, :M], meas[3, 0] * slope_scale("arcsec", 500e-9))
 
 
-@pytest.mark.parametrize("kw,match", [
-    ({"unit": ""}, "no unit"),
-    ({"unit": "volts"}, "unknown measurement unit"),
-    ({"unit": "pix"}, "pixel_scale"),
-    ({"two_sensors": True}, r"2 Shack-Hartmann sensors \['ho', 'lo'\].*--wfs"),
-    ({"im_shape": (48, 2, 80)}, "interaction matrix has shape"),
-    ({"coords": False}, "neither actuator coordinates nor an interaction matrix"),
-    ({"frame_numbers": [0, 1, 1, 2] + list(range(3, 49))}, "must increase"),
-    ({"no_mask": True}, "has no subaperture mask"),
-    ({"no_diameter": True}, "no pupil diameter"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"unit": ""}, "no unit"),
+        ({"unit": "volts"}, "unknown measurement unit"),
+        ({"unit": "pix"}, "pixel_scale"),
+        ({"two_sensors": True}, r"2 Shack-Hartmann sensors \['ho', 'lo'\].*--wfs"),
+        ({"im_shape": (48, 2, 80)}, "interaction matrix has shape"),
+        ({"coords": False}, "neither actuator coordinates nor an interaction matrix"),
+        ({"frame_numbers": [0, 1, 1, 2] + list(range(3, 49))}, "must increase"),
+        ({"no_mask": True}, "has no subaperture mask"),
+        ({"no_diameter": True}, "no pupil diameter"),
+    ],
+)
 def test_bad_aot_files_refused(tmp_path, kw, match, capsys):
     p, *_ = _aot_file(tmp_path, **kw)
     with pytest.raises(ValueError, match=match):
@@ -214,8 +263,11 @@ def test_bad_aot_files_refused(tmp_path, kw, match, capsys):
 def test_bad_masks_refused(tmp_path):
     p, mask, meas, _ = _aot_file(tmp_path)
     sys = aotpy.AOSystem.read_from_file(p)
-    for bad, match in ((np.where(mask == 5, 6, mask), "repeats"), (np.where(mask == 5, 99, mask), "out of range"),
-                       (np.where(mask == 47, -1, mask), "47 valid subapertures but the measurements 48")):
+    for bad, match in (
+        (np.where(mask == 5, 6, mask), "repeats"),
+        (np.where(mask == 5, 99, mask), "out of range"),
+        (np.where(mask == 47, -1, mask), "47 valid subapertures but the measurements 48"),
+    ):
         sys.wavefront_sensors[0].subaperture_mask = aotpy.Image("ho mask", bad)
         q = tmp_path / "bad.fits"
         sys.write_to_file(q, overwrite=True)
@@ -272,7 +324,7 @@ def test_exported_reconstructor_applied_by_numpy_equals_predict(tmp_path, closed
     R = back.R
     n = closed.n_slopes
     j = int(k[20])
-    by_hand = sum(R[:, i * n:(i + 1) * n] @ slopes[j - lag] for i, lag in enumerate((0, 1, 3)))
+    by_hand = sum(R[:, i * n : (i + 1) * n] @ slopes[j - lag] for i, lag in enumerate((0, 1, 3)))
     np.testing.assert_allclose(cmds[20], by_hand, rtol=1e-12, atol=1e-12)
     kk, windows = stack_windows(slopes, (0, 1, 3))
     np.testing.assert_allclose(cmds, pr.predict(windows), rtol=1e-10, atol=1e-12)

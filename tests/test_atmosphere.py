@@ -42,6 +42,7 @@ def test_covariance_is_exact_and_continuous_at_zero():
 
 def _hankel(r: float, r0: float, L0: float) -> float:
     """c(r) = 2π ∫ Φ(f) J0(2π f r) f df, summed between the zeros of J0."""
+
     def f(x: float) -> float:
         return 2 * math.pi * von_karman_psd(x, r0, L0) * x * (special.j0(2 * math.pi * x * r) if r > 0 else 1.0)
 
@@ -115,7 +116,8 @@ def test_tau0_is_where_the_frozen_flow_temporal_structure_function_reaches_one_r
     from stgpao.kernels import FrozenFlowKernel
 
     atm = Atmosphere(
-        r0=0.15, L0=math.inf,
+        r0=0.15,
+        L0=math.inf,
         layers=(Layer(cn2=0.7, speed=8.0, direction=30.0), Layer(cn2=0.3, speed=25.0, direction=200.0)),
     )
     k = FrozenFlowKernel.from_atmosphere(atm)

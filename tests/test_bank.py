@@ -105,13 +105,17 @@ def _fake_bank(path: Path, axes: dict) -> Bank:
     grid = BankGrid({k: tuple(v) for k, v in axes.items()})
     conds = grid.conditions()
     write_json(path / "bank.json", {"format": "stgpao-bank", "version": "0", "config": {}, "grid": grid.to_dict()})
-    write_json(path / "index.json", {"entries": [{"id": entry_id(c), "file": f"entries/{entry_id(c)}.h5", "conditions": c}
-                                                 for c in conds]})
+    write_json(
+        path / "index.json",
+        {"entries": [{"id": entry_id(c), "file": f"entries/{entry_id(c)}.h5", "conditions": c} for c in conds]},
+    )
     return Bank(path)
 
 
 def test_nearest_scales_each_axis_by_its_grid_step(tmp_path):
-    bank = _fake_bank(tmp_path, {"r0": [0.1, 0.2, 0.4], "atmosphere.L0": [10.0, 30.0], "direction_offset": [0.0, 90.0, 180.0, 270.0]})
+    bank = _fake_bank(
+        tmp_path, {"r0": [0.1, 0.2, 0.4], "atmosphere.L0": [10.0, 30.0], "direction_offset": [0.0, 90.0, 180.0, 270.0]}
+    )
     assert len(bank) == 24 and bank.complete and len(list(bank)) == 24
     # r0 is compared in logarithms: 0.145 is nearer 0.2 than 0.1 (a linear distance would say 0.1)
     assert bank.nearest({"r0": 0.145}).conditions["r0"] == 0.2
@@ -133,25 +137,46 @@ def test_nearest_scales_each_axis_by_its_grid_step(tmp_path):
 
 def test_bank_select_maps_a_fit_to_the_axes(tmp_path):
     base = validate_config(QUICK)
-    bank = _fake_bank(tmp_path, {"r0": [0.1, 0.2], "snr": [10.0, 100.0], "speed_scale": [1.0, 2.0],
-                                 "direction_offset": [0.0, 90.0], "model.delay": [1.0, 2.0]})
+    bank = _fake_bank(
+        tmp_path,
+        {
+            "r0": [0.1, 0.2],
+            "snr": [10.0, 100.0],
+            "speed_scale": [1.0, 2.0],
+            "direction_offset": [0.0, 90.0],
+            "model.delay": [1.0, 2.0],
+        },
+    )
     write_json(tmp_path / "bank.json", {**json.loads((tmp_path / "bank.json").read_text()), "config": base})
     bank = Bank(tmp_path)
     atm = build_system(base).atmosphere
     # the configuration's layers at 1.7x the speed, turned by 50 degrees, r0 0.13 m at 500 nm given at 550 nm,
     # and the noise of S/N 30 at that r0
     at = condition_config(base, {"r0": 0.13, "snr": 30.0})
-    fit = {"layers": [{"cn2_fraction": float(w), "speed_ms": 1.7 * l.speed, "direction_deg": l.direction + 50.0}
-                      for w, l in zip(atm.weights, atm.layers)],
-           "r0_m": 0.13 * (550 / 500) ** 1.2, "wavelength_m": 550e-9, "L0_m": base["atmosphere"]["L0"],
-           "noise_variance_rad2_per_m2": build_system(at).noise_variance, "dt_s": 0.002}
+    fit = {
+        "layers": [
+            {"cn2_fraction": float(w), "speed_ms": 1.7 * l.speed, "direction_deg": l.direction + 50.0}
+            for w, l in zip(atm.weights, atm.layers)
+        ],
+        "r0_m": 0.13 * (550 / 500) ** 1.2,
+        "wavelength_m": 550e-9,
+        "L0_m": base["atmosphere"]["L0"],
+        "noise_variance_rad2_per_m2": build_system(at).noise_variance,
+        "dt_s": 0.002,
+    }
     q, missing = conditions_from_fit(bank, fit)
     assert missing == ["model.delay"]
     assert q["r0"] == pytest.approx(0.13, rel=1e-12)
     assert q["snr"] == pytest.approx(30.0, rel=1e-9)
     assert q["speed_scale"] == pytest.approx(1.7, rel=1e-12)
     assert q["direction_offset"] == pytest.approx(50.0, abs=1e-9)
-    assert bank.nearest(q).conditions == {"r0": 0.1, "snr": 10.0, "speed_scale": 2.0, "direction_offset": 90.0, "model.delay": 1.0}
+    assert bank.nearest(q).conditions == {
+        "r0": 0.1,
+        "snr": 10.0,
+        "speed_scale": 2.0,
+        "direction_offset": 90.0,
+        "model.delay": 1.0,
+    }
     (tmp_path / "fit.json").write_text(json.dumps(fit))
     # this bank's entries have no files: bank-select never prints an entry whose file is gone
     with pytest.raises(ValueError, match="is missing"):
@@ -203,9 +228,26 @@ def test_local_cluster_run_and_kill_and_resume_give_the_same_entries(tmp_path):
     out = tmp_path / "crashed"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "stgpao.cli", "bank", str(tmp_path / "c.toml"), "--grid", str(tmp_path / "g.toml"),
-         "--out", str(out), "--workers", "0", "--blas-threads", "1", "--no-progress"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        [
+            sys.executable,
+            "-m",
+            "stgpao.cli",
+            "bank",
+            str(tmp_path / "c.toml"),
+            "--grid",
+            str(tmp_path / "g.toml"),
+            "--out",
+            str(out),
+            "--workers",
+            "0",
+            "--blas-threads",
+            "1",
+            "--no-progress",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     try:
         deadline = time.monotonic() + 120

@@ -55,7 +55,6 @@ def test_scaling_smoke(tmp_path: Path) -> None:
     assert Path(r["plot"]).is_file()
 
 
-
 def test_elt_smoke(tmp_path: Path) -> None:
     r = _run("bench_elt", tmp_path)
     assert r["accuracy"]["posterior_variance_max_rel"] < 1e-3 and r["accuracy"]["R_telemetry_max_rel"] < 1e-3
@@ -72,7 +71,9 @@ def test_noise_limit_smoke(tmp_path: Path) -> None:
     r = _run("noise_limit", tmp_path)
     b = r["information_bound"]
     short, long_ = b["A/n=2"], b["A/n=4"]
-    assert long_["least_turbulence_over_noise"] <= short["least_turbulence_over_noise"] * (1 + 1e-9)  # a longer window holds the shorter one
+    assert long_["least_turbulence_over_noise"] <= short["least_turbulence_over_noise"] * (
+        1 + 1e-9
+    )  # a longer window holds the shorter one
     for x in (short, long_):
         assert x["known"] <= x["cn2_free"] * (1 + 1e-9) and x["cn2_free"] <= x["cn2_velocity_free"] * (1 + 1e-9)
         assert x["known"] >= (2 / (x["n_slopes"] * x["frames"])) ** 0.5

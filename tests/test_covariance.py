@@ -115,8 +115,7 @@ def test_a_frozen_flow_subclass_takes_the_fast_path_with_identical_tables(monkey
 
 @pytest.mark.parametrize("S", [1, "2+1", 4])
 def test_cross_covariance_products_match_gather(S) -> None:
-    s = AOSystem(telescope=Telescope(1.2, 0.14, 6), atmosphere=paper_atmosphere(), S=S, exposure_time=1e-3,
-                 exposure_substeps=2)
+    s = AOSystem(telescope=Telescope(1.2, 0.14, 6), atmosphere=paper_atmosphere(), S=S, exposure_time=1e-3, exposure_substeps=2)
     t = s.tables("ff")
     rng = np.random.default_rng(3)
     V = rng.standard_normal((t.grid.n_nodes, 5))

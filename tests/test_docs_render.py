@@ -13,7 +13,12 @@ import pytest
 import stgpao
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = ["README.md", "REPRODUCTION.md", "benchmarks/README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))]
+PAGES = [
+    "README.md",
+    "REPRODUCTION.md",
+    "benchmarks/README.md",
+    *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")),
+]
 
 
 def _hook():
@@ -34,7 +39,9 @@ def test_no_table_row_prints_as_raw_text(page: str) -> None:
     assert raw == [], f"{page}: table rows outside a table (text between the rows?): {raw[:3]}"
 
 
-@pytest.mark.parametrize("name", [n for n in stgpao.__all__ if inspect.isclass(getattr(stgpao, n)) or inspect.isfunction(getattr(stgpao, n))])
+@pytest.mark.parametrize(
+    "name", [n for n in stgpao.__all__ if inspect.isclass(getattr(stgpao, n)) or inspect.isfunction(getattr(stgpao, n))]
+)
 def test_public_parameters_are_documented_one_per_entry(name: str) -> None:
     """``a, b : type`` shows the first one's type and default on the API pages for all of them: split it."""
     doc = inspect.getdoc(getattr(stgpao, name)) or ""
@@ -60,8 +67,10 @@ class _Page:
 
 def test_sphinx_roles_become_links_to_the_api_pages() -> None:
     hook = _hook()
-    html = ("see :class:<code>~stgpao.wfs.ShackHartmann</code>, :func:<code>stgpao.config.load_config()</code>, "
-            ":mod:<code>stgpao.wfs</code> and :class:<code>PhysicalAO</code>")
+    html = (
+        "see :class:<code>~stgpao.wfs.ShackHartmann</code>, :func:<code>stgpao.config.load_config()</code>, "
+        ":mod:<code>stgpao.wfs</code> and :class:<code>PhysicalAO</code>"
+    )
     out = hook.on_page_content(html, page=_Page(), config={}, files=_Files())
     assert ":class:" not in out and ":func:" not in out and ":mod:" not in out
     assert '<a href="../stgpao.wfs/#stgpao.wfs.ShackHartmann"><code>ShackHartmann</code></a>' in out

@@ -56,7 +56,9 @@ def test_tables_with_measured_edge_rows_equal_dense_A_C_At(model, two_layer_atm)
     tel = Telescope(diameter=1.6, obstruction=0.2, n_lenslets=6)
     base = ShackHartmann(tel, 4, model=model)
     lens = partly_lit_lenslets(base)[::2]  # some of them: with "lit" the others stay lit-model edge rows
-    wfs = ShackHartmann(tel, 4, model=model, gain=0.9, noise="photon", edge_rows=_random_rows(base, lens, np.random.default_rng(3)))
+    wfs = ShackHartmann(
+        tel, 4, model=model, gain=0.9, noise="photon", edge_rows=_random_rows(base, lens, np.random.default_rng(3))
+    )
     t = CovarianceTables(wfs, FrozenFlowKernel.from_atmosphere(two_layer_atm))
     layers = atmosphere_layers(two_layer_atm)
     kern = lambda dx, dy, tau: frozen_flow_covariance(dx, dy, tau, two_layer_atm.r0, layers)  # noqa: E731

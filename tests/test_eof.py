@@ -186,8 +186,23 @@ def _cli(capsys, *args):
 def test_compare_cli_on_quick_sizes(small_telemetry, tmp_path, capsys):
     d = small_telemetry
     out = tmp_path / "cmp"
-    rc, err = _cli(capsys, "compare", "--train", str(d / "train.h5"), "--test", str(d / "test.h5"), "--out", str(out),
-                   "--train-seconds", "0.3,2.5,5", "--fit-seconds", "0.6", "--fit-layers", "1", "--no-progress")
+    rc, err = _cli(
+        capsys,
+        "compare",
+        "--train",
+        str(d / "train.h5"),
+        "--test",
+        str(d / "test.h5"),
+        "--out",
+        str(out),
+        "--train-seconds",
+        "0.3,2.5,5",
+        "--fit-seconds",
+        "0.6",
+        "--fit-layers",
+        "1",
+        "--no-progress",
+    )
     assert rc == 0, err
     res = json.loads((out / "results.json").read_text())
     ol = res["open_loop"]
@@ -213,11 +228,15 @@ def test_compare_cli_refuses_bad_input(small_telemetry, tmp_path, capsys):
     assert rc == 2 and "--train-seconds" in err and len(err.strip().splitlines()) == 1
     rc, err = _cli(capsys, *base, "--window", "-1")
     assert rc == 2 and "window" in err
-    rc, err = _cli(capsys, "compare", "--train", str(tmp_path / "none.h5"), "--test", str(d / "test.h5"), "--out", str(tmp_path / "o2"))
+    rc, err = _cli(
+        capsys, "compare", "--train", str(tmp_path / "none.h5"), "--test", str(d / "test.h5"), "--out", str(tmp_path / "o2")
+    )
     assert rc == 2 and "does not exist" in err
     tel = read_telemetry(d / "test.h5")
     write_telemetry(tmp_path / "real.h5", Telemetry(slopes=tel.slopes, dt=tel.dt, config=tel.config))
-    rc, err = _cli(capsys, "compare", "--train", str(d / "train.h5"), "--test", str(tmp_path / "real.h5"), "--out", str(tmp_path / "o3"))
+    rc, err = _cli(
+        capsys, "compare", "--train", str(d / "train.h5"), "--test", str(tmp_path / "real.h5"), "--out", str(tmp_path / "o3")
+    )
     assert rc == 2 and "truth" in err
 
 
@@ -226,8 +245,13 @@ def test_compare_settings_are_checked_before_any_file_is_read(tmp_path):
 
     cs = CompareSettings(train_seconds=(2.0, 0.5), order=3.0, window=1).checked()
     assert cs.train_seconds == (0.5, 2.0) and cs.order == 3 and isinstance(cs.order, int) and cs.window == 1.0
-    for bad, name in ((dict(order=0), "order"), (dict(train_seconds=()), "train_seconds"), (dict(regressors="x"), "regressors"),
-                      (dict(closed_loop_frames=0), "closed_loop_frames"), (dict(n_modes=-2), "n_modes")):
+    for bad, name in (
+        (dict(order=0), "order"),
+        (dict(train_seconds=()), "train_seconds"),
+        (dict(regressors="x"), "regressors"),
+        (dict(closed_loop_frames=0), "closed_loop_frames"),
+        (dict(n_modes=-2), "n_modes"),
+    ):
         with pytest.raises(ValueError, match=name):
             CompareSettings(**bad).checked()
     missing = tmp_path / "none.h5"

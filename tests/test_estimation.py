@@ -26,12 +26,14 @@ WFS_MODELS = [m for m in ("stencil", "lit") if m == "stencil" or LIT]
 
 
 def _config(layers, snr=10.0):
-    return validate_config({
-        **SMALL,
-        "wfs": {"snr": snr, **({"model": "lit"} if LIT else {})},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in layers]},
-        "model": {"history": 3, "n_angles": 8},
-    })
+    return validate_config(
+        {
+            **SMALL,
+            "wfs": {"snr": snr, **({"model": "lit"} if LIT else {})},
+            "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in layers]},
+            "model": {"history": 3, "n_angles": 8},
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +76,9 @@ def test_empirical_tables_equal_a_direct_sum_over_pairs():
     # blocks partition the pairs: leaving one out and adding it back gives the whole
     sel = np.array([True, False, True])
     n_all, n_sel, n_b = emp.counts(), emp.counts(sel), emp.counts(~sel)
-    np.testing.assert_allclose(tab * n_all[:, None], emp.tables(sel) * n_sel[:, None] + emp.tables(~sel) * n_b[:, None], atol=1e-9)
+    np.testing.assert_allclose(
+        tab * n_all[:, None], emp.tables(sel) * n_sel[:, None] + emp.tables(~sel) * n_b[:, None], atol=1e-9
+    )
 
 
 def test_empirical_tables_refuse_bad_input():
@@ -149,13 +153,21 @@ def test_slow_layer_refit_moves_only_the_slow_layer_to_the_velocity_of_the_table
     dt, pitch = 2e-3, wfs.telescope.pitch
     lags = np.array([0, 1, 2, 4, 8, 16, 32, 64])
     lt = LayerTables(wfs, lags, dt, max_displacement=8)
-    true_v = np.array([[1.5 * math.cos(math.radians(200)), 1.5 * math.sin(math.radians(200))],
-                       [20.0 * math.cos(math.radians(60)), 20.0 * math.sin(math.radians(60))]])
+    true_v = np.array(
+        [
+            [1.5 * math.cos(math.radians(200)), 1.5 * math.sin(math.radians(200))],
+            [20.0 * math.cos(math.radians(60)), 20.0 * math.sin(math.radians(60))],
+        ]
+    )
     measured = 0.6 * lt.tables(true_v[0], 20.0) + 0.4 * lt.tables(true_v[1], 20.0)
     counts = np.ones(measured.shape[:1] + measured.shape[2:])
     prob = TableProblem(lt, measured, counts, 0.5)
-    start = np.array([[1.8 * math.cos(math.radians(210)), 1.8 * math.sin(math.radians(210))],
-                      [20.3 * math.cos(math.radians(70)), 20.3 * math.sin(math.radians(70))]])
+    start = np.array(
+        [
+            [1.8 * math.cos(math.radians(210)), 1.8 * math.sin(math.radians(210))],
+            [20.3 * math.cos(math.radians(70)), 20.3 * math.sin(math.radians(70))],
+        ]
+    )
     assert list(slow_layers(start, pitch, dt)) == [True, False]
     a = np.array([0.55, 0.45])
     out = refine_slow(prob, Solution(np.stack([start[0], true_v[1]]), a, 20.0, 0.0), pitch, dt)
@@ -271,19 +283,49 @@ def test_cli_fit_and_evaluate_write_their_files(one_layer, tmp_path, capsys):
     path = write_telemetry(tmp_path / "tel.h5", tel)
     assert main(["fit", str(path), "--out", str(tmp_path / "fit"), "--layers", "1", "--frames", ":400", "--no-progress"]) == 0
     d = json.loads((tmp_path / "fit" / "fit.json").read_text())
-    for key in ("layers", "r0_m", "r0_sigma_m", "L0_m", "noise_variance_rad2_per_m2", "frames_used", "dropouts",
-                "criterion", "elapsed_s", "version"):
+    for key in (
+        "layers",
+        "r0_m",
+        "r0_sigma_m",
+        "L0_m",
+        "noise_variance_rad2_per_m2",
+        "frames_used",
+        "dropouts",
+        "criterion",
+        "elapsed_s",
+        "version",
+    ):
         assert key in d
-    assert set(d["layers"][0]) >= {"cn2_fraction", "cn2_fraction_sigma", "speed_ms", "speed_sigma_ms", "direction_deg",
-                                   "direction_sigma_deg"}
+    assert set(d["layers"][0]) >= {
+        "cn2_fraction",
+        "cn2_fraction_sigma",
+        "speed_ms",
+        "speed_sigma_ms",
+        "direction_deg",
+        "direction_sigma_deg",
+    }
     assert d["frames_used"] == 400
     fitted = load_config(tmp_path / "fit" / "fitted.toml")
     assert fitted["atmosphere"]["layers"][0]["speed"] == pytest.approx(d["layers"][0]["speed_ms"])
     for f in ("fit.h5", "fit_maps.png", "fit_layers.png"):
         assert (tmp_path / "fit" / f).stat().st_size > 0
     # evaluate the fitted predictors on the held-out frames
-    assert main(["evaluate", str(path), "--config", str(tmp_path / "fit" / "fitted.toml"), "--out", str(tmp_path / "ev"),
-                 "--frames", "400:", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(path),
+                "--config",
+                str(tmp_path / "fit" / "fitted.toml"),
+                "--out",
+                str(tmp_path / "ev"),
+                "--frames",
+                "400:",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     ev = json.loads((tmp_path / "ev" / "evaluate.json").read_text())
     for prior in ("ff", "sgp"):
         assert set(ev[prior]) >= {"measured_rad2", "predicted_rad2", "measured_nm"}
@@ -296,8 +338,10 @@ def test_cli_fit_and_evaluate_write_their_files(one_layer, tmp_path, capsys):
     # each output folder belongs to one run: a manifest lists the files; a rerun needs --overwrite
     from stgpao.files import read_manifest
 
-    for folder, names in (("fit", {"fit.json", "fitted.toml", "fit.h5", "fit_maps.png", "fit_layers.png"}),
-                          ("ev", {"evaluate.json", "evaluate_residuals.png"})):
+    for folder, names in (
+        ("fit", {"fit.json", "fitted.toml", "fit.h5", "fit_maps.png", "fit_layers.png"}),
+        ("ev", {"evaluate.json", "evaluate_residuals.png"}),
+    ):
         man = read_manifest(tmp_path / folder)
         assert man["status"] == "complete" and {f["path"] for f in man["files"]} == names
     capsys.readouterr()

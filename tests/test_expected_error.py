@@ -26,12 +26,14 @@ CROSSING = [(0.40, 8.0, 0.0), (0.35, 15.0, 120.0), (0.25, 25.0, 240.0)]
 
 
 def _crossing_config(priors=("ff", "waff", "sgp")) -> dict:
-    return validate_config({
-        "telescope": SMALL,
-        "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in CROSSING]},
-        # the paper's WAFF-GP reading of |v_avg|: far from every layer's speed when the winds cross
-        "model": {"priors": list(priors), "history": 3, "n_angles": 16, "speed": "vector_mean"},
-    })
+    return validate_config(
+        {
+            "telescope": SMALL,
+            "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in CROSSING]},
+            # the paper's WAFF-GP reading of |v_avg|: far from every layer's speed when the winds cross
+            "model": {"priors": list(priors), "history": 3, "n_angles": 16, "speed": "vector_mean"},
+        }
+    )
 
 
 def _rms_nm(system: AOSystem, vmap: np.ndarray) -> float:
@@ -62,8 +64,15 @@ def test_ff_gp_expected_error_is_its_posterior_under_its_own_atmosphere(crossing
     pred = system.predictor("ff", lags=ms["lags"], delay=ms["delay"])
     np.testing.assert_allclose(errors["ff"].expected_variance_dm, pred.posterior_variance_dm, rtol=1e-8)
     # against a truth that shares nothing with it (own tables, float32 reconstructor): equal to rounding too
-    truth = Predictor(system.wfs(), FrozenFlowKernel.from_atmosphere(system.atmosphere), lags=ms["lags"],
-                      delay=ms["delay"], dt=system.atmosphere.dt, noise_variance=system.noise_variance, dm=system.dm)
+    truth = Predictor(
+        system.wfs(),
+        FrozenFlowKernel.from_atmosphere(system.atmosphere),
+        lags=ms["lags"],
+        delay=ms["delay"],
+        dt=system.atmosphere.dt,
+        noise_variance=system.noise_variance,
+        dm=system.dm,
+    )
     np.testing.assert_allclose(expected_variance_dm(truth, pred.reconstructor_dm()), pred.posterior_variance_dm, rtol=1e-8)
 
 
@@ -131,18 +140,23 @@ def test_run_summary_has_the_expected_keys_and_keeps_the_old_ones(tmp_path):
     hold = system.hold_baseline(delay=ms["delay"])
     waff_expected = system.dm_least_squares().surface_variance(ff.error_covariance_dm(waff.reconstructor_dm()))
     # the posterior's keys keep their meaning
-    for p, v in {"ff": ff.posterior_variance_dm, "waff": waff.posterior_variance_dm, "sgp": hold.budget_variance_dm,
-                 "sgp_exact": hold.exact_variance_dm}.items():
+    for p, v in {
+        "ff": ff.posterior_variance_dm,
+        "waff": waff.posterior_variance_dm,
+        "sgp": hold.budget_variance_dm,
+        "sgp_exact": hold.exact_variance_dm,
+    }.items():
         assert s["rms_dm_nm"][p] == pytest.approx(_rms_nm(system, v), rel=1e-9)
-    assert s["gain_dm"]["waff"]["median"] == pytest.approx(np.median(hold.budget_variance_dm / waff.posterior_variance_dm), rel=1e-9)
+    assert s["gain_dm"]["waff"]["median"] == pytest.approx(
+        np.median(hold.budget_variance_dm / waff.posterior_variance_dm), rel=1e-9
+    )
     assert s["gain_dm_exact"]["ff"]["max"] == pytest.approx(np.max(hold.exact_variance_dm / ff.posterior_variance_dm), rel=1e-9)
     # the new ones
     assert s["rms_dm_expected_nm"]["ff"] == pytest.approx(_rms_nm(system, ff.posterior_variance_dm), rel=1e-8)
     assert s["rms_dm_expected_nm"]["waff"] == pytest.approx(_rms_nm(system, waff_expected), rel=1e-9)
     assert s["rms_dm_expected_nm"]["sgp"] == pytest.approx(_rms_nm(system, hold.exact_variance_dm), rel=1e-9)
     g = hold.exact_variance_dm / waff_expected
-    assert s["gain_dm_expected"]["waff"] == pytest.approx(
-        {"median": np.median(g), "min": np.min(g), "max": np.max(g)}, rel=1e-9)
+    assert s["gain_dm_expected"]["waff"] == pytest.approx({"median": np.median(g), "min": np.min(g), "max": np.max(g)}, rel=1e-9)
     assert s["rms_dm_expected_nm"]["waff"] > 1.1 * s["rms_dm_nm"]["waff"]
     assert s["rank_expected"][0] == "ff"
     assert any(w.startswith("WAFF-GP") for w in s["warnings"])
@@ -163,11 +177,14 @@ def test_evaluate_without_truth_reports_the_reconstructed_residual(tmp_path):
     from stgpao.telemetry import interaction_matrix, simulate_telemetry, write_telemetry
     from stgpao.telemetry.simulate import integrator_reconstructor
 
-    cfg = validate_config({
-        "telescope": SMALL, "wfs": {"snr": 10.0},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
-        "model": {"priors": ["ff", "sgp"], "history": 3, "n_angles": 8, "speed": "vector_mean"},
-    })
+    cfg = validate_config(
+        {
+            "telescope": SMALL,
+            "wfs": {"snr": 10.0},
+            "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
+            "model": {"priors": ["ff", "sgp"], "history": 3, "n_angles": 8, "speed": "vector_mean"},
+        }
+    )
     tel = simulate_telemetry(cfg, 400, seed=5, progress=False)
     bare = dataclasses.replace(tel, truth=None, truth_dm=None)
     path = write_telemetry(tmp_path / "tel.h5", bare)

@@ -93,8 +93,11 @@ API_MESSAGES = [
     ("msg-kernel-times-kernel", lambda: SpatialKernel(0.15, 20.0) * SpatialKernel(0.15, 20.0), "multiplied by a kernel"),
     ("msg-check-finite-overflow", lambda: check_finite("x", 10**400), "x must be a finite number"),
     ("msg-estimate-sizes", lambda: estimate_sizes(0, 5, 10, 10), "n_lenslets"),
-    ("msg-predictor-too-large",
-     lambda: AOSystem(telescope=Telescope(diameter=20.0, n_lenslets=100)).predictor("ff", lags=16), "GB of memory"),
+    (
+        "msg-predictor-too-large",
+        lambda: AOSystem(telescope=Telescope(diameter=20.0, n_lenslets=100)).predictor("ff", lags=16),
+        "GB of memory",
+    ),
 ]
 
 
@@ -143,12 +146,17 @@ TOML_MESSAGES = [
     ("msg-exposure-huge", "[wfs]\nexposure_time = 1e300\n", "wfs.exposure_time"),
     ("msg-wavelength-zero", "[atmosphere]\nwavelength = 0.0\n", "atmosphere.wavelength"),
     ("msg-S-zero", "[wfs]\nS = 0\n", "wfs.S"),
-    ("msg-layer-speed-huge", "[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 1e300\ndirection = 0.0\n",
-     r"atmosphere.layers\[0\].speed"),
-    ("msg-layer-cn2-zero", "[[atmosphere.layers]]\ncn2 = 0.0\nspeed = 5.0\ndirection = 0.0\n",
-     r"atmosphere.layers\[0\].cn2"),
-    ("msg-layer-L0-string", '[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 5.0\ndirection = 0.0\nL0 = "20"\n',
-     r"atmosphere.layers\[0\].L0"),
+    (
+        "msg-layer-speed-huge",
+        "[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 1e300\ndirection = 0.0\n",
+        r"atmosphere.layers\[0\].speed",
+    ),
+    ("msg-layer-cn2-zero", "[[atmosphere.layers]]\ncn2 = 0.0\nspeed = 5.0\ndirection = 0.0\n", r"atmosphere.layers\[0\].cn2"),
+    (
+        "msg-layer-L0-string",
+        '[[atmosphere.layers]]\ncn2 = 1.0\nspeed = 5.0\ndirection = 0.0\nL0 = "20"\n',
+        r"atmosphere.layers\[0\].L0",
+    ),
     ("msg-layer-missing-speed", "[[atmosphere.layers]]\ncn2 = 1.0\ndirection = 0.0\n", r"layers\[0\].speed"),
     ("msg-priors-string", '[model]\npriors = "ff"\n', "model.priors"),
     ("msg-speed-negative", "[model]\nspeed = -1.0\n", "model.speed"),
@@ -221,17 +229,35 @@ CLI_CASES = [
     ("msg-run-snr-tiny", lambda d: ["run", _tiny(d, "[wfs]\nsnr = 1e-300\n"), "--out", d / "o"], "wfs.snr"),
     ("msg-run-r0-tiny", lambda d: ["run", _tiny(d, "[atmosphere]\nr0 = 1e-200\n"), "--out", d / "o"], "atmosphere.r0"),
     ("msg-run-cutoff", lambda d: ["run", _tiny(d, "[dm]\ncutoff = 1e-3\n"), "--out", d / "o"], "dm.cutoff"),
-    ("msg-run-obstruction", lambda d: ["run", _write(d, "obs.toml", "[telescope]\nobstruction = 0.99\n"), "--out", d / "o"],
-     "no valid lenslet"),
+    (
+        "msg-run-obstruction",
+        lambda d: ["run", _write(d, "obs.toml", "[telescope]\nobstruction = 0.99\n"), "--out", d / "o"],
+        "no valid lenslet",
+    ),
     ("msg-validate-out-under-file", lambda d: ["validate", "hcipy", "--quick", "--out", _file(d) / "v"], "--out"),
-    ("msg-simulate-out-under-file", lambda d: ["simulate", _tiny(d), "--frames", "4", "--out", _file(d) / "t.h5"],
-     "--out"),
+    ("msg-simulate-out-under-file", lambda d: ["simulate", _tiny(d), "--frames", "4", "--out", _file(d) / "t.h5"], "--out"),
     ("msg-fit-missing-telemetry", lambda d: ["fit", d / "missing.h5", "--out", d / "f"], "missing.h5"),
     ("msg-fit-not-hdf5", lambda d: ["fit", _write(d, "t.h5", "text"), "--out", d / "f"], "not an HDF5 file"),
-    ("msg-run-too-large", lambda d: ["run", _write(d, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n"
-                                                  "[model]\nhistory = 16\n"), "--out", d / "o"], "memory"),
-    ("msg-run-S-40x40-64", lambda d: ["run", _write(d, "s64.toml", "[telescope]\nn_lenslets = 40\ndiameter = 8.0\n"
-                                                   "[wfs]\nS = 64\n"), "--out", d / "o"], "memory"),
+    (
+        "msg-run-too-large",
+        lambda d: [
+            "run",
+            _write(d, "big.toml", "[telescope]\nn_lenslets = 100\ndiameter = 20.0\n[model]\nhistory = 16\n"),
+            "--out",
+            d / "o",
+        ],
+        "memory",
+    ),
+    (
+        "msg-run-S-40x40-64",
+        lambda d: [
+            "run",
+            _write(d, "s64.toml", "[telescope]\nn_lenslets = 40\ndiameter = 8.0\n[wfs]\nS = 64\n"),
+            "--out",
+            d / "o",
+        ],
+        "memory",
+    ),
 ]
 
 
@@ -412,8 +438,9 @@ def test_ok_atomic_temporaries_are_recognised_by_their_prefix(tmp_path):
 # ------------------------------------------------------------------ subprocess: no traceback
 def _stgpao(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
-    return subprocess.run([sys.executable, "-m", "stgpao.cli", *argv], capture_output=True, text=True, cwd=cwd,
-                          env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "stgpao.cli", *argv], capture_output=True, text=True, cwd=cwd, env=env, timeout=120
+    )
 
 
 def test_msg_subprocess_no_traceback_unless_debug(tmp_path):
@@ -477,8 +504,11 @@ def test_ok_relative_kernels_are_finite_and_match_the_direct_form_where_it_is_ac
 
     layers = (_layer(L0=L0), _layer(cn2=0.5, speed=12.0, direction=100.0))
     atm = _atm(L0=L0, layers=layers)
-    for k in (FrozenFlowKernel.from_atmosphere(atm), WindAveragedKernel.from_atmosphere(atm, n_angles=8),
-              SpatialKernel(0.15, L0)):
+    for k in (
+        FrozenFlowKernel.from_atmosphere(atm),
+        WindAveragedKernel.from_atmosphere(atm, n_angles=8),
+        SpatialKernel(0.15, L0),
+    ):
         assert k.relative_lattice(0.1, 12, 0.0)[12, 12] == 0.0
         rel = k.relative_lattice(0.1, 12, 0.004)
         assert np.all(np.isfinite(rel)) and np.all(rel <= 0.0)  # c(r) <= c(0)
@@ -540,8 +570,13 @@ def test_cli_other_error_classes_are_one_line(tmp_path, capsys, monkeypatch, exc
 # ------------------------------------------------------------------ L0 -> inf through the predictors
 def _tiny_system(L0: float) -> AOSystem:
     layers = (_layer(cn2=0.7, speed=8.3, direction=31.0), _layer(cn2=0.3, speed=17.0, direction=200.0))
-    return AOSystem(telescope=Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4), atmosphere=_atm(L0=L0, layers=layers),
-                    S=4, snr=100.0, n_angles=8)
+    return AOSystem(
+        telescope=Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4),
+        atmosphere=_atm(L0=L0, layers=layers),
+        S=4,
+        snr=100.0,
+        n_angles=8,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -608,7 +643,9 @@ def test_msg_predictor_delay_extreme():
         _tiny_system(20.0).predictor("waff", lags=2, delay=1e300)
 
 
-@pytest.mark.parametrize("snr", [1e200, 1e-300, "100"], ids=["msg-predictor-snr-huge", "msg-predictor-snr-tiny", "msg-predictor-snr-str"])
+@pytest.mark.parametrize(
+    "snr", [1e200, 1e-300, "100"], ids=["msg-predictor-snr-huge", "msg-predictor-snr-tiny", "msg-predictor-snr-str"]
+)
 def test_msg_predictor_snr_extremes(snr):
     from stgpao.posterior import Predictor
     from stgpao.wfs import ShackHartmann
@@ -669,8 +706,9 @@ EVALUATE_MISMATCH = [
 @pytest.mark.parametrize("change, match", [c[1:] for c in EVALUATE_MISMATCH], ids=[c[0] for c in EVALUATE_MISMATCH])
 def test_evaluate_refuses_a_config_of_another_system(tmp_path, capsys, tiny_telemetry, change, match):
     cfg = _tiny_cfg(**change)
-    rc, out, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
-                         "--no-progress"], capsys)
+    rc, out, err = _cli(
+        ["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev", "--no-progress"], capsys
+    )
     assert rc == 2 and err.count("\n") == 1 and err.startswith("stgpao: error:")
     import re
 
@@ -680,8 +718,19 @@ def test_evaluate_refuses_a_config_of_another_system(tmp_path, capsys, tiny_tele
 
 def test_ok_evaluate_allow_model_mismatch_records_the_fields(tmp_path, capsys, tiny_telemetry):
     cfg = _tiny_cfg(wfs={"S": 2})
-    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
-                       "--no-progress", "--allow-model-mismatch"], capsys)
+    rc, _, err = _cli(
+        [
+            "evaluate",
+            tiny_telemetry,
+            "--config",
+            _toml(tmp_path, cfg),
+            "--out",
+            tmp_path / "ev",
+            "--no-progress",
+            "--allow-model-mismatch",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     rec = json.loads((tmp_path / "ev" / "evaluate.json").read_text())
     assert "wfs.S" in rec["settings"]["model_mismatch"]
@@ -690,15 +739,27 @@ def test_ok_evaluate_allow_model_mismatch_records_the_fields(tmp_path, capsys, t
 
 def test_msg_evaluate_allow_model_mismatch_does_not_allow_another_telescope(tmp_path, capsys, tiny_telemetry):
     cfg = _tiny_cfg(wfs={"S": 2}, telescope={"diameter": 1.0})
-    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, cfg), "--out", tmp_path / "ev",
-                       "--no-progress", "--allow-model-mismatch"], capsys)
+    rc, _, err = _cli(
+        [
+            "evaluate",
+            tiny_telemetry,
+            "--config",
+            _toml(tmp_path, cfg),
+            "--out",
+            tmp_path / "ev",
+            "--no-progress",
+            "--allow-model-mismatch",
+        ],
+        capsys,
+    )
     assert rc == 2 and "telescope.diameter" in err and err.count("\n") == 1
     assert not (tmp_path / "ev").exists()
 
 
 def test_ok_evaluate_same_system_records_no_mismatch(tmp_path, capsys, tiny_telemetry):
-    rc, _, err = _cli(["evaluate", tiny_telemetry, "--config", _toml(tmp_path, _tiny_cfg()), "--out", tmp_path / "ev",
-                       "--no-progress"], capsys)
+    rc, _, err = _cli(
+        ["evaluate", tiny_telemetry, "--config", _toml(tmp_path, _tiny_cfg()), "--out", tmp_path / "ev", "--no-progress"], capsys
+    )
     assert rc == 0, err
     assert json.loads((tmp_path / "ev" / "evaluate.json").read_text())["settings"]["model_mismatch"] == []
 
@@ -793,25 +854,45 @@ def test_ok_bank_index_records_checksum_shape_and_dtype(tiny_bank):
 
 def test_msg_cli_bank_grid_of_a_million_points_needs_force(tmp_path, capsys):
     vals = lambda a, b: "[" + ", ".join(f"{a + (b - a) * i / 99:.6g}" for i in range(100)) + "]"  # noqa: E731
-    grid = _write(tmp_path, "grid.toml", f"[grid]\nr0 = {vals(0.05, 0.3)}\nsnr = {vals(5, 500)}\n"
-                                         f"speed_scale = {vals(0.5, 2.0)}\n")
-    rc, _, err = _cli(["bank", _toml(tmp_path, _tiny_cfg()), "--grid", grid, "--out", tmp_path / "b", "--workers", "0",
-                       "--no-progress"], capsys)
+    grid = _write(
+        tmp_path, "grid.toml", f"[grid]\nr0 = {vals(0.05, 0.3)}\nsnr = {vals(5, 500)}\nspeed_scale = {vals(0.5, 2.0)}\n"
+    )
+    rc, _, err = _cli(
+        ["bank", _toml(tmp_path, _tiny_cfg()), "--grid", grid, "--out", tmp_path / "b", "--workers", "0", "--no-progress"], capsys
+    )
     assert rc == 2 and "1000000 points" in err and "--force" in err and err.count("\n") == 1
     assert not (tmp_path / "b").exists()
 
 
 def test_msg_cli_bank_unreachable_scheduler_writes_nothing(tmp_path, capsys):
     grid = _write(tmp_path, "grid.toml", "[grid]\nr0 = [0.1, 0.2]\n")
-    rc, _, err = _cli(["bank", _toml(tmp_path, _tiny_cfg()), "--grid", grid, "--out", tmp_path / "b",
-                       "--scheduler", "tcp://127.0.0.1:1", "--no-progress"], capsys)
+    rc, _, err = _cli(
+        [
+            "bank",
+            _toml(tmp_path, _tiny_cfg()),
+            "--grid",
+            grid,
+            "--out",
+            tmp_path / "b",
+            "--scheduler",
+            "tcp://127.0.0.1:1",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == 2 and "--scheduler" in err and err.count("\n") == 1
     assert not (tmp_path / "b").exists()
 
 
 def _fit_record(**kw) -> dict:
-    base = {"layers": [{"cn2_fraction": 1.0, "speed_ms": 5.0, "direction_deg": 30.0}], "r0_m": 0.15,
-            "wavelength_m": 500e-9, "L0_m": 20.0, "noise_variance_rad2_per_m2": 0.01, "dt_s": 0.002}
+    base = {
+        "layers": [{"cn2_fraction": 1.0, "speed_ms": 5.0, "direction_deg": 30.0}],
+        "r0_m": 0.15,
+        "wavelength_m": 500e-9,
+        "L0_m": 20.0,
+        "noise_variance_rad2_per_m2": 0.01,
+        "dt_s": 0.002,
+    }
     return base | kw
 
 
@@ -830,8 +911,7 @@ def test_cli_bank_select_refuses_a_bad_fit_record(tmp_path, capsys, change, matc
     from stgpao.files import write_json
 
     grid = BankGrid({"r0": (0.1, 0.2), "snr": (10.0, 100.0)})  # the noise enters through the snr axis
-    write_json(tmp_path / "bank.json", {"format": "stgpao-bank", "version": "0", "config": _tiny_cfg(),
-                                        "grid": grid.to_dict()})
+    write_json(tmp_path / "bank.json", {"format": "stgpao-bank", "version": "0", "config": _tiny_cfg(), "grid": grid.to_dict()})
     write_json(tmp_path / "index.json", {"entries": []})
     (tmp_path / "fit.json").write_text(json.dumps(_fit_record(**change)))
     rc, so, err = _cli(["bank-select", tmp_path, "--fit", tmp_path / "fit.json"], capsys)
@@ -940,14 +1020,30 @@ def test_msg_cli_run_read_only_out_parent_writes_nothing(tmp_path, capsys, monke
 
 
 def test_msg_cli_compare_train_seconds_beyond_the_file(tmp_path, capsys, tiny_telemetry):
-    rc, _, err = _cli(["compare", "--train", tiny_telemetry, "--test", tiny_telemetry, "--out", tmp_path / "c",
-                       "--train-seconds", "5", "--no-progress"], capsys)
+    rc, _, err = _cli(
+        [
+            "compare",
+            "--train",
+            tiny_telemetry,
+            "--test",
+            tiny_telemetry,
+            "--out",
+            tmp_path / "c",
+            "--train-seconds",
+            "5",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == 2 and "train_seconds" in err and "0.6 s" in err and err.count("\n") == 1
     assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.parametrize("how, match", [("3x3", "shape"), ("1e30", "beyond 1e20"), ("nan", "non-finite")],
-                         ids=["msg-bank-entry-3x3-reindexed", "msg-bank-entry-1e30-reindexed", "msg-bank-entry-nan-reindexed"])
+@pytest.mark.parametrize(
+    "how, match",
+    [("3x3", "shape"), ("1e30", "beyond 1e20"), ("nan", "non-finite")],
+    ids=["msg-bank-entry-3x3-reindexed", "msg-bank-entry-1e30-reindexed", "msg-bank-entry-nan-reindexed"],
+)
 def test_bank_entry_edited_with_its_index_is_refused_by_content(tiny_bank, how, match):
     from stgpao.bank import Bank
     from stgpao.bank.store import entry_record
@@ -1001,8 +1097,19 @@ def test_ok_evaluate_closed_loop_pol_slopes_use_the_files_system(tmp_path, capsy
     real = telemetry.pseudo_open_loop_slopes
     monkeypatch.setattr(telemetry, "pseudo_open_loop_slopes", lambda t, s, *a, **k: used.append(s) or real(t, s, *a, **k))
     # a model-error study with another discretization: the commands' slopes still come from the file's system
-    rc, _, err = _cli(["evaluate", tel, "--config", _toml(tmp_path, _tiny_cfg(wfs={"S": 2})), "--out", tmp_path / "ev",
-                       "--no-progress", "--allow-model-mismatch"], capsys)
+    rc, _, err = _cli(
+        [
+            "evaluate",
+            tel,
+            "--config",
+            _toml(tmp_path, _tiny_cfg(wfs={"S": 2})),
+            "--out",
+            tmp_path / "ev",
+            "--no-progress",
+            "--allow-model-mismatch",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert [str(s.S) for s in used] == ["4"]
     assert str(build_system(_tiny_cfg(wfs={"S": 2})).S) == "2"
@@ -1016,8 +1123,10 @@ def test_ok_compare_crash_before_any_result_leaves_no_folder(tmp_path, capsys, m
 
     out = tmp_path / "c"
     monkeypatch.setattr(compare, "_prepare", crash)
-    rc, _, err = _cli(["compare", "--train", tiny_telemetry, "--test", tiny_telemetry, "--out", out,
-                       "--train-seconds", "0.2", "--no-progress"], capsys)
+    rc, _, err = _cli(
+        ["compare", "--train", tiny_telemetry, "--test", tiny_telemetry, "--out", out, "--train-seconds", "0.2", "--no-progress"],
+        capsys,
+    )
     assert rc != 0 and err.count("\n") == 1
     assert not out.exists()  # the corrected rerun is not blocked by a failed manifest
 
@@ -1108,10 +1217,17 @@ def test_ok_config_just_under_the_size_limit_is_read(tmp_path):
     assert load_config(p)["telescope"]["n_lenslets"] == 4
 
 
-@pytest.mark.parametrize("value, expect", [
-    ("short", "'short'"), ("y" * 200, "'" + "y" * 80 + "'… (200 characters)"), (list(range(500)), "list of 500 items"),
-    (np.zeros((30, 30)), "array of shape (30, 30)"), (3.5, "3.5"),
-], ids=["ok-shown-short", "ok-shown-long-string", "ok-shown-long-list", "ok-shown-array", "ok-shown-number"])
+@pytest.mark.parametrize(
+    "value, expect",
+    [
+        ("short", "'short'"),
+        ("y" * 200, "'" + "y" * 80 + "'… (200 characters)"),
+        (list(range(500)), "list of 500 items"),
+        (np.zeros((30, 30)), "array of shape (30, 30)"),
+        (3.5, "3.5"),
+    ],
+    ids=["ok-shown-short", "ok-shown-long-string", "ok-shown-long-list", "ok-shown-array", "ok-shown-number"],
+)
 def test_ok_shown_cuts_only_what_is_long(value, expect):
     assert shown(value) == expect
 
@@ -1126,9 +1242,13 @@ def test_msg_cli_fifo_config_exits_2_without_blocking(tmp_path, capsys):
 DIRECTION_RATE_CASES = [
     ("msg-layer-direction-rate-1e12", lambda: _layer(direction_rate=1e12), "direction_rate must be between -360 and 360"),
     ("msg-layer-direction-rate-minus-1e12", lambda: _layer(direction_rate=-1e12), "direction_rate"),
-    ("msg-toml-direction-rate-1e12", lambda: validate_config({"atmosphere": {"preset": "none", "layers": [
-        {"cn2": 1.0, "speed": 5.0, "direction": 0.0, "direction_rate": 1e12}]}}),
-     r"atmosphere.layers\[0\].direction_rate' must be between -360 and 360 deg/s"),
+    (
+        "msg-toml-direction-rate-1e12",
+        lambda: validate_config(
+            {"atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 5.0, "direction": 0.0, "direction_rate": 1e12}]}}
+        ),
+        r"atmosphere.layers\[0\].direction_rate' must be between -360 and 360 deg/s",
+    ),
 ]
 
 
@@ -1172,6 +1292,7 @@ def _external(target: str):
     def change(f, d):
         del f["slopes"]
         f["slopes"] = h5py.ExternalLink(target, "/slopes")
+
     return change
 
 
@@ -1195,6 +1316,7 @@ def _bad_row(value):
         s = f["slopes"][()]
         s[3, 2] = value
         _replace_slopes(f, s)
+
     return change
 
 
@@ -1206,6 +1328,7 @@ def _claims_1e9_frames(f, d):
 def _attr(name, value, group=""):
     def change(f, d):
         (f[group] if group else f).attrs[name] = value
+
     return change
 
 
@@ -1219,24 +1342,46 @@ def _truth(f, d):
 TELEMETRY_FILE_CASES = [
     ("msg-tel-directory", lambda d: d, "is a directory"),
     ("msg-tel-fifo", lambda d: _fifo(d), "is not a regular file"),
-    ("msg-tel-external-link-dangling", lambda d: _edit(d, _external("gone.h5")),
-     "t.h5': dataset 'slopes' is an external link to 'gone.h5'"),
-    ("msg-tel-external-link-not-hdf5", lambda d: _edit(d, _text_target),
-     "t.h5': dataset 'slopes' is an external link to 'notes.txt'"),
-    ("msg-tel-virtual-source-missing", lambda d: _edit(d, _virtual),
-     "t.h5': dataset 'slopes' is a virtual dataset and its source file 'gone.h5' does not exist"),
-    ("msg-tel-complex-slopes", lambda d: _edit(d, lambda f, d: _replace_slopes(f, f["slopes"][()] * (1 + 1j))),
-     "t.h5': dataset 'slopes' holds complex numbers"),
-    ("msg-tel-string-slopes", lambda d: _edit(d, lambda f, d: _replace_slopes(f, np.array([["a"] * 4] * 2, dtype="S1"))),
-     "t.h5': dataset 'slopes' must hold real numbers"),
+    (
+        "msg-tel-external-link-dangling",
+        lambda d: _edit(d, _external("gone.h5")),
+        "t.h5': dataset 'slopes' is an external link to 'gone.h5'",
+    ),
+    (
+        "msg-tel-external-link-not-hdf5",
+        lambda d: _edit(d, _text_target),
+        "t.h5': dataset 'slopes' is an external link to 'notes.txt'",
+    ),
+    (
+        "msg-tel-virtual-source-missing",
+        lambda d: _edit(d, _virtual),
+        "t.h5': dataset 'slopes' is a virtual dataset and its source file 'gone.h5' does not exist",
+    ),
+    (
+        "msg-tel-complex-slopes",
+        lambda d: _edit(d, lambda f, d: _replace_slopes(f, f["slopes"][()] * (1 + 1j))),
+        "t.h5': dataset 'slopes' holds complex numbers",
+    ),
+    (
+        "msg-tel-string-slopes",
+        lambda d: _edit(d, lambda f, d: _replace_slopes(f, np.array([["a"] * 4] * 2, dtype="S1"))),
+        "t.h5': dataset 'slopes' must hold real numbers",
+    ),
     ("msg-tel-inf-slope", lambda d: _edit(d, _bad_row(np.inf)), "t.h5': slopes of frame 3 hold inf"),
     ("msg-tel-minus-inf-slope", lambda d: _edit(d, _bad_row(-np.inf)), "t.h5': slopes of frame 3 hold -inf"),
     ("msg-tel-overflowing-slope", lambda d: _edit(d, _bad_row(1e300)), "t.h5': slopes of frame 3 hold 1e[+]300"),
-    ("msg-tel-float128-overflow", lambda d: _edit(d, _bad_row(np.longdouble("1e400") if np.finfo(np.longdouble).max > 1e400
-                                                              else np.inf)), "t.h5': slopes of frame 3"),
+    (
+        "msg-tel-float128-overflow",
+        lambda d: _edit(d, _bad_row(np.longdouble("1e400") if np.finfo(np.longdouble).max > 1e400 else np.inf)),
+        "t.h5': slopes of frame 3",
+    ),
     ("msg-tel-dt-array", lambda d: _edit(d, _attr("dt_s", np.array([1e-3, 2e-3]))), "attribute 'dt_s' must be one real number"),
     ("msg-tel-dt-string", lambda d: _edit(d, _attr("dt_s", "1e-3")), "attribute 'dt_s' must be one real number"),
-    ("msg-tel-delay-string", lambda d: _edit(d, _attr("delay_frames", "two")), "attribute 'delay_frames' must be one real number"),
+    (
+        "msg-tel-delay-string",
+        lambda d: _edit(d, _attr("delay_frames", "two")),
+        "attribute 'delay_frames' must be one real number",
+    ),
     ("msg-tel-noise-variance-string", lambda d: _edit(d, _truth), "attribute 'truth/noise_variance' must be one real number"),
     ("msg-tel-claims-1e9-frames", lambda d: _edit(d, _claims_1e9_frames), r"t.h5': reading it needs about .* GB as float64"),
 ]
@@ -1301,10 +1446,14 @@ def test_msg_api_complex_slopes_are_refused_without_a_cast():
         Telemetry(slopes=s, dt=1e-3, config=_TINY_SYSTEM)
 
 
-@pytest.mark.parametrize("kw, match", [
-    ({"delay_frames": "2", "loop": "closed"}, "delay_frames must be a number"),
-    ({"truth": {"atmosphere": {}, "wfs": {}, "noise_variance": "1e-3"}}, "truth noise_variance must be a number"),
-], ids=["msg-api-delay-frames-string", "msg-api-noise-variance-string"])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"delay_frames": "2", "loop": "closed"}, "delay_frames must be a number"),
+        ({"truth": {"atmosphere": {}, "wfs": {}, "noise_variance": "1e-3"}}, "truth noise_variance must be a number"),
+    ],
+    ids=["msg-api-delay-frames-string", "msg-api-noise-variance-string"],
+)
 def test_msg_api_telemetry_strings_name_the_field(kw, match):
     n = _n_slopes()
     cfg = validate_config(_TINY_SYSTEM)
@@ -1319,8 +1468,11 @@ def _folder(d: Path) -> Path:
     return d / "in"
 
 
-@pytest.mark.parametrize("make, match", [(_folder, "is a directory"), (_fifo, "is not a regular file")],
-                         ids=["msg-cli-fit-telemetry-directory", "msg-cli-fit-telemetry-fifo"])
+@pytest.mark.parametrize(
+    "make, match",
+    [(_folder, "is a directory"), (_fifo, "is not a regular file")],
+    ids=["msg-cli-fit-telemetry-directory", "msg-cli-fit-telemetry-fifo"],
+)
 def test_msg_cli_fit_on_a_directory_or_fifo(tmp_path, capsys, make, match):
     target = make(tmp_path)
     rc, _, err = _cli(["fit", target, "--out", tmp_path / "f", "--no-progress"], capsys)
@@ -1337,15 +1489,25 @@ def _cg(d: Path, **files: str) -> Path:
     return d
 
 
-@pytest.mark.parametrize("files, expect", [
-    ({"memory.max": "2000000000", "memory.current": "500000000"}, 1_500_000_000),
-    ({"memory.max": "max", "memory.current": "500000000"}, None),
-    ({"memory__memory.limit_in_bytes": "1000000000", "memory__memory.usage_in_bytes": "250000000"}, 750_000_000),
-    ({"memory__memory.limit_in_bytes": "9223372036854771712", "memory__memory.usage_in_bytes": "1"}, None),
-    ({"memory.max": "100", "memory.current": "400"}, 0),
-    ({}, None),
-], ids=["ok-cgroup-v2-limit", "ok-cgroup-v2-max", "ok-cgroup-v1-limit", "ok-cgroup-v1-unlimited", "ok-cgroup-over-limit",
-        "ok-cgroup-none"])
+@pytest.mark.parametrize(
+    "files, expect",
+    [
+        ({"memory.max": "2000000000", "memory.current": "500000000"}, 1_500_000_000),
+        ({"memory.max": "max", "memory.current": "500000000"}, None),
+        ({"memory__memory.limit_in_bytes": "1000000000", "memory__memory.usage_in_bytes": "250000000"}, 750_000_000),
+        ({"memory__memory.limit_in_bytes": "9223372036854771712", "memory__memory.usage_in_bytes": "1"}, None),
+        ({"memory.max": "100", "memory.current": "400"}, 0),
+        ({}, None),
+    ],
+    ids=[
+        "ok-cgroup-v2-limit",
+        "ok-cgroup-v2-max",
+        "ok-cgroup-v1-limit",
+        "ok-cgroup-v1-unlimited",
+        "ok-cgroup-over-limit",
+        "ok-cgroup-none",
+    ],
+)
 def test_ok_cgroup_available(tmp_path, files, expect):
     assert cgroup_available(_cg(tmp_path, **files)) == expect
 
@@ -1364,8 +1526,11 @@ def _sim_cfg():
 
 SIMULATE_MEMORY_CASES = [
     ("msg-simulate-1e9-frames", {"frames": 10**9}, r"needs an estimated .* GiB .*limit is .*GiB.*fewer frames"),
-    ("msg-simulate-1e9-features", {"frames": 4, "remainder_features": 10**9},
-     r"largest part: remainder features.*--remainder-features"),
+    (
+        "msg-simulate-1e9-features",
+        {"frames": 4, "remainder_features": 10**9},
+        r"largest part: remainder features.*--remainder-features",
+    ),
     ("msg-simulate-max-memory-tiny", {"frames": 4, "max_memory_gb": 1e-9}, r"max_memory_gb = 1e-09"),
     ("msg-simulate-max-memory-negative", {"frames": 4, "max_memory_gb": -1.0}, "max_memory_gb must be > 0"),
     ("msg-simulate-white-hcipy", {"frames": 4, "engine": "hcipy", "remainder": "white"}, "remainder='white'.*'stgpao' engine"),
@@ -1413,9 +1578,11 @@ def tiny_predictor():
     return _tiny_system(20.0).predictor("ff", lags=2, delay=2.0)
 
 
-@pytest.mark.parametrize("name", ["posterior_variance_dm", "prior_variance_dm", "posterior_covariance_dm",
-                                  "prior_covariance_dm", "variance_dm"],
-                         ids=lambda n: f"msg-predictor-{n}-read-only")
+@pytest.mark.parametrize(
+    "name",
+    ["posterior_variance_dm", "prior_variance_dm", "posterior_covariance_dm", "prior_covariance_dm", "variance_dm"],
+    ids=lambda n: f"msg-predictor-{n}-read-only",
+)
 def test_msg_predictor_cached_arrays_cannot_be_edited_in_place(tiny_predictor, name):
     arr = getattr(tiny_predictor, name)
     before = arr.copy()

@@ -25,9 +25,12 @@ def _search_from(layers, start, seed, shares=None):
     """Simulate 1000 frames of the paper's 16x16 system (S/N 100) through ``layers`` and run the fast-layer
     search on the first half from the layer velocities ``start`` (amplitudes from the tables, or their total
     split as ``shares``)."""
-    cfg = validate_config({"wfs": {"snr": 100.0},
-                           "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d}
-                                                                       for c, s, d in layers]}})
+    cfg = validate_config(
+        {
+            "wfs": {"snr": 100.0},
+            "atmosphere": {"preset": "none", "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in layers]},
+        }
+    )
     tel = simulate_telemetry(cfg, 1000, seed=seed, progress=False)
     system = system_from_telemetry(tel)
     wfs = system.wfs()
@@ -36,7 +39,7 @@ def _search_from(layers, start, seed, shares=None):
     use[np.asarray(getattr(wfs, "edge_lenslets", np.zeros(0, dtype=np.intp)), dtype=np.intp)] = False
     half = empirical_tables(tel.slopes[:500], wfs.telescope, lags, tel.dt, blocks=1, use=use)
     weights = np.asarray(getattr(wfs, "noise_weights", np.ones(wfs.n_slopes)), dtype=float)
-    noise_scale = 1.0 / float(np.mean(np.concatenate([weights[: wfs.n_lenslets][use], weights[wfs.n_lenslets:][use]])))
+    noise_scale = 1.0 / float(np.mean(np.concatenate([weights[: wfs.n_lenslets][use], weights[wfs.n_lenslets :][use]])))
     model = LayerTables(wfs, half.lags, tel.dt, max_displacement=15)
     crop = cropper(wfs.telescope.n_lenslets, model.D)
     meas, counts = crop(half.tables()), crop(half.counts())
@@ -46,8 +49,14 @@ def _search_from(layers, start, seed, shares=None):
     if shares is not None:
         a = a.sum() * np.asarray(shares, dtype=float)
     selection: list = []
-    out = fast_layer_search(Calibration(model, meas, counts, half.lags, noise_scale), Solution(vel, a, 20.0, 0.0),
-                             DMScore(system, tel.slopes), 500, 1000, selection)
+    out = fast_layer_search(
+        Calibration(model, meas, counts, half.lags, noise_scale),
+        Solution(vel, a, 20.0, 0.0),
+        DMScore(system, tel.slopes),
+        500,
+        1000,
+        selection,
+    )
     return out, selection
 
 

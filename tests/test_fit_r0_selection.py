@@ -23,11 +23,16 @@ def _velocity(speed, direction):
 
 @pytest.fixture(scope="module")
 def two_layers():
-    cfg = validate_config({
-        **SMALL, "wfs": {"snr": 30.0},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": 0.7, "speed": 8.0, "direction": 30.0},
-                                                    {"cn2": 0.3, "speed": 15.0, "direction": 200.0}]},
-    })
+    cfg = validate_config(
+        {
+            **SMALL,
+            "wfs": {"snr": 30.0},
+            "atmosphere": {
+                "preset": "none",
+                "layers": [{"cn2": 0.7, "speed": 8.0, "direction": 30.0}, {"cn2": 0.3, "speed": 15.0, "direction": 200.0}],
+            },
+        }
+    )
     tel = simulate_telemetry(cfg, 800, seed=7, progress=False)
     return cfg, tel
 
@@ -109,25 +114,50 @@ def test_dm_score_is_proper_against_spurious_layers():
     cannot be beaten by a wrong model in expectation."""
     from stgpao.experiments.evaluate import evaluate_predictors
 
-    cfg = validate_config({"wfs": {"snr": 100.0},
-                           "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.5, "direction": 80.2}]}})
+    cfg = validate_config(
+        {"wfs": {"snr": 100.0}, "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.5, "direction": 80.2}]}}
+    )
     tel = simulate_telemetry(cfg, 1000, seed=101, progress=False)
     system = system_from_telemetry(tel)
     score = DMScore(system, tel.slopes)
     r0 = 0.15
     true = Solution(np.array([_velocity(8.5, 80.2)]), np.array([1.0]) * r0 ** (-5 / 3), 20.0, 0.0)
     fr = np.array([0.89, 0.055, 0.055])
-    spurious = Solution(np.array([_velocity(8.47, 80.3), _velocity(6.22, 356.1), _velocity(45.1, 305.9)]),
-                         fr * r0 ** (-5 / 3), 20.0, 0.0)
+    spurious = Solution(
+        np.array([_velocity(8.47, 80.3), _velocity(6.22, 356.1), _velocity(45.1, 305.9)]), fr * r0 ** (-5 / 3), 20.0, 0.0
+    )
     nv = tel.truth["noise_variance"]
     e_true, e_spur = score.error(true, nv, 500, 1000), score.error(spurious, nv, 500, 1000)
     assert e_true < 0.9 * e_spur
     # the ranking of the error against the true DM coefficients (the acceptance's measure)
-    ms_true = evaluate_predictors(system_from_telemetry(tel, atmosphere=tel.truth["atmosphere"], snr=100.0),
-                                  tel.slopes, tel.truth_dm, ["ff"], (0, 1, 2, 3, 4), 2, 500, 1000, progress=False)
-    atm = {"preset": "none", "r0": r0, "layers": [{"cn2": float(f), "speed": float(np.hypot(*v)),
-                                                    "direction": float(np.degrees(np.arctan2(v[1], v[0])))}
-                                                   for f, v in zip(fr, spurious.vel)]}
-    ms_spur = evaluate_predictors(system_from_telemetry(tel, atmosphere=atm, snr=100.0), tel.slopes, tel.truth_dm,
-                                  ["ff"], (0, 1, 2, 3, 4), 2, 500, 1000, progress=False)
+    ms_true = evaluate_predictors(
+        system_from_telemetry(tel, atmosphere=tel.truth["atmosphere"], snr=100.0),
+        tel.slopes,
+        tel.truth_dm,
+        ["ff"],
+        (0, 1, 2, 3, 4),
+        2,
+        500,
+        1000,
+        progress=False,
+    )
+    atm = {
+        "preset": "none",
+        "r0": r0,
+        "layers": [
+            {"cn2": float(f), "speed": float(np.hypot(*v)), "direction": float(np.degrees(np.arctan2(v[1], v[0])))}
+            for f, v in zip(fr, spurious.vel)
+        ],
+    }
+    ms_spur = evaluate_predictors(
+        system_from_telemetry(tel, atmosphere=atm, snr=100.0),
+        tel.slopes,
+        tel.truth_dm,
+        ["ff"],
+        (0, 1, 2, 3, 4),
+        2,
+        500,
+        1000,
+        progress=False,
+    )
     assert ms_true["ff"]["measured_rad2"] < ms_spur["ff"]["measured_rad2"]

@@ -19,10 +19,13 @@ from stgpao.telemetry import simulate_telemetry, system_from_telemetry, write_te
 @pytest.fixture(scope="module")
 def small():
     """400 frames of an 8x8 system, one 10 m/s layer towards 40 deg, S/N 10."""
-    cfg = validate_config({
-        "telescope": {"diameter": 1.6, "n_lenslets": 8}, "wfs": {"snr": 10.0},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
-    })
+    cfg = validate_config(
+        {
+            "telescope": {"diameter": 1.6, "n_lenslets": 8},
+            "wfs": {"snr": 10.0},
+            "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 10.0, "direction": 40.0}]},
+        }
+    )
     return cfg, simulate_telemetry(cfg, 400, seed=7, progress=False)
 
 
@@ -31,7 +34,6 @@ def test_jackknife_spread_of_leave_one_out_means_is_the_standard_error():
     x = np.random.default_rng(1).normal(3.0, 2.0, 9)
     loo = [(x.sum() - xi) / (x.size - 1) for xi in x]
     assert spread(loo, "jackknife") == pytest.approx(np.std(x, ddof=1) / math.sqrt(x.size), rel=1e-12)
-
 
 
 def test_bootstrap_spread_is_a_normal_sigma_that_one_outlier_does_not_inflate():
@@ -81,8 +83,23 @@ def test_bootstrap_replicas_are_seeded_and_the_cli_passes_them_through(small, tm
     assert la.speed_sigma_ms != j.layers[0].speed_sigma_ms
     # the CLI passes method, replicas and seed through: the same seed gives the same replicas
     path = write_telemetry(tmp_path / "tel.h5", tel)
-    rc = main(["fit", str(path), "--out", str(tmp_path / "fit"), "--layers", "1", "--uncertainty", "bootstrap",
-               "--replicas", "3", "--seed", "5", "--no-progress"])
+    rc = main(
+        [
+            "fit",
+            str(path),
+            "--out",
+            str(tmp_path / "fit"),
+            "--layers",
+            "1",
+            "--uncertainty",
+            "bootstrap",
+            "--replicas",
+            "3",
+            "--seed",
+            "5",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     rec = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert rec["uncertainty"] == "bootstrap"

@@ -130,7 +130,7 @@ def test_coordinate_dm_projection_matches_dense(shift):
     tel = Telescope(2.4, 0.0, 12)
     wfs = ShackHartmann(tel, 2)
     fried = DeformableMirror(tel, cutoff=2.0)
-    xy = fried.actuator_xy[np.r_[0:40, 43:fried.n_actuators]] + shift * tel.pitch * np.array([1.0, -0.5])
+    xy = fried.actuator_xy[np.r_[0:40, 43 : fried.n_actuators]] + shift * tel.pitch * np.array([1.0, -0.5])
     dm = DeformableMirror(tel, cutoff=2.0, actuator_xy=xy)
     ls = dm.least_squares(wfs.grid)
     assert (ls.interior.sum() > 0) == (shift == 0.0)
@@ -228,8 +228,12 @@ def test_a_contradicting_n_lenslets_is_refused():
 
 @pytest.mark.parametrize(
     "bad, words",
-    [([[0.0, 0.0, 0.0]], r"\(n_act, 2\)"), ([[0.0, float("nan")]], "finite"), ([[0.1, 0.2], [0.1, 0.2]], "repeats"),
-     ([], r"\(n_act, 2\)")],
+    [
+        ([[0.0, 0.0, 0.0]], r"\(n_act, 2\)"),
+        ([[0.0, float("nan")]], "finite"),
+        ([[0.1, 0.2], [0.1, 0.2]], "repeats"),
+        ([], r"\(n_act, 2\)"),
+    ],
 )
 def test_bad_actuators_are_refused(bad, words):
     with pytest.raises(ValueError, match=r"dm\.actuators.*" + words):
@@ -281,8 +285,9 @@ def test_fits_map_is_read_rows_as_y(tmp_path):
     m = np.array([[-1, 0, -1], [1, 2, 3], [-1, 4, -1]], dtype=np.int32)
     m[0, 1], m[2, 1] = 4, 0  # lenslet (row 0 = lowest y, column 1) is subaperture 4
     fits.PrimaryHDU(m).writeto(tmp_path / "map.fits")
-    s = build_system(validate_config({"telescope": {"diameter": 0.6, "obstruction": 0.0},
-                                      "wfs": {"subapertures": str(tmp_path / "map.fits")}}))
+    s = build_system(
+        validate_config({"telescope": {"diameter": 0.6, "obstruction": 0.0}, "wfs": {"subapertures": str(tmp_path / "map.fits")}})
+    )
     li = s.telescope.lenslet_index
     assert tuple(li[4]) == (0, 1) and tuple(li[0]) == (2, 1)
     # subaperture 4 sits below the pupil centre: y < 0
@@ -424,8 +429,13 @@ def test_telemetry_files_carry_the_map_and_the_actuators(tmp_path):
     np.save(tmp_path / "map.npy", m)
     xy = DeformableMirror(sq).actuator_xy[::-1].copy()
     np.save(tmp_path / "act.npy", xy)
-    cfg = validate_config({"telescope": {"diameter": 1.6}, "wfs": {"subapertures": str(tmp_path / "map.npy")},
-                           "dm": {"actuators": str(tmp_path / "act.npy")}})
+    cfg = validate_config(
+        {
+            "telescope": {"diameter": 1.6},
+            "wfs": {"subapertures": str(tmp_path / "map.npy")},
+            "dm": {"actuators": str(tmp_path / "act.npy")},
+        }
+    )
     slopes = np.random.default_rng(0).standard_normal((5, 2 * sq.n_valid))
     tel = Telemetry(slopes=slopes, dt=0.002, config={k: cfg[k] for k in ("telescope", "wfs", "dm")})
     assert tel.config["wfs"]["subapertures"] == m.tolist()  # the file carries the geometry, not the path

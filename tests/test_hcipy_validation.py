@@ -99,8 +99,11 @@ def _sampling_spread(res: dict) -> float:
     the run has; the full-run mean has relative variance Var(h) / (2 h^2), whose estimate is
     ((h1 - h2) / (h1 + h2))^2, pooled over the three predictors and two S/N (rms).
     """
-    rel = [(r["ratio_first_half"] - r["ratio_second_half"]) / (r["ratio_first_half"] + r["ratio_second_half"])
-           for by_model in res.values() for r in by_model.values()]
+    rel = [
+        (r["ratio_first_half"] - r["ratio_second_half"]) / (r["ratio_first_half"] + r["ratio_second_half"])
+        for by_model in res.values()
+        for r in by_model.values()
+    ]
     return math.sqrt(sum(x * x for x in rel) / len(rel))
 
 

@@ -7,8 +7,7 @@ import pytest
 
 from stgpao.atmosphere import paper_atmosphere
 from stgpao.geometry import Telescope
-from stgpao.linalg import (REFINEMENT_TOL, CholeskyFactor, RefinedCholesky, RefinementError, cholesky_inplace,
-                           largest_eigenvalue)
+from stgpao.linalg import REFINEMENT_TOL, CholeskyFactor, RefinedCholesky, RefinementError, cholesky_inplace, largest_eigenvalue
 from stgpao.posterior import Predictor
 from stgpao.resources import estimate_sizes
 from stgpao.sampling import sample_data_and_target
@@ -16,13 +15,22 @@ from stgpao.system import AOSystem
 
 
 def _system(N: int, model: str = "stencil", noise: str = "uniform") -> AOSystem:
-    return AOSystem(telescope=Telescope(0.2 * N, 0.14, N), atmosphere=paper_atmosphere(), S=4, snr=100.0,
-                    wfs_model=model, wfs_noise=noise)
+    return AOSystem(
+        telescope=Telescope(0.2 * N, 0.14, N), atmosphere=paper_atmosphere(), S=4, snr=100.0, wfs_model=model, wfs_noise=noise
+    )
 
 
 def _pair(sysm: AOSystem, p: int = 5) -> tuple[Predictor, Predictor]:
-    kw = dict(lags=p, delay=2.0, dt=sysm.atmosphere.dt, noise_variance=sysm.noise_variance, dm=sysm.dm,
-              dm_ls=sysm.dm_least_squares(), tables=sysm.tables("ff"), phase_space=False)
+    kw = dict(
+        lags=p,
+        delay=2.0,
+        dt=sysm.atmosphere.dt,
+        noise_variance=sysm.noise_variance,
+        dm=sysm.dm,
+        dm_ls=sysm.dm_least_squares(),
+        tables=sysm.tables("ff"),
+        phase_space=False,
+    )
     wfs, k = sysm.wfs(), sysm.kernel("ff")
     return Predictor(wfs, k, **kw), Predictor(wfs, k, precision="float32", **kw)
 
@@ -111,8 +119,9 @@ def test_float32_path_matches_float64_on_a_16x16_system():
     assert p32.refinement["residual_history"][0] > 1e-8
     # error covariance of another estimator, through the float64 operator: the same as the float64 path's
     Rb = 0.9 * R64
-    assert np.allclose(p32.error_covariance_dm(Rb), p64.error_covariance_dm(Rb), rtol=1e-6,
-                       atol=1e-8 * np.abs(p64.posterior_covariance_dm).max())
+    assert np.allclose(
+        p32.error_covariance_dm(Rb), p64.error_covariance_dm(Rb), rtol=1e-6, atol=1e-8 * np.abs(p64.posterior_covariance_dm).max()
+    )
     # the condition bound holds: lambda_min >= sigma^2 for the data covariance
     assert p32.condition_bound > 1.0
     assert p32.summary()["precision"] == "float32"

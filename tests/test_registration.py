@@ -26,11 +26,13 @@ def small_system(n: int = 8, S=4) -> AOSystem:
 
 
 def small_config(n: int = 6) -> dict:
-    return validate_config({
-        "telescope": {"diameter": 0.2 * n, "obstruction": 0.0, "n_lenslets": n},
-        "wfs": {"S": 4, "snr": 50.0},
-        "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.0, "direction": 30.0}]},
-    })
+    return validate_config(
+        {
+            "telescope": {"diameter": 0.2 * n, "obstruction": 0.0, "n_lenslets": n},
+            "wfs": {"S": 4, "snr": 50.0},
+            "atmosphere": {"preset": "none", "layers": [{"cn2": 1.0, "speed": 8.0, "direction": 30.0}]},
+        }
+    )
 
 
 # --------------------------------------------------------------------------- the transform
@@ -44,8 +46,10 @@ def test_transform_actuators_hand_values():
     np.testing.assert_array_equal(transform_actuators(xy), xy)
 
 
-@pytest.mark.parametrize("kw", [{"magnification": 0.0}, {"magnification": -1.0}, {"rotation_deg": math.nan},
-                                {"shift_x_m": math.inf}, {"shift_y_m": "0.1"}])
+@pytest.mark.parametrize(
+    "kw",
+    [{"magnification": 0.0}, {"magnification": -1.0}, {"rotation_deg": math.nan}, {"shift_x_m": math.inf}, {"shift_y_m": "0.1"}],
+)
 def test_registration_refuses_bad_values(kw):
     with pytest.raises(ValueError, match="registration"):
         Registration(**kw)
@@ -109,16 +113,26 @@ def test_fit_recovers_a_known_registration_and_gain():
     assert abs(fit.gain_x - 1.05) < 0.005 and abs(fit.gain_y - 0.97) < 0.005
     # white noise of 1 % of the rms element: the relative residual is that 1 %, and the errors lie within 5 σ
     assert 0.008 < fit.relative_residual < 0.012
-    for est, truth, sig in [(fit.shift_x_m, true.shift_x_m, fit.shift_x_sigma_m),
-                            (fit.shift_y_m, true.shift_y_m, fit.shift_y_sigma_m),
-                            (fit.rotation_deg, 1.5, fit.rotation_sigma_deg),
-                            (fit.magnification, 1.02, fit.magnification_sigma),
-                            (fit.gain_x, 1.05, fit.gain_x_sigma), (fit.gain_y, 0.97, fit.gain_y_sigma)]:
+    for est, truth, sig in [
+        (fit.shift_x_m, true.shift_x_m, fit.shift_x_sigma_m),
+        (fit.shift_y_m, true.shift_y_m, fit.shift_y_sigma_m),
+        (fit.rotation_deg, 1.5, fit.rotation_sigma_deg),
+        (fit.magnification, 1.02, fit.magnification_sigma),
+        (fit.gain_x, 1.05, fit.gain_x_sigma),
+        (fit.gain_y, 0.97, fit.gain_y_sigma),
+    ]:
         assert 0 < sig and abs(est - truth) < 5 * sig
     rec = fit.to_json_dict()
-    assert set(rec["dm_misregistration"]) >= {"shift_x_m", "shift_y_m", "rotation_deg", "magnification",
-                                              "shift_x_m_sigma", "shift_y_m_sigma", "rotation_deg_sigma",
-                                              "magnification_sigma"}
+    assert set(rec["dm_misregistration"]) >= {
+        "shift_x_m",
+        "shift_y_m",
+        "rotation_deg",
+        "magnification",
+        "shift_x_m_sigma",
+        "shift_y_m_sigma",
+        "rotation_deg_sigma",
+        "magnification_sigma",
+    }
     assert set(rec["wfs_gain"]) == {"x", "y", "x_sigma", "y_sigma"}
 
 
@@ -172,8 +186,15 @@ def test_pol_slopes_sign_and_alignment_with_the_file_matrix():
     c = rng.standard_normal((7, H.shape[1]))
     slopes = (A @ (phase.T - H @ c.T)).T
     Dt = (A @ H).toarray()
-    tel = Telemetry(slopes=slopes, dt=0.002, config={k: cfg[k] for k in ("telescope", "wfs", "dm")}, loop="closed",
-                    dm_commands=c, delay_frames=2.0, interaction_matrix=Dt)
+    tel = Telemetry(
+        slopes=slopes,
+        dt=0.002,
+        config={k: cfg[k] for k in ("telescope", "wfs", "dm")},
+        loop="closed",
+        dm_commands=c,
+        delay_frames=2.0,
+        interaction_matrix=Dt,
+    )
     np.testing.assert_allclose(pseudo_open_loop_slopes(tel, sysm), (A @ phase.T).T, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(pseudo_open_loop_slopes(tel, sysm, matrix="file"), (A @ phase.T).T, rtol=1e-10, atol=1e-10)
     model = pseudo_open_loop_slopes(tel, sysm, matrix="model")
@@ -187,8 +208,9 @@ def test_pol_slopes_of_a_misregistered_closed_loop_are_the_open_loop_slopes():
     cfg = small_config(6)
     d = 0.2
     reg = Registration(0.3 * d, 0.0, 1.5, 1.02)
-    closed = simulate_telemetry(cfg, 40, seed=5, loop="closed", gain=0.5, delay=2, progress=False, dm_registration=reg,
-                                remainder="none")
+    closed = simulate_telemetry(
+        cfg, 40, seed=5, loop="closed", gain=0.5, delay=2, progress=False, dm_registration=reg, remainder="none"
+    )
     opened = simulate_telemetry(cfg, 40, seed=5, progress=False, remainder="none")
     sysm = build_system(cfg)
     assert closed.interaction_matrix is not None

@@ -22,10 +22,15 @@ def _short(obj: object, *needles: str, max_lines: int = 15) -> str:
 
 @pytest.fixture(scope="module")
 def system() -> AOSystem:
-    atm = Atmosphere(r0=0.12, L0=25.0, dt=1e-3,
-                     layers=(Layer(cn2=0.75, speed=10.0, direction=30.0), Layer(cn2=0.25, speed=20.0, direction=200.0)))
-    return AOSystem(telescope=Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4), atmosphere=atm, S=1, snr=20.0,
-                    waff_speed=12.0)
+    atm = Atmosphere(
+        r0=0.12,
+        L0=25.0,
+        dt=1e-3,
+        layers=(Layer(cn2=0.75, speed=10.0, direction=30.0), Layer(cn2=0.25, speed=20.0, direction=200.0)),
+    )
+    return AOSystem(
+        telescope=Telescope(diameter=0.8, obstruction=0.0, n_lenslets=4), atmosphere=atm, S=1, snr=20.0, waff_speed=12.0
+    )
 
 
 def test_atmosphere_lists_its_layers(system) -> None:

@@ -64,10 +64,16 @@ def test_telemetry_file_datasets_carry_units(tmp_path):
     sysm = build_system(validate_config({}))  # an empty system config: the paper's system
     T, M, n_act = 3, sysm.telescope.n_valid, sysm.dm.n_actuators
     rng = np.random.default_rng(0)
-    tel = Telemetry(slopes=rng.standard_normal((T, 2 * M)), dt=0.002, config={}, loop="closed",
-                    dm_commands=rng.standard_normal((T, n_act)), delay_frames=2,
-                    truth={"atmosphere": {}, "wfs": {"snr": 10.0}, "noise_variance": 0.1},
-                    truth_dm=rng.standard_normal((T, n_act)))
+    tel = Telemetry(
+        slopes=rng.standard_normal((T, 2 * M)),
+        dt=0.002,
+        config={},
+        loop="closed",
+        dm_commands=rng.standard_normal((T, n_act)),
+        delay_frames=2,
+        truth={"atmosphere": {}, "wfs": {"snr": 10.0}, "noise_variance": 0.1},
+        truth_dm=rng.standard_normal((T, n_act)),
+    )
     write_telemetry(tmp_path / "t.h5", tel)
     assert datasets_without_units(tmp_path / "t.h5") == []
     with h5py.File(tmp_path / "t.h5") as f:

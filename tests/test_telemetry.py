@@ -41,8 +41,13 @@ def small_tel(loop: str = "open", T: int = 6, seed: int = 0) -> Telemetry:
     if loop == "closed":
         kw = {"dm_commands": rng.standard_normal((T, n_act)), "delay_frames": 2.0}
     return Telemetry(
-        slopes=rng.standard_normal((T, NS)), dt=0.002, config=cfg, loop=loop, truth=truth,
-        truth_dm=rng.standard_normal((T, n_act)), **kw,
+        slopes=rng.standard_normal((T, NS)),
+        dt=0.002,
+        config=cfg,
+        loop=loop,
+        truth=truth,
+        truth_dm=rng.standard_normal((T, n_act)),
+        **kw,
     )
 
 
@@ -139,8 +144,11 @@ def test_closed_loop_needs_commands(tmp_path):
         read_telemetry(_write_raw(tmp_path / "c.h5", np.zeros((4, NS)), attrs))
     n_act = small_tel("closed").dm_commands.shape[1]
     with pytest.raises(ValueError, match="delay_frames"):
-        read_telemetry(_write_raw(tmp_path / "d.h5", np.zeros((4, NS)), {**_good_attrs(), "loop": "closed"},
-                                  {"dm_commands": np.zeros((4, n_act))}))
+        read_telemetry(
+            _write_raw(
+                tmp_path / "d.h5", np.zeros((4, NS)), {**_good_attrs(), "loop": "closed"}, {"dm_commands": np.zeros((4, n_act))}
+            )
+        )
 
 
 @pytest.mark.parametrize(
@@ -229,8 +237,21 @@ def test_cli_simulate(tmp_path, capsys):
     tel = read_telemetry(out)
     assert tel.n_frames == 30 and tel.loop == "open" and tel.truth["atmosphere"]["layers"][1]["direction_rate"] == 10.0
     closed = tmp_path / "closed.h5"
-    args = ["simulate", str(cfg), "--frames", "30", "--out", str(closed), "--loop", "closed", "--gain", "0.3", "--seed", "4",
-            "--no-progress"]
+    args = [
+        "simulate",
+        str(cfg),
+        "--frames",
+        "30",
+        "--out",
+        str(closed),
+        "--loop",
+        "closed",
+        "--gain",
+        "0.3",
+        "--seed",
+        "4",
+        "--no-progress",
+    ]
     assert main(args) == 0
     cl = read_telemetry(closed)
     assert cl.loop == "closed" and cl.delay_frames == 2.0

@@ -93,7 +93,9 @@ def test_simulated_phase_statistics_match_the_frozen_flow_kernel_not_the_opposit
     runs = 80
     for seed in range(runs):
         rngs = [np.random.default_rng(seed), np.random.default_rng(10_000 + seed)]
-        img = grid.to_image(simulate_phase(system, lags * dt, rngs[:1], remainder="white", remainder_rngs=rngs[1:], progress=False))
+        img = grid.to_image(
+            simulate_phase(system, lags * dt, rngs[:1], remainder="white", remainder_rngs=rngs[1:], progress=False)
+        )
         for i, (dy, dx) in enumerate(offsets):
             ys, xs = slice(max(0, -dy), n - max(0, dy)), slice(max(0, -dx), n - max(0, dx))
             ys2, xs2 = slice(max(0, dy), n + min(0, dy)), slice(max(0, dx), n + min(0, dx))
@@ -153,8 +155,12 @@ def test_exact_transport_and_no_smoothing_at_sub_pixel_shifts():
 
 
 def test_open_loop_telemetry_records_the_truth():
-    cfg = _small_system_cfg(layers=[{"cn2": 0.6, "speed": 10.0, "direction": 30.0},
-                                    {"cn2": 0.4, "speed": 3.0, "direction": 200.0, "direction_rate": 5.0}])
+    cfg = _small_system_cfg(
+        layers=[
+            {"cn2": 0.6, "speed": 10.0, "direction": 30.0},
+            {"cn2": 0.4, "speed": 3.0, "direction": 200.0, "direction_rate": 5.0},
+        ]
+    )
     tel = simulate_telemetry(cfg, 40, seed=2, progress=False)
     system = system_from_telemetry(tel, tel.truth["atmosphere"])
     assert tel.slopes.shape == (40, system.wfs().n_slopes) and tel.loop == "open"
@@ -294,25 +300,35 @@ def test_frozen_remainder_translates_with_its_layer():
     from stgpao.config import build_system
 
     dt = 2e-3
-    layers = [{"cn2": 0.7, "speed": 11.0, "direction": 30.0, "direction_rate": 40.0},
-              {"cn2": 0.3, "speed": 20.0, "direction": 200.0}]
+    layers = [
+        {"cn2": 0.7, "speed": 11.0, "direction": 30.0, "direction_rate": 40.0},
+        {"cn2": 0.3, "speed": 20.0, "direction": 200.0},
+    ]
     system = build_system(_small_system_cfg(dt=dt, L0=1.0, layers=layers))
     grid, atm = system.wfs().grid, system.atmosphere
     times = np.array([0.0, 0.7, 2.5])
     screens = [np.random.default_rng(1), np.random.default_rng(2)]
     kw = dict(progress=False, max_memory_gb=8.0)
     none = simulate_phase(system, times, [np.random.default_rng(1), np.random.default_rng(2)], **kw)
-    frozen = simulate_phase(system, times, screens, remainder="frozen",
-                            remainder_rngs=[np.random.default_rng(11), np.random.default_rng(12)], **kw)
+    frozen = simulate_phase(
+        system, times, screens, remainder="frozen", remainder_rngs=[np.random.default_rng(11), np.random.default_rng(12)], **kw
+    )
     direct = np.zeros_like(none)
     for l, (layer, seed) in enumerate(zip(atm.layers, (11, 12))):
-        rest = FrozenRemainder(atm.r0, float(atm.outer_scales[l]), float(atm.weights[l]), screen_band(grid.h / 2),
-                               np.random.default_rng(seed))
+        rest = FrozenRemainder(
+            atm.r0, float(atm.outer_scales[l]), float(atm.weights[l]), screen_band(grid.h / 2), np.random.default_rng(seed)
+        )
         direct += rest(grid.xy[None, :, :] + layer_translation(layer, times)[:, None, :])
     np.testing.assert_allclose(frozen - none, direct, rtol=0, atol=2e-6 * np.std(direct))
-    assert np.std(direct) == pytest.approx(math.sqrt(sum(
-        remainder_variance(atm.r0, float(L0), float(w), screen_band(grid.h / 2))
-        for L0, w in zip(atm.outer_scales, atm.weights))), rel=0.2)
+    assert np.std(direct) == pytest.approx(
+        math.sqrt(
+            sum(
+                remainder_variance(atm.r0, float(L0), float(w), screen_band(grid.h / 2))
+                for L0, w in zip(atm.outer_scales, atm.weights)
+            )
+        ),
+        rel=0.2,
+    )
 
 
 def test_frozen_remainder_closes_the_screens_short_lag_structure_function():
@@ -330,8 +346,14 @@ def test_frozen_remainder_closes_the_screens_short_lag_structure_function():
     seeds = range(3)
     for seed in seeds:
         for rem in est:
-            ph = simulate_phase(system, np.arange(300) * dt, [np.random.default_rng(seed)], remainder=rem,
-                                remainder_rngs=[np.random.default_rng(100 + seed)], progress=False)
+            ph = simulate_phase(
+                system,
+                np.arange(300) * dt,
+                [np.random.default_rng(seed)],
+                remainder=rem,
+                remainder_rngs=[np.random.default_rng(100 + seed)],
+                progress=False,
+            )
             est[rem] += np.array([np.mean((ph[k:] - ph[:-k]) ** 2) for k in lags]) / len(seeds)
     np.testing.assert_allclose(est["frozen"] / model, 1.0, atol=0.08)
     assert est["none"][0] < 0.8 * model[0]
@@ -349,8 +371,15 @@ def test_bad_remainder_is_refused():
     with pytest.raises(ValueError, match="remainder"):
         simulate_phase(system, [0.0], [np.random.default_rng(0)], remainder="frozen", progress=False)  # no generators
     with pytest.raises(ValueError, match="points=None"):
-        simulate_phase(system, [0.0], [np.random.default_rng(0)], remainder="white",
-                       remainder_rngs=[np.random.default_rng(1)], points=np.zeros((3, 2)), progress=False)
+        simulate_phase(
+            system,
+            [0.0],
+            [np.random.default_rng(0)],
+            remainder="white",
+            remainder_rngs=[np.random.default_rng(1)],
+            points=np.zeros((3, 2)),
+            progress=False,
+        )
 
 
 def test_the_remainder_choice_leaves_screens_and_noise_unchanged():
@@ -400,8 +429,9 @@ def test_remainder_features_sets_the_frozen_remainders_feature_count():
     system = build_system(cfg)
     wfs, atm = system.wfs(), system.atmosphere
     child = np.random.SeedSequence(seed).spawn(len(atm.layers) + 2)[-1].spawn(len(atm.layers))[0]
-    rest = FrozenRemainder(atm.r0, float(atm.outer_scales[0]), 1.0, screen_band(wfs.grid.h / 2),
-                           np.random.default_rng(child), n_features=M)
+    rest = FrozenRemainder(
+        atm.r0, float(atm.outer_scales[0]), 1.0, screen_band(wfs.grid.h / 2), np.random.default_rng(child), n_features=M
+    )
     assert rest.n_features == M
     s = layer_translation(atm.layers[0], np.arange(T) * atm.dt)
     expected = wfs.slopes(rest(wfs.grid.xy[None, :, :] + s[:, None, :]))

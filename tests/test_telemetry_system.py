@@ -11,16 +11,20 @@ from stgpao.config import build_system, validate_config
 from stgpao.telemetry import Telemetry, system_from_telemetry
 
 CONFIG = {"telescope": {"diameter": 1.6, "n_lenslets": 8}}
-TRUTH_ATM = {"r0": 0.1, "L0": 30.0, "layers": [{"cn2": 0.7, "speed": 12.0, "direction": 45.0},
-                                               {"cn2": 0.3, "speed": 25.0, "direction": 200.0}]}
+TRUTH_ATM = {
+    "r0": 0.1,
+    "L0": 30.0,
+    "layers": [{"cn2": 0.7, "speed": 12.0, "direction": 45.0}, {"cn2": 0.3, "speed": 25.0, "direction": 200.0}],
+}
 
 
 @pytest.fixture()
 def tel() -> Telemetry:
     n_slopes = build_system(validate_config(CONFIG)).wfs().n_slopes
     slopes = np.random.default_rng(1).normal(size=(6, n_slopes))
-    return Telemetry(slopes=slopes, dt=1e-3, config=CONFIG,
-                     truth={"atmosphere": TRUTH_ATM, "wfs": {"snr": 30.0}, "noise_variance": 0.1})
+    return Telemetry(
+        slopes=slopes, dt=1e-3, config=CONFIG, truth={"atmosphere": TRUTH_ATM, "wfs": {"snr": 30.0}, "noise_variance": 0.1}
+    )
 
 
 def test_the_system_is_the_files_system_and_built_once(tel):

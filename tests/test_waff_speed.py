@@ -75,7 +75,9 @@ def test_the_three_readings_and_the_record():
 
 @pytest.mark.parametrize("bad", ["magnitude", "", -1.0, float("nan"), float("inf"), True, None, [7.0]])
 def test_bad_speed_is_refused_naming_it(bad):
-    with pytest.raises(ValueError, match=r"speed must be one of \['vector_mean', 'mean_speed', 'moment_53', 'optimal'\] or a finite"):
+    with pytest.raises(
+        ValueError, match=r"speed must be one of \['vector_mean', 'mean_speed', 'moment_53', 'optimal'\] or a finite"
+    ):
         WindAveragedKernel.from_atmosphere(paper_atmosphere(), speed=bad)
     with pytest.raises(ValueError, match="waff_speed"):
         AOSystem(waff_speed=bad)
@@ -116,8 +118,12 @@ def test_prediction_summary_records_the_speed(tmp_path):
     from stgpao.experiments.prediction import run_prediction
     from stgpao.files import read_hdf5
 
-    cfg = validate_config({"telescope": {"n_lenslets": 4, "diameter": 0.8}, "model": {"priors": ["waff", "sgp"],
-                           "n_angles": 8, "history": 2, "speed": "mean_speed"}})
+    cfg = validate_config(
+        {
+            "telescope": {"n_lenslets": 4, "diameter": 0.8},
+            "model": {"priors": ["waff", "sgp"], "n_angles": 8, "history": 2, "speed": "mean_speed"},
+        }
+    )
     s = run_prediction(cfg, tmp_path, progress=False)
     assert s["system"]["waff_speed_m_s"] == pytest.approx(9.2603, abs=1e-4)
     assert s["system"]["waff_speed_reading"] == "mean_speed"
@@ -156,8 +162,17 @@ SMALL = {"diameter": 1.6, "obstruction": 0.14, "n_lenslets": 8}
 
 
 def small(speed, **kw) -> AOSystem:
-    return AOSystem(telescope=Telescope(**SMALL), atmosphere=crossing(), S=2, snr=100.0, n_angles=8,
-                    waff_speed=speed, waff_lags=3, waff_delay=2.0, **kw)
+    return AOSystem(
+        telescope=Telescope(**SMALL),
+        atmosphere=crossing(),
+        S=2,
+        snr=100.0,
+        n_angles=8,
+        waff_speed=speed,
+        waff_lags=3,
+        waff_delay=2.0,
+        **kw,
+    )
 
 
 def expected_error(sysm: AOSystem, lags=3, delay=2.0) -> float:
@@ -214,9 +229,14 @@ def test_optimal_speed_of_the_mixture_tunes_its_waff_part_only():
 def test_default_reading_on_crossing_winds_is_not_worse_than_hold():
     # the users' default, through the configuration as `stgpao run` builds it
     layers = [{"cn2": lay.cn2, "speed": lay.speed, "direction": lay.direction} for lay in crossing().layers]
-    cfg = validate_config({"telescope": SMALL, "wfs": {"S": 2, "snr": 100.0, "noise": "uniform"},
-                           "atmosphere": {"preset": "none", "layers": layers},
-                           "model": {"history": 3, "delay": 2.0, "n_angles": 8}})
+    cfg = validate_config(
+        {
+            "telescope": SMALL,
+            "wfs": {"S": 2, "snr": 100.0, "noise": "uniform"},
+            "atmosphere": {"preset": "none", "layers": layers},
+            "model": {"history": 3, "delay": 2.0, "n_angles": 8},
+        }
+    )
     sysm = build_system(cfg)
     assert sysm.waff_speed == DEFAULT_WAFF_SPEED and list(sysm.waff_lags) == [0, 1, 2] and sysm.waff_delay == 2.0
     hold = float(np.mean(sysm.hold_baseline(delay=2.0).exact_variance_dm))

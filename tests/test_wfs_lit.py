@@ -119,8 +119,9 @@ def test_tables_with_edge_rows_equal_dense_A_C_At(S, two_layer_atm):
 @pytest.mark.slow
 def test_dm_cross_covariance_with_edge_rows_uses_interior_and_edge_actuators(two_layer_atm):
     tel = Telescope(diameter=4.0, obstruction=0.1, n_lenslets=20)
-    s = AOSystem(telescope=tel, atmosphere=two_layer_atm, S=4, dm_cutoff=1.5, wfs_model="lit", exposure_time=1e-3,
-                 exposure_substeps=2)
+    s = AOSystem(
+        telescope=tel, atmosphere=two_layer_atm, S=4, dm_cutoff=1.5, wfs_model="lit", exposure_time=1e-3, exposure_substeps=2
+    )
     pr = s.predictor("ff", lags=2)
     proj = pr.projection
     assert proj.interior.size > 0 and proj.edge.size > 0 and pr.tables.edge.size > 0
@@ -167,8 +168,14 @@ def test_gain_scales_slopes_and_reconstructor_not_the_posterior():
     out = {}
     for g in (1.0, 0.85):
         s = AOSystem(telescope=tel, atmosphere=atm, S=4, snr=30.0, wfs_model="lit", wfs_noise="photon", wfs_gain=g)
-        assert abs(s.noise_variance / (g * g * AOSystem(telescope=tel, atmosphere=atm, S=4, snr=30.0,
-                                                          wfs_model="lit").noise_variance) - 1) < 1e-12
+        assert (
+            abs(
+                s.noise_variance
+                / (g * g * AOSystem(telescope=tel, atmosphere=atm, S=4, snr=30.0, wfs_model="lit").noise_variance)
+                - 1
+            )
+            < 1e-12
+        )
         pr = s.predictor("ff", lags=3)
         out[g] = (pr.posterior_variance_dm, pr.reconstructor_dm())
         xy = s.wfs().grid.xy

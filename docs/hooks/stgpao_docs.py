@@ -152,8 +152,10 @@ def _tutorial_page(path: Path, run: TutorialRun | None = None) -> str:
     src = f"docs/tutorials/{path.name}"
     page = f"{head}\n\n{body}\n\nThe script is `{src}` in the repository:\n\n```python\n{code.rstrip()}\n```\n"
     if run is not None:
-        page += (f"\n## Output\n\nPrinted by `python {src} {' '.join(run.args)}` when this site was built "
-                 f"({run.seconds:.0f} s on the build machine):\n\n```text\n{run.stdout.rstrip()}\n```\n")
+        page += (
+            f"\n## Output\n\nPrinted by `python {src} {' '.join(run.args)}` when this site was built "
+            f"({run.seconds:.0f} s on the build machine):\n\n```text\n{run.stdout.rstrip()}\n```\n"
+        )
         for name in run.figures:
             page += f"\n![{name}]({path.stem}/{name})\n"
     return page

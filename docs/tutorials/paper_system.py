@@ -35,8 +35,9 @@ def build_system(quick: bool) -> stgpao.AOSystem:
     paper's; stgpao's own default for users is the 5/3-moment speed.
     """
     if quick:
-        return stgpao.AOSystem(telescope=Telescope(diameter=1.6, obstruction=0.14, n_lenslets=8), S=4, snr=100, n_angles=16,
-                               waff_speed="vector_mean")
+        return stgpao.AOSystem(
+            telescope=Telescope(diameter=1.6, obstruction=0.14, n_lenslets=8), S=4, snr=100, n_angles=16, waff_speed="vector_mean"
+        )
     return stgpao.paper_system(S=4, snr=100, waff_speed="vector_mean")
 
 
@@ -51,8 +52,10 @@ def main(argv: list[str] | None = None) -> dict:
     # 1. The system: telescope, sensor model at S = 4 (4 x 4 pixels per lenslet), DM, atmosphere, noise.
     sysm = build_system(args.quick)
     atm = sysm.atmosphere
-    print(f"{sysm.telescope.n_valid} valid lenslets, {sysm.dm.n_actuators} actuators, "
-          f"{sysm.wfs().grid.n_nodes} phase nodes; r0 = {atm.r0} m at {atm.wavelength * 1e9:.0f} nm")
+    print(
+        f"{sysm.telescope.n_valid} valid lenslets, {sysm.dm.n_actuators} actuators, "
+        f"{sysm.wfs().grid.n_nodes} phase nodes; r0 = {atm.r0} m at {atm.wavelength * 1e9:.0f} nm"
+    )
     print(f"slope noise sigma^2 = {sysm.noise_variance:.4g} rad^2/m^2 (S/N {sysm.snr:g})")
 
     # 2. Predictors of the frame 2 frames after the latest, from the 5 latest frames (lags 0..4).
@@ -69,8 +72,10 @@ def main(argv: list[str] | None = None) -> dict:
             gains[prior] = float(np.median(variance["sgp"] / var))
             print(f"{prior:5s} median gain over S-GP {gains[prior]:.2f}, DM-space residual {rms_nm:.1f} nm RMS")
         else:
-            print(f"sgp   DM-space residual {rms_nm:.1f} nm RMS (budget); exact hold "
-                  f"{float(atm.to_nm(np.sqrt(hold.exact_variance_dm.mean()))):.1f} nm")
+            print(
+                f"sgp   DM-space residual {rms_nm:.1f} nm RMS (budget); exact hold "
+                f"{float(atm.to_nm(np.sqrt(hold.exact_variance_dm.mean()))):.1f} nm"
+            )
 
     # 3b. What a model claims is its own posterior; what its reconstructor delivers under the true
     #     (frozen-flow) atmosphere is the expected error. They agree for FF-GP, whose model is the truth;
@@ -78,8 +83,10 @@ def main(argv: list[str] | None = None) -> dict:
     truth = predictors["ff"]
     for prior, p in predictors.items():
         expected_map = expected_variance_dm(truth, p.reconstructor_dm())
-        print(f"{prior:5s} expected {float(atm.to_nm(np.sqrt(expected_map.mean()))):.1f} nm RMS under the true atmosphere, "
-              f"its own posterior claims {float(atm.to_nm(np.sqrt(p.posterior_variance_dm.mean()))):.1f} nm")
+        print(
+            f"{prior:5s} expected {float(atm.to_nm(np.sqrt(expected_map.mean()))):.1f} nm RMS under the true atmosphere, "
+            f"its own posterior claims {float(atm.to_nm(np.sqrt(p.posterior_variance_dm.mean()))):.1f} nm"
+        )
 
     # 4. The reconstructor for real time: stacked slopes [rad/m] -> DM coefficients [rad].
     R = predictors["ff"].reconstructor_dm(np.float32)

@@ -50,13 +50,19 @@ LAGS, DELAY = (0, 1, 2), 2.0  # the three latest frames; predict the frame 2 fra
 def configuration(quick: bool, snr: float = 10.0) -> dict:
     """The simulated system: 1.2 m and 6 × 6 lenslets (quick) or 1.6 m and 8 × 8, the two layers, slope S/N."""
     telescope = {"diameter": 1.2, "n_lenslets": 6} if quick else {"diameter": 1.6, "n_lenslets": 8}
-    return validate_config({
-        "telescope": telescope,
-        "wfs": {"snr": snr},
-        "atmosphere": {"preset": "none", "r0": 0.15, "L0": 20.0,
-                       "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in LAYERS]},
-        "model": {"lags": list(LAGS), "delay": DELAY},
-    })
+    return validate_config(
+        {
+            "telescope": telescope,
+            "wfs": {"snr": snr},
+            "atmosphere": {
+                "preset": "none",
+                "r0": 0.15,
+                "L0": 20.0,
+                "layers": [{"cn2": c, "speed": s, "direction": d} for c, s, d in LAYERS],
+            },
+            "model": {"lags": list(LAGS), "delay": DELAY},
+        }
+    )
 
 
 def _figure(out: Path, truth_layers, fit, evaluation: dict, wavelength: float) -> Path:
@@ -79,8 +85,9 @@ def _figure(out: Path, truth_layers, fit, evaluation: dict, wavelength: float) -
         meas = [math.sqrt(evaluation[key][p]["measured_rad2"]) * to_nm for p in PRIORS]
         pred = [math.sqrt(evaluation[key][p]["predicted_rad2"]) * to_nm for p in PRIORS]
         ax1.bar(x + (j - 0.5) * 0.38, meas, 0.36, color=f"C{j}", label=f"measured, {name}")
-        ax1.scatter(x + (j - 0.5) * 0.38, pred, marker="_", s=300, color="k", zorder=3,
-                    label="predicted by the model" if j == 0 else None)
+        ax1.scatter(
+            x + (j - 0.5) * 0.38, pred, marker="_", s=300, color="k", zorder=3, label="predicted by the model" if j == 0 else None
+        )
     ax1.set_xticks(x, ["FF-GP", "WAFF-GP", "S-GP hold"])
     ax1.set(ylabel="DM-space residual (nm RMS)", title="held-out frames")
     ax1.legend(fontsize=8)
@@ -101,8 +108,10 @@ def main(argv: list[str] | None = None) -> dict:
     # 1. Telemetry: open-loop slopes [rad/m] of exact translating screens, white noise at S/N 10.
     cfg = configuration(args.quick)
     tel = simulate_telemetry(cfg, frames, seed=args.seed, progress=False)
-    print(f"{frames} frames of {tel.n_slopes} slopes at dt = {tel.dt * 1e3:g} ms; "
-          f"true noise variance {tel.truth['noise_variance']:.3g} rad^2/m^2")
+    print(
+        f"{frames} frames of {tel.n_slopes} slopes at dt = {tel.dt * 1e3:g} ms; "
+        f"true noise variance {tel.truth['noise_variance']:.3g} rad^2/m^2"
+    )
 
     # 2. The fit, on the first half only: layers as velocity groups, r0 and the slope noise (L0 held at 20 m).
     #    The number of layers is chosen by a held-out residual ("auto"); the quick run fixes it at two.
@@ -144,8 +153,13 @@ def main(argv: list[str] | None = None) -> dict:
 
     figure = _figure(out, LAYERS, fit, evaluation, lam)
     summary = {
-        "config": cfg, "version": software_version(), "frames": frames, "fit_frames": [0, half],
-        "heldout_frames": [half, frames], "fit": fit.to_json_dict(), "evaluation": evaluation,
+        "config": cfg,
+        "version": software_version(),
+        "frames": frames,
+        "fit_frames": [0, half],
+        "heldout_frames": [half, frames],
+        "fit": fit.to_json_dict(),
+        "evaluation": evaluation,
         "gain_ff_over_sgp_measured": gain,
     }
     write_json(out / "telemetry_to_predictor.json", summary)

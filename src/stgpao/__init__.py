@@ -24,16 +24,26 @@ _blas.configure_openblas()  # before numpy loads (nothing above imports it)
 # The public names load on first use (PEP 562), so that `import stgpao` and `stgpao --help` are fast;
 # `from stgpao import Predictor` works as before.  Name -> module that defines it.
 _EXPORTS = {
-    "Atmosphere": "atmosphere", "Layer": "atmosphere", "paper_atmosphere": "atmosphere",
+    "Atmosphere": "atmosphere",
+    "Layer": "atmosphere",
+    "paper_atmosphere": "atmosphere",
     "von_karman_covariance": "atmosphere",
     "HoldBaseline": "baseline",
     "DeformableMirror": "dm",
-    "PhaseGrid": "geometry", "Telescope": "geometry", "paper_telescope": "geometry",
-    "FrozenFlowKernel": "kernels", "Kernel": "kernels", "SpatialKernel": "kernels", "WindAveragedKernel": "kernels",
+    "PhaseGrid": "geometry",
+    "Telescope": "geometry",
+    "paper_telescope": "geometry",
+    "FrozenFlowKernel": "kernels",
+    "Kernel": "kernels",
+    "SpatialKernel": "kernels",
+    "WindAveragedKernel": "kernels",
     "Predictor": "posterior",
-    "AOSystem": "system", "paper_system": "system",
+    "AOSystem": "system",
+    "paper_system": "system",
     "ShackHartmann": "wfs",
-    "FitResult": "estimation", "fit_telemetry": "estimation", "TurbulenceFit": "estimation",
+    "FitResult": "estimation",
+    "fit_telemetry": "estimation",
+    "TurbulenceFit": "estimation",
     "Bank": "bank",
 }
 

@@ -33,20 +33,21 @@ __all__ = [
 ]
 
 #: Γ(11/6) / (2^(5/6) π^(8/3)) · (24/5 Γ(6/5))^(5/6)  (docs/method.md; the paper prints √2 for 2^(5/6))
-VK_COVARIANCE_CONSTANT: float = float(
-    gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
-)
+VK_COVARIANCE_CONSTANT: float = float(gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (24 / 5 * gamma(6 / 5)) ** (5 / 6))
 #: (24/5 Γ(6/5))^(5/6) Γ(11/6)² / (2 π^(11/3)) ≈ 0.0229, PSD in cycles per metre
-VK_PSD_CONSTANT: float = float(
-    (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3))
-)
+VK_PSD_CONSTANT: float = float((24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) ** 2 / (2 * math.pi ** (11 / 3)))
 _XK_AT_ZERO: float = float(2 ** (-1 / 6) * gamma(5 / 6))  # lim x→0 x^(5/6) K_(5/6)(x)
 
 #: Kolmogorov's structure-function constant, ``D(r) = 6.8839 (r / r0)^(5/3)``: the small-``r/L0`` limit of
 #: :func:`structure_function`, ``2 C (2π)^(5/3) · π / (2 sin(5π/6)) · 2^(−5/6) / Γ(11/6)``.
 KOLMOGOROV_CONSTANT: float = float(
-    2 * VK_COVARIANCE_CONSTANT * (2 * math.pi) ** (5 / 3) * math.pi / (2 * math.sin(5 * math.pi / 6))
-    * 2 ** (-5 / 6) / gamma(11 / 6)
+    2
+    * VK_COVARIANCE_CONSTANT
+    * (2 * math.pi) ** (5 / 3)
+    * math.pi
+    / (2 * math.sin(5 * math.pi / 6))
+    * 2 ** (-5 / 6)
+    / gamma(11 / 6)
 )
 
 #: Accepted ranges (bounds of physical sense that keep every covariance finite):
@@ -242,9 +243,7 @@ def _xk_deficit(x: NDArray[np.float64]) -> NDArray[np.float64]:
         s_minus += term_m
         term_p = term_p * (q / ((k + 1) * (k + 1 + nu)))
         term_m = term_m * (q / ((k + 2) * (k + 2 - nu)))
-    out[~big] = math.pi / (2 * math.sin(nu * math.pi)) * (
-        xs ** (2 * nu) * 2 ** (-nu) * s_plus - 2**nu * s_minus
-    )
+    out[~big] = math.pi / (2 * math.sin(nu * math.pi)) * (xs ** (2 * nu) * 2 ** (-nu) * s_plus - 2**nu * s_minus)
     return out
 
 
@@ -318,8 +317,14 @@ class Layer:
             self, "speed", check_range("layer speed", self.speed, 0.0, MAX_WIND_SPEED, "m/s", "no atmospheric wind is faster")
         )
         object.__setattr__(self, "direction", check_finite("layer direction", self.direction))
-        check_range("layer direction_rate", self.direction_rate, -MAX_DIRECTION_RATE, MAX_DIRECTION_RATE, "deg/s",
-                    "a full turn of the wind per second at most")
+        check_range(
+            "layer direction_rate",
+            self.direction_rate,
+            -MAX_DIRECTION_RATE,
+            MAX_DIRECTION_RATE,
+            "deg/s",
+            "a full turn of the wind per second at most",
+        )
         if self.speed < 0:
             raise ValueError(f"layer speed must be >= 0 m/s, got {self.speed!r}")
         if self.L0 is not None:
@@ -327,7 +332,8 @@ class Layer:
 
     def __repr__(self) -> str:
         extra = (f", L0={self.L0!r}" if self.L0 is not None else "") + (
-            f", direction_rate={self.direction_rate!r}" if self.direction_rate else "")
+            f", direction_rate={self.direction_rate!r}" if self.direction_rate else ""
+        )
         return f"Layer(cn2={self.cn2!r}, speed={self.speed!r}, direction={self.direction!r}{extra})"
 
     @property

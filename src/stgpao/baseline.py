@@ -61,19 +61,19 @@ class HoldBaseline:
         self.dm = self.dm if self.dm is not None else DeformableMirror(self.wfs.telescope)
         common: dict[str, Any] = dict(dt=self.dt, noise_variance=self.noise_variance, dm=self.dm, phase_space=self.phase_space)
         self.spatial = Predictor(self.wfs, self.spatial_kernel, lags=[0], delay=0.0, **common)
-        self.truth = Predictor(
-            self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_ls=self.spatial.dm_ls, **common
-        )
+        self.truth = Predictor(self.wfs, self.true_kernel, lags=[0], delay=self.delay, dm_ls=self.spatial.dm_ls, **common)
 
     def __repr__(self) -> str:
         """Two lines: the spatial prior that reconstructs, the hold, and the prior the error is judged under."""
         nv = self.noise_variance
-        return "\n".join([
-            f"HoldBaseline (S-GP): reconstruct the latest frame with {type(self.spatial_kernel).__name__}, "
-            f"hold it {self.delay:g} frames ({self.delay * self.dt * 1e3:.3g} ms)",
-            f"  error judged under {type(self.true_kernel).__name__}; {self.wfs.n_lenslets} lenslets, "
-            f"noise variance {float(np.mean(nv)):.3g} rad²/m²",
-        ])
+        return "\n".join(
+            [
+                f"HoldBaseline (S-GP): reconstruct the latest frame with {type(self.spatial_kernel).__name__}, "
+                f"hold it {self.delay:g} frames ({self.delay * self.dt * 1e3:.3g} ms)",
+                f"  error judged under {type(self.true_kernel).__name__}; {self.wfs.n_lenslets} lenslets, "
+                f"noise variance {float(np.mean(nv)):.3g} rad²/m²",
+            ]
+        )
 
     # ------------------------------------------- the Reconstructor protocol
     #: The prior's name (:class:`stgpao.posterior.Reconstructor`).

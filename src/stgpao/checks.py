@@ -74,8 +74,10 @@ def check_nonnegative(name: str, value: Any) -> float:
 
 def check_int(name: str, value: Any, minimum: int = 1) -> int:
     """Return ``value`` as int; refuse non-integers and values below ``minimum``."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) and not (
-        isinstance(value, (float, np.floating)) and float(value).is_integer()
+    if (
+        isinstance(value, (bool, np.bool_))
+        or not isinstance(value, (int, np.integer))
+        and not (isinstance(value, (float, np.floating)) and float(value).is_integer())
     ):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {shown(value)}")
     v = int(value)

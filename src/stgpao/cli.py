@@ -70,7 +70,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.dry_run:
         return _dry_run(cfg, "demo")
     summary = run_prediction(
-        cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
+        cfg,
+        args.out,
+        progress=not args.no_progress,
+        fits=args.fits,
+        overwrite=args.overwrite,
+        force=args.force,
         command=" ".join(["stgpao", *args.argv]),
     )
     print(f"stgpao demo: {system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
@@ -86,7 +91,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.dry_run:
         return _dry_run(cfg, f"run {args.config}")
     summary = run_prediction(
-        cfg, args.out, progress=not args.no_progress, fits=args.fits, overwrite=args.overwrite, force=args.force,
+        cfg,
+        args.out,
+        progress=not args.no_progress,
+        fits=args.fits,
+        overwrite=args.overwrite,
+        force=args.force,
         command=" ".join(["stgpao", *args.argv]),
     )
     print(f"stgpao run {args.config} -> {args.out}")
@@ -110,7 +120,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     except ValueError:
         pass  # a named reading; run() checks it
     results = run(
-        args.experiment, Path(args.out), quick=args.quick, progress=not args.no_progress, waff_speed=speed,
+        args.experiment,
+        Path(args.out),
+        quick=args.quick,
+        progress=not args.no_progress,
+        waff_speed=speed,
         overwrite=args.overwrite,
     )
     print(f"stgpao reproduce {args.experiment} -> {args.out}")
@@ -150,8 +164,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     remove_stale_temporaries(out)  # of a killed earlier write of this file
     t0 = time.perf_counter()
     tel = simulate_telemetry(
-        cfg, args.frames, engine=args.engine, seed=args.seed, loop=args.loop, gain=args.gain, delay=args.delay,
-        progress=not args.no_progress, remainder=args.remainder, max_memory_gb=args.max_memory_gb,
+        cfg,
+        args.frames,
+        engine=args.engine,
+        seed=args.seed,
+        loop=args.loop,
+        gain=args.gain,
+        delay=args.delay,
+        progress=not args.no_progress,
+        remainder=args.remainder,
+        max_memory_gb=args.max_memory_gb,
         remainder_features=N_FEATURES if args.remainder_features is None else args.remainder_features,
     )
     path = write_telemetry(args.out, tel, args.format)
@@ -169,10 +191,21 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     check_output_folder(args.out)  # a read-only or file parent is found before the fit, not after it
     layers = args.layers if args.layers == "auto" else _layers_arg(args.layers)
-    res = run_fit(args.telemetry, args.out, layers=layers, fix=parse_fix(args.fix), frames=parse_frames(args.frames),
-                  progress=not args.no_progress, per_slope_noise=args.per_slope_noise, overwrite=args.overwrite,
-                  command=" ".join(["stgpao", *args.argv]), uncertainty=args.uncertainty, replicas=args.replicas,
-                  seed=args.seed, wfs=args.wfs)
+    res = run_fit(
+        args.telemetry,
+        args.out,
+        layers=layers,
+        fix=parse_fix(args.fix),
+        frames=parse_frames(args.frames),
+        progress=not args.no_progress,
+        per_slope_noise=args.per_slope_noise,
+        overwrite=args.overwrite,
+        command=" ".join(["stgpao", *args.argv]),
+        uncertainty=args.uncertainty,
+        replicas=args.replicas,
+        seed=args.seed,
+        wfs=args.wfs,
+    )
     print(f"stgpao fit {args.telemetry} -> {args.out} ({res.frames_used} frames, {res.dropouts} dropouts, {res.elapsed_s:.1f} s)")
     for line in res.summary_lines():
         print(f"  {line}")
@@ -191,15 +224,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .estimation.report import parse_frames
     from .experiments.evaluate import run_evaluate
 
-    res = run_evaluate(args.telemetry, args.config, args.out, frames=parse_frames(args.frames), progress=not args.no_progress,
-                       overwrite=args.overwrite, command=" ".join(["stgpao", *args.argv]), wfs=args.wfs,
-                       allow_model_mismatch=args.allow_model_mismatch)
+    res = run_evaluate(
+        args.telemetry,
+        args.config,
+        args.out,
+        frames=parse_frames(args.frames),
+        progress=not args.no_progress,
+        overwrite=args.overwrite,
+        command=" ".join(["stgpao", *args.argv]),
+        wfs=args.wfs,
+        allow_model_mismatch=args.allow_model_mismatch,
+    )
     print(f"stgpao evaluate {args.telemetry} --config {args.config} -> {args.out}")
     for group, table in (("config", res["config_priors"]), ("truth", res.get("truth", {}))):
         for prior, v in table.items():
             key, what = ("measured", "measured") if "measured_rad2" in v else ("measured_reconstructed", "measured (LS rec.)")
-            print(f"  {group:6s} {prior:5s} {what} {v[key + '_rad2']:.5g} rad^2 ({v[key + '_nm']:.1f} nm)"
-                  f"  predicted (own) {v['predicted_rad2']:.5g} rad^2  expected {v['expected_rad2']:.5g} rad^2")
+            print(
+                f"  {group:6s} {prior:5s} {what} {v[key + '_rad2']:.5g} rad^2 ({v[key + '_nm']:.1f} nm)"
+                f"  predicted (own) {v['predicted_rad2']:.5g} rad^2  expected {v['expected_rad2']:.5g} rad^2"
+            )
     return 0
 
 
@@ -207,11 +250,25 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from .experiments.compare import DEFAULT_TRAIN_SECONDS, parse_seconds, run_compare
 
     seconds = DEFAULT_TRAIN_SECONDS if args.train_seconds is None else parse_seconds(args.train_seconds)
-    res = run_compare(args.train, args.test, args.out, train_seconds=seconds, order=args.order, delay=args.delay,
-                      n_modes=args.modes, regressors=args.regressors, fit_seconds=args.fit_seconds,
-                      fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto", window=args.window,
-                      closed_loop=args.closed_loop, closed_loop_frames=args.closed_loop_frames, progress=not args.no_progress, overwrite=args.overwrite,
-                      command=" ".join(["stgpao", *args.argv]), wfs=args.wfs)
+    res = run_compare(
+        args.train,
+        args.test,
+        args.out,
+        train_seconds=seconds,
+        order=args.order,
+        delay=args.delay,
+        n_modes=args.modes,
+        regressors=args.regressors,
+        fit_seconds=args.fit_seconds,
+        fit_layers=_layers_arg(args.fit_layers) if args.fit_layers != "auto" else "auto",
+        window=args.window,
+        closed_loop=args.closed_loop,
+        closed_loop_frames=args.closed_loop_frames,
+        progress=not args.no_progress,
+        overwrite=args.overwrite,
+        command=" ".join(["stgpao", *args.argv]),
+        wfs=args.wfs,
+    )
     print(f"stgpao compare --train {args.train} --test {args.test} -> {args.out}/results.json")
     print(res["markdown"], end="")
     return 0
@@ -228,18 +285,29 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         raise ValueError(f"target {str(out)!r} exists; pass --overwrite to replace it")
     check_output_file(out)
     tel = convert_telemetry(args.source, out, format=args.format, wfs=args.wfs)
-    print(f"stgpao convert {args.source} -> {out}: {tel.n_frames} frames x {tel.n_slopes} slopes, {tel.loop} loop, "
-          f"{int(tel.dropouts.sum())} dropouts")
+    print(
+        f"stgpao convert {args.source} -> {out}: {tel.n_frames} frames x {tel.n_slopes} slopes, {tel.loop} loop, "
+        f"{int(tel.dropouts.sum())} dropouts"
+    )
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from .controller_file import export_controller
 
-    ctrl = export_controller(args.config, args.out, prior=args.prior, telemetry=args.telemetry, wfs=args.wfs,
-                             overwrite=args.overwrite, format=args.format)
-    print(f"stgpao export {args.config} --prior {args.prior} -> {args.out}: R {ctrl.R.shape[0]} x {ctrl.R.shape[1]} "
-          f"({ctrl.units.command_unit} per {ctrl.units.slope_unit}), lags {list(ctrl.lags)}, delay {ctrl.delay:g} frames")
+    ctrl = export_controller(
+        args.config,
+        args.out,
+        prior=args.prior,
+        telemetry=args.telemetry,
+        wfs=args.wfs,
+        overwrite=args.overwrite,
+        format=args.format,
+    )
+    print(
+        f"stgpao export {args.config} --prior {args.prior} -> {args.out}: R {ctrl.R.shape[0]} x {ctrl.R.shape[1]} "
+        f"({ctrl.units.command_unit} per {ctrl.units.slope_unit}), lags {list(ctrl.lags)}, delay {ctrl.delay:g} frames"
+    )
     return 0
 
 
@@ -249,11 +317,22 @@ def _cmd_bank(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     grid = load_grid(args.grid)
-    rep = build_bank(cfg, grid, args.out, scheduler=args.scheduler, workers=args.workers, blas_threads=args.blas_threads,
-                     progress=not args.no_progress, echo=print, command=" ".join(["stgpao", *args.argv]),
-                     force=args.force)
-    print(f"stgpao bank {args.config} --grid {args.grid} -> {args.out}: {rep.n_entries} entries, {rep.computed} computed, "
-          f"{rep.skipped} finished before ({rep.elapsed_s:.1f} s)")
+    rep = build_bank(
+        cfg,
+        grid,
+        args.out,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        blas_threads=args.blas_threads,
+        progress=not args.no_progress,
+        echo=print,
+        command=" ".join(["stgpao", *args.argv]),
+        force=args.force,
+    )
+    print(
+        f"stgpao bank {args.config} --grid {args.grid} -> {args.out}: {rep.n_entries} entries, {rep.computed} computed, "
+        f"{rep.skipped} finished before ({rep.elapsed_s:.1f} s)"
+    )
     return 0
 
 
@@ -283,15 +362,28 @@ def _cmd_bank_select(args: argparse.Namespace) -> int:
     dist = bank.distance(query, entry)
     print(f"stgpao bank-select {args.bank} --fit {args.fit}: entry {entry.id} at distance {dist:.3f} (grid steps)")
     if fit_config is None:
-        print(f"  note: no {FITTED_CONFIG} beside the fit file, so the fit's telescope, sensor and DM were not "
-              "compared with the bank's")
+        print(
+            f"  note: no {FITTED_CONFIG} beside the fit file, so the fit's telescope, sensor and DM were not "
+            "compared with the bank's"
+        )
     for axis in bank.grid.names:
         measured = f"{query[axis]:.4g}" if axis in query else "not measured by the fit"
         print(f"  {axis:18s} entry {entry.conditions[axis]!s:>10}   fit {measured}")
     if args.out:
-        write_json(args.out, {"bank": str(args.bank), "fit": str(args.fit), "entry": entry.id,
-                              "file": str(entry.path), "conditions": entry.conditions, "measured": query,
-                              "not_measured": missing, "distance": dist, "version": software_version()})
+        write_json(
+            args.out,
+            {
+                "bank": str(args.bank),
+                "fit": str(args.fit),
+                "entry": entry.id,
+                "file": str(entry.path),
+                "conditions": entry.conditions,
+                "measured": query,
+                "not_measured": missing,
+                "distance": dist,
+                "version": software_version(),
+            },
+        )
         print(f"  -> {args.out}")
     return 0
 
@@ -303,9 +395,7 @@ _NO_PROGRESS_HELP = "no progress bars (for logs and batch jobs); the results are
 
 def _run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    parser.add_argument(
-        "--force", action="store_true", help="run even if the estimated peak memory exceeds the memory available"
-    )
+    parser.add_argument("--force", action="store_true", help="run even if the estimated peak memory exceeds the memory available")
     parser.add_argument(
         "--dry-run", action="store_true", help="print the sizes, the estimated peak memory and time; compute nothing"
     )
@@ -381,22 +471,39 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--frames", type=int, required=True, help="number of frames (period atmosphere.dt)")
     sm.add_argument("--out", required=True, help="telemetry file to write (HDF5; AOT FITS for a .fits name or --format aot)")
     sm.add_argument("--format", choices=["hdf5", "aot"], help="file layout (default: aot for .fits/.fit/.fts, else hdf5)")
-    sm.add_argument("--engine", choices=["stgpao", "hcipy"], default="stgpao",
-                    help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open or closed loop; needs stgpao[hcipy])")
+    sm.add_argument(
+        "--engine",
+        choices=["stgpao", "hcipy"],
+        default="stgpao",
+        help="stgpao: linear sensor on exact translating screens; hcipy: physical Shack-Hartmann (open or closed loop; needs stgpao[hcipy])",
+    )
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sm.add_argument("--loop", choices=["open", "closed"], default="open", help="open loop, or an integrator driving the DM")
     sm.add_argument("--gain", type=float, default=0.5, help="closed-loop integrator gain (default 0.5)")
     sm.add_argument("--delay", type=int, default=2, help="closed-loop delay in frames (default 2)")
-    sm.add_argument("--remainder", choices=["frozen", "white", "none"], default="frozen",
-                    help="the power beyond the screens' band: frozen with each layer (default), "
-                         "an independent draw per frame (white), or left out (none); stgpao engine only")
+    sm.add_argument(
+        "--remainder",
+        choices=["frozen", "white", "none"],
+        default="frozen",
+        help="the power beyond the screens' band: frozen with each layer (default), "
+        "an independent draw per frame (white), or left out (none); stgpao engine only",
+    )
     # the default is stgpao.telemetry.screens.N_FEATURES, not imported here: `stgpao --help` stays light
-    sm.add_argument("--remainder-features", type=int, default=None, metavar="M",
-                    help="random Fourier features per layer of the frozen remainder (default 1024; more: finer-scale "
-                         "statistics closer to von Karman, at a cost linear in M)")
-    sm.add_argument("--max-memory-gb", type=float, default=None, metavar="GIB",
-                    help="refuse a simulation estimated above this memory (GiB; default: the memory available, "
-                         "cgroup limits included)")
+    sm.add_argument(
+        "--remainder-features",
+        type=int,
+        default=None,
+        metavar="M",
+        help="random Fourier features per layer of the frozen remainder (default 1024; more: finer-scale "
+        "statistics closer to von Karman, at a cost linear in M)",
+    )
+    sm.add_argument(
+        "--max-memory-gb",
+        type=float,
+        default=None,
+        metavar="GIB",
+        help="refuse a simulation estimated above this memory (GiB; default: the memory available, cgroup limits included)",
+    )
     sm.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sm.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     sm.set_defaults(func=_cmd_simulate)
@@ -406,14 +513,22 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ft.add_argument("--out", required=True, help="output folder: fit.json, fitted.toml, fit.h5, figures")
     ft.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ft.add_argument("--layers", default="auto", help="number of layers K, or 'auto' (held-out prediction error; default)")
-    ft.add_argument("--fix", action="append", metavar="NAME=VALUE",
-                    help="hold a parameter fixed, e.g. L0=20; 'none' fits L0 (default: L0 fitted where the "
-                         "held-out prediction error resolves it, else held at 20 m)")
+    ft.add_argument(
+        "--fix",
+        action="append",
+        metavar="NAME=VALUE",
+        help="hold a parameter fixed, e.g. L0=20; 'none' fits L0 (default: L0 fitted where the "
+        "held-out prediction error resolves it, else held at 20 m)",
+    )
     ft.add_argument("--frames", metavar="A:B", help="use frames A..B-1 only (either side may be empty)")
     ft.add_argument("--per-slope-noise", action="store_true", help="also estimate a noise variance per slope")
-    ft.add_argument("--uncertainty", choices=["jackknife", "bootstrap"], default="jackknife",
-                    help="1-sigma from a block jackknife (fast, a lower bound; default) or a parametric bootstrap "
-                         "(replicas simulated from the fit: the whole sampling error, one simulation and refit each)")
+    ft.add_argument(
+        "--uncertainty",
+        choices=["jackknife", "bootstrap"],
+        default="jackknife",
+        help="1-sigma from a block jackknife (fast, a lower bound; default) or a parametric bootstrap "
+        "(replicas simulated from the fit: the whole sampling error, one simulation and refit each)",
+    )
     ft.add_argument("--replicas", type=int, default=10, help="bootstrap replicas (default 10)")
     ft.add_argument("--seed", type=int, default=0, help="seed of the bootstrap replicas (default 0)")
     ft.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
@@ -426,9 +541,12 @@ def _add_telemetry_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", required=True, help="output folder: evaluate.json")
     ev.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
     ev.add_argument("--frames", metavar="A:B", help="evaluate on frames A..B-1 only (e.g. held-out telemetry)")
-    ev.add_argument("--allow-model-mismatch", action="store_true",
-                    help="accept a sensor model or discretization (wfs S, model, noise) other than the file's, for a "
-                         "model-error study; the differing fields are recorded in evaluate.json")
+    ev.add_argument(
+        "--allow-model-mismatch",
+        action="store_true",
+        help="accept a sensor model or discretization (wfs S, model, noise) other than the file's, for a "
+        "model-error study; the differing fields are recorded in evaluate.json",
+    )
     ev.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     ev.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     ev.set_defaults(func=_cmd_evaluate)
@@ -448,11 +566,17 @@ def _add_file_commands(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("config", help="TOML configuration (e.g. the fitted.toml of `stgpao fit`): system, atmosphere, lags, delay")
     ex.add_argument("--out", required=True, help="controller file to write (FITS)")
     ex.add_argument("--prior", default="ff", help="predictor to export: ff (default), waff, mix or sgp")
-    ex.add_argument("--telemetry", help="the telemetry the system came from: R is written in its units "
-                                        "(an AOT file's slope unit and metres of DM surface)")
+    ex.add_argument(
+        "--telemetry",
+        help="the telemetry the system came from: R is written in its units (an AOT file's slope unit and metres of DM surface)",
+    )
     ex.add_argument("--wfs", metavar="NAME", help=_WFS_HELP)
-    ex.add_argument("--format", choices=["fits", "aot"], default="fits",
-                    help="fits (default: R with its lags and conventions) or aot (an AOT control loop; one-frame controllers)")
+    ex.add_argument(
+        "--format",
+        choices=["fits", "aot"],
+        default="fits",
+        help="fits (default: R with its lags and conventions) or aot (an AOT control loop; one-frame controllers)",
+    )
     ex.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     ex.set_defaults(func=_cmd_export)
 
@@ -471,10 +595,18 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--delay", type=int, default=2, help="frames predicted ahead (default 2)")
     cp.add_argument("--modes", type=int, help="KL modes of the EOF filter (default all)")
     cp.add_argument("--regressors", choices=["modal", "slopes"], default="modal", help="EOF regressors (default modal)")
-    cp.add_argument("--window", type=float, metavar="SECONDS",
-                    help="also retrain EOF and refit the GP on a sliding window of the test telemetry")
-    cp.add_argument("--closed-loop", action=argparse.BooleanOptionalAction, default=False,
-                    help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])")
+    cp.add_argument(
+        "--window",
+        type=float,
+        metavar="SECONDS",
+        help="also retrain EOF and refit the GP on a sliding window of the test telemetry",
+    )
+    cp.add_argument(
+        "--closed-loop",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="also run the best of each kind in the HCIPy closed loop (needs stgpao[hcipy])",
+    )
     cp.add_argument("--closed-loop-frames", type=int, default=200, help="scored closed-loop frames (default 200)")
     cp.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     cp.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
@@ -482,13 +614,20 @@ def _add_controller_commands(sub: argparse._SubParsersAction) -> None:
 
     bk = sub.add_parser("bank", help="build a bank of reconstructors over a grid of conditions (Dask; resumable)")
     bk.add_argument("config", help="TOML configuration: the system, priors, frames and delay of every entry")
-    bk.add_argument("--grid", required=True, help="TOML file with one [grid] table: axes r0, snr, speed_scale, direction_offset, dotted config keys")
+    bk.add_argument(
+        "--grid",
+        required=True,
+        help="TOML file with one [grid] table: axes r0, snr, speed_scale, direction_offset, dotted config keys",
+    )
     bk.add_argument("--out", required=True, help="bank folder (a rerun skips the finished entries)")
     bk.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)")
-    bk.add_argument("--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)")
+    bk.add_argument(
+        "--workers", type=int, help="local worker processes (default: the cores; 0: no cluster, one task after another)"
+    )
     bk.add_argument("--blas-threads", type=int, help="BLAS threads per task (default: cores // workers; 1 on a scheduler)")
-    bk.add_argument("--force", action="store_true",
-                    help="build a grid of more points than the default limit (each point is seconds of work)")
+    bk.add_argument(
+        "--force", action="store_true", help="build a grid of more points than the default limit (each point is seconds of work)"
+    )
     bk.add_argument("--no-progress", action="store_true", help=_NO_PROGRESS_HELP)
     bk.set_defaults(func=_cmd_bank)
 

@@ -44,8 +44,21 @@ from .registration import Registration, registered_dm
 from .system import PRIORS, SNR_RANGE, AOSystem
 from .wfs import WFS_MODELS, WFS_NOISE, load_edge_rows
 
-__all__ = ["DEFAULT_TOML", "DEFAULT_CONFIG", "default_config", "load_config", "validate_config", "build_system", "resolved_config", "model_settings", "dumps_toml", "estimate_prediction",
-           "build_telescope", "build_dm", "inline_geometry"]
+__all__ = [
+    "DEFAULT_TOML",
+    "DEFAULT_CONFIG",
+    "default_config",
+    "load_config",
+    "validate_config",
+    "build_system",
+    "resolved_config",
+    "model_settings",
+    "dumps_toml",
+    "estimate_prediction",
+    "build_telescope",
+    "build_dm",
+    "inline_geometry",
+]
 
 #: Largest configuration file read (bytes): a TOML configuration is a few kB.
 MAX_CONFIG_BYTES: int = 1_000_000
@@ -138,9 +151,11 @@ def _check_layer(i: int, lay: Any) -> None:
     if "direction_rate" in lay:
         lay["direction_rate"] = rate = _number(f"atmosphere.layers[{i}].direction_rate", lay["direction_rate"])
         if abs(rate) > MAX_DIRECTION_RATE:
-            raise ValueError(f"config key 'atmosphere.layers[{i}].direction_rate' must be between "
-                             f"{-MAX_DIRECTION_RATE:g} and {MAX_DIRECTION_RATE:g} deg/s, got {shown(rate)} "
-                             "(a full turn of the wind per second at most)")
+            raise ValueError(
+                f"config key 'atmosphere.layers[{i}].direction_rate' must be between "
+                f"{-MAX_DIRECTION_RATE:g} and {MAX_DIRECTION_RATE:g} deg/s, got {shown(rate)} "
+                "(a full turn of the wind per second at most)"
+            )
 
 
 def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -180,8 +195,10 @@ def validate_config(user: dict[str, Any]) -> dict[str, dict[str, Any]]:
         raise ValueError(f"config key 'wfs.gain' (optical gain) must be > 0, got {shown(cfg['wfs']['gain'])}")
     _check_geometry(cfg, user)
     if not isinstance(cfg["wfs"]["edge_rows"], str):
-        raise ValueError(f"config key 'wfs.edge_rows' must be \"\" (none) or the path of an edge-rows HDF5 file, "
-                         f"got {shown(cfg['wfs']['edge_rows'])}")
+        raise ValueError(
+            f"config key 'wfs.edge_rows' must be \"\" (none) or the path of an edge-rows HDF5 file, "
+            f"got {shown(cfg['wfs']['edge_rows'])}"
+        )
     preset = cfg["atmosphere"]["preset"]
     if preset not in ("paper", "none"):
         raise ValueError(f"config key 'atmosphere.preset' must be 'paper' or 'none', got {shown(preset)}")
@@ -242,7 +259,7 @@ def _read_array(path: str, key: str, dataset: str):
             try:
                 from astropy.io import fits
             except ImportError:  # pragma: no cover - depends on the environment
-                raise ValueError(f'config key \'{key}\': reading FITS needs astropy: pip install "stgpao[fits]"') from None
+                raise ValueError(f"config key '{key}': reading FITS needs astropy: pip install \"stgpao[fits]\"") from None
             with fits.open(p) as hdul:
                 data = next((h.data for h in hdul if h.data is not None and getattr(h, "is_image", True)), None)
                 if data is None:
@@ -288,8 +305,10 @@ def _check_geometry(cfg: dict[str, dict[str, Any]], user: dict[str, Any]) -> Non
         if hasattr(v, "tolist") and not isinstance(v, str):  # a numpy array given in Python
             v = cfg[section][key] = v.tolist()
         if not isinstance(v, (str, list)):
-            raise ValueError(f"config key '{section}.{key}' must be \"\" (none), a file path or an inline list "
-                             f"({what}), got {type(v).__name__}")
+            raise ValueError(
+                f"config key '{section}.{key}' must be \"\" (none), a file path or an inline list "
+                f"({what}), got {type(v).__name__}"
+            )
     m = _subaperture_map(cfg)
     if m is not None:
         if isinstance(cfg["wfs"]["subapertures"], list):
@@ -335,8 +354,9 @@ def build_telescope(cfg: dict[str, dict[str, Any]]) -> Telescope:
 def build_dm(cfg: dict[str, dict[str, Any]], telescope: Telescope) -> DeformableMirror:
     """The :class:`~stgpao.dm.DeformableMirror` of a validated configuration (``[dm]``) on ``telescope``, registered."""
     d = cfg["dm"]
-    dm = _wrap("dm", DeformableMirror, telescope, d["coupling"], d["cutoff"], actuator_xy=_actuator_xy(cfg),
-               pitch=d["pitch"] or None)
+    dm = _wrap(
+        "dm", DeformableMirror, telescope, d["coupling"], d["cutoff"], actuator_xy=_actuator_xy(cfg), pitch=d["pitch"] or None
+    )
     return registered_dm(dm, _wrap("dm", Registration.from_config, d))
 
 
@@ -367,8 +387,9 @@ def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
     if not stat.S_ISREG(st.st_mode):
         raise ValueError(f"{where} is not a regular file (a FIFO, socket or device); give a TOML file")
     if st.st_size > MAX_CONFIG_BYTES:
-        raise ValueError(f"{where} is {st.st_size / 1e6:.3g} MB; a configuration is at most "
-                         f"{MAX_CONFIG_BYTES / 1e6:g} MB of TOML")
+        raise ValueError(
+            f"{where} is {st.st_size / 1e6:.3g} MB; a configuration is at most {MAX_CONFIG_BYTES / 1e6:g} MB of TOML"
+        )
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_CONFIG_BYTES + 1)
@@ -385,8 +406,9 @@ def load_config(path: str | Path) -> dict[str, dict[str, Any]]:
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{where} is not valid TOML: {shown(str(exc), 240)}") from None
     except RecursionError:
-        raise ValueError(f"{where} nests tables or arrays too deeply to be read; a configuration is a few "
-                         "levels deep (sections, layers)") from None
+        raise ValueError(
+            f"{where} nests tables or arrays too deeply to be read; a configuration is a few levels deep (sections, layers)"
+        ) from None
     try:
         return validate_config(user)
     except RecursionError:
@@ -416,9 +438,7 @@ def build_system(cfg: dict[str, dict[str, Any]]) -> AOSystem:
         layers = tuple(_wrap(f"atmosphere.layers[{i}]", Layer, **lay) for i, lay in enumerate(a["layers"]))
     else:
         layers = tuple(Layer(cn2=c, speed=s, direction=dd) for dd, s, c in PAPER_LAYERS)
-    atm = _wrap(
-        "atmosphere", Atmosphere, r0=a["r0"], L0=a["L0"], layers=layers, wavelength=a["wavelength"], dt=a["dt"]
-    )
+    atm = _wrap("atmosphere", Atmosphere, r0=a["r0"], L0=a["L0"], layers=layers, wavelength=a["wavelength"], dt=a["dt"])
     nlay = len(layers)
     ff_layers = m["ff_layers"]
     if not isinstance(ff_layers, list) or any(not isinstance(i, int) or i < 0 or i >= nlay for i in ff_layers):

@@ -57,8 +57,18 @@ from numpy.typing import NDArray
 from .files import atomic_path, software_version
 from .lags import parse_lags, stack_history
 
-__all__ = ["ControllerUnits", "Controller", "stack_windows", "apply_controller", "write_controller", "read_controller",
-           "write_controller_aot", "controller_from_predictor", "export_controller", "RECIPE"]
+__all__ = [
+    "ControllerUnits",
+    "Controller",
+    "stack_windows",
+    "apply_controller",
+    "write_controller",
+    "read_controller",
+    "write_controller_aot",
+    "controller_from_predictor",
+    "export_controller",
+    "RECIPE",
+]
 
 #: The recipe, as written into every controller file.
 RECIPE: tuple[str, ...] = (
@@ -101,8 +111,9 @@ class ControllerUnits:
         conv = (metadata or {}).get("conventions") if isinstance(metadata, dict) else None
         if not isinstance(conv, dict) or "slope_factor_to_rad_per_m" not in conv:
             return cls()
-        return cls(str(conv["slope_unit"]), float(conv["slope_factor_to_rad_per_m"]), "m",
-                   float(conv["command_factor_rad_per_m"]))
+        return cls(
+            str(conv["slope_unit"]), float(conv["slope_factor_to_rad_per_m"]), "m", float(conv["command_factor_rad_per_m"])
+        )
 
 
 @dataclass
@@ -140,11 +151,15 @@ class Controller:
         M = int(np.count_nonzero(np.asarray(self.subaperture_map) >= 0))
         n_act = int(np.asarray(self.actuator_xy).shape[0])
         if R.shape != (n_act, 2 * M * len(self.lags)):
-            raise ValueError(f"R has shape {R.shape}; {n_act} actuators and {len(self.lags)} lags of {2 * M} slopes "
-                             f"need ({n_act}, {2 * M * len(self.lags)})")
+            raise ValueError(
+                f"R has shape {R.shape}; {n_act} actuators and {len(self.lags)} lags of {2 * M} slopes "
+                f"need ({n_act}, {2 * M * len(self.lags)})"
+            )
         if np.asarray(self.model_interaction_matrix).shape != (2 * M, n_act):
-            raise ValueError(f"model_interaction_matrix has shape {np.asarray(self.model_interaction_matrix).shape}, "
-                             f"expected ({2 * M}, {n_act})")
+            raise ValueError(
+                f"model_interaction_matrix has shape {np.asarray(self.model_interaction_matrix).shape}, "
+                f"expected ({2 * M}, {n_act})"
+            )
 
     @property
     def n_slopes(self) -> int:
@@ -152,7 +167,9 @@ class Controller:
         return int(self.model_interaction_matrix.shape[0])
 
 
-def stack_windows(slopes: NDArray[np.float64], lags: tuple[int, ...] | list[int]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+def stack_windows(
+    slopes: NDArray[np.float64], lags: tuple[int, ...] | list[int]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """The latest frames ``k`` whose window is complete and their data vectors ``[s(k − lag_ℓ) for ℓ]``.
 
     Parameters
@@ -199,9 +216,14 @@ def controller_from_predictor(predictor: Any, units: ControllerUnits | None = No
     D = np.asarray((A @ predictor.dm_ls.H).toarray(), dtype=np.float64)
     smap = np.array(predictor.wfs.telescope.subaperture_map, dtype=np.int64)
     return Controller(
-        R=R.astype(dtype), lags=predictor.lags, delay=float(predictor.delay), dt=float(predictor.dt),
-        subaperture_map=smap, actuator_xy=np.asarray(predictor.dm.actuator_xy, dtype=np.float64),
-        model_interaction_matrix=-D * (u.command_factor / u.slope_factor), units=u,
+        R=R.astype(dtype),
+        lags=predictor.lags,
+        delay=float(predictor.delay),
+        dt=float(predictor.dt),
+        subaperture_map=smap,
+        actuator_xy=np.asarray(predictor.dm.actuator_xy, dtype=np.float64),
+        model_interaction_matrix=-D * (u.command_factor / u.slope_factor),
+        units=u,
     )
 
 
@@ -273,18 +295,28 @@ def read_controller(path: str | os.PathLike) -> Controller:
             h = hdus[0].header
             units = ControllerUnits(str(h["SLPUNIT"]), float(h["SLPFACT"]), str(h["CMDUNIT"]), float(h["CMDFACT"]))
             return Controller(
-                R=np.array(hdus[0].data, dtype=hdus[0].data.dtype.newbyteorder("=")), lags=tuple(int(v) for v in hdus["LAGS"].data), delay=float(h["DELAY"]),
-                dt=float(h["FRAMEPER"]), subaperture_map=np.array(hdus["SUBAPERTURE MAP"].data, dtype=np.int64),
+                R=np.array(hdus[0].data, dtype=hdus[0].data.dtype.newbyteorder("=")),
+                lags=tuple(int(v) for v in hdus["LAGS"].data),
+                delay=float(h["DELAY"]),
+                dt=float(h["FRAMEPER"]),
+                subaperture_map=np.array(hdus["SUBAPERTURE MAP"].data, dtype=np.int64),
                 actuator_xy=np.array(hdus["ACTUATOR XY"].data, dtype=np.float64),
-                model_interaction_matrix=np.array(hdus["MODEL INTERACTION MATRIX"].data, dtype=np.float64), units=units,
+                model_interaction_matrix=np.array(hdus["MODEL INTERACTION MATRIX"].data, dtype=np.float64),
+                units=units,
             )
     except (OSError, KeyError) as exc:
         raise ValueError(f"controller file {str(p)!r} cannot be read: {exc}") from None
 
 
-def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: str = "ff",
-                      telemetry: str | os.PathLike | None = None, wfs: str | None = None,
-                      overwrite: bool = False, format: str = "fits") -> Controller:
+def export_controller(
+    config: str | os.PathLike,
+    out: str | os.PathLike,
+    prior: str = "ff",
+    telemetry: str | os.PathLike | None = None,
+    wfs: str | None = None,
+    overwrite: bool = False,
+    format: str = "fits",
+) -> Controller:
     """``stgpao export``: the predictor ``prior`` of a configuration, written as a controller file.
 
     ``config`` is a TOML configuration (e.g. a fit's ``fitted.toml``): its
@@ -312,14 +344,18 @@ def export_controller(config: str | os.PathLike, out: str | os.PathLike, prior: 
     system = build_system(cfg)
     ms = model_settings(cfg)
     if format == "aot" and prior != "sgp" and tuple(ms["lags"]) != (0,):
-        raise ValueError(f"an AOT control matrix maps the latest frame only; prior {prior!r} uses lags {list(ms['lags'])}: "
-                         "export it as FITS (--format fits)")
+        raise ValueError(
+            f"an AOT control matrix maps the latest frame only; prior {prior!r} uses lags {list(ms['lags'])}: "
+            "export it as FITS (--format fits)"
+        )
     units = ControllerUnits()
     if telemetry is not None:
         tel = read_telemetry(telemetry, wfs=wfs)
         if tel.n_slopes != system.wfs().n_slopes:
-            raise ValueError(f"telemetry {str(telemetry)!r} has {tel.n_slopes} slopes per frame but config {str(config)!r} "
-                             f"{system.wfs().n_slopes}")
+            raise ValueError(
+                f"telemetry {str(telemetry)!r} has {tel.n_slopes} slopes per frame but config {str(config)!r} "
+                f"{system.wfs().n_slopes}"
+            )
         units = ControllerUnits.from_metadata(tel.metadata)
     ctrl = controller_from_predictor(system.reconstructor(prior, lags=ms["lags"], delay=float(ms["delay"])), units)
     if format == "aot":
@@ -344,26 +380,48 @@ def write_controller_aot(path: str | os.PathLike, controller: Controller, name: 
 
     c = controller
     if c.lags != (0,):
-        raise ValueError(f"an AOT control matrix maps the latest frame only; this controller uses lags {list(c.lags)}: "
-                         "write it as FITS (write_controller, stgpao export --format fits)")
+        raise ValueError(
+            f"an AOT control matrix maps the latest frame only; this controller uses lags {list(c.lags)}: "
+            "write it as FITS (write_controller, stgpao export --format fits)"
+        )
     M = c.n_slopes // 2
     n_act = int(c.R.shape[0])
     tel = aotpy.MainTelescope("telescope")
     src = aotpy.NaturalGuideStar("guide star")
-    wfs = aotpy.ShackHartmann(uid="wfs", source=src, n_valid_subapertures=M,
-                              subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", np.asarray(c.subaperture_map)))
-    dm = aotpy.DeformableMirror(uid="dm", telescope=tel, n_valid_actuators=n_act,
-                                actuator_coordinates=[aotpy.Coordinates(float(x), float(y)) for x, y in c.actuator_xy])
+    wfs = aotpy.ShackHartmann(
+        uid="wfs",
+        source=src,
+        n_valid_subapertures=M,
+        subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", np.asarray(c.subaperture_map)),
+    )
+    dm = aotpy.DeformableMirror(
+        uid="dm",
+        telescope=tel,
+        n_valid_actuators=n_act,
+        actuator_coordinates=[aotpy.Coordinates(float(x), float(y)) for x, y in c.actuator_xy],
+    )
     u = c.units
     cm = np.asarray(c.R, dtype=np.float64).reshape(n_act, 2, M)
     im = np.ascontiguousarray(np.asarray(c.model_interaction_matrix).reshape(2, M, n_act).transpose(1, 0, 2))
     loop = aotpy.ControlLoop(
-        uid=f"stgpao {name}", commanded_corrector=dm, input_sensor=wfs, framerate=1.0 / c.dt, delay=c.delay,
+        uid=f"stgpao {name}",
+        commanded_corrector=dm,
+        input_sensor=wfs,
+        framerate=1.0 / c.dt,
+        delay=c.delay,
         control_matrix=aotpy.Image("CONTROL MATRIX", cm, unit=f"{u.command_unit}/({u.slope_unit})"),
         interaction_matrix=aotpy.Image("MODEL INTERACTION MATRIX", im, unit=f"{u.slope_unit}/{u.command_unit}"),
     )
-    system = aotpy.AOSystem(ao_mode="SCAO", name="stgpao controller", main_telescope=tel, sources=[src],
-                            wavefront_sensors=[wfs], wavefront_correctors=[dm], loops=[loop], config="; ".join(RECIPE))
+    system = aotpy.AOSystem(
+        ao_mode="SCAO",
+        name="stgpao controller",
+        main_telescope=tel,
+        sources=[src],
+        wavefront_sensors=[wfs],
+        wavefront_correctors=[dm],
+        loops=[loop],
+        config="; ".join(RECIPE),
+    )
     try:
         hdus = aotpy.AOTFITSWriter(system).get_hdulist()
     except Exception as exc:  # aotpy's own checks of the system it is given

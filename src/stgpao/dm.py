@@ -90,8 +90,12 @@ class DeformableMirror:
             raise ValueError(f"coupling must be in (0, 1), got {coupling!r}")
         self.coupling = c
         self.cutoff = check_range(
-            "cutoff", cutoff, 1.0, 100.0, "pitches", "an influence function must reach its neighbours, "
-            "at the coupling's one pitch"
+            "cutoff",
+            cutoff,
+            1.0,
+            100.0,
+            "pitches",
+            "an influence function must reach its neighbours, at the coupling's one pitch",
         )
         self.pitch = telescope.pitch if pitch is None else check_positive("pitch (DM actuator pitch, m)", pitch)
         self._given_pitch = pitch is not None
@@ -101,9 +105,11 @@ class DeformableMirror:
 
     def __repr__(self) -> str:
         """One line: actuators, their layout and the influence functions."""
-        where = (f"{self.n_across}×{self.n_across} Fried grid" if self._xy is None else "given positions")
-        return (f"DeformableMirror: {self.n_actuators} actuators ({where}, pitch {self.pitch:.3g} m), Gaussian influence "
-                f"functions, coupling {self.coupling:g} at one pitch, cut at {self.cutoff:g} pitches")
+        where = f"{self.n_across}×{self.n_across} Fried grid" if self._xy is None else "given positions"
+        return (
+            f"DeformableMirror: {self.n_actuators} actuators ({where}, pitch {self.pitch:.3g} m), Gaussian influence "
+            f"functions, coupling {self.coupling:g} at one pitch, cut at {self.cutoff:g} pitches"
+        )
 
     @property
     def n_across(self) -> int:
@@ -135,8 +141,10 @@ class DeformableMirror:
         g = (self._xy[:, ::-1] + D / 2) / d
         k = np.round(g)
         if np.any(np.abs(g - k) > 1e-6) or k.min() < 0 or k.max() > self.telescope.n_lenslets:
-            raise ValueError("actuator_xy: the actuators do not lie on the Fried grid of lenslet corners, "
-                             "so they have no (row, column) index on it")
+            raise ValueError(
+                "actuator_xy: the actuators do not lie on the Fried grid of lenslet corners, "
+                "so they have no (row, column) index on it"
+            )
         return k.astype(np.int64)
 
     @property

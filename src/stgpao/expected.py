@@ -105,8 +105,9 @@ def expected_variance_dm(truth: Predictor, R: NDArray[np.floating]) -> NDArray[n
     return truth.dm_ls.surface_variance(truth.error_covariance_dm(R64))
 
 
-def prior_errors(system: AOSystem, priors: Sequence[str], lags: Sequence[int] | int, delay: float,
-                 progress: bool = False, desc: str = "stgpao") -> dict[str, PriorError]:
+def prior_errors(
+    system: AOSystem, priors: Sequence[str], lags: Sequence[int] | int, delay: float, progress: bool = False, desc: str = "stgpao"
+) -> dict[str, PriorError]:
     """Reconstructor, own error and expected error of each prior of ``priors`` on ``system`` (same lags, delay).
 
     The truth predictor (FF-GP of the system's atmosphere) is built once and is the FF-GP predictor itself when
@@ -140,8 +141,7 @@ def prior_errors(system: AOSystem, priors: Sequence[str], lags: Sequence[int] | 
         bar.set_postfix_str("sgp")
         hb = system.reconstructor("sgp", delay=delay)
         assert isinstance(hb, HoldBaseline)
-        out["sgp"] = PriorError("sgp", hb.reconstructor_dm(), hb.lags, hb.variance_dm, hb.exact_variance_dm,
-                                hb.jitter, hb)
+        out["sgp"] = PriorError("sgp", hb.reconstructor_dm(), hb.lags, hb.variance_dm, hb.exact_variance_dm, hb.jitter, hb)
         bar.update(1)
     bar.close()
     return {p: out[p] for p in priors}
@@ -170,11 +170,15 @@ def expected_error_warnings(errors: Mapping[str, PriorError], atmosphere: Atmosp
         own, exp = rms_nm(e.own_variance_dm, atmosphere), rms_nm(e.expected_variance_dm, atmosphere)
         name = LABELS.get(p, p)
         if exp > OPTIMISM_LIMIT * own:
-            messages.append(f"{name}: its own posterior claims {own:.1f} nm RMS, but {exp:.1f} nm is expected under the "
-                            f"configured atmosphere ({exp / own:.2f}x its claim)")
+            messages.append(
+                f"{name}: its own posterior claims {own:.1f} nm RMS, but {exp:.1f} nm is expected under the "
+                f"configured atmosphere ({exp / own:.2f}x its claim)"
+            )
         if hold_nm is not None and exp > hold_nm:
-            messages.append(f"{name}: {exp:.1f} nm RMS expected under the configured atmosphere, worse than S-GP "
-                            f"reconstruct-and-hold ({hold_nm:.1f} nm): use hold or FF-GP instead")
+            messages.append(
+                f"{name}: {exp:.1f} nm RMS expected under the configured atmosphere, worse than S-GP "
+                f"reconstruct-and-hold ({hold_nm:.1f} nm): use hold or FF-GP instead"
+            )
     if warn:
         for m in messages:
             warnings.warn(m, ExpectedErrorWarning, stacklevel=2)

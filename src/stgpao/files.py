@@ -139,25 +139,42 @@ def dataset_info(path: str, describe: Mapping[str, DatasetInfo]) -> DatasetInfo:
         if fnmatch.fnmatchcase(path, pattern):
             units, description = info
             return str(units), str(description)
-    raise ValueError(f"describe has no entry for the dataset {path!r}; accepted: a mapping of path patterns "
-                     f"to (units, description), e.g. {{{path!r}: ('rad^2', '(n_nodes,) variance map')}}")
+    raise ValueError(
+        f"describe has no entry for the dataset {path!r}; accepted: a mapping of path patterns "
+        f"to (units, description), e.g. {{{path!r}: ('rad^2', '(n_nodes,) variance map')}}"
+    )
 
 
 #: The arrays several of stgpao's result files share (prediction study, bank entries, experiments).
 COMMON_DATASETS: dict[str, DatasetInfo] = {
-    "variance_dm_rad2/*": ("rad^2", "(n_nodes,) DM-space variance of the predicted frame at the S-grid nodes, per "
-                                    "prior (sgp: the reconstruct-and-hold error budget, sgp_exact: its exact error)"),
-    "gain_dm/*": ("1", "(n_nodes,) per node, the S-GP error budget (or, *_exact, the exact hold error) / the "
-                       "prior's posterior variance"),
-    "variance_dm_expected_rad2/*": ("rad^2", "(n_nodes,) DM-space error variance of the predicted frame expected under "
-                                             "the configured atmosphere (FF-GP of its layers: the exact error of the "
-                                             "prior's reconstructor; sgp: the exact hold error), per prior"),
-    "gain_dm_expected/*": ("1", "(n_nodes,) per node, the exact hold error / the prior's expected error under the "
-                                "configured atmosphere"),
-    "reconstructor_dm/*": ("rad / (rad/m)", "(n_actuators, 2pM) DM reconstructor per prior: stacked slopes, "
-                                            "[lag in lags order][x slopes (M), y slopes (M)] -> DM coefficients"),
-    "sgp_terms_dm_rad2/*": ("rad^2", "(n_nodes,) S-GP budget terms at the nodes: temporal (hold) and spatial "
-                                     "(reconstruction) variance"),
+    "variance_dm_rad2/*": (
+        "rad^2",
+        "(n_nodes,) DM-space variance of the predicted frame at the S-grid nodes, per "
+        "prior (sgp: the reconstruct-and-hold error budget, sgp_exact: its exact error)",
+    ),
+    "gain_dm/*": (
+        "1",
+        "(n_nodes,) per node, the S-GP error budget (or, *_exact, the exact hold error) / the prior's posterior variance",
+    ),
+    "variance_dm_expected_rad2/*": (
+        "rad^2",
+        "(n_nodes,) DM-space error variance of the predicted frame expected under "
+        "the configured atmosphere (FF-GP of its layers: the exact error of the "
+        "prior's reconstructor; sgp: the exact hold error), per prior",
+    ),
+    "gain_dm_expected/*": (
+        "1",
+        "(n_nodes,) per node, the exact hold error / the prior's expected error under the configured atmosphere",
+    ),
+    "reconstructor_dm/*": (
+        "rad / (rad/m)",
+        "(n_actuators, 2pM) DM reconstructor per prior: stacked slopes, "
+        "[lag in lags order][x slopes (M), y slopes (M)] -> DM coefficients",
+    ),
+    "sgp_terms_dm_rad2/*": (
+        "rad^2",
+        "(n_nodes,) S-GP budget terms at the nodes: temporal (hold) and spatial (reconstruction) variance",
+    ),
     "*grid/node_index": ("1", "(n_nodes, 2) (row y, column x) of each S-grid node on the n_side x n_side lattice"),
     "*grid/node_xy_m": ("m", "(n_nodes, 2) x, y of each S-grid node in the pupil"),
     "*dm/actuator_xy_m": ("m", "(n_actuators, 2) x, y of each DM actuator"),

@@ -44,7 +44,12 @@ from numpy.typing import NDArray
 from .checks import check_finite, check_int, check_positive
 
 __all__ = [
-    "Discretization", "parse_discretization", "Telescope", "PhaseGrid", "paper_telescope", "check_subaperture_map",
+    "Discretization",
+    "parse_discretization",
+    "Telescope",
+    "PhaseGrid",
+    "paper_telescope",
+    "check_subaperture_map",
     "check_pupil_mask",
 ]
 
@@ -102,8 +107,10 @@ def check_subaperture_map(value: object, name: str = "subapertures") -> NDArray[
         raise ValueError(f"{name} (subaperture map) must hold integers (−1 unused, else the slope index), got dtype {a.dtype}")
     if np.issubdtype(a.dtype, np.floating):
         if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
-            raise ValueError(f"{name} (subaperture map) must hold integers (−1 unused, else the slope index); "
-                             "it has non-integer or non-finite values")
+            raise ValueError(
+                f"{name} (subaperture map) must hold integers (−1 unused, else the slope index); "
+                "it has non-integer or non-finite values"
+            )
     a = a.astype(np.int64)
     if np.any(a < -1):
         raise ValueError(f"{name} (subaperture map) must hold −1 (unused) or indices >= 0, got {int(a.min())}")
@@ -114,12 +121,15 @@ def check_subaperture_map(value: object, name: str = "subapertures") -> NDArray[
     counts = np.bincount(used)
     if np.any(counts > 1):
         rep = np.nonzero(counts > 1)[0]
-        raise ValueError(f"{name} (subaperture map) repeats the indices {rep[:10].tolist()}: "
-                         f"each of 0 … {M - 1} must appear exactly once")
+        raise ValueError(
+            f"{name} (subaperture map) repeats the indices {rep[:10].tolist()}: each of 0 … {M - 1} must appear exactly once"
+        )
     if used.max() >= M:
         missing = np.setdiff1d(np.arange(M), used)
-        raise ValueError(f"{name} (subaperture map) must number its {M} subapertures exactly 0 … {M - 1}; "
-                         f"out of range: {np.sort(used[used >= M])[:10].tolist()}, missing: {missing[:10].tolist()}")
+        raise ValueError(
+            f"{name} (subaperture map) must number its {M} subapertures exactly 0 … {M - 1}; "
+            f"out of range: {np.sort(used[used >= M])[:10].tolist()}, missing: {missing[:10].tolist()}"
+        )
     return a
 
 
@@ -204,11 +214,12 @@ class Telescope:
     def __repr__(self) -> str:
         """One line: diameter, obstruction, lenslets and how many are valid."""
         n = self.n_lenslets
-        how = ("from a subaperture map" if self.subapertures is not None
-               else f"lit fraction >= {self.illumination_threshold:g}")
+        how = "from a subaperture map" if self.subapertures is not None else f"lit fraction >= {self.illumination_threshold:g}"
         mask = ", pupil from a mask" if self.pupil_mask is not None else ""
-        return (f"Telescope: D = {self.diameter:g} m, central obstruction {self.obstruction:g}, {n}×{n} lenslets "
-                f"of {self.pitch:.3g} m, {self.n_valid} valid ({how}){mask}")
+        return (
+            f"Telescope: D = {self.diameter:g} m, central obstruction {self.obstruction:g}, {n}×{n} lenslets "
+            f"of {self.pitch:.3g} m, {self.n_valid} valid ({how}){mask}"
+        )
 
     @classmethod
     def from_subaperture_map(
@@ -242,8 +253,9 @@ class Telescope:
         """
         m = check_subaperture_map(subaperture_map, "subaperture_map")
         mask = None if pupil_mask is None else _nested_tuple(check_pupil_mask(pupil_mask))
-        return cls(diameter=diameter, obstruction=obstruction, n_lenslets=int(m.shape[0]), subapertures=_nested_tuple(m),
-                   pupil_mask=mask)
+        return cls(
+            diameter=diameter, obstruction=obstruction, n_lenslets=int(m.shape[0]), subapertures=_nested_tuple(m), pupil_mask=mask
+        )
 
     @property
     def pitch(self) -> float:

@@ -96,9 +96,7 @@ def check_waff_speed(speed: str | float) -> str | float:
         v = float(speed)
         if math.isfinite(v) and v >= 0:
             return v
-    raise ValueError(
-        f"speed must be one of {list(WAFF_SPEED_READINGS)!r} or a finite number >= 0 (m/s), got {speed!r}"
-    )
+    raise ValueError(f"speed must be one of {list(WAFF_SPEED_READINGS)!r} or a finite number >= 0 (m/s), got {speed!r}")
 
 
 def waff_speed(
@@ -486,8 +484,10 @@ class WindAveragedKernel(Kernel):
 
     def __repr__(self) -> str:
         spread = f" ± {self.speed_spread:g} m/s ({self.n_speeds} speeds)" if self.speed_spread else ""
-        return (f"WindAveragedKernel: von Kármán, r0 = {self.r0:.3g} m, L0 = {self.L0:.3g} m, weight {self.weight:.3g}, "
-                f"speed {self.speed:.3g} m/s{spread} ({self.speed_reading}) averaged over {self.n_angles} directions")
+        return (
+            f"WindAveragedKernel: von Kármán, r0 = {self.r0:.3g} m, L0 = {self.L0:.3g} m, weight {self.weight:.3g}, "
+            f"speed {self.speed:.3g} m/s{spread} ({self.speed_reading}) averaged over {self.n_angles} directions"
+        )
 
     @classmethod
     def from_atmosphere(

@@ -21,8 +21,15 @@ from numpy.typing import NDArray
 from scipy.linalg import blas, lapack, solve_triangular
 from scipy.sparse.linalg import LinearOperator, eigsh
 
-__all__ = ["CholeskyError", "CholeskyFactor", "RefinedCholesky", "RefinementError", "cholesky_inplace", "factorize",
-           "largest_eigenvalue"]
+__all__ = [
+    "CholeskyError",
+    "CholeskyFactor",
+    "RefinedCholesky",
+    "RefinementError",
+    "cholesky_inplace",
+    "factorize",
+    "largest_eigenvalue",
+]
 
 #: Largest matrix factorised by one LAPACK call (below the 15,000 rows found safe, docs/method.md; env ``STGPAO_CHOLESKY_TILE`` overrides).
 DEFAULT_TILE = int(os.environ.get("STGPAO_CHOLESKY_TILE", "14000"))
@@ -118,9 +125,7 @@ class CholeskyFactor:
 
     def solve_upper(self, b: NDArray[np.floating]) -> NDArray[np.floating]:
         """``L⁻ᵀ b``, in the factor's precision (``b`` is cast to it)."""
-        return solve_triangular(
-            self.data, np.asarray(b, dtype=self.data.dtype), lower=True, trans="T", check_finite=False
-        )
+        return solve_triangular(self.data, np.asarray(b, dtype=self.data.dtype), lower=True, trans="T", check_finite=False)
 
     def solve(self, b: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(L Lᵀ)⁻¹ b``."""
@@ -132,7 +137,7 @@ class CholeskyFactor:
         step = 4096
         for r0 in range(0, self.n, step):
             r1 = min(r0 + step, self.n)
-            out[:, : r1] += x[:, r0:r1] @ np.tril(self.data[r0:r1, :r1], k=r0)
+            out[:, :r1] += x[:, r0:r1] @ np.tril(self.data[r0:r1, :r1], k=r0)
         return out
 
     def logdet(self) -> float:
@@ -305,7 +310,9 @@ def largest_eigenvalue(
     """
     v0 = np.random.default_rng(seed).standard_normal(n)
     op = LinearOperator(
-        (n, n), matvec=lambda v: matmul(np.asarray(v, float).reshape(n, 1))[:, 0],
-        matmat=lambda V: matmul(np.asarray(V, float)), dtype=np.float64,
+        (n, n),
+        matvec=lambda v: matmul(np.asarray(v, float).reshape(n, 1))[:, 0],
+        matmat=lambda V: matmul(np.asarray(V, float)),
+        dtype=np.float64,
     )
     return float(eigsh(op, k=1, which="LA", tol=tol, v0=v0, return_eigenvectors=False)[0])

@@ -57,8 +57,13 @@ def map_panels(
         if annotate is None or n in annotate:
             v = np.asarray(maps[n])
             ax.text(
-                0.02, 0.02, f"min {np.min(v):.3g}\nmed {np.median(v):.3g}\nmax {np.max(v):.3g}",
-                transform=ax.transAxes, fontsize=7, color="w", va="bottom",
+                0.02,
+                0.02,
+                f"min {np.min(v):.3g}\nmed {np.median(v):.3g}\nmax {np.max(v):.3g}",
+                transform=ax.transAxes,
+                fontsize=7,
+                color="w",
+                va="bottom",
                 bbox=dict(facecolor="k", alpha=0.4, lw=0),
             )
         if not shared_scale:

@@ -67,6 +67,7 @@ class cached_array(cached_property):
             cache[self.attrname] = read_only(self.func(instance))
         return cache[self.attrname]
 
+
 #: Phase-space products are kept by default while n_nodes × n_data stays below this.
 PHASE_SPACE_LIMIT = 40_000_000
 #: Precisions of the data-covariance factorization (``Predictor(precision=...)``).
@@ -77,8 +78,9 @@ FLOAT32_JITTER_STEPS = (0.0, 1e-6, 1e-5, 1e-4)
 
 
 #: The parameters a Predictor's factorization and cached results depend on: fixed after construction.
-_DEFINING = frozenset({"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "dm_ls", "tables",
-                       "phase_space", "precision"})
+_DEFINING = frozenset(
+    {"wfs", "kernel", "lags", "delay", "dt", "noise_variance", "snr", "dm", "dm_ls", "tables", "phase_space", "precision"}
+)
 #: Largest delay accepted, in frames (the prediction horizon).
 MAX_DELAY_FRAMES = 1000.0
 #: Accepted slope S/N: beyond these the noise variance σ² = slope variance / snr² under- or overflows
@@ -263,18 +265,19 @@ class Predictor:
     def __repr__(self) -> str:
         """Three lines: prior and frame design, data and noise, precision and state."""
         lags = self.lags
-        design = (f"lags 0–{len(lags) - 1}" if lags == tuple(range(len(lags))) and len(lags) > 1
-                  else f"lags {list(lags)}")
+        design = f"lags 0–{len(lags) - 1}" if lags == tuple(range(len(lags))) and len(lags) > 1 else f"lags {list(lags)}"
         nv = self.noise_variance
         noise = f"{float(np.mean(nv)):.3g} rad²/m²" + (" (mean of per-slope values)" if np.ndim(nv) else "")
         state = "factorized" if self._fitted else "not factorized yet"
-        return "\n".join([
-            f"Predictor: {type(self.kernel).__name__} prior, {len(lags)} frames ({design}), "
-            f"predicts {self.delay:g} frames ahead ({self.target_time * 1e3:.3g} ms at dt = {self.dt * 1e3:.3g} ms)",
-            f"  data 2pM = {self.n_data} slopes ({self.wfs.n_lenslets} lenslets), noise variance {noise}, "
-            f"DM {self.dm.n_actuators} actuators",
-            f"  {self.precision}, phase space {'on' if self.phase_space else 'off'}, {state}",
-        ])
+        return "\n".join(
+            [
+                f"Predictor: {type(self.kernel).__name__} prior, {len(lags)} frames ({design}), "
+                f"predicts {self.delay:g} frames ahead ({self.target_time * 1e3:.3g} ms at dt = {self.dt * 1e3:.3g} ms)",
+                f"  data 2pM = {self.n_data} slopes ({self.wfs.n_lenslets} lenslets), noise variance {noise}, "
+                f"DM {self.dm.n_actuators} actuators",
+                f"  {self.precision}, phase space {'on' if self.phase_space else 'off'}, {state}",
+            ]
+        )
 
     # --------------------------------------------------------------- geometry
     @property
@@ -356,8 +359,11 @@ class Predictor:
         data operator.  Iterative refinement of a float32 factor converges
         where ``κ ε₃₂ ≪ 1`` (:class:`stgpao.linalg.RefinedCholesky`).
         """
-        op = self.data_operator if self.precision == "float32" else (
-            self.tables.data_covariance_operator(self.times, self.noise_variance))
+        op = (
+            self.data_operator
+            if self.precision == "float32"
+            else (self.tables.data_covariance_operator(self.times, self.noise_variance))
+        )
         lam = largest_eigenvalue(op, self.n_data)
         return float(lam / np.min(self.slope_noise_variance))
 

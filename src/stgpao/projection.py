@@ -97,9 +97,7 @@ class DMProjection:
 
     def __init__(self, tables: CovarianceTables, dm_ls: DMLeastSquares) -> None:
         a, b = dm_ls.grid, tables.grid
-        same = a is b or (
-            a.S == b.S and a.h == b.h and a.n_side == b.n_side and np.array_equal(a.node_index, b.node_index)
-        )
+        same = a is b or (a.S == b.S and a.h == b.h and a.n_side == b.n_side and np.array_equal(a.node_index, b.node_index))
         if not same:
             raise ValueError("tables and dm_ls must be built on the same PhaseGrid (same telescope and discretization S)")
         self.tables = tables
@@ -122,9 +120,7 @@ class DMProjection:
         edge_prods = t.cross_covariance_products(taus, self._columns(self.edge), edge_columns=False)
         if t.edge.size:  # edge lenslets' own stencils (model="lit"): [H_edge, 1]ᵀ C_τ A_Eᵀ by FFT products
             Ht_edge = dm_ls.Ht[self.edge]
-            edge_cols = t.edge_node_products(
-                taus, reduce=lambda Y: np.vstack([Ht_edge @ Y, Y.sum(axis=0, keepdims=True)])
-            )
+            edge_cols = t.edge_node_products(taus, reduce=lambda Y: np.vstack([Ht_edge @ Y, Y.sum(axis=0, keepdims=True)]))
         out = []
         if self.interior.size:
             off = t.grid.stride * (t.wfs.telescope.n_lenslets - 1)

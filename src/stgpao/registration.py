@@ -59,7 +59,10 @@ __all__ = [
 
 #: The ``[dm]`` configuration keys of a registration (m, m, degrees, scale) and the :class:`Registration` fields they set.
 CONFIG_KEYS: dict[str, str] = {
-    "shift_x": "shift_x_m", "shift_y": "shift_y_m", "rotation": "rotation_deg", "magnification": "magnification",
+    "shift_x": "shift_x_m",
+    "shift_y": "shift_y_m",
+    "rotation": "rotation_deg",
+    "magnification": "magnification",
 }
 
 
@@ -133,8 +136,12 @@ class Registration:
         return transform_actuators(xy, self.shift_x_m, self.shift_y_m, self.rotation_deg, self.magnification)
 
     def to_dict(self) -> dict[str, float]:
-        return {"shift_x_m": self.shift_x_m, "shift_y_m": self.shift_y_m, "rotation_deg": self.rotation_deg,
-                "magnification": self.magnification}
+        return {
+            "shift_x_m": self.shift_x_m,
+            "shift_y_m": self.shift_y_m,
+            "rotation_deg": self.rotation_deg,
+            "magnification": self.magnification,
+        }
 
     def to_config(self) -> dict[str, float]:
         """The ``[dm]`` configuration keys of this registration (:data:`CONFIG_KEYS`)."""
@@ -159,7 +166,10 @@ def registered_dm(dm: DeformableMirror, registration: Registration) -> Deformabl
     if registration.is_identity:
         return dm
     return DeformableMirror(
-        dm.telescope, coupling=dm.coupling, cutoff=dm.cutoff, actuator_xy=registration.apply(dm.actuator_xy),
+        dm.telescope,
+        coupling=dm.coupling,
+        cutoff=dm.cutoff,
+        actuator_xy=registration.apply(dm.actuator_xy),
         pitch=registration.magnification * dm.pitch,
     )
 
@@ -256,11 +266,16 @@ class RegistrationFit:
         """``{"dm_misregistration": {...}, "wfs_gain": {...}}`` as ``fit.json`` records them."""
         return {
             "dm_misregistration": {
-                "shift_x_m": self.shift_x_m, "shift_y_m": self.shift_y_m, "rotation_deg": self.rotation_deg,
-                "magnification": self.magnification, "shift_x_m_sigma": self.shift_x_sigma_m,
-                "shift_y_m_sigma": self.shift_y_sigma_m, "rotation_deg_sigma": self.rotation_sigma_deg,
+                "shift_x_m": self.shift_x_m,
+                "shift_y_m": self.shift_y_m,
+                "rotation_deg": self.rotation_deg,
+                "magnification": self.magnification,
+                "shift_x_m_sigma": self.shift_x_sigma_m,
+                "shift_y_m_sigma": self.shift_y_sigma_m,
+                "rotation_deg_sigma": self.rotation_sigma_deg,
                 "magnification_sigma": self.magnification_sigma,
-                "relative_residual": self.relative_residual, "nfev": self.nfev,
+                "relative_residual": self.relative_residual,
+                "nfev": self.nfev,
             },
             "wfs_gain": {"x": self.gain_x, "y": self.gain_y, "x_sigma": self.gain_x_sigma, "y_sigma": self.gain_y_sigma},
         }
@@ -402,8 +417,9 @@ def fit_registration(
     prob = _Problem(M, system)
     u0 = _coarse_start(prob, coarse_steps, coarse_range) if coarse_steps > 1 else np.zeros(4)
     prob.nfev = 0
-    sol = least_squares(prob.residual, u0, x_scale=np.ones(4), diff_step=1e-4, max_nfev=max_nfev,
-                        xtol=1e-10, ftol=1e-12, gtol=1e-12)
+    sol = least_squares(
+        prob.residual, u0, x_scale=np.ones(4), diff_step=1e-4, max_nfev=max_nfev, xtol=1e-10, ftol=1e-12, gtol=1e-12
+    )
     nfev = prob.nfev
     u = sol.x
     D0 = prob.unit(u)
@@ -413,9 +429,18 @@ def fit_registration(
     reg = prob.registration(u)
     d = prob.pitch
     return RegistrationFit(
-        shift_x_m=reg.shift_x_m, shift_y_m=reg.shift_y_m, rotation_deg=reg.rotation_deg, magnification=reg.magnification,
-        gain_x=gx, gain_y=gy,
-        shift_x_sigma_m=float(sig[0] * d), shift_y_sigma_m=float(sig[1] * d), rotation_sigma_deg=float(sig[2]),
-        magnification_sigma=float(0.01 * sig[3]), gain_x_sigma=float(sig[4]), gain_y_sigma=float(sig[5]),
-        relative_residual=resid, nfev=int(nfev),
+        shift_x_m=reg.shift_x_m,
+        shift_y_m=reg.shift_y_m,
+        rotation_deg=reg.rotation_deg,
+        magnification=reg.magnification,
+        gain_x=gx,
+        gain_y=gy,
+        shift_x_sigma_m=float(sig[0] * d),
+        shift_y_sigma_m=float(sig[1] * d),
+        rotation_sigma_deg=float(sig[2]),
+        magnification_sigma=float(0.01 * sig[3]),
+        gain_x_sigma=float(sig[4]),
+        gain_y_sigma=float(sig[5]),
+        relative_residual=resid,
+        nfev=int(nfev),
     )

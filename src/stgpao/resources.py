@@ -176,8 +176,14 @@ def estimate_sizes(
         Precision of the data covariance and its factor
         (``Predictor(precision=...)``); float32 is DM space only.
     """
-    for name, v in (("n_lenslets", n_lenslets), ("n_frames", n_frames), ("n_actuators", n_actuators),
-                    ("n_nodes", n_nodes), ("n_priors", n_priors), ("projections", projections)):
+    for name, v in (
+        ("n_lenslets", n_lenslets),
+        ("n_frames", n_frames),
+        ("n_actuators", n_actuators),
+        ("n_nodes", n_nodes),
+        ("n_priors", n_priors),
+        ("projections", projections),
+    ):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
     if precision not in ("float64", "float32"):
@@ -199,8 +205,9 @@ def estimate_sizes(
             "interpreter and libraries": BASE_BYTES,
         }
         flops32 = n**3 / 3 + REFINE_SOLVES * 2 * n**2 * a
-        seconds = n_priors * (flops32 / FLOP_RATE_FLOAT32 + REFINE_SOLVES * n * a / OPERATOR_RATE
-                              + projections * m * a / PROJECTION_RATE)
+        seconds = n_priors * (
+            flops32 / FLOP_RATE_FLOAT32 + REFINE_SOLVES * n * a / OPERATOR_RATE + projections * m * a / PROJECTION_RATE
+        )
         return RunEstimate(n_lenslets, n_frames, n, a, m, n_priors, parts, int(sum(parts.values())), float(seconds))
     parts = {
         "data covariance C_WW (2pM)^2 float64": 8 * n * n,

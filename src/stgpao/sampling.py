@@ -108,7 +108,9 @@ def sample_data_and_target(
     xi1 = gen.standard_normal((p.n_data, n_draws))
     W = (L @ xi1).T
     post = p.posterior_covariance_dm
-    Lp = factorize(lambda: np.ascontiguousarray(post.copy()), what="DM posterior covariance", jitter_steps=(0.0, 1e-12, 1e-10, 1e-8))
+    Lp = factorize(
+        lambda: np.ascontiguousarray(post.copy()), what="DM posterior covariance", jitter_steps=(0.0, 1e-12, 1e-10, 1e-8)
+    )
     xi2 = gen.standard_normal((post.shape[0], n_draws))
     c = (p.whitened_cross_dm.T @ xi1 + np.tril(Lp.data) @ xi2).T
     return W, c

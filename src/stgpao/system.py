@@ -196,7 +196,8 @@ class AOSystem:
             f"  atmosphere: r0 = {atm.r0:.3g} m at {atm.wavelength * 1e9:.0f} nm, L0 = {atm.L0:.3g} m, "
             f"{len(atm.layers)} layers, dt = {atm.dt * 1e3:.3g} ms, tau0 = {atm.tau0 * 1e3:.3g} ms",
             f"  wfs: S = {self.S} (noise from S = {self.noise_S}), model {self.wfs_model!r}, noise {self.wfs_noise!r}, "
-            f"gain {self.wfs_gain:g}" + (f", exposure {self.exposure_time * 1e3:.3g} ms" if self.exposure_time else "")
+            f"gain {self.wfs_gain:g}"
+            + (f", exposure {self.exposure_time * 1e3:.3g} ms" if self.exposure_time else "")
             + (", measured edge rows" if self.wfs_edge_rows is not None else ""),
             f"  dm: {dm}, coupling {self.coupling:g}, cutoff {self.dm_cutoff:g} pitches{reg}",
             f"  waff: speed {self.waff_speed!r}, {self.n_angles} directions{spread}; mix: FF layers {list(self.ff_layers)}",
@@ -209,8 +210,13 @@ class AOSystem:
         S = self.S if S is None else parse_discretization(S)
         if S not in self._wfs:
             self._wfs[S] = ShackHartmann(
-                self.telescope, S, self.exposure_time, self.exposure_substeps,
-                model=self.wfs_model, noise=self.wfs_noise, gain=self.wfs_gain,
+                self.telescope,
+                S,
+                self.exposure_time,
+                self.exposure_substeps,
+                model=self.wfs_model,
+                noise=self.wfs_noise,
+                gain=self.wfs_gain,
                 edge_rows=self.wfs_edge_rows if S == self.S else None,
             )
         return self._wfs[S]
@@ -218,8 +224,7 @@ class AOSystem:
     @cached_property
     def nominal_dm(self) -> DeformableMirror:
         """The DM at its nominal actuator positions (``dm_actuators``, or the Fried geometry), unregistered."""
-        return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff, actuator_xy=self.dm_actuators,
-                                pitch=self.dm_pitch)
+        return DeformableMirror(self.telescope, self.coupling, self.dm_cutoff, actuator_xy=self.dm_actuators, pitch=self.dm_pitch)
 
     @cached_property
     def dm(self) -> DeformableMirror:
@@ -262,8 +267,7 @@ class AOSystem:
     def _waff_prior(self, prior: str, speed: str | float, reading: str | None = None) -> Kernel:
         """The ``"waff"`` or ``"mix"`` kernel with its WAFF part at ``speed`` (a closed-form reading or m/s)."""
         atm = self.atmosphere
-        waff: dict[str, Any] = dict(speed=speed, n_angles=self.n_angles, speed_spread=self.speed_spread,
-                                    n_speeds=self.n_speeds)
+        waff: dict[str, Any] = dict(speed=speed, n_angles=self.n_angles, speed_spread=self.speed_spread, n_speeds=self.n_speeds)
         rest = self._waff_layers(prior)
         if prior == "waff":
             part = WindAveragedKernel.from_atmosphere(atm, **waff)
@@ -334,9 +338,17 @@ class AOSystem:
 
         def expected(v: float) -> float:
             n_eval[0] += 1
-            pred = Predictor(self.wfs(), self._waff_prior(prior, float(v)), lags=lags, delay=self.waff_delay,
-                             dt=self.atmosphere.dt, noise_variance=self.noise_variance, dm=self.dm, dm_ls=dm_ls,
-                             phase_space=False)
+            pred = Predictor(
+                self.wfs(),
+                self._waff_prior(prior, float(v)),
+                lags=lags,
+                delay=self.waff_delay,
+                dt=self.atmosphere.dt,
+                noise_variance=self.noise_variance,
+                dm=self.dm,
+                dm_ls=dm_ls,
+                phase_space=False,
+            )
             return float(np.mean(dm_ls.surface_variance(truth.error_covariance_dm(pred.reconstructor_dm()))))
 
         low = self.speed_spread
@@ -349,8 +361,7 @@ class AOSystem:
                 tried[v] = tried[v] if v in tried else expected(v)
                 candidates[reading] = {"speed_m_s": v, "expected_variance_rad2": tried[v]}
         if high > low:
-            res = minimize_scalar(expected, bounds=(low, high), method="bounded",
-                                  options={"xatol": OPTIMAL_SPEED_XATOL})
+            res = minimize_scalar(expected, bounds=(low, high), method="bounded", options={"xatol": OPTIMAL_SPEED_XATOL})
             tried[float(res.x)] = float(res.fun)
         else:
             tried.setdefault(low, expected(low))
@@ -411,8 +422,9 @@ class AOSystem:
         replaces the system's :attr:`noise_variance`, e.g. a measured noise.
         """
         S = self.S if S is None else parse_discretization(S)
-        est = estimate_sizes(self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes,
-                             precision=precision)
+        est = estimate_sizes(
+            self.telescope.n_valid, len(parse_lags(lags)), self.dm.n_actuators, self.wfs(S).grid.n_nodes, precision=precision
+        )
         check_memory(est, force=force)
         pred = Predictor(
             self.wfs(S),
@@ -478,14 +490,27 @@ class AOSystem:
         """
         check_choice("prior", prior, PRIORS)
         if prior != "sgp":
-            return self.predictor(prior, lags=lags, delay=delay, S=S, phase_space=phase_space, force=force,
-                                  precision=precision, noise_variance=noise_variance)
+            return self.predictor(
+                prior,
+                lags=lags,
+                delay=delay,
+                S=S,
+                phase_space=phase_space,
+                force=force,
+                precision=precision,
+                noise_variance=noise_variance,
+            )
         if precision != "float64":
             raise ValueError(f"precision must be 'float64' for prior 'sgp' (one frame of data), got {precision!r}")
         return self.hold_baseline(delay=delay, S=S, phase_space=phase_space, noise_variance=noise_variance)
 
-    def hold_baseline(self, delay: float = 2.0, S: Discretization | None = None, phase_space: bool | None = None,
-                      noise_variance: float | NDArray[np.float64] | None = None) -> HoldBaseline:
+    def hold_baseline(
+        self,
+        delay: float = 2.0,
+        S: Discretization | None = None,
+        phase_space: bool | None = None,
+        noise_variance: float | NDArray[np.float64] | None = None,
+    ) -> HoldBaseline:
         """The S-GP reconstruct-and-hold baseline under the true (FF) atmosphere.
 
         ``noise_variance`` (rad²/m²) replaces the system's :attr:`noise_variance`, as in :meth:`predictor`.
@@ -523,8 +548,9 @@ class AOSystem:
             "wfs_model": self.wfs_model,
             "wfs_noise": self.wfs_noise,
             "wfs_gain": self.wfs_gain,
-            "wfs_edge_rows": None if self.wfs_edge_rows is None else {
-                "lenslets": [int(i) for i in self.wfs_edge_rows.lenslets], "source": self.wfs_edge_rows.source},
+            "wfs_edge_rows": None
+            if self.wfs_edge_rows is None
+            else {"lenslets": [int(i) for i in self.wfs_edge_rows.lenslets], "source": self.wfs_edge_rows.source},
             "dm_actuators": None if self.dm_actuators is None else [list(p) for p in self.dm_actuators],
             "dm_pitch": self.dm_pitch,
             "dm_registration": self.dm_registration.to_dict(),

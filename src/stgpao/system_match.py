@@ -66,7 +66,8 @@ def _same(a: Any, b: Any) -> bool:
     if isinstance(a, list) and isinstance(b, list):
         try:
             return np.asarray(a, dtype=float).shape == np.asarray(b, dtype=float).shape and bool(
-                np.allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float), rtol=1e-9, atol=1e-12))
+                np.allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float), rtol=1e-9, atol=1e-12)
+            )
         except ValueError:
             return a == b
     return bool(a == b)
@@ -87,8 +88,9 @@ def system_differences(a: AOSystem, b: AOSystem, fields: Iterable[str] | None = 
     return [(k, fa[k], fb[k]) for k in names if not _same(fa[k], fb[k])]
 
 
-def check_same_system(a: AOSystem, b: AOSystem, a_name: str, b_name: str,
-                      allow: Iterable[str] = (), skip: Iterable[str] = ()) -> list[str]:
+def check_same_system(
+    a: AOSystem, b: AOSystem, a_name: str, b_name: str, allow: Iterable[str] = (), skip: Iterable[str] = ()
+) -> list[str]:
     """Refuse (``ValueError``) the first difference of ``a`` and ``b`` outside ``allow``; return the allowed ones.
 
     Parameters

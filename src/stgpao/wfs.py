@@ -250,8 +250,14 @@ def save_edge_rows(path, rows: EdgeRows, config: dict) -> None:
     from .files import write_hdf5
 
     R = rows.rows.tocoo()
-    data = {"lenslets": rows.lenslets.astype(np.int64), "row": R.row.astype(np.int64), "node": R.col.astype(np.int64),
-            "weight": R.data, "n_nodes": int(R.shape[1]), "source": rows.source}
+    data = {
+        "lenslets": rows.lenslets.astype(np.int64),
+        "row": R.row.astype(np.int64),
+        "node": R.col.astype(np.int64),
+        "weight": R.data,
+        "n_nodes": int(R.shape[1]),
+        "source": rows.source,
+    }
     write_hdf5(path, data, config, describe=EDGE_ROWS_DATASETS)
 
 
@@ -513,6 +519,7 @@ class ShackHartmann:
             "model": self.model,
             "noise": self.noise,
             "gain": self.gain,
-            "edge_rows": None if self.edge_rows is None else {
-                "lenslets": self.edge_rows.lenslets.tolist(), "source": self.edge_rows.source},
+            "edge_rows": None
+            if self.edge_rows is None
+            else {"lenslets": self.edge_rows.lenslets.tolist(), "source": self.edge_rows.source},
         }

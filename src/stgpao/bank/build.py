@@ -138,13 +138,17 @@ def _check_size(config: Mapping[str, Any], grid: BankGrid, out: Path, force: boo
     parent = next((p for p in [out, *out.parents] if p.exists()), Path("."))
     free = shutil.disk_usage(parent).free
     if est["total_bytes"] > free:
-        raise ValueError(f"the bank grid has {n} points of about {est['entry_bytes'] / 1e6:.3g} MB each "
-                         f"({est['total_bytes'] / 1e9:.3g} GB in all) but {str(parent)!r} has {free / 1e9:.3g} GB free; "
-                         "use fewer grid values or another --out")
+        raise ValueError(
+            f"the bank grid has {n} points of about {est['entry_bytes'] / 1e6:.3g} MB each "
+            f"({est['total_bytes'] / 1e9:.3g} GB in all) but {str(parent)!r} has {free / 1e9:.3g} GB free; "
+            "use fewer grid values or another --out"
+        )
     if n > MAX_POINTS and not force:
-        raise ValueError(f"the bank grid has {n} points (at most {MAX_POINTS} without --force): each is a covariance "
-                         f"build and a solve of seconds, and {est['total_bytes'] / 1e9:.3g} GB of reconstructors in all; "
-                         "use fewer grid values, or give --force")
+        raise ValueError(
+            f"the bank grid has {n} points (at most {MAX_POINTS} without --force): each is a covariance "
+            f"build and a solve of seconds, and {est['total_bytes'] / 1e9:.3g} GB of reconstructors in all; "
+            "use fewer grid values, or give --force"
+        )
 
 
 def _check_scheduler(scheduler: str) -> None:
@@ -163,8 +167,7 @@ def _check_scheduler(scheduler: str) -> None:
         with socket.create_connection((host, port), timeout=5.0):
             pass
     except OSError as exc:
-        raise ValueError(f"--scheduler {scheduler!r}: cannot connect to a Dask scheduler there "
-                         f"({exc.strerror or exc})") from None
+        raise ValueError(f"--scheduler {scheduler!r}: cannot connect to a Dask scheduler there ({exc.strerror or exc})") from None
 
 
 def _finished(out: Path, ids: list[str], entry_path: dict[str, Path], shape: tuple[int, int]) -> dict[str, dict[str, Any]]:
@@ -309,8 +312,8 @@ def build_bank(
     out = Path(out)
     points, ids, entry_path, done = _open_bank(validate_config(dict(config)), grid, out, scheduler, command, force)
     todo = [(i, cond, cfg) for i, (cond, cfg) in zip(ids, points) if i not in done]
-    report = BuildReport(len(points), 0, len(done), 0.0, n_workers if scheduler is None else 0, blas_threads,
-                         scheduler or ("local" if n_workers else "serial"))
+    where = scheduler or ("local" if n_workers else "serial")
+    report = BuildReport(len(points), 0, len(done), 0.0, n_workers if scheduler is None else 0, blas_threads, where)
     peaks: list[float] = []
 
     def finish(i: str, cond: dict[str, Any], cfg: dict, result: dict[str, Any]) -> None:
@@ -326,15 +329,13 @@ def build_bank(
 
     bar = tqdm(total=len(points), initial=len(done), desc="stgpao bank", unit="entry", disable=not progress)
     try:
-        if not todo:
-            pass
-        elif scheduler is None and n_workers == 0:
+        if todo and scheduler is None and n_workers == 0:
             if echo:
                 echo(f"no cluster: {len(todo)} entries one after another in this process, {blas_threads} BLAS threads")
             for i, cond, cfg in todo:
                 finish(i, cond, cfg, compute_entry(cfg, blas_threads))
                 bar.update()
-        else:
+        elif todo:
             _run_dask(todo, finish, bar, scheduler, n_workers, blas_threads, echo, report)
     finally:
         bar.close()
@@ -393,8 +394,10 @@ def _run_dask(todo, finish, bar, scheduler, n_workers, blas_threads, echo, repor
             except ImportError:
                 served = " (served once bokeh is installed: pip install bokeh)"
             nw = len(client.scheduler_info().get("workers", {}))
-            echo(f"Dask {'local cluster' if cluster else 'scheduler ' + scheduler}: {nw} workers, {blas_threads} BLAS "
-                 f"thread(s) per task; dashboard {client.dashboard_link}{served}")
+            echo(
+                f"Dask {'local cluster' if cluster else 'scheduler ' + scheduler}: {nw} workers, {blas_threads} BLAS "
+                f"thread(s) per task; dashboard {client.dashboard_link}{served}"
+            )
         by_key = {}
         futures = []
         for i, cond, cfg in todo:
@@ -415,8 +418,10 @@ def _run_dask(todo, finish, bar, scheduler, n_workers, blas_threads, echo, repor
         if errors:
             cond, first = errors[0]
             kind = ValueError if isinstance(first, ValueError) else RuntimeError
-            raise kind(f"{len(errors)} of {len(todo)} bank entries failed (the others are written; a rerun retries these); "
-                       f"first: {cond}: {type(first).__name__}: {first}")
+            raise kind(
+                f"{len(errors)} of {len(todo)} bank entries failed (the others are written; a rerun retries these); "
+                f"first: {cond}: {type(first).__name__}: {first}"
+            )
     finally:
         client.close()
         if cluster is not None:

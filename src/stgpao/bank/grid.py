@@ -25,8 +25,7 @@ import numpy as np
 from ..atmosphere import PAPER_LAYERS
 from ..config import DEFAULT_CONFIG, build_system, validate_config
 
-__all__ = ["NAMED_AXES", "LOG_AXES", "CIRCULAR_AXES", "BankGrid", "parse_grid", "load_grid", "condition_config",
-           "entry_id"]
+__all__ = ["NAMED_AXES", "LOG_AXES", "CIRCULAR_AXES", "BankGrid", "parse_grid", "load_grid", "condition_config", "entry_id"]
 
 #: The named axes and what they change; any other axis is a scalar config key by its dotted name.
 NAMED_AXES: dict[str, str] = {
@@ -119,7 +118,9 @@ def parse_grid(table: Mapping[str, Any]) -> BankGrid:
                 raise ValueError(f"unknown grid axis '{name}'; accepted: {accepted}")
             default = DEFAULT_CONFIG[section][key]
             if isinstance(default, (list, dict)):
-                raise ValueError(f"grid axis '{name}' is not a scalar config key (its value is a list or table); accepted: {accepted}")
+                raise ValueError(
+                    f"grid axis '{name}' is not a scalar config key (its value is a list or table); accepted: {accepted}"
+                )
         if not isinstance(values, list):
             raise ValueError(f"grid axis '{name}' must be a list of values, got {values!r}")
         if not values:
@@ -135,7 +136,9 @@ def load_grid(path: str | os.PathLike) -> BankGrid:
     """Read a GRID.toml file: one table ``[grid]`` (see :func:`parse_grid`)."""
     path = Path(path)
     if path.is_dir() or not path.exists():
-        raise ValueError(f"grid file (--grid) {str(path)!r} {'is a directory' if path.is_dir() else 'does not exist'}; give a TOML file with a [grid] table")
+        raise ValueError(
+            f"grid file (--grid) {str(path)!r} {'is a directory' if path.is_dir() else 'does not exist'}; give a TOML file with a [grid] table"
+        )
     try:
         doc = tomllib.loads(path.read_bytes().decode("utf-8"))
     except UnicodeDecodeError:

@@ -45,8 +45,9 @@ def _check_fit_system(bank: Bank, fit_config: Mapping[str, Any]) -> None:
     check_same_system(fitted, build_system(bank.config), "the fit", f"the bank {str(bank.path)!r}", skip=skip)
 
 
-def conditions_from_fit(bank: Bank, fit: Mapping[str, Any],
-                        fit_config: Mapping[str, Any] | None = None) -> tuple[dict[str, float], list[str]]:
+def conditions_from_fit(
+    bank: Bank, fit: Mapping[str, Any], fit_config: Mapping[str, Any] | None = None
+) -> tuple[dict[str, float], list[str]]:
     """The bank's axes measured by a telemetry fit (``fit.json`` of ``stgpao fit``).
 
     ``r0``: the fitted r0 converted to the bank's ``atmosphere.wavelength``
@@ -93,8 +94,10 @@ def conditions_from_fit(bank: Bank, fit: Mapping[str, Any],
     if not isinstance(layers, list) or not layers:
         raise ValueError("fit file key 'layers' must list the fitted layers")
     try:
-        fitted = tuple(Layer(cn2=max(float(l["cn2_fraction"]), 1e-12), speed=float(l["speed_ms"]), direction=float(l["direction_deg"]))
-                       for l in layers)
+        fitted = tuple(
+            Layer(cn2=max(float(l["cn2_fraction"]), 1e-12), speed=float(l["speed_ms"]), direction=float(l["direction_deg"]))
+            for l in layers
+        )
     except (KeyError, TypeError) as exc:
         raise ValueError(f"fit file 'layers' entries need cn2_fraction, speed_ms and direction_deg ({exc})") from None
     except ValueError as exc:
@@ -118,6 +121,7 @@ def conditions_from_fit(bank: Bank, fit: Mapping[str, Any],
                 raise ValueError("the bank's configuration has no wind: speed_scale cannot be measured against it")
             q[axis] = fit_atm.wind_speed_53 / base.wind_speed_53
         elif axis == "direction_offset":
+
             def angle(a: Atmosphere) -> float:
                 v = a.weights @ a.velocities
                 return math.degrees(math.atan2(v[1], v[0]))

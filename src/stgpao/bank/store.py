@@ -32,9 +32,22 @@ from numpy.typing import NDArray
 from ..files import check_output_folder, config_hash, read_hdf5, sha256_file, software_version, write_json
 from .grid import CIRCULAR_AXES, LOG_AXES, BankGrid, entry_id
 
-__all__ = ["BANK_FILE", "INDEX_FILE", "ENTRIES_DIR", "BANK_FORMAT", "BANK_FORMAT_VERSION", "BankEntry", "Bank",
-           "bank_record", "open_store", "write_index", "entry_record", "check_entry", "reconstructor_shape",
-           "ARRAY_GROUPS"]
+__all__ = [
+    "BANK_FILE",
+    "INDEX_FILE",
+    "ENTRIES_DIR",
+    "BANK_FORMAT",
+    "BANK_FORMAT_VERSION",
+    "BankEntry",
+    "Bank",
+    "bank_record",
+    "open_store",
+    "write_index",
+    "entry_record",
+    "check_entry",
+    "reconstructor_shape",
+    "ARRAY_GROUPS",
+]
 
 #: The groups of an entry file whose arrays are recorded and checked (prior -> array).
 ARRAY_GROUPS = ("reconstructor_dm", "variance_dm_rad2", "variance_dm_expected_rad2")
@@ -50,7 +63,6 @@ BANK_FORMAT_VERSION = 1
 
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
-
 
 
 def reconstructor_shape(config: Mapping[str, Any]) -> tuple[int, int]:
@@ -95,23 +107,33 @@ def check_entry(path: Path, record: Mapping[str, Any] | None, shape: tuple[int, 
         if not isinstance(record, Mapping) or "sha256" not in record:
             raise ValueError(f"{where} has no checksum in the bank's index; rerun `stgpao bank` to check and record it")
         if sha256_file(path) != record["sha256"]:
-            raise ValueError(f"{where} does not match its SHA-256 in the bank's index (edited or truncated); "
-                             "rerun `stgpao bank` to recompute it")
+            raise ValueError(
+                f"{where} does not match its SHA-256 in the bank's index (edited or truncated); "
+                "rerun `stgpao bank` to recompute it"
+            )
     try:
         with h5py.File(path, "r") as f:
             if "reconstructor_dm" not in f or not len(f["reconstructor_dm"]):
                 raise ValueError(f"{where} holds no reconstructor_dm")
             for group in ARRAY_GROUPS:
-                for prior, ds in (f[group].items() if group in f else ()):
+                for prior, ds in f[group].items() if group in f else ():
                     name = f"{group}/{prior}"
                     rec = (record or {}).get("arrays", {}).get(name)
                     if rec is not None and (list(ds.shape) != list(rec["shape"]) or str(ds.dtype) != rec["dtype"]):
-                        raise ValueError(f"{where}: {name} is {ds.dtype}{list(ds.shape)}, the index records "
-                                         f"{rec['dtype']}{rec['shape']}")
-                    if group == "reconstructor_dm" and shape is not None and not (
-                            len(ds.shape) == 2 and ds.shape[0] == shape[0] and ds.shape[1] > 0 and ds.shape[1] % shape[1] == 0):
-                        raise ValueError(f"{where}: {name} has shape {tuple(ds.shape)}, the bank's system needs "
-                                         f"({shape[0]} actuators, a multiple of {shape[1]} stacked slopes)")
+                        raise ValueError(
+                            f"{where}: {name} is {ds.dtype}{list(ds.shape)}, the index records {rec['dtype']}{rec['shape']}"
+                        )
+                    if (
+                        group == "reconstructor_dm"
+                        and shape is not None
+                        and not (
+                            len(ds.shape) == 2 and ds.shape[0] == shape[0] and ds.shape[1] > 0 and ds.shape[1] % shape[1] == 0
+                        )
+                    ):
+                        raise ValueError(
+                            f"{where}: {name} has shape {tuple(ds.shape)}, the bank's system needs "
+                            f"({shape[0]} actuators, a multiple of {shape[1]} stacked slopes)"
+                        )
                     if not np.all(np.isfinite(ds[()])):
                         raise ValueError(f"{where}: {name} holds non-finite values")
                     if group == "reconstructor_dm" and np.max(np.abs(ds[()]), initial=0.0) > 1e20:
@@ -193,11 +215,11 @@ class Bank:
         try:
             shape = reconstructor_shape(self.config) if self.config else None
         except (ValueError, KeyError, TypeError, AttributeError):
-            raise ValueError(f"bank {str(self.path)!r}: the configuration in {BANK_FILE} is not a valid stgpao "
-                             "configuration") from None
+            raise ValueError(
+                f"bank {str(self.path)!r}: the configuration in {BANK_FILE} is not a valid stgpao configuration"
+            ) from None
         self.entries: list[BankEntry] = [
-            BankEntry(e["id"], dict(e["conditions"]), self.path / e["file"], e.get("record"), shape)
-            for e in index["entries"]
+            BankEntry(e["id"], dict(e["conditions"]), self.path / e["file"], e.get("record"), shape) for e in index["entries"]
         ]
 
     def __len__(self) -> int:
@@ -284,9 +306,15 @@ class Bank:
 def bank_record(config: dict[str, Any], grid: BankGrid, n_entries: int, command: str) -> dict[str, Any]:
     """The content of ``bank.json``: format, stgpao version, the configuration and its hash, the grid, the entries."""
     return {
-        "format": BANK_FORMAT, "format_version": BANK_FORMAT_VERSION, "version": software_version(),
-        "config": config, "config_sha256": config_hash(config), "grid": json.loads(json.dumps(grid.to_dict())),
-        "n_entries": n_entries, "created_utc": _now(), "command": command,
+        "format": BANK_FORMAT,
+        "format_version": BANK_FORMAT_VERSION,
+        "version": software_version(),
+        "config": config,
+        "config_sha256": config_hash(config),
+        "grid": json.loads(json.dumps(grid.to_dict())),
+        "n_entries": n_entries,
+        "created_utc": _now(),
+        "command": command,
     }
 
 
@@ -322,5 +350,7 @@ def write_index(out: Path, points: Sequence[tuple[dict[str, Any], dict]], done: 
         i = entry_id(cond)
         if i in done:
             entries.append({"id": i, "file": f"{ENTRIES_DIR}/{i}.h5", "conditions": cond, "record": done[i]})
-    write_json(out / INDEX_FILE, {"n_grid": len(points), "complete": len(entries) == len(points), "updated_utc": _now(),
-                                  "entries": entries})
+    write_json(
+        out / INDEX_FILE,
+        {"n_grid": len(points), "complete": len(entries) == len(points), "updated_utc": _now(), "entries": entries},
+    )

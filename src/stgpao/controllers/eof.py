@@ -51,7 +51,17 @@ from numpy.typing import NDArray
 from ..checks import check_int, check_positive
 from .modes import ModalBasis
 
-__all__ = ["EOFPredictor", "RecursiveEOF", "modal_series", "regression_data", "ridge_cv", "cv_blocks", "train_eof", "DEFAULT_RHO_GRID", "REGRESSORS"]
+__all__ = [
+    "EOFPredictor",
+    "RecursiveEOF",
+    "modal_series",
+    "regression_data",
+    "ridge_cv",
+    "cv_blocks",
+    "train_eof",
+    "DEFAULT_RHO_GRID",
+    "REGRESSORS",
+]
 
 #: Relative Tikhonov strengths ``ρ`` tried by the cross-validation (``α = ρ tr(XᵀX)/q``).
 DEFAULT_RHO_GRID: tuple[float, ...] = tuple(float(x) for x in np.logspace(-6, 3, 19))
@@ -84,8 +94,9 @@ def complete_windows(valid: NDArray[np.bool_], order: int, delay: int) -> NDArra
     return k[good]
 
 
-def regression_data(regressors: NDArray[np.float64], targets: NDArray[np.float64], order: int, delay: int,
-                    frames: NDArray[np.int64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def regression_data(
+    regressors: NDArray[np.float64], targets: NDArray[np.float64], order: int, delay: int, frames: NDArray[np.int64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Regressors ``X`` (N × r p, latest frame first) and targets ``Y`` (N × n) for latest frames ``frames``.
 
     ``regressors`` (T, r) and ``targets`` (T, n) are per-frame series;
@@ -107,8 +118,9 @@ def regression_data(regressors: NDArray[np.float64], targets: NDArray[np.float64
 class _Design:
     """Regressor operator ``Q`` (r × 2M), the hold on regressors ``Hq`` (n × r), scale and target operator ``P R₀``."""
 
-    def __init__(self, basis: ModalBasis, R0: NDArray[np.float64], regressors: str, order: int,
-                 scale: NDArray[np.float64] | None = None) -> None:
+    def __init__(
+        self, basis: ModalBasis, R0: NDArray[np.float64], regressors: str, order: int, scale: NDArray[np.float64] | None = None
+    ) -> None:
         if regressors not in REGRESSORS:
             raise ValueError(f"regressors must be one of {list(REGRESSORS)}, got {regressors!r}")
         self.PR = basis.projection @ R0
@@ -148,8 +160,9 @@ def cv_blocks(n: int, folds: int) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
-def ridge_cv(X: NDArray[np.float64], Y: NDArray[np.float64], rho_grid: tuple[float, ...] = DEFAULT_RHO_GRID,
-             folds: int = 5) -> dict[str, Any]:
+def ridge_cv(
+    X: NDArray[np.float64], Y: NDArray[np.float64], rho_grid: tuple[float, ...] = DEFAULT_RHO_GRID, folds: int = 5
+) -> dict[str, Any]:
     """Tikhonov strength for ``min |Y − X Fᵀ|² + α |F|²`` by K-fold cross-validation over contiguous row blocks.
 
     For each fold the filter is fitted on the other blocks and its squared
@@ -304,8 +317,14 @@ def train_eof(
     rms = np.sqrt(np.mean(X[:, : design.r] ** 2, axis=0))
     design = _Design(basis, R0, regressors, order, 1.0 / np.maximum(rms, max(float(rms.max()), 1e-300) * 1e-6))
     X, Y = design.transform(X, Y)
-    info: dict[str, Any] = {"training_frames": int(X.shape[0]), "n_modes": basis.n_modes, "order": order, "delay": delay,
-                            "regressors": regressors, "scale": design.unit_scale}
+    info: dict[str, Any] = {
+        "training_frames": int(X.shape[0]),
+        "n_modes": basis.n_modes,
+        "order": order,
+        "delay": delay,
+        "regressors": regressors,
+        "scale": design.unit_scale,
+    }
     if isinstance(regularization, str):
         if regularization != "cv":
             raise ValueError(f"regularization must be 'cv' or a relative strength > 0, got {regularization!r}")
@@ -341,9 +360,17 @@ class RecursiveEOF:
         ``γ`` in (0, 1]; 1 weights all frames alike.
     """
 
-    def __init__(self, basis: ModalBasis, R0: NDArray[np.float64], order: int = 5, delay: int = 2,
-                 alpha: float = 1.0, forgetting: float = 1.0, regressors: str = "modal",
-                 scale: NDArray[np.float64] | None = None) -> None:
+    def __init__(
+        self,
+        basis: ModalBasis,
+        R0: NDArray[np.float64],
+        order: int = 5,
+        delay: int = 2,
+        alpha: float = 1.0,
+        forgetting: float = 1.0,
+        regressors: str = "modal",
+        scale: NDArray[np.float64] | None = None,
+    ) -> None:
         self.basis = basis
         self.R0 = np.asarray(R0, dtype=np.float64)
         self.order = check_int("order", order, 1)

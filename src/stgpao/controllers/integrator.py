@@ -187,7 +187,12 @@ def tune_integrator(
         if best is None or row["criterion_rad2"] < best["criterion_rad2"]:
             best = row
     assert best is not None
-    info = {"kind": "integrator", **best, "scan": scan, "criterion": "mean e^T W e of the reconstructed residual, training frames"}
+    info = {
+        "kind": "integrator",
+        **best,
+        "scan": scan,
+        "criterion": "mean e^T W e of the reconstructed residual, training frames",
+    }
     return IntegratorSettings(best["gain"] * eye, best["leak"], d, info)
 
 
@@ -288,8 +293,14 @@ def tune_modal_integrator(
     f, P = welch(m, fs=1.0 / dt, nperseg=seg, axis=0, detrend="constant")
     gains, nv = optimal_modal_gains(f, P, noise_variance, d, dt, leak)
     M = basis.modes @ (gains[:, None] * basis.projection)
-    info = {"kind": "modal_integrator", "gains": gains.tolist(), "noise_variance_rad2": nv.tolist(), "leak": leak,
-            "nperseg": seg, "noise": "given" if noise_variance is not None else "PSD floor"}
+    info = {
+        "kind": "modal_integrator",
+        "gains": gains.tolist(),
+        "noise_variance_rad2": nv.tolist(),
+        "leak": leak,
+        "nperseg": seg,
+        "noise": "given" if noise_variance is not None else "PSD floor",
+    }
     return IntegratorSettings(M, leak, d, info)
 
 

@@ -196,8 +196,9 @@ def run_closed_loop(
     return ClosedLoopRun(rms, psf / n, var_map, snap, marechal / n, n_warmup, info)
 
 
-def halo_region(psys: PhysicalAO, direction_deg: float, r_in: float = 2.0, r_out: float = 7.0,
-                half_angle_deg: float = 30.0) -> NDArray[np.bool_]:
+def halo_region(
+    psys: PhysicalAO, direction_deg: float, r_in: float = 2.0, r_out: float = 7.0, half_angle_deg: float = 30.0
+) -> NDArray[np.bool_]:
     """Focal-plane mask of the wind-driven halo: ``r_in ≤ r ≤ r_out`` (λ/D) within ±``half_angle`` of the wind axis.
 
     Servo-lag error of a frozen-flow layer is largest at spatial frequencies

@@ -109,8 +109,7 @@ def paper_predictors(system: AOSystem, noise_variance: float, p: int = 5, delay:
 def perturbed_atmosphere(atmosphere: Atmosphere, rotate_deg: float = 0.0, speed_factor: float = 1.0) -> Atmosphere:
     """The same atmosphere with every wind direction rotated by ``rotate_deg`` and speeds scaled."""
     layers = tuple(
-        Layer(cn2=l.cn2, speed=l.speed * speed_factor, direction=l.direction + rotate_deg, L0=l.L0)
-        for l in atmosphere.layers
+        Layer(cn2=l.cn2, speed=l.speed * speed_factor, direction=l.direction + rotate_deg, L0=l.L0) for l in atmosphere.layers
     )
     return Atmosphere(atmosphere.r0, atmosphere.L0, layers, atmosphere.wavelength, atmosphere.dt)
 
@@ -129,8 +128,16 @@ def mismatched_ff(
     ``truth`` (from :func:`truth_predictor` at the same noise, lags and delay) is reused if given.
     """
     wfs, fit = system.wfs(), system.dm_least_squares()
-    pr = Predictor(wfs, FrozenFlowKernel.from_atmosphere(wrong), lags=p, delay=delay, dt=system.atmosphere.dt,
-                   noise_variance=noise_variance, dm=system.dm, dm_ls=fit)
+    pr = Predictor(
+        wfs,
+        FrozenFlowKernel.from_atmosphere(wrong),
+        lags=p,
+        delay=delay,
+        dt=system.atmosphere.dt,
+        noise_variance=noise_variance,
+        dm=system.dm,
+        dm_ls=fit,
+    )
     R = pr.reconstructor_dm()
     if truth is None:
         truth = truth_predictor(system, noise_variance, p, delay)

@@ -124,9 +124,7 @@ class PhysicalAO:
         li = tel.lenslet_index
         valid = np.zeros(self.N * self.N, dtype=bool)
         valid[li[:, 0] * self.N + li[:, 1]] = True  # SeparatedCoords: x varies fastest
-        self.estimator = hp.ShackHartmannWavefrontSensorEstimator(
-            self.wfs_optics.mla_grid, self.wfs_optics.mla_index, valid
-        )
+        self.estimator = hp.ShackHartmannWavefrontSensorEstimator(self.wfs_optics.mla_grid, self.wfs_optics.mla_index, valid)
         # HCIPy lists the valid lenslets row-major; stgpao's order is the telescope's (a subaperture map's)
         key = li[:, 0] * self.N + li[:, 1]
         self._estimator_order = np.argsort(np.argsort(key))  # HCIPy position of stgpao's lenslet k
@@ -140,18 +138,14 @@ class PhysicalAO:
         dm = system.dm
         if abs(dm.pitch - self.d) > 1e-9 * self.d:
             raise ValueError(f"the physical model's DM has the lenslet pitch {self.d:g} m; this DM's pitch is {dm.pitch:g} m")
-        ifs = hp.make_gaussian_influence_functions(
-            self.grid, self.N + 1, self.d, crosstalk=dm.coupling, cutoff=dm.cutoff
-        )
+        ifs = hp.make_gaussian_influence_functions(self.grid, self.N + 1, self.d, crosstalk=dm.coupling, cutoff=dm.cutoff)
         used = dm.actuator_index[:, 0] * (self.N + 1) + dm.actuator_index[:, 1]
         tm = ifs.transformation_matrix
         tm = tm.tocsc()[:, used] if sp.issparse(tm) else np.asarray(tm)[:, used]
         self.dm = hp.DeformableMirror(hp.ModeBasis(tm, self.grid))
 
         # Science camera.
-        self.focal_grid = hp.make_focal_grid(
-            psf_sampling, psf_radius, spatial_resolution=self.science_wavelength / self.D
-        )
+        self.focal_grid = hp.make_focal_grid(psf_sampling, psf_radius, spatial_resolution=self.science_wavelength / self.D)
         self.science_propagator = hp.FraunhoferPropagator(self.grid, self.focal_grid)
         self._hp = hp
         ref = self.science_propagator(self.wavefront(np.zeros(self.grid.size), self.science_wavelength))
@@ -268,9 +262,7 @@ class PhysicalAO:
                 rows.append(np.arange(len(xy)))
                 cols.append((iy + dy) * n + (ix + dx))  # HCIPy flat order: x fastest
                 vals.append(wy * wx)
-        return sp.csr_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(len(xy), n * n)
-        )
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(len(xy), n * n))
 
     def sample_nodes(self, phase: NDArray) -> NDArray[np.float64]:
         """Phase (rad) on the pupil grid, shape ``(..., n_pixels²)`` → stgpao nodes ``(..., n_nodes)``."""

@@ -42,9 +42,7 @@ def make_atmosphere(atmosphere: Atmosphere, grid, seed: np.random.SeedSequence |
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     cn2_total = hp.Cn_squared_from_fried_parameter(atmosphere.r0, atmosphere.wavelength)
     layers = [
-        hp.InfiniteAtmosphericLayer(
-            grid, cn2_total * w, L0=float(L0), velocity=np.asarray(v, dtype=float), seed=child
-        )
+        hp.InfiniteAtmosphericLayer(grid, cn2_total * w, L0=float(L0), velocity=np.asarray(v, dtype=float), seed=child)
         for w, L0, v, child in zip(
             atmosphere.weights, atmosphere.outer_scales, atmosphere.velocities, ss.spawn(len(atmosphere.layers))
         )
@@ -52,9 +50,7 @@ def make_atmosphere(atmosphere: Atmosphere, grid, seed: np.random.SeedSequence |
     return hp.MultiLayerAtmosphere(layers, scintillation=False)
 
 
-def simulate_phase(
-    hcipy_atmosphere, n_frames: int, dt: float, wavelength: float, progress: bool = True
-) -> NDArray[np.float32]:
+def simulate_phase(hcipy_atmosphere, n_frames: int, dt: float, wavelength: float, progress: bool = True) -> NDArray[np.float32]:
     """Phase screens at ``t = k dt``, ``k = 0 … n_frames − 1``.
 
     Returns

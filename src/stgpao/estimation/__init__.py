@@ -20,5 +20,14 @@ from .fit import FitResult, FittedLayer, fit_slopes, fit_telemetry
 from .model import LayerTables
 from .settings import FitOptions
 
-__all__ = ["EmpiricalTables", "empirical_tables", "LayerTables", "FitResult", "FittedLayer", "FitOptions", "TurbulenceFit",
-           "fit_telemetry", "fit_slopes"]
+__all__ = [
+    "EmpiricalTables",
+    "empirical_tables",
+    "LayerTables",
+    "FitResult",
+    "FittedLayer",
+    "FitOptions",
+    "TurbulenceFit",
+    "fit_telemetry",
+    "fit_slopes",
+]

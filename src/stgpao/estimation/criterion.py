@@ -19,8 +19,19 @@ from numpy.typing import NDArray
 from ..wfs import ShackHartmann
 from .model import Solution, direction_deg, summarise
 
-__all__ = ["HELDOUT_DELAY", "HELDOUT_PAST", "DM_LAGS", "DM_DELAY", "MIN_AUTO_SHARE", "FAST_ROUNDS", "FAST_GAIN",
-           "DMScore", "prediction_errors", "heldout_error", "fast_layer_search"]
+__all__ = [
+    "HELDOUT_DELAY",
+    "HELDOUT_PAST",
+    "DM_LAGS",
+    "DM_DELAY",
+    "MIN_AUTO_SHARE",
+    "FAST_ROUNDS",
+    "FAST_GAIN",
+    "DMScore",
+    "prediction_errors",
+    "heldout_error",
+    "fast_layer_search",
+]
 
 #: Held-out criterion without the system: predict frame t + 2 (``HELDOUT_DELAY``) from frames t, t−1
 #: (``HELDOUT_PAST`` frames; the FF-GP in slope space).
@@ -55,9 +66,17 @@ def _prediction_times(past: int, delay: int, dt: float) -> NDArray[np.float64]:
     return np.array([delay] + [-l for l in range(past)], dtype=float) * dt
 
 
-def prediction_errors(wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64],
-                       start: int, dt: float, past: int = HELDOUT_PAST, delay: int = HELDOUT_DELAY,
-                       covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+def prediction_errors(
+    wfs: ShackHartmann,
+    sol: Solution,
+    noise_variance: float,
+    slopes: NDArray[np.float64],
+    start: int,
+    dt: float,
+    past: int = HELDOUT_PAST,
+    delay: int = HELDOUT_DELAY,
+    covariance: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
     """Errors ``(frames, n_slopes)`` (rad/m) of the FF-GP slope prediction built from ``sol`` on frames >= ``start``.
 
     The prediction is ``E[s(t + delay) | s(t), …, s(t − past + 1)]`` under the fitted frozen-flow layers and
@@ -84,8 +103,9 @@ def prediction_errors(wfs: ShackHartmann, sol: Solution, noise_variance: float, 
     return slopes[t + delay] - stack_history(slopes, lags, t) @ R.T
 
 
-def heldout_error(wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64],
-                   split: int, dt: float) -> float:
+def heldout_error(
+    wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64], split: int, dt: float
+) -> float:
     """Mean squared error (rad²/m² per slope) of the FF-GP slope prediction built from ``sol`` on frames >= ``split``."""
     err = prediction_errors(wfs, sol, noise_variance, slopes, split, dt)
     return float(np.mean(err**2)) if err.size else math.inf
@@ -126,17 +146,40 @@ class DMScore:
         self.metric = U * np.sqrt(np.maximum(w, 0.0))  # |e @ metric|² = mean squared surface of coefficients e
         self.wfs = system.wfs()
 
-    def errors(self, sol: "Solution", noise_variance: float, start: int, stop: int,
-               past: int = len(DM_LAGS), covariance: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    def errors(
+        self,
+        sol: "Solution",
+        noise_variance: float,
+        start: int,
+        stop: int,
+        past: int = len(DM_LAGS),
+        covariance: NDArray[np.float64] | None = None,
+    ) -> NDArray[np.float64]:
         """Metric-weighted DM errors ``(frames, n_act)``: the predictions of frames ``k + d`` from ``past`` frames
         whose past frames and target lie in ``[start, stop)`` (as :func:`stgpao.lags.evaluable_frames`);
         ``covariance`` as in :func:`prediction_errors`."""
-        e = prediction_errors(self.wfs, sol, noise_variance, self.slopes[:stop], start + past - 1,
-                               self.system.atmosphere.dt, past, DM_DELAY, covariance)
+        e = prediction_errors(
+            self.wfs,
+            sol,
+            noise_variance,
+            self.slopes[:stop],
+            start + past - 1,
+            self.system.atmosphere.dt,
+            past,
+            DM_DELAY,
+            covariance,
+        )
         return (e @ self.R.T) @ self.metric
 
-    def error(self, sol: "Solution", noise_variance: float, start: int, stop: int, past: int = len(DM_LAGS),
-              covariance: NDArray[np.float64] | None = None) -> float:
+    def error(
+        self,
+        sol: "Solution",
+        noise_variance: float,
+        start: int,
+        stop: int,
+        past: int = len(DM_LAGS),
+        covariance: NDArray[np.float64] | None = None,
+    ) -> float:
         """Mean squared DM surface (rad²) of the prediction error on ``[start, stop)`` (``past`` frames per prediction)."""
         e = self.errors(sol, noise_variance, start, stop, past, covariance)
         return float(np.sum(e**2) / max(e.shape[0], 1)) if e.size else math.inf
@@ -170,8 +213,14 @@ _FAST_MAX_ROWS = 4000
 FAST_GAIN = 0.01
 
 
-def fast_layer_search(calibrate: Callable[[Solution], tuple[Solution, float]], best: Solution, dm_score: DMScore,
-                       split: int, T: int, selection: list) -> Solution:
+def fast_layer_search(
+    calibrate: Callable[[Solution], tuple[Solution, float]],
+    best: Solution,
+    dm_score: DMScore,
+    split: int,
+    T: int,
+    selection: list,
+) -> Solution:
     """Add weak fast layers that the table residual does not propose, where the held-out criterion improves.
 
     The table residual of a few seconds of telemetry is dominated by the sampling error of the strong slow
@@ -219,20 +268,36 @@ def fast_layer_search(calibrate: Callable[[Solution], tuple[Solution, float]], b
 
         thetas = np.arange(_FAST_DIRECTIONS) * 2 * math.pi / _FAST_DIRECTIONS
         theta = float(thetas[int(np.argmin([screen(layer(th, _FAST_SPEED)) for th in thetas]))])
-        speed = float(minimize_scalar(lambda sp: screen(layer(theta, sp)), bounds=_FAST_SPEED_RANGE, method="bounded",
-                                      options={"xatol": 0.5}).x)
+        speed = float(
+            minimize_scalar(
+                lambda sp: screen(layer(theta, sp)), bounds=_FAST_SPEED_RANGE, method="bounded", options={"xatol": 0.5}
+            ).x
+        )
         half = math.radians(_FAST_DIRECTION_RANGE)
-        theta = float(minimize_scalar(lambda th: screen(layer(th, speed)), bounds=(theta - half, theta + half),
-                                      method="bounded", options={"xatol": math.radians(2.0)}).x)
+        theta = float(
+            minimize_scalar(
+                lambda th: screen(layer(th, speed)),
+                bounds=(theta - half, theta + half),
+                method="bounded",
+                options={"xatol": math.radians(2.0)},
+            ).x
+        )
         one = layer(theta, speed)
-        share = float(minimize_scalar(lambda f: screen(one, f), bounds=(0.0, _FAST_MAX_SHARE), method="bounded",
-                                      options={"xatol": 0.005}).x)
+        share = float(
+            minimize_scalar(lambda f: screen(one, f), bounds=(0.0, _FAST_MAX_SHARE), method="bounded", options={"xatol": 0.005}).x
+        )
         v_new = speed * np.array([math.cos(theta), math.sin(theta)])
-        record = {"fast_layer_search": len(selection), "speed_ms": speed, "direction_deg": direction_deg(v_new),
-                  "cn2_fraction": share, "heldout_before": h_cur}
+        record = {
+            "fast_layer_search": len(selection),
+            "speed_ms": speed,
+            "direction_deg": direction_deg(v_new),
+            "cn2_fraction": share,
+            "heldout_before": h_cur,
+        }
         selection.append(record)
-        trial = Solution(np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]),
-                          cur.L0, cur.cost)
+        trial = Solution(
+            np.vstack([cur.vel, v_new]), np.concatenate([cur.a * (1 - share), [share * cur.a.sum()]]), cur.L0, cur.cost
+        )
         if share >= MIN_AUTO_SHARE:
             record["heldout_after"] = heldout(trial)
         record["kept"] = bool(share >= MIN_AUTO_SHARE and record["heldout_after"] < h_cur * (1 - FAST_GAIN))
@@ -243,8 +308,9 @@ def fast_layer_search(calibrate: Callable[[Solution], tuple[Solution, float]], b
     return cur
 
 
-def _drop_groups(sol: Solution, h: float, heldout: Callable[[Solution], float], selection: list,
-                 keep: int | None = None) -> tuple[Solution, float]:
+def _drop_groups(
+    sol: Solution, h: float, heldout: Callable[[Solution], float], selection: list, keep: int | None = None
+) -> tuple[Solution, float]:
     """Backward elimination on the held-out criterion: drop the velocity group whose removal lowers it most
     (the others keep their amplitudes, rescaled to the same total), while that lowers it by more than
     :data:`FAST_GAIN`; never the group ``keep`` nor the last one.  Returns the solution and its criterion.
@@ -271,8 +337,16 @@ def _drop_groups(sol: Solution, h: float, heldout: Callable[[Solution], float], 
             break
         share = float(sol.a[best_j] / sol.a.sum())
         v = sol.vel[best_j]
-        selection.append({"dropped_group": len(selection), "speed_ms": float(np.hypot(*v)), "direction_deg": direction_deg(v),
-                          "cn2_fraction": share, "heldout_before": h, "heldout_after": best_h})
+        selection.append(
+            {
+                "dropped_group": len(selection),
+                "speed_ms": float(np.hypot(*v)),
+                "direction_deg": direction_deg(v),
+                "cn2_fraction": share,
+                "heldout_before": h,
+                "heldout_after": best_h,
+            }
+        )
         if keep is not None and best_j < keep:
             keep -= 1
         sol, h = best_trial, best_h

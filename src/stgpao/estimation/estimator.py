@@ -59,8 +59,15 @@ class TurbulenceFit:
     See :func:`~stgpao.estimation.fit_telemetry` for the method.
     """
 
-    def __init__(self, layers: "int | str" = "auto", fix: dict[str, float] | None = None, uncertainty: str = "jackknife",
-                 frames: slice | None = None, options: FitOptions | None = None, progress: bool = False) -> None:
+    def __init__(
+        self,
+        layers: "int | str" = "auto",
+        fix: dict[str, float] | None = None,
+        uncertainty: str = "jackknife",
+        frames: slice | None = None,
+        options: FitOptions | None = None,
+        progress: bool = False,
+    ) -> None:
         self.layers = layers
         self.fix = fix
         self.uncertainty = uncertainty
@@ -84,8 +91,15 @@ class TurbulenceFit:
 
     def fit(self, telemetry, y: None = None) -> "TurbulenceFit":
         """Fit the telemetry (``y`` is ignored); returns the estimator with its learned attributes set."""
-        res = fit_telemetry(telemetry, layers=self.layers, fix=self.fix, frames=self.frames, uncertainty=self.uncertainty,
-                            progress=self.progress, options=self.options)
+        res = fit_telemetry(
+            telemetry,
+            layers=self.layers,
+            fix=self.fix,
+            frames=self.frames,
+            uncertainty=self.uncertainty,
+            progress=self.progress,
+            options=self.options,
+        )
         self.result_ = res
         self.layers_: list[FittedLayer] = list(res.layers)
         self.r0_ = res.r0_m

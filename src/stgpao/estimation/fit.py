@@ -93,20 +93,33 @@ from .settings import FitOptions, FitPlan, check_settings, default_lags
 from .uncertainty import INFLATION, UNCERTAINTY_METHODS, Replica, bootstrap, jackknife, layer_sigmas, sigma, spread
 
 # HIGHPASS_LENSLETS and MAX_SPEED (now in .problem) stay importable from here, where they were defined
-__all__ = ["FittedLayer", "FitResult", "FitOptions", "fit_telemetry", "fit_slopes", "default_lags", "HIGHPASS_LENSLETS",
-           "MAX_SPEED"]
+__all__ = [
+    "FittedLayer",
+    "FitResult",
+    "FitOptions",
+    "fit_telemetry",
+    "fit_slopes",
+    "default_lags",
+    "HIGHPASS_LENSLETS",
+    "MAX_SPEED",
+]
 
 
 def _fitted_layers(frac, vel, sigmas: list[tuple[float, float, float]]) -> list["FittedLayer"]:
     """The fitted layers, strongest first, with their 1-σ (:func:`~stgpao.estimation.uncertainty.layer_sigmas`)."""
     out_layers = [
-        FittedLayer(cn2_fraction=float(frac[l]), speed_ms=float(np.hypot(*vel[l])), direction_deg=direction_deg(vel[l]),
-                    cn2_fraction_sigma=sigmas[l][0], speed_sigma_ms=sigmas[l][1], direction_sigma_deg=sigmas[l][2])
+        FittedLayer(
+            cn2_fraction=float(frac[l]),
+            speed_ms=float(np.hypot(*vel[l])),
+            direction_deg=direction_deg(vel[l]),
+            cn2_fraction_sigma=sigmas[l][0],
+            speed_sigma_ms=sigmas[l][1],
+            direction_sigma_deg=sigmas[l][2],
+        )
         for l in range(len(frac))
     ]
     out_layers.sort(key=lambda x: -x.cn2_fraction)
     return out_layers
-
 
 
 def _checked_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -120,8 +133,9 @@ def _checked_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann) -> tuple[ND
     return slopes, ok
 
 
-def _table_data(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, plan: FitPlan,
-                max_displacement: int | None) -> tuple[TableData, EmpiricalTables]:
+def _table_data(
+    slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, plan: FitPlan, max_displacement: int | None
+) -> tuple[TableData, EmpiricalTables]:
     """The empirical tables of all the fitted frames (per time block) and the :class:`~.problem.TableData`."""
     # only lenslets with the sensor's stationary stencil enter the tables (edge lenslets of the lit model
     # have their own); the noise weights of those lenslets convert their σ² to the mean over all slopes
@@ -133,11 +147,21 @@ def _table_data(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, plan
     noise_scale = 1.0 / float(np.mean(np.concatenate([weights[: wfs.n_lenslets][use], weights[wfs.n_lenslets :][use]])))
     emp = empirical_tables(slopes, wfs.telescope, plan.lags, dt, blocks=plan.blocks, use=use)
     if emp.frames_used < 2 * max(plan.lags):
-        raise ValueError(f"only {emp.frames_used} valid frames (after {emp.dropouts} dropouts); the lags need {2 * max(plan.lags)}")
+        raise ValueError(
+            f"only {emp.frames_used} valid frames (after {emp.dropouts} dropouts); the lags need {2 * max(plan.lags)}"
+        )
     model = LayerTables(wfs, emp.lags, dt, max_displacement=max_displacement)
     crop = cropper(wfs.telescope.n_lenslets, model.D)
-    data = TableData(model=model, measured=crop(emp.tables()), counts=crop(emp.counts()), lags=emp.lags, crop=crop,
-                     use=use, noise_scale=noise_scale, min_pairs=0.25 * float(emp.counts().max()))
+    data = TableData(
+        model=model,
+        measured=crop(emp.tables()),
+        counts=crop(emp.counts()),
+        lags=emp.lags,
+        crop=crop,
+        use=use,
+        noise_scale=noise_scale,
+        min_pairs=0.25 * float(emp.counts().max()),
+    )
     return data, emp
 
 
@@ -149,30 +173,53 @@ def _switched_on(sol: Solution) -> Solution:
     return Solution(sol.vel[keep], sol.a[keep], sol.L0, sol.cost)
 
 
-def _provisional_config(sol: Solution, noise_variance: float, emp: EmpiricalTables, dt: float, wavelength: float,
-                        config: dict[str, Any]) -> dict[str, dict[str, Any]]:
+def _provisional_config(
+    sol: Solution, noise_variance: float, emp: EmpiricalTables, dt: float, wavelength: float, config: dict[str, Any]
+) -> dict[str, dict[str, Any]]:
     """The validated configuration of the fit so far (its noise floored at 0 where it is not resolved): the
     bootstrap replicas' truth."""
     r0, frac, vel = summarise(sol)
     provisional = FitResult(
-        layers=[FittedLayer(float(f), float(np.hypot(*v)), direction_deg(v)) for f, v in zip(frac, vel)], r0_m=float(r0),
-        r0_sigma_m=math.nan, L0_m=float(sol.L0), L0_sigma_m=math.nan, noise_variance_rad2_per_m2=max(noise_variance, 1e-12),
-        noise_sigma_rad2_per_m2=math.nan, frames_used=emp.frames_used, dropouts=emp.dropouts, criterion="",
-        elapsed_s=0.0, dt=float(dt), wavelength_m=float(wavelength), config={k: dict(v) for k, v in config.items()},
-        lags=emp.lags, measured=np.zeros(0), model=np.zeros(0), counts=np.zeros(0),
+        layers=[FittedLayer(float(f), float(np.hypot(*v)), direction_deg(v)) for f, v in zip(frac, vel)],
+        r0_m=float(r0),
+        r0_sigma_m=math.nan,
+        L0_m=float(sol.L0),
+        L0_sigma_m=math.nan,
+        noise_variance_rad2_per_m2=max(noise_variance, 1e-12),
+        noise_sigma_rad2_per_m2=math.nan,
+        frames_used=emp.frames_used,
+        dropouts=emp.dropouts,
+        criterion="",
+        elapsed_s=0.0,
+        dt=float(dt),
+        wavelength_m=float(wavelength),
+        config={k: dict(v) for k, v in config.items()},
+        lags=emp.lags,
+        measured=np.zeros(0),
+        model=np.zeros(0),
+        counts=np.zeros(0),
     )
     return provisional.to_config()
 
 
-def _replicas(method: str, options: FitOptions, data: TableData, emp: EmpiricalTables, best: Solution,
-              choice: LayerChoice, bootstrap_config: dict[str, dict[str, Any]] | None, valid: NDArray[np.bool_],
-              bar) -> list[Replica]:
+def _replicas(
+    method: str,
+    options: FitOptions,
+    data: TableData,
+    emp: EmpiricalTables,
+    best: Solution,
+    choice: LayerChoice,
+    bootstrap_config: dict[str, dict[str, Any]] | None,
+    valid: NDArray[np.bool_],
+    bar,
+) -> list[Replica]:
     """The jackknife blocks or the bootstrap replicas of the fit (:mod:`stgpao.estimation.uncertainty`)."""
     if method == "jackknife":
         return jackknife(data.model, emp, data.crop, best, choice.fit_L0, data.noise_scale, bar)
     assert bootstrap_config is not None
-    return bootstrap(data, best, choice.fit_L0, bootstrap_config, valid, options.replicas, options.seed,
-                     choice.velocity_frames, bar)
+    return bootstrap(
+        data, best, choice.fit_L0, bootstrap_config, valid, options.replicas, options.seed, choice.velocity_frames, bar
+    )
 
 
 def _model_tables_with_noise(choice: LayerChoice, best: Solution, data: TableData, noise: float) -> NDArray[np.float64]:
@@ -192,14 +239,26 @@ def _checked_method(uncertainty: str, options: FitOptions, config: dict[str, Any
         return options
     replicas, seed = options.checked_replicas()
     if not config:
-        raise ValueError("uncertainty='bootstrap' simulates replicas of the telemetry: it needs config (the "
-                         "telemetry's telescope, wfs and dm sections)")
+        raise ValueError(
+            "uncertainty='bootstrap' simulates replicas of the telemetry: it needs config (the "
+            "telemetry's telescope, wfs and dm sections)"
+        )
     return FitOptions.from_keywords("fit_slopes", options, replicas=replicas, seed=seed)
 
 
-def fit_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, layers: "int | str" = "auto",
-               fix: dict[str, float] | None = None, *, system=None, config: dict[str, Any] | None = None,
-               uncertainty: str = "jackknife", progress: bool = True, **settings: Any) -> FitResult:
+def fit_slopes(
+    slopes: NDArray[np.float64],
+    wfs: ShackHartmann,
+    dt: float,
+    layers: "int | str" = "auto",
+    fix: dict[str, float] | None = None,
+    *,
+    system=None,
+    config: dict[str, Any] | None = None,
+    uncertainty: str = "jackknife",
+    progress: bool = True,
+    **settings: Any,
+) -> FitResult:
     """Fit open-loop (or pseudo-open-loop) slopes; see :func:`fit_telemetry` for the parameters.
 
     ``system`` (an :class:`~stgpao.system.AOSystem` with the telemetry's sensor and DM): when given, ``"auto"``
@@ -240,8 +299,11 @@ def fit_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, layer
     method = uncertainty
     d1 = data.noise_scale * decorrelation(data.model, best)
     # the noise's replica part is the raw spread: its calibration is the model floor (noise.NOISE_MODEL_FLOOR)
-    terms = {"replicas": spread([r.noise_variance for r in reps], method), "shape": shape_error,
-             "model_floor": NOISE_MODEL_FLOOR * d1}
+    terms = {
+        "replicas": spread([r.noise_variance for r in reps], method),
+        "shape": shape_error,
+        "model_floor": NOISE_MODEL_FLOOR * d1,
+    }
     noise_value, noise_sigma, noise_note = label_noise(sigma2, terms)
     return FitResult(
         layers=_fitted_layers(frac, vel, layer_sigmas(frac, vel, reps, method)),
@@ -275,9 +337,44 @@ def fit_slopes(slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, layer
     )
 
 
-def fit_telemetry(tel, layers: "int | str" = "auto", fix: dict[str, float] | None = None, frames: "slice | None" = None,
-                  *, uncertainty: str = "jackknife", progress: bool = True, options: FitOptions | None = None,
-                  **settings: Any) -> FitResult:
+def _registered_slopes(tel):
+    """The telemetry with its fitted DM registration, its system, and its pseudo-open-loop slopes in the model's units.
+
+    When the file holds a measured interaction matrix, the DM registration and the sensor gain are fitted on it
+    first (:mod:`stgpao.registration`), the registration enters the telemetry's ``[dm]`` configuration, and the
+    slopes are divided by the gains (the slope variance alone cannot tell r0 from a gain).  Otherwise the
+    registration is ``None`` and the slopes are the file's pseudo-open-loop slopes.
+    """
+    from ..telemetry import Telemetry, pseudo_open_loop_slopes, system_from_telemetry
+    from ..telemetry.pseudo_open_loop import file_interaction_matrix
+
+    if not isinstance(tel, Telemetry):
+        raise ValueError(f"tel must be a stgpao.telemetry.Telemetry, got {type(tel).__name__}")
+    system = system_from_telemetry(tel)
+    registration = None
+    measured = file_interaction_matrix(tel)
+    if measured is not None:
+        registration = fit_registration(measured, system)
+        dm = {**tel.config["dm"], **registration.registration.to_config()}
+        tel = dataclasses.replace(tel, config={**tel.config, "dm": dm})
+        system = system_from_telemetry(tel)
+    slopes = pseudo_open_loop_slopes(tel, system)
+    if registration is not None:
+        slopes = registration.correct_slopes(slopes)
+    return tel, system, slopes, registration
+
+
+def fit_telemetry(
+    tel,
+    layers: "int | str" = "auto",
+    fix: dict[str, float] | None = None,
+    frames: "slice | None" = None,
+    *,
+    uncertainty: str = "jackknife",
+    progress: bool = True,
+    options: FitOptions | None = None,
+    **settings: Any,
+) -> FitResult:
     """Estimate r0, L0, the slope noise and frozen-flow layers from WFS telemetry.
 
     Parameters
@@ -345,22 +442,7 @@ def fit_telemetry(tel, layers: "int | str" = "auto", fix: dict[str, float] | Non
     FitResult
         The estimates do not depend on ``uncertainty``; ``FitResult.uncertainty`` records the method.
     """
-    from ..telemetry import Telemetry, pseudo_open_loop_slopes, system_from_telemetry
-    from ..telemetry.pseudo_open_loop import file_interaction_matrix
-
-    if not isinstance(tel, Telemetry):
-        raise ValueError(f"tel must be a stgpao.telemetry.Telemetry, got {type(tel).__name__}")
-    system = system_from_telemetry(tel)
-    registration = None
-    measured = file_interaction_matrix(tel)
-    if measured is not None:  # the DM registration and the sensor gain first (stgpao.registration)
-        registration = fit_registration(measured, system)
-        dm = {**tel.config["dm"], **registration.registration.to_config()}
-        tel = dataclasses.replace(tel, config={**tel.config, "dm": dm})
-        system = system_from_telemetry(tel)
-    slopes = pseudo_open_loop_slopes(tel, system)
-    if registration is not None:  # slopes in the model's units: the slope variance alone cannot tell r0 from a gain
-        slopes = registration.correct_slopes(slopes)
+    tel, system, slopes, registration = _registered_slopes(tel)
     if frames is not None:
         if not isinstance(frames, slice):
             raise ValueError(f"frames must be a slice of frame indices, got {frames!r}")
@@ -368,7 +450,17 @@ def fit_telemetry(tel, layers: "int | str" = "auto", fix: dict[str, float] | Non
         if slopes.shape[0] == 0:
             raise ValueError(f"frames {frames!r} select no frame of the {tel.n_frames} in the telemetry")
     opts = FitOptions.from_keywords("fit_telemetry", options, **settings)
-    result = fit_slopes(slopes, system.wfs(), tel.dt, layers=layers, fix=fix, system=system, config=tel.config,
-                        uncertainty=uncertainty, progress=progress, **opts.keywords())
+    result = fit_slopes(
+        slopes,
+        system.wfs(),
+        tel.dt,
+        layers=layers,
+        fix=fix,
+        system=system,
+        config=tel.config,
+        uncertainty=uncertainty,
+        progress=progress,
+        **opts.keywords(),
+    )
     result.registration = registration
     return result

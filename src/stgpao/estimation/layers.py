@@ -60,8 +60,17 @@ _SLOW_PITCHES = 0.05
 _PREDICTION_NFEV = 5
 
 
-def _candidates(prob: TableProblem, measured: NDArray[np.float64], vel: NDArray[np.float64], a: NDArray[np.float64],
-                L0: float, counts: NDArray[np.float64], pitch: float, dt: float, per_lag: int = 3) -> list[NDArray[np.float64]]:
+def _candidates(
+    prob: TableProblem,
+    measured: NDArray[np.float64],
+    vel: NDArray[np.float64],
+    a: NDArray[np.float64],
+    L0: float,
+    counts: NDArray[np.float64],
+    pitch: float,
+    dt: float,
+    per_lag: int = 3,
+) -> list[NDArray[np.float64]]:
     """Starting velocities for a new layer: the highest local maxima of the xx + yy residual map at each lag >= 1.
 
     Several peaks per lag, so that a layer the residual of the slow ones hides at the centre is proposed too.
@@ -120,8 +129,9 @@ def _split_trials(vel: NDArray[np.float64]) -> list[NDArray[np.float64]]:
     return out
 
 
-def _greedy_step(prob: TableProblem, measured, counts, vel, a, L0: float, fit_L0: bool, pitch: float, dt: float,
-                 max_nfev: int) -> Solution:
+def _greedy_step(
+    prob: TableProblem, measured, counts, vel, a, L0: float, fit_L0: bool, pitch: float, dt: float, max_nfev: int
+) -> Solution:
     """Add one layer at the best residual-peak candidate, then refit all layers."""
     best = None
     trials = [np.vstack([vel, c]) for c in _candidates(prob, measured, vel, a, L0, counts, pitch, dt)]
@@ -136,8 +146,18 @@ def _greedy_step(prob: TableProblem, measured, counts, vel, a, L0: float, fit_L0
     return Solution(vel.copy(), a.copy(), L0, float(np.sum(r**2)))
 
 
-def _greedy(prob: TableProblem, measured, counts, k_max: int, L0: float, fit_L0: bool, pitch: float, dt: float,
-            max_nfev: int, progress=None) -> list[Solution]:
+def _greedy(
+    prob: TableProblem,
+    measured,
+    counts,
+    k_max: int,
+    L0: float,
+    fit_L0: bool,
+    pitch: float,
+    dt: float,
+    max_nfev: int,
+    progress=None,
+) -> list[Solution]:
     vel, a = np.zeros((0, 2)), np.zeros(0)
     sols = []
     for _ in range(k_max):
@@ -149,8 +169,9 @@ def _greedy(prob: TableProblem, measured, counts, k_max: int, L0: float, fit_L0:
     return sols
 
 
-def refine_prediction(prob: TableProblem, wfs: ShackHartmann, sol: Solution, noise_variance: float,
-                       slopes: NDArray[np.float64], dt: float) -> Solution:
+def refine_prediction(
+    prob: TableProblem, wfs: ShackHartmann, sol: Solution, noise_variance: float, slopes: NDArray[np.float64], dt: float
+) -> Solution:
     """Refine the velocities on the slope-prediction error of the fitted frames (amplitudes from the tables).
 
     The table fit's velocities are biased where the sampling error of a few seconds of tables is correlated
@@ -181,8 +202,17 @@ def refine_prediction(prob: TableProblem, wfs: ShackHartmann, sol: Solution, noi
         return err.ravel() / math.sqrt(max(err.size, 1))
 
     x0 = np.clip(sol.vel[free].ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED)
-    res = least_squares(fun, x0, method="trf", bounds=(-MAX_SPEED, MAX_SPEED), x_scale=1.0, diff_step=1e-3,
-                        max_nfev=_PREDICTION_NFEV, xtol=1e-3, ftol=1e-6)
+    res = least_squares(
+        fun,
+        x0,
+        method="trf",
+        bounds=(-MAX_SPEED, MAX_SPEED),
+        x_scale=1.0,
+        diff_step=1e-3,
+        max_nfev=_PREDICTION_NFEV,
+        xtol=1e-3,
+        ftol=1e-6,
+    )
     v = full_vel(res.x)
     a, r, _ = prob.solve(v, sol.L0)
     check = slice(max(half - HELDOUT_PAST - HELDOUT_DELAY, 0), None)
@@ -194,9 +224,17 @@ def refine_prediction(prob: TableProblem, wfs: ShackHartmann, sol: Solution, noi
     return Solution(v, a, sol.L0, float(np.sum(r**2)))
 
 
-def _heldout_candidates(data: TableData, plan: FitPlan, slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float,
-                        split: int, selection: list, bar, dm_score: "DMScore | None" = None
-                        ) -> tuple[list[Solution], list[float], TableProblem, Calibration]:
+def _heldout_candidates(
+    data: TableData,
+    plan: FitPlan,
+    slopes: NDArray[np.float64],
+    wfs: ShackHartmann,
+    dt: float,
+    split: int,
+    selection: list,
+    bar,
+    dm_score: "DMScore | None" = None,
+) -> tuple[list[Solution], list[float], TableProblem, Calibration]:
     """Fits of K = 1, 2, ... layers on frames ``0..split-1`` and their held-out FF-GP prediction errors; also the
     training problem and its :class:`~.problem.Calibration`.
 
@@ -220,12 +258,20 @@ def _heldout_candidates(data: TableData, plan: FitPlan, slopes: NDArray[np.float
         else:
             scores.append(heldout_error(wfs, sol, nv, slopes, split, dt))
         r0k, fr, _ = summarise(sol)
-        selection.append({
-            "K": K, ("heldout_dm_prediction_error_rad2" if dm_score is not None else "heldout_prediction_error_rad2_per_m2"): scores[-1],
-            "train_table_residual": sol.cost, "r0_m": r0k,
-            "layers": [{"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": direction_deg(v)}
-                       for f, v in zip(fr, sol.vel)],
-        })
+        selection.append(
+            {
+                "K": K,
+                ("heldout_dm_prediction_error_rad2" if dm_score is not None else "heldout_prediction_error_rad2_per_m2"): scores[
+                    -1
+                ],
+                "train_table_residual": sol.cost,
+                "r0_m": r0k,
+                "layers": [
+                    {"cn2_fraction": float(f), "speed_ms": float(np.hypot(*v)), "direction_deg": direction_deg(v)}
+                    for f, v in zip(fr, sol.vel)
+                ],
+            }
+        )
         if bar is not None:
             bar.update(2)
         if K >= 3 and scores[-1] > min(scores) and scores[-2] > min(scores):
@@ -243,8 +289,9 @@ def _prune(prob: TableProblem, vel: NDArray[np.float64], L0: float) -> Solution:
     return Solution(vel, a, L0, float(np.sum(r**2)))
 
 
-def resolve_L0(train: TableProblem, calibrate: Calibration, sol: Solution, dm_score: DMScore, split: int, T: int,
-               selection: list) -> tuple[Solution, bool, str]:
+def resolve_L0(
+    train: TableProblem, calibrate: Calibration, sol: Solution, dm_score: DMScore, split: int, T: int, selection: list
+) -> tuple[Solution, bool, str]:
     """Fit L0 where the telemetry resolves it: the held-out criterion decides.
 
     ``L0`` is fitted to the training tables (``train``) with the chosen velocities and Cn² fractions held
@@ -259,20 +306,44 @@ def resolve_L0(train: TableProblem, calibrate: Calibration, sol: Solution, dm_sc
         scaled, nv = calibrate(s)
         return dm_score.error(scaled, nv, split, T)
 
-    res = minimize_scalar(lambda x: train.cost(sol.vel, math.exp(x)), bounds=tuple(math.log(v) for v in L0_RANGE),
-                          method="bounded", options={"xatol": 0.05})
+    res = minimize_scalar(
+        lambda x: train.cost(sol.vel, math.exp(x)),
+        bounds=tuple(math.log(v) for v in L0_RANGE),
+        method="bounded",
+        options={"xatol": 0.05},
+    )
     L0_fit = float(math.exp(res.x))
     trial = Solution(sol.vel, sol.a, L0_fit, sol.cost)
     h_held, h_fit = heldout(sol), heldout(trial)
     kept = bool(h_fit < h_held * (1 - L0_GAIN))
-    selection.append({"L0_test": len(selection), "L0_held_m": float(sol.L0), "L0_fitted_m": L0_fit,
-                      "heldout_held": h_held, "heldout_fitted": h_fit, "kept": kept})
+    selection.append(
+        {
+            "L0_test": len(selection),
+            "L0_held_m": float(sol.L0),
+            "L0_fitted_m": L0_fit,
+            "heldout_held": h_held,
+            "heldout_fitted": h_fit,
+            "kept": kept,
+        }
+    )
     change = 100 * (h_fit / h_held - 1)
     if kept:
-        return trial, True, (f"fitted: L0 {L0_fit:.3g} m lowers the held-out error by {-change:.2g} % against "
-                             f"{sol.L0:g} m (more than {100 * L0_GAIN:g} %)")
-    return sol, False, (f"held, not fitted: the tables' L0 ({L0_fit:.3g} m) changes the held-out error by "
-                        f"{change:+.2g} % against {sol.L0:g} m (a fitted L0 must lower it by more than {100 * L0_GAIN:g} %)")
+        return (
+            trial,
+            True,
+            (
+                f"fitted: L0 {L0_fit:.3g} m lowers the held-out error by {-change:.2g} % against "
+                f"{sol.L0:g} m (more than {100 * L0_GAIN:g} %)"
+            ),
+        )
+    return (
+        sol,
+        False,
+        (
+            f"held, not fitted: the tables' L0 ({L0_fit:.3g} m) changes the held-out error by "
+            f"{change:+.2g} % against {sol.L0:g} m (a fitted L0 must lower it by more than {100 * L0_GAIN:g} %)"
+        ),
+    )
 
 
 @dataclass
@@ -305,25 +376,34 @@ class LayerChoice:
 def _criterion_text(dm: bool, split: int, T: int, n_scores: int, K: int) -> str:
     """The ``FitResult.criterion`` of ``layers="auto"``."""
     if dm:
-        what = (f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{n_scores}) "
-                f"minimising the mean squared DM surface of the least-squares reconstruction of the error of the FF-GP "
-                f"slope prediction of frame t+{DM_DELAY} from frames t..t-{len(DM_LAGS) - 1}")
+        what = (
+            f"held-out DM-space prediction: layers fitted on frames 0..{split - 1}, K (of 1..{n_scores}) "
+            f"minimising the mean squared DM surface of the least-squares reconstruction of the error of the FF-GP "
+            f"slope prediction of frame t+{DM_DELAY} from frames t..t-{len(DM_LAGS) - 1}"
+        )
     else:
-        what = (f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{n_scores}) minimising "
-                f"the mean squared error of the FF-GP prediction of frame t+{HELDOUT_DELAY} from frames "
-                f"t..t-{HELDOUT_PAST - 1}")
-    criterion = (f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best "
-                 f"(K = {K}), less layers under {100 * MIN_AUTO_SHARE:g} % of the Cn²")
+        what = (
+            f"held-out slope prediction: layers fitted on frames 0..{split - 1}, K (of 1..{n_scores}) minimising "
+            f"the mean squared error of the FF-GP prediction of frame t+{HELDOUT_DELAY} from frames "
+            f"t..t-{HELDOUT_PAST - 1}"
+        )
+    criterion = (
+        f"{what} over frames {split}..{T - 1}; the smallest K within {100 * _HELDOUT_TOLERANCE:g} % of the best "
+        f"(K = {K}), less layers under {100 * MIN_AUTO_SHARE:g} % of the Cn²"
+    )
     if dm:
-        criterion += (f"; then up to {FAST_ROUNDS} weak fast layers, each kept where it lowers that held-out error "
-                      f"by more than {100 * FAST_GAIN:g} % (fast-layer search), before and after each less any "
-                      f"group whose removal lowers it by as much; the velocities of layers that move less than "
-                      f"{SLOW_REFIT_PITCHES:g} pitch over the predictor's horizon refined on all frames")
+        criterion += (
+            f"; then up to {FAST_ROUNDS} weak fast layers, each kept where it lowers that held-out error "
+            f"by more than {100 * FAST_GAIN:g} % (fast-layer search), before and after each less any "
+            f"group whose removal lowers it by as much; the velocities of layers that move less than "
+            f"{SLOW_REFIT_PITCHES:g} pitch over the predictor's horizon refined on all frames"
+        )
     return criterion
 
 
-def _auto_layers(data: TableData, plan: FitPlan, slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, system,
-                 selection: list, bar) -> LayerChoice:
+def _auto_layers(
+    data: TableData, plan: FitPlan, slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, system, selection: list, bar
+) -> LayerChoice:
     """``layers="auto"``: K chosen on the held-out half (see :func:`choose_layers`)."""
     T = slopes.shape[0]
     split = T // 2
@@ -362,8 +442,9 @@ def _L0_note(plan: FitPlan) -> str:
     return "fitted (fix={} asks for it)" if plan.fit_L0 else f"held, not fitted (fix L0 = {plan.L0:g} m)"
 
 
-def choose_layers(data: TableData, plan: FitPlan, slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, system,
-                  selection: list, bar=None) -> LayerChoice:
+def choose_layers(
+    data: TableData, plan: FitPlan, slopes: NDArray[np.float64], wfs: ShackHartmann, dt: float, system, selection: list, bar=None
+) -> LayerChoice:
     """The layers of the fit: K chosen on held-out frames (``plan.auto``) or K fixed.
 
     ``plan.fit_L0`` ``None``: L0 decided by :func:`resolve_L0` where the held-out DM-space criterion is available

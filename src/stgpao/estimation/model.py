@@ -79,7 +79,9 @@ class LayerTables:
         goes as its square); default all.
     """
 
-    def __init__(self, wfs: ShackHartmann, lags: "list[int] | NDArray[np.int64]", dt: float, max_displacement: int | None = None) -> None:
+    def __init__(
+        self, wfs: ShackHartmann, lags: "list[int] | NDArray[np.int64]", dt: float, max_displacement: int | None = None
+    ) -> None:
         self.wfs = wfs
         self.lags = np.asarray(lags, dtype=np.int64)
         self.dt = float(dt)

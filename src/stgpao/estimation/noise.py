@@ -19,8 +19,17 @@ from scipy.optimize import lsq_linear
 
 from .model import LayerTables, Solution
 
-__all__ = ["NOISE_LAGS", "NOISE_DETECTION", "NOISE_MODEL_FLOOR", "R0_DISPLACEMENT", "decorrelation", "noise_from_tables",
-           "r0_scale", "noise_per_slope", "label_noise"]
+__all__ = [
+    "NOISE_LAGS",
+    "NOISE_DETECTION",
+    "NOISE_MODEL_FLOOR",
+    "R0_DISPLACEMENT",
+    "decorrelation",
+    "noise_from_tables",
+    "r0_scale",
+    "noise_per_slope",
+    "label_noise",
+]
 
 #: Frame lags of the temporal structure function that sets the noise.
 NOISE_LAGS = (1, 2, 3)
@@ -45,8 +54,9 @@ def decorrelation(model: LayerTables, sol: Solution) -> float:
     return float(0.5 * sum(turb[i0, p, c, c] - turb[i1, p, c, c] for p in (0, 3)))
 
 
-def noise_from_tables(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64]], lags: NDArray[np.int64],
-           per_layer: bool = True) -> float:
+def noise_from_tables(
+    emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray[np.float64]], lags: NDArray[np.int64], per_layer: bool = True
+) -> float:
     """σ² (table units) from the zero-displacement temporal structure function at lags 1–3 (module notes).
 
     ``d(τ) = ½ Σ_α [E_αα(0, 0) − E_αα(0, τ)]`` (``α = x, y``: the mean of the two axes, which depends on a
@@ -62,8 +72,7 @@ def noise_from_tables(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray
     where = {int(t): k for k, t in enumerate(lags)}
 
     def d(tab: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.array([0.5 * sum(tab[where[0], p, c, c] - tab[where[t], p, c, c] for p in (0, 3))
-                         for t in NOISE_LAGS])
+        return np.array([0.5 * sum(tab[where[0], p, c, c] - tab[where[t], p, c, c] for p in (0, 3)) for t in NOISE_LAGS])
 
     shapes = [d(tab) for tab in layer_tabs] if per_layer else [d(sum(layer_tabs))]
     K = len(shapes)
@@ -76,8 +85,13 @@ def noise_from_tables(emp_tab: NDArray[np.float64], layer_tabs: Sequence[NDArray
 R0_DISPLACEMENT = 2
 
 
-def r0_scale(emp_tab: NDArray[np.float64], turb: NDArray[np.float64], counts: NDArray[np.float64],
-              lags: NDArray[np.int64], noise: float = 0.0) -> float:
+def r0_scale(
+    emp_tab: NDArray[np.float64],
+    turb: NDArray[np.float64],
+    counts: NDArray[np.float64],
+    lags: NDArray[np.int64],
+    noise: float = 0.0,
+) -> float:
     """Factor on the layer amplitudes that fits the zero-lag slope structure function at small displacements.
 
     ``D_αα(Δ) = E_αα(0, 0) − σ² − E_αα(0, Δ)`` for ``xx`` and ``yy`` and
@@ -127,6 +141,8 @@ def label_noise(estimate: float, terms: dict[str, float]) -> tuple[float, float,
         return float(estimate), sigma, "estimated"
     # not resolved: the white noise is below what these frames can separate from the turbulence's own
     # 1–3 frame decorrelation (typical at high S/N); report the larger of the estimate and its 1-σ level
-    note = (f"not resolved (estimate {estimate:.3g} <= {NOISE_DETECTION:g} x its 1-sigma {sigma:.3g}); "
-            f"the larger of the estimate and its 1-sigma is reported")
+    note = (
+        f"not resolved (estimate {estimate:.3g} <= {NOISE_DETECTION:g} x its 1-sigma {sigma:.3g}); "
+        f"the larger of the estimate and its 1-sigma is reported"
+    )
     return float(max(estimate, sigma, 1e-12)), sigma, note

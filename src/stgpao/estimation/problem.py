@@ -24,8 +24,21 @@ from .criterion import DM_DELAY, DM_LAGS
 from .model import LayerTables, Solution
 from .noise import noise_from_tables, r0_scale
 
-__all__ = ["HIGHPASS_LENSLETS", "MAX_SPEED", "GREEDY_NFEV", "FINAL_NFEV", "SLOW_REFIT_PITCHES", "HighPass", "TableProblem",
-           "TableData", "Calibration", "refine_velocities", "slow_layers", "refine_slow", "cropper"]
+__all__ = [
+    "HIGHPASS_LENSLETS",
+    "MAX_SPEED",
+    "GREEDY_NFEV",
+    "FINAL_NFEV",
+    "SLOW_REFIT_PITCHES",
+    "HighPass",
+    "TableProblem",
+    "TableData",
+    "Calibration",
+    "refine_velocities",
+    "slow_layers",
+    "refine_slow",
+    "cropper",
+]
 
 #: Width (lenslets) of the Gaussian whose smoothing is subtracted from measured and model tables alike: the
 #: smooth large-scale part of a few seconds of tables is dominated by the sampling error of the few
@@ -57,8 +70,9 @@ class HighPass:
         c = (W - 1) // 2
         if self.i0 is not None and W >= 3:
             for p in (0, 3):
-                t[self.i0, p, c, c] = 0.25 * (t[self.i0, p, c - 1, c] + t[self.i0, p, c + 1, c]
-                                              + t[self.i0, p, c, c - 1] + t[self.i0, p, c, c + 1])
+                t[self.i0, p, c, c] = 0.25 * (
+                    t[self.i0, p, c - 1, c] + t[self.i0, p, c + 1, c] + t[self.i0, p, c, c - 1] + t[self.i0, p, c, c + 1]
+                )
         m = self.ok[:, None]
         return t - self._g(t * m) / self.norm[:, None]
 
@@ -125,8 +139,9 @@ class TableProblem:
     def cost(self, vel: NDArray[np.float64], L0: float) -> float:
         return float(np.sum(self.solve(vel, L0)[1] ** 2))
 
-    def residual_maps(self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float,
-                      measured: NDArray[np.float64]) -> NDArray[np.float64]:
+    def residual_maps(
+        self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float, measured: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """High-passed measured minus model tables on the whole grid (what the fit sees)."""
         turb = np.zeros(measured.shape)
         for v, ak in zip(vel, a):
@@ -136,7 +151,9 @@ class TableProblem:
         coef = np.bincount(self.blk, weights=diff * self.w, minlength=self.nblk) / np.maximum(self.w2sum, 1e-300)
         return r - coef.reshape(measured.shape[0], 4)[:, :, None, None]
 
-    def full_model(self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float, measured: NDArray[np.float64]) -> NDArray[np.float64]:
+    def full_model(
+        self, vel: NDArray[np.float64], a: NDArray[np.float64], L0: float, measured: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Model tables on the whole grid: layers plus the fitted per-block constants (noise not included)."""
         turb = np.zeros(measured.shape)
         for v, ak in zip(vel, a):
@@ -150,7 +167,9 @@ class TableProblem:
 MAX_SPEED = 60.0
 
 
-def refine_velocities(prob: TableProblem, vel: NDArray[np.float64], L0: float, fit_L0: bool, max_nfev: int) -> tuple[NDArray[np.float64], float]:
+def refine_velocities(
+    prob: TableProblem, vel: NDArray[np.float64], L0: float, fit_L0: bool, max_nfev: int
+) -> tuple[NDArray[np.float64], float]:
     """Nonlinear least squares on the velocities (each component within ±MAX_SPEED) and log L0."""
     K = len(vel)
     if K == 0:
@@ -168,9 +187,17 @@ def refine_velocities(prob: TableProblem, vel: NDArray[np.float64], L0: float, f
     lo = np.concatenate([np.full(2 * K, -MAX_SPEED), [math.log(1.0)] if fit_L0 else []])
     hi = np.concatenate([np.full(2 * K, MAX_SPEED), [math.log(1000.0)] if fit_L0 else []])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
-    res = least_squares(fun, x0, method="trf", bounds=(lo, hi),
-                        x_scale=np.concatenate([np.full(2 * K, 1.0), [0.3] if fit_L0 else []]),
-                        diff_step=1e-4, max_nfev=max_nfev, xtol=1e-4, ftol=1e-7)
+    res = least_squares(
+        fun,
+        x0,
+        method="trf",
+        bounds=(lo, hi),
+        x_scale=np.concatenate([np.full(2 * K, 1.0), [0.3] if fit_L0 else []]),
+        diff_step=1e-4,
+        max_nfev=max_nfev,
+        xtol=1e-4,
+        ftol=1e-7,
+    )
     return unpack(res.x)
 
 
@@ -183,8 +210,13 @@ FINAL_NFEV = 25
 SLOW_REFIT_PITCHES = 0.2
 
 
-def slow_layers(vel: NDArray[np.float64], pitch: float, dt: float, frames: int = len(DM_LAGS) + DM_DELAY - 1,
-                 pitches: float = SLOW_REFIT_PITCHES) -> NDArray[np.bool_]:
+def slow_layers(
+    vel: NDArray[np.float64],
+    pitch: float,
+    dt: float,
+    frames: int = len(DM_LAGS) + DM_DELAY - 1,
+    pitches: float = SLOW_REFIT_PITCHES,
+) -> NDArray[np.bool_]:
     """Which layers of ``vel`` (K, 2) m/s move less than ``pitches`` pitches over ``frames`` frames of ``dt`` s
     (default: :data:`SLOW_REFIT_PITCHES` over the DM-space predictor's past frames and delay)."""
     return np.hypot(vel[:, 0], vel[:, 1]) * (frames * dt) < pitches * pitch
@@ -211,8 +243,16 @@ def refine_slow(prob: TableProblem, sol: Solution, pitch: float, dt: float) -> S
         return v
 
     x0 = np.clip(sol.vel[slow].ravel(), -0.999 * MAX_SPEED, 0.999 * MAX_SPEED)
-    res = least_squares(lambda x: prob.solve(velocities(x), sol.L0)[1], x0, method="trf",
-                        bounds=(-MAX_SPEED, MAX_SPEED), diff_step=1e-4, max_nfev=FINAL_NFEV, xtol=1e-4, ftol=1e-7)
+    res = least_squares(
+        lambda x: prob.solve(velocities(x), sol.L0)[1],
+        x0,
+        method="trf",
+        bounds=(-MAX_SPEED, MAX_SPEED),
+        diff_step=1e-4,
+        max_nfev=FINAL_NFEV,
+        xtol=1e-4,
+        ftol=1e-7,
+    )
     v = velocities(res.x)
     still = slow_layers(v, pitch, dt)
     v[slow & ~still] = sol.vel[slow & ~still]
@@ -230,8 +270,15 @@ class Calibration:
     noise variance (rad²/m², mean over all slopes) from :func:`noise_from_tables`, both on the given tables.
     ``chosen``: the layers are the fit's final set (the per-layer noise fit of :func:`noise_from_tables`)."""
 
-    def __init__(self, model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
-                 lags: NDArray[np.int64], noise_scale: float, chosen: bool = False) -> None:
+    def __init__(
+        self,
+        model: LayerTables,
+        measured: NDArray[np.float64],
+        counts: NDArray[np.float64],
+        lags: NDArray[np.int64],
+        noise_scale: float,
+        chosen: bool = False,
+    ) -> None:
         self.model, self.measured, self.counts, self.lags, self.noise_scale = model, measured, counts, lags, noise_scale
         self.chosen = chosen
 

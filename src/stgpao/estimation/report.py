@@ -54,8 +54,10 @@ def _truth_layers(truth: dict[str, Any] | None) -> list[dict[str, float]]:
         return []
     layers = truth.get("atmosphere", {}).get("layers", [])
     tot = sum(float(l["cn2"]) for l in layers) or 1.0
-    return [{"cn2_fraction": float(l["cn2"]) / tot, "speed_ms": float(l["speed"]), "direction_deg": float(l["direction"])}
-            for l in layers]
+    return [
+        {"cn2_fraction": float(l["cn2"]) / tot, "speed_ms": float(l["speed"]), "direction_deg": float(l["direction"])}
+        for l in layers
+    ]
 
 
 def _maps_figure(res: FitResult, n_rows: int):
@@ -96,7 +98,12 @@ def _layers_figure(res: FitResult, truth: list[dict[str, float]]):
         th = math.radians(t["direction_deg"])
         v = t["speed_ms"] * np.array([math.cos(th), math.sin(th)])
         vmax = max(vmax, t["speed_ms"])
-        ax.annotate("", xy=v, xytext=(0, 0), arrowprops=dict(arrowstyle="->", lw=1 + 8 * t["cn2_fraction"], color="C3", ls="--", alpha=0.6))
+        ax.annotate(
+            "",
+            xy=v,
+            xytext=(0, 0),
+            arrowprops=dict(arrowstyle="->", lw=1 + 8 * t["cn2_fraction"], color="C3", ls="--", alpha=0.6),
+        )
         ax.text(v[0], v[1], f" {t['cn2_fraction']:.2f}", color="C3", fontsize=7, va="top")
     lim = 1.15 * vmax
     ax.set_xlim(-lim, lim)
@@ -113,8 +120,10 @@ def _layers_figure(res: FitResult, truth: list[dict[str, float]]):
     return fig
 
 
-_TABLE = ("(L, 4, 2N-1, 2N-1): frame lag (lags_frames order), slope pair (pairs attribute order: xx, xy, yx, yy), "
-          "lenslet displacement in rows and columns (2N-1 each, see stgpao.estimation.empirical)")
+_TABLE = (
+    "(L, 4, 2N-1, 2N-1): frame lag (lags_frames order), slope pair (pairs attribute order: xx, xy, yx, yy), "
+    "lenslet displacement in rows and columns (2N-1 each, see stgpao.estimation.empirical)"
+)
 
 #: ``(units, description)`` of the datasets of ``fit.h5``.
 FIT_DATASETS: dict[str, tuple[str, str]] = {
@@ -137,9 +146,14 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
     cfg = res.to_config()  # validates before anything is written
     paths = {"json": write_json(out / "fit.json", res.to_json_dict())}
     with atomic_path(out / "fitted.toml") as tmp:
-        tmp.write_text(dumps_toml(cfg, header=f"Configuration fitted to WFS telemetry by stgpao {res.version}\n"
-                                                f"({res.frames_used} frames, {len(res.layers)} layers; {res.criterion})\n"
-                                                "Run with: stgpao run fitted.toml --out DIR"))
+        tmp.write_text(
+            dumps_toml(
+                cfg,
+                header=f"Configuration fitted to WFS telemetry by stgpao {res.version}\n"
+                f"({res.frames_used} frames, {len(res.layers)} layers; {res.criterion})\n"
+                "Run with: stgpao run fitted.toml --out DIR",
+            )
+        )
     paths["toml"] = out / "fitted.toml"
     paths["h5"] = write_hdf5(
         out / "fit.h5",
@@ -159,9 +173,18 @@ def write_fit(res: FitResult, out: str | Path, truth: dict[str, Any] | None = No
     return paths
 
 
-def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix: dict[str, float] | None = None,
-            frames: slice | None = None, *, overwrite: bool = False, command: str = "stgpao fit",
-            wfs: str | None = None, **fit_kw: Any) -> FitResult:
+def run_fit(
+    path: str | Path,
+    out: str | Path,
+    layers: "int | str" = "auto",
+    fix: dict[str, float] | None = None,
+    frames: slice | None = None,
+    *,
+    overwrite: bool = False,
+    command: str = "stgpao fit",
+    wfs: str | None = None,
+    **fit_kw: Any,
+) -> FitResult:
     """``stgpao fit``: read a telemetry file, fit it, write the results into ``out``.
 
     ``fit_kw``: the further keywords of :func:`~stgpao.estimation.fit_telemetry` (``progress``,
@@ -176,9 +199,16 @@ def run_fit(path: str | Path, out: str | Path, layers: "int | str" = "auto", fix
     tel = read_telemetry(path, wfs=wfs)  # wfs: the sensor of an AOT file that holds several
     res = fit_telemetry(tel, layers=layers, fix=fix, frames=frames, **fit_kw)
     uncertainty = fit_kw.get("uncertainty", "jackknife")
-    record = {"telemetry": str(path), "layers": layers, "fix": fix, "L0_fixed": bool(res.L0_fixed), "frames": str(frames),
-              "per_slope_noise": bool(fit_kw.get("per_slope_noise", False)), "uncertainty": uncertainty,
-              **({"replicas": fit_kw.get("replicas", 10), "seed": fit_kw.get("seed", 0)} if uncertainty == "bootstrap" else {})}
+    record = {
+        "telemetry": str(path),
+        "layers": layers,
+        "fix": fix,
+        "L0_fixed": bool(res.L0_fixed),
+        "frames": str(frames),
+        "per_slope_noise": bool(fit_kw.get("per_slope_noise", False)),
+        "uncertainty": uncertainty,
+        **({"replicas": fit_kw.get("replicas", 10), "seed": fit_kw.get("seed", 0)} if uncertainty == "bootstrap" else {}),
+    }
     with run_folder(out, record, overwrite=overwrite, command=command):
         write_fit(res, out, truth=tel.truth)
     return res

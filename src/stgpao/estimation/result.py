@@ -148,24 +148,37 @@ class FitResult:
         """The noise with its 1-σ and whether it was resolved."""
         if self.noise_note == "estimated":
             return f"noise {self.noise_variance:.4g} ± {self.noise_sigma_rad2_per_m2:.2g} rad^2/m^2 (estimated)"
-        return (f"noise <= {self.noise_variance:.4g} rad^2/m^2 (not resolved: upper level; estimate "
-                f"{self.noise_estimate_rad2_per_m2:.3g}, 1-sigma {self.noise_sigma_rad2_per_m2:.2g})")
+        return (
+            f"noise <= {self.noise_variance:.4g} rad^2/m^2 (not resolved: upper level; estimate "
+            f"{self.noise_estimate_rad2_per_m2:.3g}, 1-sigma {self.noise_sigma_rad2_per_m2:.2g})"
+        )
 
     def __repr__(self) -> str:
         """A short summary: frames, r0, L0 (fitted or held), the noise (estimated or not resolved), the layers."""
-        return "\n".join([f"FitResult({self.frames_used} frames, {self.dropouts} dropouts, dt {self.dt * 1e3:g} ms, "
-                          f"{len(self.layers)} layers, uncertainty {self.uncertainty})"]
-                         + ["  " + line for line in self.summary_lines()])
+        return "\n".join(
+            [
+                f"FitResult({self.frames_used} frames, {self.dropouts} dropouts, dt {self.dt * 1e3:g} ms, "
+                f"{len(self.layers)} layers, uncertainty {self.uncertainty})"
+            ]
+            + ["  " + line for line in self.summary_lines()]
+        )
 
     def summary_lines(self) -> list[str]:
         """What ``stgpao fit`` prints: r0, L0 (fitted or held), the noise (estimated or not resolved), the layers."""
-        lines = [f"r0 {self.r0_m:.4f} ± {self.r0_sigma_m:.4f} m at {self.wavelength_m * 1e9:g} nm, {self.L0_text()}, "
-                 f"{self.noise_text()}"]
-        lines.append(f"{len(self.layers)} layers (velocity groups; 1-sigma from the {self.uncertainty}"
-                     + (f" x {self.uncertainty_inflation:g}" if self.uncertainty_inflation != 1 else "") + "):")
+        lines = [
+            f"r0 {self.r0_m:.4f} ± {self.r0_sigma_m:.4f} m at {self.wavelength_m * 1e9:g} nm, {self.L0_text()}, "
+            f"{self.noise_text()}"
+        ]
+        lines.append(
+            f"{len(self.layers)} layers (velocity groups; 1-sigma from the {self.uncertainty}"
+            + (f" x {self.uncertainty_inflation:g}" if self.uncertainty_inflation != 1 else "")
+            + "):"
+        )
         for l in self.layers:
-            lines.append(f"  cn2 {l.cn2_fraction:.3f} ± {l.cn2_fraction_sigma:.3f}  speed {l.speed_ms:6.2f} ± "
-                         f"{l.speed_sigma_ms:.2f} m/s  direction {l.direction_deg:6.1f} ± {l.direction_sigma_deg:.1f} deg")
+            lines.append(
+                f"  cn2 {l.cn2_fraction:.3f} ± {l.cn2_fraction_sigma:.3f}  speed {l.speed_ms:6.2f} ± "
+                f"{l.speed_sigma_ms:.2f} m/s  direction {l.direction_deg:6.1f} ± {l.direction_sigma_deg:.1f} deg"
+            )
         return lines
 
     def atmosphere(self) -> Atmosphere:

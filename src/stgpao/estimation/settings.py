@@ -119,8 +119,9 @@ def default_lags(n_frames: int, pitch: float, dt: float, slowest: float = 1.0) -
     return sorted(lags)
 
 
-def check_settings(fix: "dict[str, float] | None", layers: "int | str", options: "FitOptions", T: int, pitch: float,
-                   dt: float) -> FitPlan:
+def check_settings(
+    fix: "dict[str, float] | None", layers: "int | str", options: "FitOptions", T: int, pitch: float, dt: float
+) -> FitPlan:
     """The checked settings of a fit of ``T`` frames (a :class:`FitPlan`); a clear ``ValueError`` otherwise.
 
     ``FitPlan.fit_L0`` is ``True`` (fit L0), ``False`` (hold it at ``L0``) or ``None`` (``fix`` is ``None``:
@@ -159,7 +160,9 @@ def check_settings(fix: "dict[str, float] | None", layers: "int | str", options:
         if not {0, 1, 2, 3} <= set(lag_list):
             raise ValueError("lags must include 0, 1, 2 and 3 (the noise estimate needs them)")
         if T < 4 * max(lag_list):
-            raise ValueError(f"the longest lag ({max(lag_list)} frames) needs at least {4 * max(lag_list)} frames of telemetry, got {T}")
+            raise ValueError(
+                f"the longest lag ({max(lag_list)} frames) needs at least {4 * max(lag_list)} frames of telemetry, got {T}"
+            )
     if T < blocks * 8:
         raise ValueError(f"{T} frames are too few for {blocks} time blocks")
     return FitPlan(fix=fix, fit_L0=fit_L0, L0=L0, k_max=k_max, blocks=blocks, lags=lag_list, auto=layers == "auto")

@@ -37,8 +37,18 @@ from .empirical import EmpiricalTables, empirical_tables
 from .model import LayerTables, Solution, direction_deg
 from .problem import GREEDY_NFEV, Calibration, TableData, TableProblem, refine_slow, refine_velocities
 
-__all__ = ["Replica", "UNCERTAINTY_METHODS", "INFLATION", "refit_tables", "jackknife", "bootstrap", "spread",
-           "sigma", "range_factor", "layer_sigmas"]
+__all__ = [
+    "Replica",
+    "UNCERTAINTY_METHODS",
+    "INFLATION",
+    "refit_tables",
+    "jackknife",
+    "bootstrap",
+    "spread",
+    "sigma",
+    "range_factor",
+    "layer_sigmas",
+]
 
 #: The uncertainty methods of :func:`stgpao.fit_telemetry`.
 UNCERTAINTY_METHODS = ("jackknife", "bootstrap")
@@ -64,9 +74,16 @@ class Replica(NamedTuple):
     noise_variance: float
 
 
-def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDArray[np.float64],
-                 lags: NDArray[np.int64], start: Any, fit_L0: bool, noise_scale: float,
-                 velocity_tables: "tuple[NDArray[np.float64], NDArray[np.float64]] | None" = None) -> Replica:
+def refit_tables(
+    model: LayerTables,
+    measured: NDArray[np.float64],
+    counts: NDArray[np.float64],
+    lags: NDArray[np.int64],
+    start: Any,
+    fit_L0: bool,
+    noise_scale: float,
+    velocity_tables: "tuple[NDArray[np.float64], NDArray[np.float64]] | None" = None,
+) -> Replica:
     """The last stage of the fit on other tables, started from the solution ``start`` (velocities, L0).
 
     ``measured`` / ``counts`` are cropped tables ``(L, 4, 2D+1, 2D+1)`` / ``(L, 2D+1, 2D+1)`` at ``lags``: the
@@ -91,8 +108,9 @@ def refit_tables(model: LayerTables, measured: NDArray[np.float64], counts: NDAr
     return Replica(tot ** (-3 / 5), a / tot, vel, L0, noise)
 
 
-def jackknife(model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0: bool, noise_scale: float,
-              bar=None) -> list[Replica]:
+def jackknife(
+    model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0: bool, noise_scale: float, bar=None
+) -> list[Replica]:
     """Leave-one-block-out refits of :func:`refit_tables`, one per time block of ``emp``."""
     out = []
     for b in range(emp.n_blocks):
@@ -104,8 +122,17 @@ def jackknife(model: LayerTables, emp: EmpiricalTables, crop, start: Any, fit_L0
     return out
 
 
-def bootstrap(data: TableData, start: Any, fit_L0: bool, config: dict[str, Any], valid: NDArray[np.bool_],
-              replicas: int, seed: int, velocity_frames: slice = slice(None), bar=None) -> list[Replica]:
+def bootstrap(
+    data: TableData,
+    start: Any,
+    fit_L0: bool,
+    config: dict[str, Any],
+    valid: NDArray[np.bool_],
+    replicas: int,
+    seed: int,
+    velocity_frames: slice = slice(None),
+    bar=None,
+) -> list[Replica]:
     """Parametric-bootstrap refits: telemetry simulated from the fitted configuration ``config``.
 
     Parameters
@@ -151,8 +178,9 @@ def bootstrap(data: TableData, start: Any, fit_L0: bool, config: dict[str, Any],
     return out
 
 
-def spread(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
-           circular: bool = False) -> float:
+def spread(
+    values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None, circular: bool = False
+) -> float:
     """1-σ of jackknife or bootstrap values.
 
     ``jackknife``: ``sqrt((B − 1)/B Σ (θ_b − θ̄)²)``; ``bootstrap``: half the central 68 % range of the
@@ -204,21 +232,23 @@ def range_factor(n: int) -> float:
     return (1 - g) * m(j) + (g * m(j + 1) if g > 0 else 0.0)
 
 
-def sigma(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None,
-          circular: bool = False) -> float:
+def sigma(values: "list[float] | NDArray[np.float64]", method: str, centre: float | None = None, circular: bool = False) -> float:
     """The 1-σ the fit reports: :func:`spread` times the method's calibrated :data:`INFLATION`."""
     return INFLATION[method] * spread(values, method, centre=centre, circular=circular)
 
 
-def layer_sigmas(fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica],
-                 method: str) -> list[tuple[float, float, float]]:
+def layer_sigmas(
+    fractions: NDArray[np.float64], velocities: NDArray[np.float64], reps: list[Replica], method: str
+) -> list[tuple[float, float, float]]:
     """Per fitted layer ``(σ Cn² fraction, σ speed m/s, σ direction deg)`` (:func:`sigma`)."""
     out = []
     for l in range(len(fractions)):
         ang = direction_deg(velocities[l])
-        out.append((
-            sigma([r.fractions[l] for r in reps], method),
-            sigma([np.hypot(*r.velocities[l]) for r in reps], method),
-            sigma([direction_deg(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
-        ))
+        out.append(
+            (
+                sigma([r.fractions[l] for r in reps], method),
+                sigma([np.hypot(*r.velocities[l]) for r in reps], method),
+                sigma([direction_deg(r.velocities[l]) for r in reps], method, centre=ang, circular=True),
+            )
+        )
     return out

@@ -53,8 +53,13 @@ DEFAULT_TRAIN_SECONDS: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
 _WARMUP = 50  # frames before the first scored target (the integrators' transient)
 _INTEGRATOR_TUNING_FRAMES = 5000  # at most this many training frames tune the plain integrator
 LABELS = {
-    "integrator": "integrator (best gain)", "modal_integrator": "modal-gain integrator", "sgp": "S-GP hold",
-    "waff_fit": "WAFF-GP (fit)", "ff_fit": "FF-GP (fit)", "ff_truth": "FF-GP (truth)", "eof": "EOF",
+    "integrator": "integrator (best gain)",
+    "modal_integrator": "modal-gain integrator",
+    "sgp": "S-GP hold",
+    "waff_fit": "WAFF-GP (fit)",
+    "ff_fit": "FF-GP (fit)",
+    "ff_truth": "FF-GP (truth)",
+    "eof": "EOF",
     "reconstruction": "latest-frame reconstruction, no delay (reference)",
 }
 
@@ -80,8 +85,16 @@ def _key(seconds: float) -> str:
 class _Scorer:
     """The common target frames of the test telemetry and the DM-space residual of any controller on them."""
 
-    def __init__(self, system, slopes: NDArray[np.float64], truth_dm: NDArray[np.float64], order: int, delay: int,
-                 start: int = 0, stop: int | None = None) -> None:
+    def __init__(
+        self,
+        system,
+        slopes: NDArray[np.float64],
+        truth_dm: NDArray[np.float64],
+        order: int,
+        delay: int,
+        start: int = 0,
+        stop: int | None = None,
+    ) -> None:
         from ..lags import evaluable_frames
 
         self.fit = system.dm_least_squares()
@@ -94,8 +107,11 @@ class _Scorer:
             raise ValueError(f"the test telemetry has no frame with {order + delay} valid frames around it after the warm-up")
 
     def entry(self, var: float) -> dict[str, float]:
-        return {"residual_nm": float(rad_to_nm(math.sqrt(max(var, 0.0)), self.lam)), "residual_rad2": float(var),
-                "frames": int(self.frames.size)}
+        return {
+            "residual_nm": float(rad_to_nm(math.sqrt(max(var, 0.0)), self.lam)),
+            "residual_rad2": float(var),
+            "frames": int(self.frames.size),
+        }
 
     def predictor(self, R: NDArray[np.float64], lags: tuple[int, ...]) -> dict[str, float]:
         from ..endtoend.open_loop import PredictorSpec, dm_residual_variance
@@ -129,9 +145,13 @@ def _fitted_system(tel, frames: slice, progress: bool, layers: int | str = "auto
     fit = fit_telemetry(tel, layers=layers, frames=frames, progress=progress)
     system = build_system(fit.to_config())
     record = {
-        "frames": [frames.start, frames.stop], "seconds": (frames.stop - frames.start) * tel.dt,
-        "layers": [l.to_dict() for l in fit.layers], "r0_m": fit.r0_m, "L0_m": fit.L0_m,
-        "noise_variance_rad2_per_m2": fit.noise_variance, "elapsed_s": time.time() - t0,
+        "frames": [frames.start, frames.stop],
+        "seconds": (frames.stop - frames.start) * tel.dt,
+        "layers": [l.to_dict() for l in fit.layers],
+        "r0_m": fit.r0_m,
+        "L0_m": fit.L0_m,
+        "noise_variance_rad2_per_m2": fit.noise_variance,
+        "elapsed_s": time.time() - t0,
     }
     return system, record
 
@@ -264,12 +284,41 @@ def _read_pair(train: str | Path, test: str | Path, wfs: str | None) -> tuple[An
 
     tr, te = read_telemetry(train, wfs=wfs), read_telemetry(test, wfs=wfs)  # wfs: an AOT file's sensor
     if tr.n_slopes != te.n_slopes or not math.isclose(tr.dt, te.dt, rel_tol=1e-9) or tr.config != te.config:
-        raise ValueError(f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
-                         "(config, slopes per frame and frame period)")
+        raise ValueError(
+            f"train {str(train)!r} and test {str(test)!r} telemetry must come from the same system "
+            "(config, slopes per frame and frame period)"
+        )
     if te.truth_dm is None or te.truth is None:
-        raise ValueError(f"test telemetry {str(test)!r} has no truth group with dm_coefficients: the DM-space residual "
-                         "cannot be measured (use simulated telemetry)")
+        raise ValueError(
+            f"test telemetry {str(test)!r} has no truth group with dm_coefficients: the DM-space residual "
+            "cannot be measured (use simulated telemetry)"
+        )
     return tr, te
+
+
+def _settings_record(run: _Run, train: str, test: str) -> dict[str, Any]:
+    """The settings of a comparison as ``results.json`` records them (and its run folder's manifest)."""
+    cs, tr, te = run.cs, run.tr, run.te
+    return {
+        "train": train,
+        "test": test,
+        "train_frames": tr.n_frames,
+        "test_frames": te.n_frames,
+        "dt_s": tr.dt,
+        "train_seconds": list(cs.train_seconds),
+        "order": cs.order,
+        "delay": cs.delay,
+        "n_modes": cs.n_modes,
+        "regressors": cs.regressors,
+        "fit_seconds": run.n_fit * tr.dt,
+        "fit_layers": cs.fit_layers,
+        "window_s": cs.window,
+        "closed_loop": cs.closed_loop,
+        "closed_loop_frames": cs.closed_loop_frames,
+        "warmup_frames": _WARMUP,
+        "config": tr.config,
+        "truth": te.truth,
+    }
 
 
 def run_compare(
@@ -314,19 +363,22 @@ def run_compare(
     tr, te = _read_pair(train, test, wfs)
     held = tr.n_frames * tr.dt
     if all(int(round(sec / tr.dt)) > tr.n_frames for sec in cs.train_seconds):
-        raise ValueError(f"train_seconds {list(cs.train_seconds)} s: every EOF training length exceeds the training "
-                         f"telemetry {str(train)!r}, which holds {held:g} s ({tr.n_frames} frames); give at least one "
-                         f"length <= {held:g} s")
+        raise ValueError(
+            f"train_seconds {list(cs.train_seconds)} s: every EOF training length exceeds the training "
+            f"telemetry {str(train)!r}, which holds {held:g} s ({tr.n_frames} frames); give at least one "
+            f"length <= {held:g} s"
+        )
     placeholder = tr.system()  # the file's own system: its DM forms the pseudo-open-loop slopes
-    run = _Run(cs, tr, te, pseudo_open_loop_slopes(tr, placeholder), pseudo_open_loop_slopes(te, placeholder),
-               min(int(round(cs.fit_seconds / tr.dt)), tr.n_frames), progress)
-    record = {
-        "train": str(train), "test": str(test), "train_frames": tr.n_frames, "test_frames": te.n_frames, "dt_s": tr.dt,
-        "train_seconds": list(cs.train_seconds), "order": cs.order, "delay": cs.delay, "n_modes": cs.n_modes,
-        "regressors": cs.regressors, "fit_seconds": run.n_fit * tr.dt, "fit_layers": cs.fit_layers,
-        "window_s": cs.window, "closed_loop": cs.closed_loop, "closed_loop_frames": cs.closed_loop_frames,
-        "warmup_frames": _WARMUP, "config": tr.config, "truth": te.truth,
-    }
+    run = _Run(
+        cs,
+        tr,
+        te,
+        pseudo_open_loop_slopes(tr, placeholder),
+        pseudo_open_loop_slopes(te, placeholder),
+        min(int(round(cs.fit_seconds / tr.dt)), tr.n_frames),
+        progress,
+    )
+    record = _settings_record(run, str(train), str(test))
     with run_folder(out, record, overwrite=overwrite, command=command):
         fit_record = _prepare(run, placeholder)
         open_loop, integ, modal, gps, truth_gps, eofs = _open_loop(run)
@@ -389,13 +441,20 @@ def _open_loop(run: _Run):
     n_int = min(tr.n_frames, _INTEGRATOR_TUNING_FRAMES)
     integ = tune_integrator(s_tr[:n_int], R0, run.D, run.W, delay)
     modal_tr = modal_series(s_tr[: max(n_int, run.n_fit)], R0, run.basis_full)
-    modal = tune_modal_integrator(modal_tr, run.basis_full, dt, delay,
-                                  noise_variance=_modal_noise(run.fitted, R0, run.basis_full))
+    modal = tune_modal_integrator(
+        modal_tr, run.basis_full, dt, delay, noise_variance=_modal_noise(run.fitted, R0, run.basis_full)
+    )
     run.timings["integrator_tuning_s"] = time.time() - t0
     for name, st in (("integrator", integ), ("modal_integrator", modal)):
         c, _ = run_integrator(s_te, R0, run.D, st.gain_matrix, st.leak, delay)
-        open_loop[name] = {**scorer.commands(c), **({"gain": st.info["gain"], "leak": st.leak} if name == "integrator"
-                                                    else {"gain_median": float(np.median(st.info["gains"]))})}
+        open_loop[name] = {
+            **scorer.commands(c),
+            **(
+                {"gain": st.info["gain"], "leak": st.leak}
+                if name == "integrator"
+                else {"gain_median": float(np.median(st.info["gains"]))}
+            ),
+        }
     gps = _gp_reconstructors(run.fitted, order, delay)
     for name, key in (("sgp", "sgp"), ("waff_fit", "waff"), ("ff_fit", "ff")):
         open_loop[name] = scorer.predictor(*gps[key])
@@ -416,8 +475,10 @@ def _open_loop(run: _Run):
             continue
         eof, t_train = val
         open_loop["eof"][key] = {
-            **scorer.predictor(eof.reconstructor_dm(), eof.lags), "training_frames": eof.info["training_frames"],
-            "rho": eof.info["rho"], "train_s": t_train,
+            **scorer.predictor(eof.reconstructor_dm(), eof.lags),
+            "training_frames": eof.info["training_frames"],
+            "rho": eof.info["rho"],
+            "train_s": t_train,
         }
     return open_loop, integ, modal, gps, truth_gps, eofs
 
@@ -438,8 +499,9 @@ def _closed_loop(run: _Run, open_loop, integrators, gps, truth_gps, trained):
         "ff_truth": PseudoOpenLoop(*truth_gps["ff"]),
         "eof": PseudoOpenLoop(best_eof.reconstructor_dm(), best_eof.lags),
     }
-    record, curves = run_closed_loop_comparison(run.truth_system, controllers, run.cs.closed_loop_frames,
-                                                delay=run.cs.delay, progress=run.progress)
+    record, curves = run_closed_loop_comparison(
+        run.truth_system, controllers, run.cs.closed_loop_frames, delay=run.cs.delay, progress=run.progress
+    )
     record["eof"]["training_seconds"] = float(trained[-1][0])
     return record, curves
 
@@ -453,8 +515,10 @@ def _sliding(run: _Run, static_eof, gps, truth_gps) -> dict[str, Any]:
     n_w = int(round(window / te.dt))
     step = max(n_w // 2, order + delay + 1)
     if n_w + step > te.n_frames:
-        raise ValueError(f"window = {window:g} s needs at least {(n_w + step) * te.dt:g} s of test telemetry, "
-                         f"the file holds {te.n_frames * te.dt:g} s")
+        raise ValueError(
+            f"window = {window:g} s needs at least {(n_w + step) * te.dt:g} s of test telemetry, "
+            f"the file holds {te.n_frames * te.dt:g} s"
+        )
     rows = []
     for a in range(0, te.n_frames - n_w - step + 1, step):
         seg = (a + n_w, a + n_w + step)
@@ -463,7 +527,8 @@ def _sliding(run: _Run, static_eof, gps, truth_gps) -> dict[str, Any]:
         eof = train_eof(s_te[a : a + n_w], run.R0, run.basis, order=order, delay=delay, regressors=cs.regressors)
         re_gps = _gp_reconstructors(refit, order, delay)
         row = {
-            "train_frames": [a, a + n_w], "score_frames": list(seg),
+            "train_frames": [a, a + n_w],
+            "score_frames": list(seg),
             "eof_window": sc.predictor(eof.reconstructor_dm(), eof.lags)["residual_nm"],
             "ff_refit": sc.predictor(*re_gps["ff"])["residual_nm"],
             "waff_refit": sc.predictor(*re_gps["waff"])["residual_nm"],
@@ -499,15 +564,23 @@ def markdown_tables(results: dict[str, Any]) -> str:
         keys = ["eof_window", "ff_refit", "waff_refit", "sgp_refit", "eof_static", "ff_fit_static", "ff_truth_initial"]
         lines += ["", "| scored frames | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
         for r in sw["segments"]:
-            lines.append(f"| {r['score_frames'][0]}–{r['score_frames'][1] - 1} | " + " | ".join(f"{r[k]:.1f}" for k in keys) + " |")
+            lines.append(
+                f"| {r['score_frames'][0]}–{r['score_frames'][1] - 1} | " + " | ".join(f"{r[k]:.1f}" for k in keys) + " |"
+            )
         lines.append("| rms over segments | " + " | ".join(f"{sw['rms_over_segments_nm'][k]:.1f}" for k in keys) + " |")
     cl = results.get("closed_loop")
     if cl:
-        lines += ["", "| closed loop (HCIPy) | RMS (nm) | Strehl H | contrast 2–10 λ/D | halo contrast |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| closed loop (HCIPy) | RMS (nm) | Strehl H | contrast 2–10 λ/D | halo contrast |",
+            "|---|---|---|---|---|",
+        ]
         for name, e in cl.items():
             if isinstance(e, dict) and "rms_nm" in e:
-                lines.append(f"| {LABELS.get(name, name)} | {e['rms_nm']:.1f} | {e['strehl_h']:.3f} | {e['contrast_2_10']:.2e} | "
-                             f"{e['halo_contrast']:.2e} |")
+                lines.append(
+                    f"| {LABELS.get(name, name)} | {e['rms_nm']:.1f} | {e['strehl_h']:.3f} | {e['contrast_2_10']:.2e} | "
+                    f"{e['halo_contrast']:.2e} |"
+                )
     return "\n".join(lines) + "\n"
 
 
@@ -518,9 +591,15 @@ def _figures(out: Path, results: dict[str, Any], cl_curves) -> None:
     pts = [(float(k), e["residual_nm"]) for k, e in ol["eof"].items() if e.get("residual_nm") is not None]
     fig, ax = plt.subplots(figsize=(8.6, 4.2))
     ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", color="k", label="EOF (trained on T s)")
-    styles = {"integrator": ("tab:gray", ":"), "modal_integrator": ("tab:brown", ":"), "sgp": ("tab:red", "--"),
-              "waff_fit": ("tab:orange", "--"), "ff_fit": ("tab:blue", "--"), "ff_truth": ("tab:green", "-"),
-              "reconstruction": ("tab:purple", "-.")}
+    styles = {
+        "integrator": ("tab:gray", ":"),
+        "modal_integrator": ("tab:brown", ":"),
+        "sgp": ("tab:red", "--"),
+        "waff_fit": ("tab:orange", "--"),
+        "ff_fit": ("tab:blue", "--"),
+        "ff_truth": ("tab:green", "-"),
+        "reconstruction": ("tab:purple", "-."),
+    }
     for name, (col, ls) in styles.items():
         ax.axhline(ol[name]["residual_nm"], color=col, ls=ls, label=LABELS[name])
     ax.set_xscale("log")

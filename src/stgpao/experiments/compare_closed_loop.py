@@ -27,8 +27,13 @@ import numpy as np
 
 __all__ = ["run_closed_loop_comparison", "contrast_profile"]
 
-_PHYSICAL = {"pixels_per_lenslet": 12, "wfs_wavelength": 0.79e-6, "science_wavelength": 1.65e-6,
-             "spot_sampling": 3.0, "detector_binning": 2}
+_PHYSICAL = {
+    "pixels_per_lenslet": 12,
+    "wfs_wavelength": 0.79e-6,
+    "science_wavelength": 1.65e-6,
+    "spot_sampling": 3.0,
+    "detector_binning": 2,
+}
 
 
 def contrast_profile(psys, psf: np.ndarray, step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
@@ -76,16 +81,22 @@ def run_closed_loop_comparison(
     try:
         with threadpool_limits(limits=1):  # long chains of small FFTs: extra threads only oversubscribe
             atm = truth_system.atmosphere
-            psys = PhysicalAO(truth_system, _PHYSICAL["pixels_per_lenslet"], _PHYSICAL["wfs_wavelength"],
-                              _PHYSICAL["science_wavelength"], _PHYSICAL["spot_sampling"],
-                              detector_binning=_PHYSICAL["detector_binning"])
+            psys = PhysicalAO(
+                truth_system,
+                _PHYSICAL["pixels_per_lenslet"],
+                _PHYSICAL["wfs_wavelength"],
+                _PHYSICAL["science_wavelength"],
+                _PHYSICAL["spot_sampling"],
+                detector_binning=_PHYSICAL["detector_binning"],
+            )
             ss_atm, ss_flux, ss_noise = np.random.SeedSequence([int(seed), 2026]).spawn(3)
             cal = calibrate(psys, progress=progress)
             T = n_frames + n_warmup
             phase = simulate_phase(make_atmosphere(atm, psys.grid, ss_atm), T, atm.dt, atm.wavelength, progress)
             snr = float(truth_system.snr)
-            flux = record_telemetry(psys, phase[:40], (snr,), cal.gain, np.random.default_rng(ss_flux),
-                                    progress=progress).flux[snr]
+            flux = record_telemetry(psys, phase[:40], (snr,), cal.gain, np.random.default_rng(ss_flux), progress=progress).flux[
+                snr
+            ]
             strongest = float(atm.layers[int(np.argmax(atm.weights))].direction)
             halo = halo_region(psys, strongest)
             lod = psys.science_wavelength / psys.D
@@ -96,8 +107,9 @@ def run_closed_loop_comparison(
             radius = None
             for name, ctrl in controllers.items():
                 rng = np.random.default_rng(ss_noise)  # the same photon noise for every controller
-                run = run_closed_loop(psys, phase, ctrl, flux, cal.gain, cal.D_calibrated, rng, delay, n_warmup,
-                                      progress, f"closed loop {name}")
+                run = run_closed_loop(
+                    psys, phase, ctrl, flux, cal.gain, cal.D_calibrated, rng, delay, n_warmup, progress, f"closed loop {name}"
+                )
                 results[name] = {
                     "rms_nm": run.mean_rms_nm,
                     "strehl_h": run.strehl,
@@ -105,9 +117,17 @@ def run_closed_loop_comparison(
                     "halo_contrast": float(np.mean(run.psf[halo])),
                 }
                 radius, profiles[name] = contrast_profile(psys, run.psf)
-            results["settings"] = {**_PHYSICAL, "frames": n_frames, "warmup": n_warmup, "delay": delay, "snr": snr,
-                                   "photons_per_frame": float(flux), "halo_direction_deg": strongest,
-                                   "calibration_gain": float(cal.gain), "seed": int(seed)}
+            results["settings"] = {
+                **_PHYSICAL,
+                "frames": n_frames,
+                "warmup": n_warmup,
+                "delay": delay,
+                "snr": snr,
+                "photons_per_frame": float(flux),
+                "halo_direction_deg": strongest,
+                "calibration_gain": float(cal.gain),
+                "seed": int(seed),
+            }
     finally:
         numexpr.set_num_threads(ne)
     return results, {"radius_lambda_over_d": radius, "profiles": profiles}

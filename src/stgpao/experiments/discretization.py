@@ -54,9 +54,18 @@ def compute(
     W, c = sample_data_and_target(truth, n_draws, rng)
     bar.update()
     res: dict[str, Any] = {
-        "setup": {"truth": "FF-GP (the atmosphere) at S = 8", "snr": snr, "noise_defined_at_S": 8, "delay_frames": delay,
-                  "p": lags, "n_draws": n_draws, "seed": seed, "quick": quick, **waff_record(system),
-                  "rms": "RMS over the S=8 nodes of the piston-free DM surface of c* - R_S W, per draw (nm)"},
+        "setup": {
+            "truth": "FF-GP (the atmosphere) at S = 8",
+            "snr": snr,
+            "noise_defined_at_S": 8,
+            "delay_frames": delay,
+            "p": lags,
+            "n_draws": n_draws,
+            "seed": seed,
+            "quick": quick,
+            **waff_record(system),
+            "rms": "RMS over the S=8 nodes of the piston-free DM surface of c* - R_S W, per draw (nm)",
+        },
         "rms_nm": {m: {} for m in MODELS},
         "rms_nm_std": {m: {} for m in MODELS},
         "rms_nm_analytic": {m: {} for m in MODELS},
@@ -108,15 +117,23 @@ def _figure(out: Path, system, grid, res: dict[str, Any], arrays: dict[str, Any]
     f = float(system.atmosphere.to_nm(1.0))
     ext = grid.extent()
     nS = len(DISCRETIZATIONS)
-    fig, axes = plt.subplots(2, nS + 1, figsize=(2.4 * (nS + 1), 5.2), layout="constrained",
-                             gridspec_kw={"width_ratios": [1] * nS + [1.5]})
+    fig, axes = plt.subplots(
+        2, nS + 1, figsize=(2.4 * (nS + 1), 5.2), layout="constrained", gridspec_kw={"width_ratios": [1] * nS + [1.5]}
+    )
     for r, (prior, label) in enumerate((("ff", "(a) FF-GP"), ("waff", "(b) WAFF-GP"))):
         maps = arrays["error_map_mc_rad2"][prior]
         vmax = max(float(np.sqrt(v.max())) for v in maps.values()) * f
         for c, S in enumerate(DISCRETIZATIONS):
             ax = axes[r, c]
-            im = ax.imshow(grid.to_image(np.sqrt(maps[s_key(S)]) * f), origin="lower", extent=ext, vmin=0, vmax=vmax,
-                           cmap="inferno", interpolation="nearest")
+            im = ax.imshow(
+                grid.to_image(np.sqrt(maps[s_key(S)]) * f),
+                origin="lower",
+                extent=ext,
+                vmin=0,
+                vmax=vmax,
+                cmap="inferno",
+                interpolation="nearest",
+            )
             ax.set_title(f"{label}\nS = {S}", fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])

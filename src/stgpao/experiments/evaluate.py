@@ -75,8 +75,15 @@ def predictor_specs(system: AOSystem, priors: list[str], lags: tuple[int, ...], 
     return out
 
 
-def reconstructed_residuals(spec: PredictorSpec, slopes: NDArray[np.float64], frames: NDArray[np.int64], delay: int,
-                            D: NDArray[np.float64], R_ls: NDArray[np.float64], fit: DMLeastSquares) -> tuple[float, float]:
+def reconstructed_residuals(
+    spec: PredictorSpec,
+    slopes: NDArray[np.float64],
+    frames: NDArray[np.int64],
+    delay: int,
+    D: NDArray[np.float64],
+    R_ls: NDArray[np.float64],
+    fit: DMLeastSquares,
+) -> tuple[float, float]:
     """``(measured_reconstructed_rad2, slope error per slope rad²/m²)`` of ``spec`` on ``frames`` (module notes).
 
     ``D`` is the interaction matrix (2M × n_act), ``R_ls`` the least-squares reconstructor of the error
@@ -127,7 +134,9 @@ def evaluate_predictors(
     for name, spec in it:
         frames = evaluable_frames(ok, spec.lags, d, start, stop)
         if frames.size == 0:
-            raise ValueError(f"no frame of {start}..{stop - 1} has the {max(spec.lags) + 1 + d} valid frames prior {name!r} needs")
+            raise ValueError(
+                f"no frame of {start}..{stop - 1} has the {max(spec.lags) + 1 + d} valid frames prior {name!r} needs"
+            )
         predicted, expected = float(np.mean(spec.predicted_map)), float(np.mean(spec.truth_map))
         rec, per_slope = reconstructed_residuals(spec, slopes, frames, d, D, R_ls, fit)
         row: dict[str, float] = {}
@@ -135,9 +144,14 @@ def evaluate_predictors(
             vmap, _ = dm_residual_variance(spec, slopes, truth_dm, fit, frames, d)
             measured = float(np.mean(vmap))
             row.update(measured_rad2=measured, measured_nm=nm(measured))
-        row.update(measured_reconstructed_rad2=rec, measured_reconstructed_nm=nm(rec),
-                   predicted_rad2=predicted, predicted_nm=nm(predicted),
-                   expected_rad2=expected, expected_nm=nm(expected))
+        row.update(
+            measured_reconstructed_rad2=rec,
+            measured_reconstructed_nm=nm(rec),
+            predicted_rad2=predicted,
+            predicted_nm=nm(predicted),
+            expected_rad2=expected,
+            expected_nm=nm(expected),
+        )
         if truth_dm is None:
             row["slope_prediction_error_rad2_per_m2"] = per_slope - system.noise_variance
         row["frames"] = int(frames.size)
@@ -149,25 +163,45 @@ def residual_figure(path: Path, table: dict[str, dict[str, float]], truth: bool)
     """Bars of the measured error against the model's own and the expected error per predictor; the file name."""
     what = "measured (against the true DM)" if truth else "measured (least-squares reconstruction, noise included)"
     key = "measured_nm" if truth else "measured_reconstructed_nm"
-    bars = {p: {what: v[key], "model's own posterior": v["predicted_nm"],
-                "expected under the configured atmosphere": v["expected_nm"]} for p, v in table.items()}
+    bars = {
+        p: {
+            what: v[key],
+            "model's own posterior": v["predicted_nm"],
+            "expected under the configured atmosphere": v["expected_nm"],
+        }
+        for p, v in table.items()
+    }
     fig = residual_bars(bars, "Residual of the predicted frame on the telemetry, DM space")
     return save_figure(fig, path).name
 
 
-_NOTE_COMMON = ("predicted = the model's own (posterior or exact hold) variance; expected = the error of the same "
-                "reconstructor expected under the configuration's atmosphere; measured_reconstructed = frame and node "
-                "average of the squared piston-free DM surface of the least-squares reconstruction of the slope "
-                "prediction error (noise of the predicted frame included)")
-_NOTE_TRUTH = ("measured = frame and node average of the DM-space residual against the true DM coefficients of the "
-               "predicted frame; " + _NOTE_COMMON)
-_NOTE_NO_TRUTH = ("no true DM coefficients in the file: measured_reconstructed and the slope-space prediction error "
-                  "(minus the config's noise variance, DM fitting error included) are measured; " + _NOTE_COMMON)
+_NOTE_COMMON = (
+    "predicted = the model's own (posterior or exact hold) variance; expected = the error of the same "
+    "reconstructor expected under the configuration's atmosphere; measured_reconstructed = frame and node "
+    "average of the squared piston-free DM surface of the least-squares reconstruction of the slope "
+    "prediction error (noise of the predicted frame included)"
+)
+_NOTE_TRUTH = (
+    "measured = frame and node average of the DM-space residual against the true DM coefficients of the "
+    "predicted frame; " + _NOTE_COMMON
+)
+_NOTE_NO_TRUTH = (
+    "no true DM coefficients in the file: measured_reconstructed and the slope-space prediction error "
+    "(minus the config's noise variance, DM fitting error included) are measured; " + _NOTE_COMMON
+)
 
 
-def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: slice | None = None,
-                 progress: bool = True, overwrite: bool = False, command: str = "stgpao evaluate",
-                 wfs: str | None = None, allow_model_mismatch: bool = False) -> dict[str, Any]:
+def run_evaluate(
+    path: str | Path,
+    config: str | Path,
+    out: str | Path,
+    frames: slice | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+    command: str = "stgpao evaluate",
+    wfs: str | None = None,
+    allow_model_mismatch: bool = False,
+) -> dict[str, Any]:
     """``stgpao evaluate``: write ``evaluate.json`` into ``out`` and return its content.
 
     ``out`` is owned by this run (:func:`stgpao.files.run_folder`) and touched
@@ -191,14 +225,22 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     cfg = load_config(config)
     system = build_system(cfg)
     file_system = tel.system()
-    mismatch = check_same_system(file_system, system, f"the telemetry {str(path)!r}", f"config {str(config)!r}",
-                                 allow=MODEL_FIELDS if allow_model_mismatch else (), skip=("atmosphere.dt",))
+    mismatch = check_same_system(
+        file_system,
+        system,
+        f"the telemetry {str(path)!r}",
+        f"config {str(config)!r}",
+        allow=MODEL_FIELDS if allow_model_mismatch else (),
+        skip=("atmosphere.dt",),
+    )
     if system.wfs().n_slopes != tel.n_slopes:
         raise ValueError(f"config {str(config)!r} has {system.wfs().n_slopes} slopes per frame but the telemetry {tel.n_slopes}")
     if not math.isclose(system.atmosphere.dt, tel.dt, rel_tol=1e-9):
         raise ValueError(f"config {str(config)!r} has atmosphere.dt = {system.atmosphere.dt!r} s but the telemetry {tel.dt!r} s")
     if tel.truth_dm is not None and tel.truth_dm.shape[1] != system.dm.n_actuators:
-        raise ValueError(f"config {str(config)!r} has {system.dm.n_actuators} actuators but the telemetry's truth {tel.truth_dm.shape[1]}")
+        raise ValueError(
+            f"config {str(config)!r} has {system.dm.n_actuators} actuators but the telemetry's truth {tel.truth_dm.shape[1]}"
+        )
     ms = model_settings(cfg)
     sl = slice(None) if frames is None else frames
     start, stop, step = sl.indices(tel.n_frames)
@@ -211,11 +253,19 @@ def run_evaluate(path: str | Path, config: str | Path, out: str | Path, frames: 
     record_cfg = dict(res)
     if tel.truth is not None:
         ts = tel.truth_system()
-        record["truth"] = evaluate_predictors(ts, slopes, tel.truth_dm, ms["priors"], ms["lags"], ms["delay"], start, stop, progress)
+        record["truth"] = evaluate_predictors(
+            ts, slopes, tel.truth_dm, ms["priors"], ms["lags"], ms["delay"], start, stop, progress
+        )
     record["settings"] = {
-        "telemetry": str(path), "config": str(config), "frames": [start, stop], "lags": list(ms["lags"]), "delay": ms["delay"],
-        "loop": tel.loop, "noise_variance_config_rad2_per_m2": system.noise_variance,
-        "truth_dm": tel.truth_dm is not None, "model_mismatch": mismatch,
+        "telemetry": str(path),
+        "config": str(config),
+        "frames": [start, stop],
+        "lags": list(ms["lags"]),
+        "delay": ms["delay"],
+        "loop": tel.loop,
+        "noise_variance_config_rad2_per_m2": system.noise_variance,
+        "truth_dm": tel.truth_dm is not None,
+        "model_mismatch": mismatch,
         "note": _NOTE_TRUTH if tel.truth_dm is not None else _NOTE_NO_TRUTH,
     }
     from ..files import run_folder, software_version

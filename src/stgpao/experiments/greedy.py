@@ -110,8 +110,16 @@ def compute(
     per_case = 1 + sum(K - k for k in range(1, n_frames)) + 2 * (n_frames - 1) * (K - n_frames)
     bar = tqdm(total=len(cases) * len(MODELS) * per_case, desc="greedy", unit="design", disable=not progress)
     res: dict[str, Any] = {
-        "setup": {"S": S, "snr": 100.0, "dt_s": 2e-3, "delay_frames": delay, "n_frames": n_frames, "n_candidates": K,
-                  "quick": quick, "target": "sqrt(trace over grid nodes of the DM-space posterior covariance), rad"},
+        "setup": {
+            "S": S,
+            "snr": 100.0,
+            "dt_s": 2e-3,
+            "delay_frames": delay,
+            "n_frames": n_frames,
+            "n_candidates": K,
+            "quick": quick,
+            "target": "sqrt(trace over grid nodes of the DM-space posterior covariance), rad",
+        },
         "paper": PAPER["greedy"],
     }
     arrays: dict[str, Any] = {}
@@ -130,8 +138,8 @@ def compute(
                 )
             else:
                 res.setdefault("extra", {}).setdefault(case, {"snr": snr, "dt_s": dt})[prior] = {
-                    k: block[k] for k in ("chosen", "relative_error", "equivalent_latest_frames",
-                                          "improvement_vs_latest_pct", "exchange")
+                    k: block[k]
+                    for k in ("chosen", "relative_error", "equivalent_latest_frames", "improvement_vs_latest_pct", "exchange")
                 }
                 arrays.setdefault("extra", {}).setdefault(case, {})[prior] = arr
     bar.close()
@@ -159,8 +167,9 @@ def _figure(out: Path, res: dict[str, Any], K: int) -> str:
             j = int(np.argmin(v))
             ax.plot(c[j], v[j], "o", mfc="none", mec="k", ms=9)
         ax.axhline(b["relative_error_latest"], color="grey", ls=":", lw=1, label=f"{len(b['chosen'])} latest frames")
-        ax.set_title(f"{label}: chosen {b['chosen']} (paper {b['paper']['chosen']}), relative error "
-                     f"{b['relative_error']:.3f}", fontsize=9)
+        ax.set_title(
+            f"{label}: chosen {b['chosen']} (paper {b['paper']['chosen']}), relative error {b['relative_error']:.3f}", fontsize=9
+        )
         ax.set_ylabel("relative expected error")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=5)

@@ -117,8 +117,16 @@ def _run(out: Path, quick: bool, progress: bool, seed: int) -> dict:
     cl = closed_loop_study(setup, meas, ol.closed_loop_specs, ol.by_snr, checks["dm_fitting_floor_nm"], progress)
     tick("closed loop")
 
-    result = ValidationResult(setup=setup, measurement=meas, telemetry=tel_summary, atmosphere_checks=checks,
-                              open_loop=ol, detector_designs=designs, model_error=me, closed_loop=cl)
+    result = ValidationResult(
+        setup=setup,
+        measurement=meas,
+        telemetry=tel_summary,
+        atmosphere_checks=checks,
+        open_loop=ol,
+        detector_designs=designs,
+        model_error=me,
+        closed_loop=cl,
+    )
     results = results_dict(result, timings)
     results["figures"] = write_figures(result, out)
     timings["total"] = time.time() - t_start

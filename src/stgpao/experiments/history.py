@@ -33,8 +33,13 @@ def compute(
     """
     S, delay = 4, 2.0
     res: dict[str, Any] = {
-        "setup": {"S": S, "delay_frames": delay, "max_frames": max_frames, "quick": quick,
-                  "target": "sqrt(trace over grid nodes of the DM-space posterior covariance), rad"},
+        "setup": {
+            "S": S,
+            "delay_frames": delay,
+            "max_frames": max_frames,
+            "quick": quick,
+            "target": "sqrt(trace over grid nodes of the DM-space posterior covariance), rad",
+        },
         "relative": {m: {} for m in MODELS},
         "target_rad": {m: {} for m in MODELS},
         "paper": PAPER["history"],

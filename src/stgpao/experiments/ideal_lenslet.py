@@ -78,9 +78,18 @@ def ideal_lenslet_ratios(
     fid = -np.ones((gf.n_side, gf.n_side), dtype=np.int64)
     fid[gf.node_index[:, 0], gf.node_index[:, 1]] = np.arange(gf.n_nodes)
     out: dict[str, Any] = {
-        "setup": {"S": S, "S_fine": q * S, "history": history, "delay": delay, "snrs": list(snrs),
-                  "n_lenslets": tel.n_lenslets, "target": "DM fit of the phase at the model's nodes"},
-        "ratio": {}, "measured_rad2": {}, "predicted_rad2": {},
+        "setup": {
+            "S": S,
+            "S_fine": q * S,
+            "history": history,
+            "delay": delay,
+            "snrs": list(snrs),
+            "n_lenslets": tel.n_lenslets,
+            "target": "DM fit of the phase at the model's nodes",
+        },
+        "ratio": {},
+        "measured_rad2": {},
+        "predicted_rad2": {},
     }
     dt = atm.dt
     for model in models:
@@ -106,9 +115,7 @@ def ideal_lenslet_ratios(
                     predicted = float(np.mean(fit.surface_variance(tm.error_covariance_dm(R))))
                 times = -np.asarray(lags, dtype=float) * dt
                 Cw = ftab.data_covariance(times, nv, lower_only=False)
-                B = np.concatenate(
-                    [fit.project(ftab.cross_covariance_frame(delay * dt - ta)[cmap]) for ta in times], axis=1
-                )
+                B = np.concatenate([fit.project(ftab.cross_covariance_frame(delay * dt - ta)[cmap]) for ta in times], axis=1)
                 Ce = P0 - R @ B.T - B @ R.T + R @ Cw @ R.T
                 measured = float(np.mean(fit.surface_variance(0.5 * (Ce + Ce.T))))
                 out["ratio"].setdefault(model, {}).setdefault(key, {})[prior] = measured / predicted

@@ -42,10 +42,18 @@ PAPER: dict[str, Any] = {
         "relative": None,
     },
     "greedy": {
-        "ff": {"chosen": [0, 5, 13, 9, 2], "relative_error": 0.725, "equivalent_latest_frames": [11, 12],
-               "improvement_vs_latest_pct": 10.0},
-        "waff": {"chosen": [0, 13, 6, 17, 3], "relative_error": None, "equivalent_latest_frames": [13, 14],
-                 "improvement_vs_latest_pct": 15.0},
+        "ff": {
+            "chosen": [0, 5, 13, 9, 2],
+            "relative_error": 0.725,
+            "equivalent_latest_frames": [11, 12],
+            "improvement_vs_latest_pct": 10.0,
+        },
+        "waff": {
+            "chosen": [0, 13, 6, 17, 3],
+            "relative_error": None,
+            "equivalent_latest_frames": [13, 14],
+            "improvement_vs_latest_pct": 15.0,
+        },
     },
 }
 

@@ -69,8 +69,9 @@ def run_prediction(
     check_memory(estimate_prediction(cfg), force=force)
     with run_folder(out, cfg, overwrite=overwrite, command=command) as manifest:
         summary = _run(cfg, Path(out), progress, fits, t0, manifest["run_id"])
-        manifest["summary"] = {k: summary[k] for k in ("gain_dm", "rms_dm_nm", "gain_dm_expected", "rms_dm_expected_nm")
-                              if k in summary}
+        manifest["summary"] = {
+            k: summary[k] for k in ("gain_dm", "rms_dm_nm", "gain_dm_expected", "rms_dm_expected_nm") if k in summary
+        }
     return summary
 
 
@@ -122,9 +123,7 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
     figs = _figures(out, grid, atm, var_dm, expected, gains, gains_expected, summary["rank_expected"], (delay, lags))
 
     elapsed = time.perf_counter() - t0
-    summary.update(
-        {"config": cfg, "version": software_version(), "run_id": run_id, "elapsed_s": elapsed, "figures": figs}
-    )
+    summary.update({"config": cfg, "version": software_version(), "run_id": run_id, "elapsed_s": elapsed, "figures": figs})
 
     data = {
         "variance_dm_rad2": var_dm,
@@ -143,16 +142,22 @@ def _run(cfg: dict[str, Any], out: Path, progress: bool, fits: bool, t0: float, 
     }
     if fits:
         for p, R in recon.items():
-            hdr = {"prior": p, "lags": list(errors[p].lags), "delay": delay if p != "sgp" else 0.0,
-                   "units": "rad per (rad/m)", "layout": "rows actuators, columns [frame][x(M), y(M)]"}
+            hdr = {
+                "prior": p,
+                "lags": list(errors[p].lags),
+                "delay": delay if p != "sgp" else 0.0,
+                "units": "rad per (rad/m)",
+                "layout": "rows actuators, columns [frame][x(M), y(M)]",
+            }
             write_fits(out / f"reconstructor_dm_{p}.fits", R, hdr)
     write_hdf5(out / "results.h5", data, cfg, describe=COMMON_DATASETS)
     write_json(out / "summary.json", summary)
     return summary
 
 
-def _gain_maps(var_dm: dict[str, np.ndarray], expected: dict[str, np.ndarray],
-               priors: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def _gain_maps(
+    var_dm: dict[str, np.ndarray], expected: dict[str, np.ndarray], priors: list[str]
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Gain maps S-GP / model: over the own posterior (budget and ``*_exact``), and exact hold / expected error."""
     gains: dict[str, np.ndarray] = {}
     gains_expected: dict[str, np.ndarray] = {}
@@ -169,28 +174,50 @@ def _gain_maps(var_dm: dict[str, np.ndarray], expected: dict[str, np.ndarray],
     return gains, gains_expected
 
 
-def _figures(out: Path, grid: Any, atm: Any, var_dm: dict[str, np.ndarray], expected: dict[str, np.ndarray],
-             gains: dict[str, np.ndarray], gains_expected: dict[str, np.ndarray], rank: list[str],
-             timing: tuple[float, tuple[int, ...]]) -> list[str]:
+def _figures(
+    out: Path,
+    grid: Any,
+    atm: Any,
+    var_dm: dict[str, np.ndarray],
+    expected: dict[str, np.ndarray],
+    gains: dict[str, np.ndarray],
+    gains_expected: dict[str, np.ndarray],
+    rank: list[str],
+    timing: tuple[float, tuple[int, ...]],
+) -> list[str]:
     """The PNG figures of a run (variance maps in nm RMS, panels of the expected error ranked best first)."""
     delay, lags = timing
     when = f"delay {delay:g}, lags {list(lags)}"
     figs = []
     own = {("S-GP (error budget)" if p == "sgp" else p): v for p, v in var_dm.items() if p != "sgp_exact"}
-    fig = map_panels(grid, rms_maps_nm(own, atm),
-                     f"DM-space error of the predicted frame: the model's own posterior ({when})", "nm RMS")
+    fig = map_panels(
+        grid, rms_maps_nm(own, atm), f"DM-space error of the predicted frame: the model's own posterior ({when})", "nm RMS"
+    )
     figs.append(save_figure(fig, out / "variance_dm.png").name)
     ranked = {("sgp_exact" if p == "sgp" else p): expected[p] for p in rank}
-    fig = map_panels(grid, rms_maps_nm(ranked, atm),
-                     f"DM-space error expected under the configured atmosphere, best first ({when})", "nm RMS")
+    fig = map_panels(
+        grid, rms_maps_nm(ranked, atm), f"DM-space error expected under the configured atmosphere, best first ({when})", "nm RMS"
+    )
     figs.append(save_figure(fig, out / "variance_dm_expected.png").name)
     gmaps = {f"S-GP / {LABELS[p]}": g for p, g in gains.items() if not p.endswith("_exact")}
     if gmaps:
-        fig = map_panels(grid, gmaps, "Variance gain over S-GP: error budget / the model's own posterior", "gain",
-                         shared_scale=False, cmap="magma")
+        fig = map_panels(
+            grid,
+            gmaps,
+            "Variance gain over S-GP: error budget / the model's own posterior",
+            "gain",
+            shared_scale=False,
+            cmap="magma",
+        )
         figs.append(save_figure(fig, out / "gain_dm.png").name)
         gmaps = {f"S-GP / {LABELS[p]}": gains_expected[p] for p in rank if p in gains_expected}
-        fig = map_panels(grid, gmaps, "Variance gain over S-GP expected under the configured atmosphere: "
-                         "exact hold error / expected error", "gain", shared_scale=False, cmap="magma")
+        fig = map_panels(
+            grid,
+            gmaps,
+            "Variance gain over S-GP expected under the configured atmosphere: exact hold error / expected error",
+            "gain",
+            shared_scale=False,
+            cmap="magma",
+        )
         figs.append(save_figure(fig, out / "gain_dm_expected.png").name)
     return figs

@@ -29,17 +29,26 @@ _NODES = "(n_nodes,) at the S-grid nodes"
 
 #: ``(units, description)`` of the datasets of ``results.h5`` (path patterns; the experiment is the first level).
 DATASETS: dict[str, tuple[str, str]] = {
-    "variance/*/gain_dm*/*": ("1", _NODES + ", S-GP (budget, scalar-temporal budget or exact hold error, as named) "
-                                           "/ the prior's DM-space posterior variance"),
-    "variance/*/variance_dm_rad2/*": ("rad^2", _NODES + ", DM-space variance of the predicted frame per prior "
-                                               "(sgp: the error budget)"),
+    "variance/*/gain_dm*/*": (
+        "1",
+        _NODES + ", S-GP (budget, scalar-temporal budget or exact hold error, as named) "
+        "/ the prior's DM-space posterior variance",
+    ),
+    "variance/*/variance_dm_rad2/*": (
+        "rad^2",
+        _NODES + ", DM-space variance of the predicted frame per prior (sgp: the error budget)",
+    ),
     "variance/*/variance_phase_rad2/*": ("rad^2", _NODES + ", piston-free phase-space variance per prior"),
     "variance/*/sgp_terms_rad2/*": ("rad^2", _NODES + ", S-GP + hold terms (spatial, temporal, exact; _dm or _phase)"),
     "variance/*/true_error_dm_rad2/*": ("rad^2", _NODES + ", DM-space error under the true (FF) atmosphere"),
-    "discretization/error_map_mc_rad2/*": ("rad^2", "(n_nodes,) Monte Carlo DM-space error map on the S = 8 "
-                                                    "nodes, per prior and model discretization"),
-    "discretization/error_map_analytic_rad2/*": ("rad^2", "(n_nodes,) analytic DM-space error map on the S = 8 "
-                                                          "nodes, per prior and model discretization"),
+    "discretization/error_map_mc_rad2/*": (
+        "rad^2",
+        "(n_nodes,) Monte Carlo DM-space error map on the S = 8 nodes, per prior and model discretization",
+    ),
+    "discretization/error_map_analytic_rad2/*": (
+        "rad^2",
+        "(n_nodes,) analytic DM-space error map on the S = 8 nodes, per prior and model discretization",
+    ),
     "discretization/rms_per_draw_nm/*": ("nm", "(n_draws,) RMS DM-space error over the nodes of each draw"),
     "history/*/relative": ("1", "(n_frames,) expected error using the n latest frames / using the latest one"),
     "history/*/target_rad": ("rad", "(n_frames,) sqrt of the DM-space A-optimality target with the n latest frames"),
@@ -92,10 +101,13 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
         for m in ("ff", "waff"):
             b = g[m]
             h[f"greedy.{m}"] = {
-                "ours": {"chosen": b["chosen"], "relative_error": round(b["relative_error"], 3),
-                         "equivalent_latest_frames": round(b["equivalent_latest_frames"], 1),
-                         "improvement_vs_latest_pct": round(b["improvement_vs_latest_pct"], 1),
-                         "exchange": b["exchange"]["design"]},
+                "ours": {
+                    "chosen": b["chosen"],
+                    "relative_error": round(b["relative_error"], 3),
+                    "equivalent_latest_frames": round(b["equivalent_latest_frames"], 1),
+                    "improvement_vs_latest_pct": round(b["improvement_vs_latest_pct"], 1),
+                    "exchange": b["exchange"]["design"],
+                },
                 "paper": PAPER["greedy"][m],
             }
     return h

@@ -68,6 +68,20 @@ def _maps_for(system, delay: float, lags: int) -> dict[str, Any]:
     return out
 
 
+def _study_gains(system: Any, m: dict[str, Any]) -> dict[str, Any]:
+    """Median gains of each model over S-GP (budget, scalar temporal term, exact hold) at a coarser ``S``."""
+    out: dict[str, Any] = {
+        prior: {
+            "median": float(np.median(m["dm"]["sgp"] / m["dm"][prior])),
+            "median_scalar_temporal": float(np.median(m["sgp"]["scalar_budget_dm"] / m["dm"][prior])),
+            "median_exact": float(np.median(m["sgp"]["exact_dm"] / m["dm"][prior])),
+        }
+        for prior in MODELS
+    }
+    out["sgp_spatial_dm_median_nm2"] = float(np.median(system.atmosphere.to_nm2(m["sgp"]["spatial_dm"])))
+    return out
+
+
 def compute(
     out: Path, quick: bool = False, progress: bool = True, waff_speed: str | float = "vector_mean"
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -79,9 +93,14 @@ def compute(
     delay, lags = 2.0, 5
     S_study = [] if quick else [4, 6]
     res: dict[str, Any] = {
-        "setup": {"S": S, "delay_frames": delay, "p": lags, "quick": quick,
-                  "gain_definition": "S-GP error budget / model posterior variance, node by node in DM space",
-                  "temporal_term_reading": "DM-filtered piston-free Var(phi(t+tau) - phi(t))"},
+        "setup": {
+            "S": S,
+            "delay_frames": delay,
+            "p": lags,
+            "quick": quick,
+            "gain_definition": "S-GP error budget / model posterior variance, node by node in DM space",
+            "temporal_term_reading": "DM-filtered piston-free Var(phi(t+tau) - phi(t))",
+        },
         "gain_dm": {m: {} for m in MODELS},
         "gain_dm_scalar_temporal": {m: {} for m in MODELS},
         "gain_dm_exact": {m: {} for m in MODELS},
@@ -101,17 +120,7 @@ def compute(
         res["setup"].update(waff_record(system))
         m = _maps_for(system, delay, lags)
         if S_ != S:
-            res.setdefault("gain_dm_vs_S", {}).setdefault(f"S{S_}", {})[key] = {
-                prior: {
-                    "median": float(np.median(m["dm"]["sgp"] / m["dm"][prior])),
-                    "median_scalar_temporal": float(np.median(m["sgp"]["scalar_budget_dm"] / m["dm"][prior])),
-                    "median_exact": float(np.median(m["sgp"]["exact_dm"] / m["dm"][prior])),
-                }
-                for prior in MODELS
-            }
-            res["gain_dm_vs_S"][f"S{S_}"][key]["sgp_spatial_dm_median_nm2"] = float(
-                np.median(system.atmosphere.to_nm2(m["sgp"]["spatial_dm"]))
-            )
+            res.setdefault("gain_dm_vs_S", {}).setdefault(f"S{S_}", {})[key] = _study_gains(system, m)
             continue
         grid = system.wfs().grid
         all_maps[key] = m
@@ -135,7 +144,9 @@ def compute(
         res["rms_dm_nm"][key] = {n: float(np.sqrt(np.mean(system.atmosphere.to_nm2(v)))) for n, v in m["dm"].items()}
         res["rms_dm_nm"][key]["waff_true_error"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(te["waff"]))))
         res["rms_dm_nm"][key]["sgp_exact"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(m["sgp"]["exact_dm"]))))
-        res["rms_dm_nm"][key]["sgp_scalar_temporal"] = float(np.sqrt(np.mean(system.atmosphere.to_nm2(m["sgp"]["scalar_budget_dm"]))))
+        res["rms_dm_nm"][key]["sgp_scalar_temporal"] = float(
+            np.sqrt(np.mean(system.atmosphere.to_nm2(m["sgp"]["scalar_budget_dm"])))
+        )
         res["rms_phase_nm"][key] = {n: float(np.sqrt(np.mean(system.atmosphere.to_nm2(v)))) for n, v in m["phase"].items()}
         res.setdefault("sgp_terms_median_nm2", {})[key] = {
             "spatial_dm": float(np.median(system.atmosphere.to_nm2(m["sgp"]["spatial_dm"]))),
@@ -190,14 +201,24 @@ def _figures(out: Path, grid, all_maps: dict[str, Any], arrays: dict[str, Any], 
                 if prior not in maps:
                     ax.axis("off")
                     continue
-                im = ax.imshow(grid.to_image(maps[prior] * f * f), origin="lower", extent=ext, vmin=vmin, vmax=vmax,
-                               cmap="viridis", interpolation="nearest")
+                im = ax.imshow(
+                    grid.to_image(maps[prior] * f * f),
+                    origin="lower",
+                    extent=ext,
+                    vmin=vmin,
+                    vmax=vmax,
+                    cmap="viridis",
+                    interpolation="nearest",
+                )
                 ax.set_title(f"{titles[key]} {space.upper() if space == 'dm' else 'phase'}: {LABELS[prior]}", fontsize=8)
                 ax.set_xticks([])
                 ax.set_yticks([])
             fig.colorbar(im, ax=row.tolist(), shrink=0.8, label="variance [nm²]")
-    fig.suptitle("Piston-free posterior variance of the predicted frame (delay 2, p = 5);\n"
-                 "S-GP: spatial posterior + temporal variance (DM-filtered in DM space)", fontsize=9)
+    fig.suptitle(
+        "Piston-free posterior variance of the predicted frame (delay 2, p = 5);\n"
+        "S-GP: spatial posterior + temporal variance (DM-filtered in DM space)",
+        fontsize=9,
+    )
     names.append(save_figure(fig, out / "fig3_variance.png", dpi=55).name)
     # fig. 4: gain maps
     fig, axes = plt.subplots(2, 2, figsize=(7.5, 7), layout="constrained")
@@ -206,8 +227,11 @@ def _figures(out: Path, grid, all_maps: dict[str, Any], arrays: dict[str, Any], 
             ax = axes[r, c]
             g = arrays[key]["gain_dm"][prior]
             im = ax.imshow(grid.to_image(g), origin="lower", extent=ext, cmap="magma", interpolation="nearest")
-            ax.set_title(f"{titles[key]}: S-GP / {LABELS[prior]}\nmedian {np.median(g):.2f}, "
-                         f"5–95 % {np.percentile(g, 5):.2f}–{np.percentile(g, 95):.2f}", fontsize=8)
+            ax.set_title(
+                f"{titles[key]}: S-GP / {LABELS[prior]}\nmedian {np.median(g):.2f}, "
+                f"5–95 % {np.percentile(g, 5):.2f}–{np.percentile(g, 95):.2f}",
+                fontsize=8,
+            )
             ax.set_xticks([])
             ax.set_yticks([])
             fig.colorbar(im, ax=ax, shrink=0.8, label="gain")

@@ -21,4 +21,3 @@ __all__ = [
     "pseudo_open_loop_slopes",
     "simulate_telemetry",
 ]
-

@@ -140,8 +140,9 @@ class AotReadOptions:
             raise ValueError(f"frames must be a slice of recorded frames with step 1, got {self.frames!r}")
 
 
-def slope_scale(unit: str | None, wavelength: float, pixel_scale: float | None = None,
-                phase_wavelength: float | None = None) -> float:
+def slope_scale(
+    unit: str | None, wavelength: float, pixel_scale: float | None = None, phase_wavelength: float | None = None
+) -> float:
     """Factor from a measurement in ``unit`` to rad/m of phase gradient at ``wavelength`` (m).
 
     ``rad``, ``arcsec``, ``mas``: a tilt angle ``θ`` is ``2π θ / wavelength``;
@@ -154,8 +155,9 @@ def slope_scale(unit: str | None, wavelength: float, pixel_scale: float | None =
         For a missing or unknown unit, pixels without a pixel scale, rad/m without its wavelength.
     """
     if unit is None or not str(unit).strip():
-        raise ValueError(f"the measurements declare no unit; accepted: {list(SLOPE_UNITS)} "
-                         "(give slope_unit when the file lacks one)")
+        raise ValueError(
+            f"the measurements declare no unit; accepted: {list(SLOPE_UNITS)} (give slope_unit when the file lacks one)"
+        )
     u = str(unit).strip().lower()
     if u not in SLOPE_UNITS:
         raise ValueError(f"unknown measurement unit {unit!r}; accepted: {list(SLOPE_UNITS)}")
@@ -168,11 +170,15 @@ def slope_scale(unit: str | None, wavelength: float, pixel_scale: float | None =
         return k * _ARCSEC * 1e-3
     if u in ("pix", "pixel", "pixels"):
         if pixel_scale is None or not (math.isfinite(float(pixel_scale)) and float(pixel_scale) > 0):
-            raise ValueError(f"measurements in pixels need the detector's pixel_scale (rad per pixel, on sky), got {pixel_scale!r}")
+            raise ValueError(
+                f"measurements in pixels need the detector's pixel_scale (rad per pixel, on sky), got {pixel_scale!r}"
+            )
         return k * float(pixel_scale)
     if phase_wavelength is None or not (math.isfinite(float(phase_wavelength)) and float(phase_wavelength) > 0):
-        raise ValueError("measurements in rad/m need the wavelength of that phase (the measurements' WAVELEN "
-                         f"keyword or the sensor's wavelength), got {phase_wavelength!r}")
+        raise ValueError(
+            "measurements in rad/m need the wavelength of that phase (the measurements' WAVELEN "
+            f"keyword or the sensor's wavelength), got {phase_wavelength!r}"
+        )
     return 1.0 if float(phase_wavelength) == wavelength else float(phase_wavelength) / wavelength
 
 
@@ -194,7 +200,11 @@ def aot_wind_direction(direction_deg: float | NDArray) -> float | NDArray:
 
     Both name the side the wind comes from; +x is East and +y North: ``α = (90 − θ) mod 360``.
     """
-    return np.mod(90.0 - np.asarray(direction_deg, dtype=float), 360.0) if np.ndim(direction_deg) else (90.0 - float(direction_deg)) % 360.0
+    return (
+        np.mod(90.0 - np.asarray(direction_deg, dtype=float), 360.0)
+        if np.ndim(direction_deg)
+        else (90.0 - float(direction_deg)) % 360.0
+    )
 
 
 def stgpao_wind_direction(aot_deg: float | NDArray) -> float | NDArray:
@@ -237,10 +247,16 @@ def _load_system(path: Path) -> tuple[Any, list[str]]:
 def _sensor_candidates(system: Any) -> list[tuple[Any, Any]]:
     """(Shack–Hartmann, its control loop or None) for every SH that holds measurements."""
     aotpy = _aotpy()
-    loops = {id(lp.input_sensor): lp for lp in system.loops if isinstance(lp, aotpy.ControlLoop)
-             and isinstance(lp.commanded_corrector, aotpy.DeformableMirror)}
-    return [(w, loops.get(id(w))) for w in system.wavefront_sensors
-            if isinstance(w, aotpy.ShackHartmann) and w.measurements is not None]
+    loops = {
+        id(lp.input_sensor): lp
+        for lp in system.loops
+        if isinstance(lp, aotpy.ControlLoop) and isinstance(lp.commanded_corrector, aotpy.DeformableMirror)
+    }
+    return [
+        (w, loops.get(id(w)))
+        for w in system.wavefront_sensors
+        if isinstance(w, aotpy.ShackHartmann) and w.measurements is not None
+    ]
 
 
 def _choose_sensor(system: Any, name: str | None) -> tuple[Any, Any]:
@@ -277,8 +293,9 @@ def _subaperture_mask(mask: Any, n_valid: int, where: str) -> NDArray[np.int64]:
 
     m = check_subaperture_map(mask, f"{where}: subaperture mask")
     if int(np.count_nonzero(m >= 0)) != n_valid:
-        raise ValueError(f"{where}: the subaperture mask has {int(np.count_nonzero(m >= 0))} valid subapertures "
-                         f"but the measurements {n_valid}")
+        raise ValueError(
+            f"{where}: the subaperture mask has {int(np.count_nonzero(m >= 0))} valid subapertures but the measurements {n_valid}"
+        )
     return m
 
 
@@ -333,8 +350,9 @@ def _rows_of(path: Path, img: Any) -> Iterator[Any]:
         yield hdus[img.name].section if img.name and img.name in hdus else img.data
 
 
-def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None, first: int, rows: NDArray[np.int64],
-            n_out: int) -> NDArray[np.float64]:
+def _slopes(
+    path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None, first: int, rows: NDArray[np.int64], n_out: int
+) -> NDArray[np.float64]:
     """(n_out, 2M) rad/m from recorded rows ``first, first + 1, ...``, NaN where no frame was recorded.
 
     Read in blocks of frames through astropy's ``section`` (only those bytes
@@ -346,7 +364,7 @@ def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None,
     with _rows_of(path, img) as source:
         for a in range(0, t, _BLOCK):
             b = min(a + _BLOCK, t)
-            blk = np.asarray(source[first + a:first + b], dtype=np.float64).reshape(b - a, 2 * m)
+            blk = np.asarray(source[first + a : first + b], dtype=np.float64).reshape(b - a, 2 * m)
             if ref is not None:
                 blk = blk - ref
             if scale != 1.0:
@@ -355,8 +373,16 @@ def _slopes(path: Path, wfs: Any, scale: float, ref: NDArray[np.float64] | None,
     return out
 
 
-def _commands_in_force(path: Path, loop: Any, frames: NDArray[np.int64], span: tuple[int, int], delay: float, scale: float,
-                       dt: float, origin: float | None) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+def _commands_in_force(
+    path: Path,
+    loop: Any,
+    frames: NDArray[np.int64],
+    span: tuple[int, int],
+    delay: float,
+    scale: float,
+    dt: float,
+    origin: float | None,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Command in force at each absolute frame of ``span`` (first, last; rad) and whether the file holds it.
 
     ``frames``: the absolute frame numbers of every recorded measurement (the commands' own when they have none).
@@ -370,8 +396,9 @@ def _commands_in_force(path: Path, loop: Any, frames: NDArray[np.int64], span: t
     sent = None if c_time is meas_time else _frame_numbers(c_time, data.shape[0], dt, origin, "commands")
     if sent is None:
         if data.shape[0] != frames.size:
-            raise ValueError(f"the loop has {data.shape[0]} commands for {frames.size} measured frames and no frame "
-                             "numbers to align them")
+            raise ValueError(
+                f"the loop has {data.shape[0]} commands for {frames.size} measured frames and no frame numbers to align them"
+            )
         sent = frames
     ref = None
     if loop.ref_commands is not None:
@@ -393,7 +420,7 @@ def _commands_in_force(path: Path, loop: Any, frames: NDArray[np.int64], span: t
             for a in range(0, full.size, _BLOCK):
                 sl = slice(a, min(a + _BLOCK, full.size))
                 lo, hi = int(pos[sl].min()), int(pos[sl].max())  # pos does not decrease: one contiguous read
-                blk = np.asarray(source[lo:hi + 1], dtype=np.float64)[pos[sl] - lo]
+                blk = np.asarray(source[lo : hi + 1], dtype=np.float64)[pos[sl] - lo]
                 if ref is not None:
                     blk = blk - ref
                 out[sl] += blk if w == 1.0 else w * blk
@@ -403,8 +430,16 @@ def _commands_in_force(path: Path, loop: Any, frames: NDArray[np.int64], span: t
     return out, known
 
 
-def _interaction(loop: Any, m: int, n_act: int, wavelength: float, pixel_scale: float | None,
-                 phase_wavelength: float | None, meas_unit: str, cmd_scale: float) -> tuple[NDArray[np.float64], str]:
+def _interaction(
+    loop: Any,
+    m: int,
+    n_act: int,
+    wavelength: float,
+    pixel_scale: float | None,
+    phase_wavelength: float | None,
+    meas_unit: str,
+    cmd_scale: float,
+) -> tuple[NDArray[np.float64], str]:
     """The loop's interaction matrix as (2M, n_act) rad/m per rad, and the unit it was read in."""
     img = loop.interaction_matrix
     data = np.asarray(img.data, dtype=np.float64)
@@ -416,8 +451,10 @@ def _interaction(loop: Any, m: int, n_act: int, wavelength: float, pixel_scale: 
     else:
         found = next((s for s in SLOPE_UNITS if unit == f"{s}/m"), None)
         if found is None:
-            raise ValueError(f"unknown interaction-matrix unit {img.unit!r}; accepted: "
-                             f"{[f'{s}/m' for s in SLOPE_UNITS]} (measurement unit per m of command)")
+            raise ValueError(
+                f"unknown interaction-matrix unit {img.unit!r}; accepted: "
+                f"{[f'{s}/m' for s in SLOPE_UNITS]} (measurement unit per m of command)"
+            )
         su, unit_read = found, unit
     s = slope_scale(su, wavelength, pixel_scale, phase_wavelength)
     D = data.transpose(1, 0, 2).reshape(2 * m, n_act) * (-s / cmd_scale)  # AOT's response is −D (module notes)
@@ -428,23 +465,32 @@ def _atmosphere_metadata(system: Any) -> list[dict[str, Any]]:
     """The file's atmospheric parameters (descriptive only; no fit reads them)."""
     out = []
     for atm in system.atmosphere_params:
-        entry: dict[str, Any] = {"uid": atm.uid, "wavelength_m": atm.wavelength, "r0_m": list(atm.r0 or []),
-                                 "seeing_arcsec": list(atm.seeing or []), "tau0_s": list(atm.tau0 or []),
-                                 "theta0_rad": list(atm.theta0 or [])}
-        for key, img in (("layers_relative_weight", atm.layers_relative_weight), ("layers_height_m", atm.layers_height),
-                         ("layers_l0_m", atm.layers_l0), ("layers_wind_speed_ms", atm.layers_wind_speed),
-                         ("layers_wind_direction_deg_aot", atm.layers_wind_direction)):
+        entry: dict[str, Any] = {
+            "uid": atm.uid,
+            "wavelength_m": atm.wavelength,
+            "r0_m": list(atm.r0 or []),
+            "seeing_arcsec": list(atm.seeing or []),
+            "tau0_s": list(atm.tau0 or []),
+            "theta0_rad": list(atm.theta0 or []),
+        }
+        for key, img in (
+            ("layers_relative_weight", atm.layers_relative_weight),
+            ("layers_height_m", atm.layers_height),
+            ("layers_l0_m", atm.layers_l0),
+            ("layers_wind_speed_ms", atm.layers_wind_speed),
+            ("layers_wind_direction_deg_aot", atm.layers_wind_direction),
+        ):
             if img is not None:
                 entry[key] = np.atleast_2d(np.asarray(img.data, dtype=float))[:100].tolist()
         if "layers_wind_direction_deg_aot" in entry:
             entry["layers_wind_direction_deg_stgpao"] = np.mod(
-                90.0 - np.asarray(entry["layers_wind_direction_deg_aot"]), 360.0).tolist()
+                90.0 - np.asarray(entry["layers_wind_direction_deg_aot"]), 360.0
+            ).tolist()
         out.append(entry)
     return out
 
 
-def _system_config(system: Any, wfs: Any, loop: Any, mask: NDArray[np.int64],
-                   assumed: list[str]) -> dict[str, dict[str, Any]]:
+def _system_config(system: Any, wfs: Any, loop: Any, mask: NDArray[np.int64], assumed: list[str]) -> dict[str, dict[str, Any]]:
     """The ``[telescope]``, ``[wfs]``, ``[dm]`` sections of a file stgpao did not write."""
     tel = system.main_telescope
     diameter = None if tel is None else (tel.enclosing_diameter or tel.inscribed_diameter)
@@ -467,16 +513,23 @@ def _system_config(system: Any, wfs: Any, loop: Any, mask: NDArray[np.int64],
     coords = list(dm.actuator_coordinates or [])
     if coords:
         if len(coords) != dm.n_valid_actuators:
-            raise ValueError(f"the DM {dm.uid!r} lists {len(coords)} actuator coordinates for {dm.n_valid_actuators} valid actuators")
+            raise ValueError(
+                f"the DM {dm.uid!r} lists {len(coords)} actuator coordinates for {dm.n_valid_actuators} valid actuators"
+            )
         cfg["dm"]["actuators"] = [[float(c.x), float(c.y)] for c in coords]
-        assumed.append("actuator coordinates in m about the pupil centre, Gaussian influence functions of stgpao's "
-                       "default coupling (AOT has no coupling)")
+        assumed.append(
+            "actuator coordinates in m about the pupil centre, Gaussian influence functions of stgpao's "
+            "default coupling (AOT has no coupling)"
+        )
     elif loop.commands is not None and loop.closed is not False:
         if loop.interaction_matrix is None:
-            raise ValueError(f"the DM {dm.uid!r} has neither actuator coordinates nor an interaction matrix: "
-                             "stgpao cannot place its actuators")
-        assumed.append("no actuator coordinates: stgpao's Fried geometry on the subaperture map (its count must match "
-                       "the interaction matrix's)")
+            raise ValueError(
+                f"the DM {dm.uid!r} has neither actuator coordinates nor an interaction matrix: stgpao cannot place its actuators"
+            )
+        assumed.append(
+            "no actuator coordinates: stgpao's Fried geometry on the subaperture map (its count must match "
+            "the interaction matrix's)"
+        )
     return cfg
 
 
@@ -545,7 +598,9 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
         raise ValueError(f"sensor {wfs.uid!r}: measurements must be (t, 2, s_v), got shape {getattr(data, 'shape', None)}")
     m = data.shape[2]
     if wfs.n_valid_subapertures is not None and wfs.n_valid_subapertures != m:
-        raise ValueError(f"sensor {wfs.uid!r} declares {wfs.n_valid_subapertures} valid subapertures but its measurements hold {m}")
+        raise ValueError(
+            f"sensor {wfs.uid!r} declares {wfs.n_valid_subapertures} valid subapertures but its measurements hold {m}"
+        )
     if wfs.subaperture_mask is None:
         raise ValueError(f"sensor {wfs.uid!r} has no subaperture mask (stgpao needs the subapertures' positions)")
     mask = _subaperture_mask(wfs.subaperture_mask.data, m, f"sensor {wfs.uid!r}")
@@ -572,8 +627,9 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
     assumed: list[str] = []
     config = rec["config"] if rec is not None else _system_config(system, wfs, loop, mask, assumed)
     kw: dict[str, Any] = {"loop": "open"}
-    cmd_scale = command_scale(None if loop is None or loop.commands is None else loop.commands.unit,
-                              opts.wavelength, opts.command_convention)
+    cmd_scale = command_scale(
+        None if loop is None or loop.commands is None else loop.commands.unit, opts.wavelength, opts.command_convention
+    )
     delay = rec.get("delay_frames") if rec is not None else None
     if delay is None and loop is not None:
         delay = loop.delay if loop.delay is not None else opts.delay_frames
@@ -597,17 +653,30 @@ def _telemetry(p: Path, system: Any, wfs: Any, loop: Any, opts: AotReadOptions, 
         kw["truth"] = rec["truth"]
         kw["truth_dm"] = _truth_dm(p, slice(int(sel[0] - frames[0]), int(sel[-1] - frames[0]) + 1), n_out)
     meta = {
-        "format": "AOT", "file": str(p), "sensor": wfs.uid, "loop_uid": None if loop is None else loop.uid,
-        "ao_mode": system.ao_mode, "system_name": system.name, "written_by_stgpao": rec is not None,
+        "format": "AOT",
+        "file": str(p),
+        "sensor": wfs.uid,
+        "loop_uid": None if loop is None else loop.uid,
+        "ao_mode": system.ao_mode,
+        "system_name": system.name,
+        "written_by_stgpao": rec is not None,
         "conventions": {
-            "slope_unit": unit, "slope_factor_to_rad_per_m": scale, "r0_wavelength_m": opts.wavelength,
+            "slope_unit": unit,
+            "slope_factor_to_rad_per_m": scale,
+            "r0_wavelength_m": opts.wavelength,
             "reference_measurements_subtracted": ref is not None,
             "commands": "AOT commands as sent, aligned with the loop delay to the command in force at each exposure",
-            "command_convention": opts.command_convention, "command_factor_rad_per_m": cmd_scale,
-            "interaction_matrix_unit": im_unit, "slope_order": "x block then y block, subapertures in mask-index order",
+            "command_convention": opts.command_convention,
+            "command_factor_rad_per_m": cmd_scale,
+            "interaction_matrix_unit": im_unit,
+            "slope_order": "x block then y block, subapertures in mask-index order",
         },
-        "frames_recorded": int(data.shape[0]), "frames_read": [first, last], "dropouts_from_gaps": int(n_out - sel.size),
-        "assumed": assumed, "atmosphere": _atmosphere_metadata(system), "aot_warnings": caught,
+        "frames_recorded": int(data.shape[0]),
+        "frames_read": [first, last],
+        "dropouts_from_gaps": int(n_out - sel.size),
+        "assumed": assumed,
+        "atmosphere": _atmosphere_metadata(system),
+        "aot_warnings": caught,
     }
     if rec is not None and isinstance(rec.get("metadata"), dict):
         meta["original"] = rec["metadata"]
@@ -625,13 +694,16 @@ def _truth_atmosphere(aotpy: Any, truth: dict[str, Any], time: Any) -> Any:
         return aotpy.Image(name, np.array([[math.inf if v in (None, "inf") else float(v) for v in values]]))
 
     return aotpy.AtmosphericParameters(
-        uid="simulated atmosphere", wavelength=float(atm.get("wavelength", 500e-9)), time=time,
+        uid="simulated atmosphere",
+        wavelength=float(atm.get("wavelength", 500e-9)),
+        time=time,
         r0=[float(atm["r0"])] if "r0" in atm else [],
         layers_relative_weight=row("TRUTH LAYER WEIGHTS", [lay["cn2"] for lay in layers]) if layers else None,
         layers_l0=row("TRUTH LAYER L0", L0) if layers else None,
         layers_wind_speed=row("TRUTH LAYER WIND SPEED", [lay["speed"] for lay in layers]) if layers else None,
-        layers_wind_direction=row("TRUTH LAYER WIND DIRECTION",
-                                  [aot_wind_direction(lay["direction"]) for lay in layers]) if layers else None,
+        layers_wind_direction=row("TRUTH LAYER WIND DIRECTION", [aot_wind_direction(lay["direction"]) for lay in layers])
+        if layers
+        else None,
     )
 
 
@@ -645,38 +717,81 @@ def _aot_system(tel: Telemetry, wavelength: float) -> Any:
     if tel.dm_commands is not None and not float(d).is_integer():
         raise ValueError(f"AOT logs commands as sent: a fractional delay ({d!r} frames) cannot be written exactly")
     d = int(d)
-    main = aotpy.MainTelescope("telescope", enclosing_diameter=telescope.diameter, inscribed_diameter=telescope.diameter,
-                               obstruction_diameter=telescope.obstruction * telescope.diameter)
+    main = aotpy.MainTelescope(
+        "telescope",
+        enclosing_diameter=telescope.diameter,
+        inscribed_diameter=telescope.diameter,
+        obstruction_diameter=telescope.obstruction * telescope.diameter,
+    )
     src = aotpy.NaturalGuideStar("guide star")
     meas_time = aotpy.Time("wfs frames", frame_numbers=list(range(d, d + T)))
     wfs = aotpy.ShackHartmann(
-        uid="wfs", source=src, n_valid_subapertures=M, wavelength=float(tel.config["wfs"]["wavelength"]),
-        measurements=aotpy.Image("WFS MEASUREMENTS", tel.slopes.reshape(T, 2, M), unit="rad/m", time=meas_time,
-                                 metadata=[aotpy.Metadatum("WAVELEN", wavelength, "[m] of the phase gradient")]),
+        uid="wfs",
+        source=src,
+        n_valid_subapertures=M,
+        wavelength=float(tel.config["wfs"]["wavelength"]),
+        measurements=aotpy.Image(
+            "WFS MEASUREMENTS",
+            tel.slopes.reshape(T, 2, M),
+            unit="rad/m",
+            time=meas_time,
+            metadata=[aotpy.Metadatum("WAVELEN", wavelength, "[m] of the phase gradient")],
+        ),
         subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", np.array(telescope.subaperture_map)),
     )
     xy = dm.actuator_xy
-    mirror = aotpy.DeformableMirror(uid="dm", telescope=main, n_valid_actuators=int(xy.shape[0]),
-                                    actuator_coordinates=[aotpy.Coordinates(float(x), float(y)) for x, y in xy])
+    mirror = aotpy.DeformableMirror(
+        uid="dm",
+        telescope=main,
+        n_valid_actuators=int(xy.shape[0]),
+        actuator_coordinates=[aotpy.Coordinates(float(x), float(y)) for x, y in xy],
+    )
     k = command_scale("m", wavelength)
-    loop = aotpy.ControlLoop(uid="loop", commanded_corrector=mirror, input_sensor=wfs, closed=tel.loop == "closed",
-                             framerate=1.0 / tel.dt, delay=float(d) if tel.delay_frames is not None else None, time=meas_time)
+    loop = aotpy.ControlLoop(
+        uid="loop",
+        commanded_corrector=mirror,
+        input_sensor=wfs,
+        closed=tel.loop == "closed",
+        framerate=1.0 / tel.dt,
+        delay=float(d) if tel.delay_frames is not None else None,
+        time=meas_time,
+    )
     if tel.dm_commands is not None:
         # row t was sent after frame t - d: the command in force at measured frame d + t
-        loop.commands = aotpy.Image("DM COMMANDS", tel.dm_commands / k, unit="m",
-                                    time=aotpy.Time("commands sent", frame_numbers=list(range(T))))
+        loop.commands = aotpy.Image(
+            "DM COMMANDS", tel.dm_commands / k, unit="m", time=aotpy.Time("commands sent", frame_numbers=list(range(T)))
+        )
     if tel.interaction_matrix is not None:
         im = (tel.interaction_matrix * -k).reshape(2, M, -1).transpose(1, 0, 2)  # AOT's response: −D
         loop.interaction_matrix = aotpy.Image("INTERACTION MATRIX", np.ascontiguousarray(im), unit="rad/m/m")
-    out = aotpy.AOSystem(ao_mode="SCAO", name="stgpao telemetry", main_telescope=main, sources=[src],
-                         wavefront_sensors=[wfs], wavefront_correctors=[mirror], loops=[loop])
+    out = aotpy.AOSystem(
+        ao_mode="SCAO",
+        name="stgpao telemetry",
+        main_telescope=main,
+        sources=[src],
+        wavefront_sensors=[wfs],
+        wavefront_correctors=[mirror],
+        loops=[loop],
+    )
     if tel.truth is not None:
         out.atmosphere_params = [_truth_atmosphere(aotpy, tel.truth, None)]
-    out.config = json.dumps({_RECORD_KEY: jsonable({
-        "version": software_version(), "config": tel.config, "dt_s": tel.dt, "loop": tel.loop,
-        "delay_frames": tel.delay_frames, "truth": tel.truth, "r0_wavelength_m": wavelength,
-        "metadata": tel.metadata,
-    })}, allow_nan=False)
+    out.config = json.dumps(
+        {
+            _RECORD_KEY: jsonable(
+                {
+                    "version": software_version(),
+                    "config": tel.config,
+                    "dt_s": tel.dt,
+                    "loop": tel.loop,
+                    "delay_frames": tel.delay_frames,
+                    "truth": tel.truth,
+                    "r0_wavelength_m": wavelength,
+                    "metadata": tel.metadata,
+                }
+            )
+        },
+        allow_nan=False,
+    )
     return out
 
 

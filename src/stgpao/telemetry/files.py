@@ -44,15 +44,28 @@ from ..checks import shown
 from ..files import atomic_path, jsonable, set_dataset_info, software_version
 from ..system import AOSystem
 
-__all__ = ["Telemetry", "write_telemetry_hdf5", "read_telemetry_hdf5", "check_telemetry_path", "system_from_telemetry", "SYSTEM_SECTIONS", "LOOPS"]
+__all__ = [
+    "Telemetry",
+    "write_telemetry_hdf5",
+    "read_telemetry_hdf5",
+    "check_telemetry_path",
+    "system_from_telemetry",
+    "SYSTEM_SECTIONS",
+    "LOOPS",
+]
 
 #: ``(units, description)`` attributes of the datasets of a telemetry file (the layout above).
 TELEMETRY_DATASETS: dict[str, tuple[str, str]] = {
-    "slopes": ("rad/m", "(T, 2M) frame t = k dt: [s_x of the M valid lenslets, s_y], phase gradient at the "
-                        "atmosphere's wavelength; a row holding NaN is a dropout"),
+    "slopes": (
+        "rad/m",
+        "(T, 2M) frame t = k dt: [s_x of the M valid lenslets, s_y], phase gradient at the "
+        "atmosphere's wavelength; a row holding NaN is a dropout",
+    ),
     "dm_commands": ("rad", "(T, n_actuators) DM command in force at each frame (closed loop)"),
-    "interaction_matrix": ("rad/m per rad", "(2M, n_actuators) measured slopes [s_x of the M valid lenslets, s_y] "
-                                            "of 1 rad of phase command on each actuator"),
+    "interaction_matrix": (
+        "rad/m per rad",
+        "(2M, n_actuators) measured slopes [s_x of the M valid lenslets, s_y] of 1 rad of phase command on each actuator",
+    ),
     "truth/dm_coefficients": ("rad", "(T, n_actuators) DM least-squares fit G Pi phi_t of each frame's true phase"),
 }
 
@@ -168,8 +181,10 @@ class Telemetry:
         if bad.size:
             k = int(bad[0])
             v = self.slopes[k][np.abs(self.slopes[k]) > MAX_SLOPE][0]
-            raise ValueError(f"slopes of frame {k} hold {v:g} ({bad.size} frame(s) in all); slopes must be finite "
-                             f"and below {MAX_SLOPE:g} rad/m in magnitude (a dropout is a row of NaN)")
+            raise ValueError(
+                f"slopes of frame {k} hold {v:g} ({bad.size} frame(s) in all); slopes must be finite "
+                f"and below {MAX_SLOPE:g} rad/m in magnitude (a dropout is a row of NaN)"
+            )
         T = self.slopes.shape[0]
         if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float, np.floating, np.integer)):
             raise ValueError(f"dt must be a frame period > 0 in seconds, got {self.dt!r}")
@@ -214,8 +229,10 @@ class Telemetry:
             except (TypeError, ValueError):
                 raise ValueError("interaction_matrix must be a numeric array") from None
             if D.shape != (n_slopes, n_act):
-                raise ValueError(f"interaction_matrix has shape {D.shape}; the config's system needs (slopes, actuators) "
-                                 f"= ({n_slopes}, {n_act})")
+                raise ValueError(
+                    f"interaction_matrix has shape {D.shape}; the config's system needs (slopes, actuators) "
+                    f"= ({n_slopes}, {n_act})"
+                )
             if not np.all(np.isfinite(D)):
                 raise ValueError("interaction_matrix must be finite")
             self.interaction_matrix = D
@@ -234,16 +251,25 @@ class Telemetry:
         loop = self.loop + " loop"
         if self.loop == "closed" and self.delay_frames is not None:
             loop += f", delay {self.delay_frames:g} frames"
-        held = [name for name, key in (("DM commands", "dm_commands"), ("true DM coefficients", "truth_dm"),
-                                       ("an interaction matrix", "interaction_matrix")) if getattr(self, key, None) is not None]
+        held = [
+            name
+            for name, key in (
+                ("DM commands", "dm_commands"),
+                ("true DM coefficients", "truth_dm"),
+                ("an interaction matrix", "interaction_matrix"),
+            )
+            if getattr(self, key, None) is not None
+        ]
         lines = [
             f"Telemetry: {T} frames × {self.n_slopes} slopes, dt = {self.dt * 1e3:.3g} ms ({T * self.dt:.3g} s), {loop}",
             f"  dropouts: {drop} frame{'s' if drop != 1 else ''}" + (f"; holds {', '.join(held)}" if held else ""),
         ]
         if self.truth is not None:
             atm = self.truth.get("atmosphere", {})
-            lines.append(f"  simulated: r0 = {atm.get('r0', float('nan')):.3g} m, {len(atm.get('layers', []))} layers, "
-                         f"S/N {self.truth.get('wfs', {}).get('snr', float('nan')):g}")
+            lines.append(
+                f"  simulated: r0 = {atm.get('r0', float('nan')):.3g} m, {len(atm.get('layers', []))} layers, "
+                f"S/N {self.truth.get('wfs', {}).get('snr', float('nan')):g}"
+            )
         return "\n".join(lines)
 
     @property
@@ -292,15 +318,16 @@ class Telemetry:
         (measured, or an AOT file) is refused with a ``ValueError``.
         """
         if self.truth is None:
-            raise ValueError("this telemetry has no truth (the simulated atmosphere and S/N): its true system is "
-                             "unknown; use Telemetry.system() with a fitted atmosphere")
+            raise ValueError(
+                "this telemetry has no truth (the simulated atmosphere and S/N): its true system is "
+                "unknown; use Telemetry.system() with a fitted atmosphere"
+            )
         truth = {"atmosphere": self.truth["atmosphere"], "snr": float(self.truth["wfs"]["snr"])}
         return self.system(**{**truth, **overrides})
 
     def _system_state(self) -> tuple[str, float, str]:
         """What the system is built from: the config, the frame period and the truth (as JSON)."""
-        return (json.dumps(jsonable(self.config), sort_keys=True), self.dt,
-                json.dumps(jsonable(self.truth), sort_keys=True))
+        return (json.dumps(jsonable(self.config), sort_keys=True), self.dt, json.dumps(jsonable(self.truth), sort_keys=True))
 
 
 def _override_key(value: Any) -> Any:
@@ -394,8 +421,9 @@ def _datasets(f: Any, folder: Path, names: tuple[str, ...]) -> dict[str, Any]:
         except (KeyError, OSError) as exc:
             target = f" to {link.filename!r}:{link.path!r}" if isinstance(link, h5py.ExternalLink) else ""
             kind = "an external link" if target else "a link"
-            raise ValueError(f"dataset '{name}' is {kind}{target} that cannot be resolved "
-                             f"({shown(str(exc), 120)}); store the data in the file") from None
+            raise ValueError(
+                f"dataset '{name}' is {kind}{target} that cannot be resolved ({shown(str(exc), 120)}); store the data in the file"
+            ) from None
         if not isinstance(ds, h5py.Dataset):
             raise ValueError(f"'{name}' must be a dataset, got a {type(ds).__name__}")
         if ds.is_virtual:
@@ -412,8 +440,10 @@ def _datasets(f: Any, folder: Path, names: tuple[str, ...]) -> dict[str, Any]:
     avail = available_memory()
     if need > avail:
         shapes = ", ".join(f"'{k}' {ds.shape}" for k, ds in found.items())
-        raise ValueError(f"reading it needs about {need / 1e9:.3g} GB as float64 ({shapes}) but "
-                         f"{avail / 1e9:.3g} GB is available; read fewer frames (cut the file)")
+        raise ValueError(
+            f"reading it needs about {need / 1e9:.3g} GB as float64 ({shapes}) but "
+            f"{avail / 1e9:.3g} GB is available; read fewer frames (cut the file)"
+        )
     return found
 
 
@@ -500,9 +530,7 @@ def read_telemetry_hdf5(path: str | os.PathLike) -> Telemetry:
         raise ValueError(f"{where} cannot be read as HDF5: {shown(str(exc), 240)}") from None
 
 
-def system_from_telemetry(
-    tel: Telemetry, atmosphere: Atmosphere | dict[str, Any] | None = None, **overrides: Any
-) -> AOSystem:
+def system_from_telemetry(tel: Telemetry, atmosphere: Atmosphere | dict[str, Any] | None = None, **overrides: Any) -> AOSystem:
     """The :class:`~stgpao.system.AOSystem` of a telemetry file's config.
 
     Parameters
@@ -535,7 +563,9 @@ def system_from_telemetry(
         sec.setdefault("dt", tel.dt)
         cfg_in["atmosphere"] = sec
     else:
-        raise ValueError(f"atmosphere must be an Atmosphere, an [atmosphere] config table or None, got {type(atmosphere).__name__}")
+        raise ValueError(
+            f"atmosphere must be an Atmosphere, an [atmosphere] config table or None, got {type(atmosphere).__name__}"
+        )
     cfg = validate_config(cfg_in)
     if not math.isclose(float(cfg["atmosphere"]["dt"]), tel.dt, rel_tol=1e-9):
         raise ValueError(f"atmosphere dt {cfg['atmosphere']['dt']!r} s differs from the telemetry frame period {tel.dt!r} s")

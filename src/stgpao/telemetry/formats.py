@@ -30,8 +30,7 @@ def telemetry_format(path: str | os.PathLike, format: str | None = None) -> str:
     return "aot" if Path(path).suffix.lower() in _FITS_SUFFIXES else "hdf5"
 
 
-def read_telemetry(path: str | os.PathLike, wfs: str | None = None,
-                   options: AotReadOptions | None = None) -> Telemetry:
+def read_telemetry(path: str | os.PathLike, wfs: str | None = None, options: AotReadOptions | None = None) -> Telemetry:
     """Read a telemetry file: stgpao's HDF5 layout, or an AOT FITS file.
 
     Parameters
@@ -64,8 +63,9 @@ def write_telemetry(path: str | os.PathLike, tel: Telemetry, format: str | None 
     return write_telemetry_hdf5(path, tel)
 
 
-def convert_telemetry(source: str | os.PathLike, target: str | os.PathLike, format: str | None = None,
-                      wfs: str | None = None) -> Telemetry:
+def convert_telemetry(
+    source: str | os.PathLike, target: str | os.PathLike, format: str | None = None, wfs: str | None = None
+) -> Telemetry:
     """Read ``source`` (either layout) and write it to ``target`` (layout by suffix or ``format``); return what was read."""
     if Path(source).resolve() == Path(target).resolve():
         raise ValueError(f"source and target are the same file {str(source)!r}")

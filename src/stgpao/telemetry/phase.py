@@ -111,7 +111,9 @@ def simulate_phase(
         raise ValueError(f"rngs must hold one generator per layer ({len(atm.layers)}), got {len(rngs)}")
     n_rem = {"none": 0, "frozen": len(atm.layers), "white": 1}[remainder]
     if len(remainder_rngs or []) < n_rem:
-        raise ValueError(f"remainder={remainder!r} needs remainder_rngs with {n_rem} generator(s), got {len(remainder_rngs or [])}")
+        raise ValueError(
+            f"remainder={remainder!r} needs remainder_rngs with {n_rem} generator(s), got {len(remainder_rngs or [])}"
+        )
     if remainder == "white" and points is not None:
         raise ValueError("the white remainder is drawn on the node lattice: remainder='white' needs points=None")
     chunk = max(1, _POINTS_PER_CALL // xy.shape[0])

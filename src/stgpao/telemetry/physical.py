@@ -38,8 +38,14 @@ PHYSICAL_SETTINGS: dict[str, Any] = {"pixels_per_lenslet": 8, "spot_sampling": 2
 
 
 def simulate_physical_telemetry(
-    cfg: dict, frames: int, seed: int = 0, progress: bool = True, max_memory_gb: float | None = None, loop: str = "open",
-    gain: float = 0.5, delay: int = 2,
+    cfg: dict,
+    frames: int,
+    seed: int = 0,
+    progress: bool = True,
+    max_memory_gb: float | None = None,
+    loop: str = "open",
+    gain: float = 0.5,
+    delay: int = 2,
 ) -> Telemetry:
     """Open- or closed-loop telemetry of HCIPy's physical SH on exact translating screens (module docstring).
 
@@ -100,8 +106,17 @@ def simulate_physical_telemetry(
     )
 
 
-def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float, delay: int, rng: np.random.Generator,
-                 progress: bool, n_flux_frames: int = 200) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+def _closed_loop(
+    psys,
+    cal,
+    phase: NDArray[np.float32],
+    snr: float,
+    gain: float,
+    delay: int,
+    rng: np.random.Generator,
+    progress: bool,
+    n_flux_frames: int = 200,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Closed-loop slopes (T, 2M), commands in force (T, n_act) and measured noise variance of the integrator loop."""
     from ..endtoend.closed_loop import Integrator, run_closed_loop
     from ..controllers.integrator import integrator_reconstructor
@@ -115,7 +130,19 @@ def _closed_loop(psys, cal, phase: NDArray[np.float32], snr: float, gain: float,
     # (every fifth of them for the photon-noise fixed point: 40 frames spread over the record)
     flux = flux_for(psys, images[::5], clean[::5], float(np.mean(clean**2)) / snr**2, cal.gain, rng)
     D = cal.D_calibrated
-    run = run_closed_loop(psys, phase, Integrator(integrator_reconstructor(D), gain), flux, cal.gain, D, rng,
-                          delay=delay, n_warmup=0, progress=progress, label="SH telemetry (closed loop)",
-                          science=False, record=True)
+    run = run_closed_loop(
+        psys,
+        phase,
+        Integrator(integrator_reconstructor(D), gain),
+        flux,
+        cal.gain,
+        D,
+        rng,
+        delay=delay,
+        n_warmup=0,
+        progress=progress,
+        label="SH telemetry (closed loop)",
+        science=False,
+        record=True,
+    )
     return run.info["slopes"], run.info["commands"], float(np.mean(run.info["noise"] ** 2))

@@ -88,6 +88,8 @@ def pseudo_open_loop_slopes(tel: Telemetry, system: AOSystem, matrix: str = "aut
     assert tel.dm_commands is not None  # Telemetry refuses closed loop without commands
     D = measured if matrix != "model" and measured is not None else interaction_matrix(system)
     if D.shape != (tel.n_slopes, tel.dm_commands.shape[1]):
-        raise ValueError(f"the interaction matrix is {D.shape} but the telemetry has {tel.n_slopes} slopes and "
-                         f"{tel.dm_commands.shape[1]} actuators per frame")
+        raise ValueError(
+            f"the interaction matrix is {D.shape} but the telemetry has {tel.n_slopes} slopes and "
+            f"{tel.dm_commands.shape[1]} actuators per frame"
+        )
     return tel.slopes + tel.dm_commands @ D.T

@@ -55,8 +55,17 @@ from .phase import REMAINDERS, memory_limit, node_remainder, screen_band, simula
 from .screens import N_FEATURES
 
 __all__ = [
-    "simulate_telemetry", "simulate_phase", "integrator_reconstructor", "truth_section", "screen_band", "node_remainder",
-    "ENGINES", "REMAINDERS", "simulate_memory_bytes", "check_simulation_memory", "FEATURE_BYTES",
+    "simulate_telemetry",
+    "simulate_phase",
+    "integrator_reconstructor",
+    "truth_section",
+    "screen_band",
+    "node_remainder",
+    "ENGINES",
+    "REMAINDERS",
+    "simulate_memory_bytes",
+    "check_simulation_memory",
+    "FEATURE_BYTES",
 ]
 
 #: Telemetry engines.
@@ -173,8 +182,10 @@ def simulate_telemetry(
         delay = check_int("delay", delay, 1)
     if engine == "hcipy":
         if remainder == "white":
-            raise ValueError("remainder='white' is drawn by the 'stgpao' engine only; the 'hcipy' engine takes the "
-                             "screens alone: leave remainder out (or 'none') with engine='hcipy'")
+            raise ValueError(
+                "remainder='white' is drawn by the 'stgpao' engine only; the 'hcipy' engine takes the "
+                "screens alone: leave remainder out (or 'none') with engine='hcipy'"
+            )
         if dm_registration is not None:
             raise ValueError("dm_registration (a misregistered true DM) is simulated by the 'stgpao' engine only")
         from .physical import simulate_physical_telemetry
@@ -182,12 +193,14 @@ def simulate_telemetry(
         # a lower bound (the pupil pixels add more): refuse the clearly too large before any allocation
         check_simulation_memory(simulate_memory_bytes(_config_system(cfg), frames), max_memory_gb)
 
-        return simulate_physical_telemetry(cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay,
-                                           max_memory_gb=max_memory_gb)
+        return simulate_physical_telemetry(
+            cfg, frames, seed=seed, progress=progress, loop=loop, gain=gain, delay=delay, max_memory_gb=max_memory_gb
+        )
     system = _config_system(cfg)
     wfs = system.wfs()
-    check_simulation_memory(simulate_memory_bytes(system, frames, remainder_features if remainder == "frozen" else 0),
-                            max_memory_gb)
+    check_simulation_memory(
+        simulate_memory_bytes(system, frames, remainder_features if remainder == "frozen" else 0), max_memory_gb
+    )
     dt = system.atmosphere.dt
     seeds = np.random.SeedSequence(seed).spawn(len(system.atmosphere.layers) + 2)  # layers, noise, remainder
     rngs = [np.random.default_rng(s) for s in seeds]
@@ -203,8 +216,14 @@ def simulate_telemetry(
     else:
         times = t
     phase_all = simulate_phase(
-        system, times, rngs[:n_layers], oversample=oversample, max_memory_gb=max_memory_gb, progress=progress,
-        remainder="frozen" if remainder == "frozen" else "none", remainder_rngs=frozen_rngs,
+        system,
+        times,
+        rngs[:n_layers],
+        oversample=oversample,
+        max_memory_gb=max_memory_gb,
+        progress=progress,
+        remainder="frozen" if remainder == "frozen" else "none",
+        remainder_rngs=frozen_rngs,
         n_features=remainder_features,
     )
     phase = phase_all[:frames]
@@ -284,8 +303,14 @@ def check_simulation_memory(parts: dict[str, int], max_memory_gb: float | None =
 
 
 def _closed_loop(
-    system: AOSystem, phase: NDArray[np.float64], noise: NDArray[np.float64], gain: float, delay: int, progress: bool,
-    dm_ls: DMLeastSquares, measured: NDArray[np.float64] | None = None,
+    system: AOSystem,
+    phase: NDArray[np.float64],
+    noise: NDArray[np.float64],
+    gain: float,
+    delay: int,
+    progress: bool,
+    dm_ls: DMLeastSquares,
+    measured: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Residual slopes and commands in force of the delayed integrator driving ``dm_ls``'s DM (module docstring).
 

@@ -47,8 +47,9 @@ def _runs_at(setup: ValidationSetup, specs: dict[str, PredictorSpec], flux: floa
 
     def loop(controller, label: str) -> ClosedLoopRun:
         rng = np.random.default_rng(np.random.SeedSequence([setup.seed, int(snr * 10)]))  # same noise per run
-        return run_closed_loop(psys, cl_phase, controller, flux, cal.gain, cal.D_calibrated, rng, setup.delay,
-                               cfg["n_warmup"], progress, label)
+        return run_closed_loop(
+            psys, cl_phase, controller, flux, cal.gain, cal.D_calibrated, rng, setup.delay, cfg["n_warmup"], progress, label
+        )
 
     runs: dict[str, ClosedLoopRun] = {}
     scan = []
@@ -77,13 +78,18 @@ def _summary(runs: dict[str, ClosedLoopRun], halo, perp, open_loop: dict, floor_
         }
     for name in NAMES:  # open-loop DM-space error (measured) + fitting floor: what the loop should give
         entry[name]["open_loop_plus_fitting_nm"] = math.hypot(open_loop[name]["measured_nm"], floor_nm)
-        entry[name]["halo_contrast_gain_over_integrator"] = (
-            entry["integrator"]["halo_contrast"] / entry[name]["halo_contrast"])
+        entry[name]["halo_contrast_gain_over_integrator"] = entry["integrator"]["halo_contrast"] / entry[name]["halo_contrast"]
     return entry
 
 
-def closed_loop_study(setup: ValidationSetup, meas: OpenLoopTelemetry, specs_by_snr: dict[float, dict],
-                      open_loop: dict[str, dict], floor_nm: float, progress: bool = True) -> ClosedLoopStudy:
+def closed_loop_study(
+    setup: ValidationSetup,
+    meas: OpenLoopTelemetry,
+    specs_by_snr: dict[float, dict],
+    open_loop: dict[str, dict],
+    floor_nm: float,
+    progress: bool = True,
+) -> ClosedLoopStudy:
     """Closed loop at every S/N of ``cfg["closed_loop_snrs"]``.
 
     Parameters

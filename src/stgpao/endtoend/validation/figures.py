@@ -31,21 +31,26 @@ def calibration_figure(r: ValidationResult, out: Path) -> str:
     ax[0].plot(t["amplitude_lambda_over_d"], t["ratio_y"] / cal.gain, "s--", label="y tilt → y slope")
     sd = psys.tilt_in_lambda_over_d(lin["model_sd"])
     ax[0].axvspan(-float(sd), float(sd), color="0.9", label="±1σ turbulent slope")
-    ax[0].set(xlabel="tilt per lenslet (λ_wfs/d)", ylabel="measured / (gain × model)",
-              title=f"tilt response (gain {cal.gain:.3f})")
+    ax[0].set(
+        xlabel="tilt per lenslet (λ_wfs/d)", ylabel="measured / (gain × model)", title=f"tilt response (gain {cal.gain:.3f})"
+    )
     ax[0].legend(fontsize=8)
     if len(lin["bin_model"]):
         ax[1].plot(psys.tilt_in_lambda_over_d(lin["bin_model"]), lin["bin_ratio"], "o-")
     ax[1].axhline(1.0, color="k", lw=0.8)
-    ax[1].set(xlabel="model slope (λ_wfs/d)", ylabel="calibrated / model",
-              title=f"turbulence: gain {lin['gain']:.3f}, residual {100 * lin['residual_fraction']:.1f} %")
+    ax[1].set(
+        xlabel="model slope (λ_wfs/d)",
+        ylabel="calibrated / model",
+        title=f"turbulence: gain {lin['gain']:.3f}, residual {100 * lin['residual_fraction']:.1f} %",
+    )
     m = cal.D_model.ravel()
     sel = np.abs(m) > 1e-3 * np.abs(m).max()
     ax[2].plot(m[sel], cal.D_meas.ravel()[sel], ".", ms=1.5)
     lim = np.abs(m).max()
     ax[2].plot([-lim, lim], [-cal.gain * lim, cal.gain * lim], "r-", lw=0.8, label=f"g = {cal.gain:.3f}")
-    ax[2].set(xlabel="model D = A H (rad/m per rad)", ylabel="HCIPy D (raw)",
-              title=f"interaction matrix, misfit {cal.misfit:.3f}")
+    ax[2].set(
+        xlabel="model D = A H (rad/m per rad)", ylabel="HCIPy D (raw)", title=f"interaction matrix, misfit {cal.misfit:.3f}"
+    )
     ax[2].legend(fontsize=8)
     return _save(fig, out, "hcipy_calibration.png")
 
@@ -95,10 +100,10 @@ def model_error_figure(r: ValidationResult, out: Path) -> str:
         o = np.argsort(fs)
         ax[1].plot(np.array(fs)[o], np.array(ysp)[o], "o-", color=line.get_color(), label=f"FF-GP, S/N {snr}")
         ax[1].axhline(me["waff_nm"], color=line.get_color(), ls="--")
-    ax[0].set(xlabel="wind direction error (deg)", ylabel="measured DM-space residual (nm)",
-              title="FF-GP with a wrong wind direction")
-    ax[1].set(xlabel="assumed / true wind speed", ylabel="measured DM-space residual (nm)",
-              title="FF-GP with a wrong wind speed")
+    ax[0].set(
+        xlabel="wind direction error (deg)", ylabel="measured DM-space residual (nm)", title="FF-GP with a wrong wind direction"
+    )
+    ax[1].set(xlabel="assumed / true wind speed", ylabel="measured DM-space residual (nm)", title="FF-GP with a wrong wind speed")
     ax[0].legend(fontsize=7)
     ax[1].legend(fontsize=7)
     return _save(fig, out, "hcipy_model_error.png")
@@ -119,8 +124,7 @@ def psf_figure(r: ValidationResult, snr: str, out: Path) -> str:
     fig, ax = plt.subplots(1, 5, figsize=(15, 3.4), constrained_layout=True)
     panels = [("perfect", psys.psf_reference)] + [(k, runs[k].psf) for k in _ORDER]
     for a, (k, img) in zip(ax, panels):
-        im = a.imshow(np.log10(np.maximum(img.reshape(n, n), 1e-6)), origin="lower", extent=ext,
-                      vmin=-5, vmax=0, cmap="inferno")
+        im = a.imshow(np.log10(np.maximum(img.reshape(n, n), 1e-6)), origin="lower", extent=ext, vmin=-5, vmax=0, cmap="inferno")
         if k != "perfect":
             e = cl[k]
             lab = LABELS[k] + (f" g={e['gain']:g}" if k == "integrator" else "")
@@ -145,12 +149,14 @@ def residual_maps_figure(r: ValidationResult, snr: str, out: Path) -> str:
     for j, k in enumerate(_ORDER):
         run = runs[k]
         rms = cl[k]["rms_nm"]
-        im0 = ax[0, j].imshow(psys.image(run.snapshot) * to_nm, origin="lower", extent=ext_p, cmap="RdBu_r",
-                              vmin=-3 * rms, vmax=3 * rms)
+        im0 = ax[0, j].imshow(
+            psys.image(run.snapshot) * to_nm, origin="lower", extent=ext_p, cmap="RdBu_r", vmin=-3 * rms, vmax=3 * rms
+        )
         ax[0, j].set_title(f"{LABELS[k]}: last frame", fontsize=9)
         fig.colorbar(im0, ax=ax[0, j], label="nm")
-        im1 = ax[1, j].imshow(np.sqrt(psys.image(run.variance_map)) * to_nm, origin="lower", extent=ext_p,
-                              cmap="viridis", vmin=0, vmax=vmax)
+        im1 = ax[1, j].imshow(
+            np.sqrt(psys.image(run.variance_map)) * to_nm, origin="lower", extent=ext_p, cmap="viridis", vmin=0, vmax=vmax
+        )
         ax[1, j].set_title(f"RMS map, mean {rms:.0f} nm", fontsize=9)
         fig.colorbar(im1, ax=ax[1, j], label="nm")
     return _save(fig, out, f"hcipy_residual_maps_snr{snr}.png", dpi=70)

@@ -62,7 +62,10 @@ def measure_open_loop(setup: ValidationSetup, progress: bool = True) -> OpenLoop
     truth = setup.dm_ls.project_phase(tel.phase_nodes)
     frames = np.arange(setup.history - 1, setup.n_open_loop_frames - setup.delay)
     return OpenLoopTelemetry(
-        tel=tel, truth=truth, frames=frames, interior_lenslets=interior_l,
+        tel=tel,
+        truth=truth,
+        frames=frames,
+        interior_lenslets=interior_l,
         linearity_all=linearity(tel.clean, tel.model),
         linearity_interior=linearity(tel.clean[:, rows], tel.model[:, rows]),
         linearity_edge=linearity(tel.clean[:, ~rows], tel.model[:, ~rows]),
@@ -78,8 +81,7 @@ def telemetry_summary(setup: ValidationSetup, meas: OpenLoopTelemetry) -> dict[s
         "frames": setup.n_open_loop_frames,
         "slope_variance_measured": tel.slope_variance,
         "slope_variance_model": sysm.tables("ff").slope_variance(),
-        "slope_sd_lambda_over_d": float(
-            setup.psys.tilt_in_lambda_over_d(math.sqrt(tel.slope_variance * setup.cal.gain**2))),
+        "slope_sd_lambda_over_d": float(setup.psys.tilt_in_lambda_over_d(math.sqrt(tel.slope_variance * setup.cal.gain**2))),
         "by_snr": {},
     }
     full_lenslet_fraction = 1.0 / sysm.telescope.illuminated_fraction[li[:, 0], li[:, 1]].sum()
@@ -134,5 +136,4 @@ def _structure_check(sysm: AOSystem, phase_nodes: NDArray[np.float64]) -> dict[s
         meas.append(float(0.5 * (np.nanmean(dx) + np.nanmean(dy))))
     sep = [L * grid.h for L in lags]
     model = [float(structure_function(r, sysm.atmosphere.r0, sysm.atmosphere.L0)) for r in sep]
-    return {"separation_m": sep, "measured_rad2": meas, "model_rad2": model,
-            "ratio": [m / v for m, v in zip(meas, model)]}
+    return {"separation_m": sep, "measured_rad2": meas, "model_rad2": model, "ratio": [m / v for m, v in zip(meas, model)]}

@@ -86,8 +86,15 @@ def _entry(setup: ValidationSetup, vmap, per, spec: PredictorSpec, interior: NDA
     }
 
 
-def _one_snr(setup: ValidationSetup, meas: OpenLoopTelemetry, snr: float, lin_rng: np.random.Generator,
-             model_error_var: NDArray[np.float64], interior: NDArray[np.bool_], maps: dict):
+def _one_snr(
+    setup: ValidationSetup,
+    meas: OpenLoopTelemetry,
+    snr: float,
+    lin_rng: np.random.Generator,
+    model_error_var: NDArray[np.float64],
+    interior: NDArray[np.bool_],
+    maps: dict,
+):
     """The three predictors at one S/N, five ways (see the module docstring); fills ``maps``."""
     tel, truth, frames, dm_ls = meas.tel, meas.truth, meas.frames, setup.dm_ls
     p, d = setup.history, float(setup.delay)
@@ -118,21 +125,21 @@ def _one_snr(setup: ValidationSetup, meas: OpenLoopTelemetry, snr: float, lin_rn
         rmap = None if not specs_rows else residual(specs_rows[name], tel.noisy[snr])[0]
         pred = float(spec.predicted_map.mean())
         r = _entry(setup, vmap, per, spec, interior)
-        r.update({
-            "linear_sensor_measured_nm": rms_nm(float(lmap.mean()), setup.wavelength),
-            "linear_sensor_ratio": float(lmap.mean()) / pred,
-            "linear_sensor_ratio_to_true_atmosphere": ratio_to_true(spec, lmap),
-            "flat_gain_ratio": float(fmap.mean()) / float(specs_flat[name].predicted_map.mean()),
-            "flat_gain_ratio_to_true_atmosphere": ratio_to_true(specs_flat[name], fmap),
-            "edge_model_error_noise_ratio_to_true_atmosphere": ratio_to_true(specs_edge[name], emap),
-            "alt_model_ratio_to_true_atmosphere": (
-                float("nan") if smap is None else ratio_to_true(specs_alt[name], smap)),
-            "no_reference_ratio_to_true_atmosphere": ratio_to_true(spec, nmap),
-            "edge_rows_ratio_to_true_atmosphere": (
-                float("nan") if rmap is None else ratio_to_true(specs_rows[name], rmap)),
-            "measured_rad2": float(vmap.mean()),
-            "predicted_rad2": pred,
-        })
+        r.update(
+            {
+                "linear_sensor_measured_nm": rms_nm(float(lmap.mean()), setup.wavelength),
+                "linear_sensor_ratio": float(lmap.mean()) / pred,
+                "linear_sensor_ratio_to_true_atmosphere": ratio_to_true(spec, lmap),
+                "flat_gain_ratio": float(fmap.mean()) / float(specs_flat[name].predicted_map.mean()),
+                "flat_gain_ratio_to_true_atmosphere": ratio_to_true(specs_flat[name], fmap),
+                "edge_model_error_noise_ratio_to_true_atmosphere": ratio_to_true(specs_edge[name], emap),
+                "alt_model_ratio_to_true_atmosphere": (float("nan") if smap is None else ratio_to_true(specs_alt[name], smap)),
+                "no_reference_ratio_to_true_atmosphere": ratio_to_true(spec, nmap),
+                "edge_rows_ratio_to_true_atmosphere": (float("nan") if rmap is None else ratio_to_true(specs_rows[name], rmap)),
+                "measured_rad2": float(vmap.mean()),
+                "predicted_rad2": pred,
+            }
+        )
         res[name] = r
         maps[f"snr{snr:g}/{name}/measured"] = vmap
         maps[f"snr{snr:g}/{name}/predicted"] = spec.predicted_map
@@ -158,10 +165,25 @@ def open_loop_study(setup: ValidationSetup, meas: OpenLoopTelemetry) -> OpenLoop
 
 def design_row(physical: dict, dither: dict, flat_gain: float, open_loop: dict) -> dict:
     """One row of the detector-design table: design, gains, open-loop ratios (flat and on-turbulence gain)."""
-    row = {k: physical[k] for k in ("detector_pixels_per_lenslet", "detector_pixel_lambda_over_d", "field_lambda_over_d",
-                                     "spot_sampling", "detector_binning")}
-    row.update({"flat_gain": flat_gain, "dither_gain": dither["gain"], "dither_gain_flat": dither["gain_flat"],
-                "turbulence_over_flat": dither["gain"] / flat_gain, "by_snr": {}})
+    row = {
+        k: physical[k]
+        for k in (
+            "detector_pixels_per_lenslet",
+            "detector_pixel_lambda_over_d",
+            "field_lambda_over_d",
+            "spot_sampling",
+            "detector_binning",
+        )
+    }
+    row.update(
+        {
+            "flat_gain": flat_gain,
+            "dither_gain": dither["gain"],
+            "dither_gain_flat": dither["gain_flat"],
+            "turbulence_over_flat": dither["gain"] / flat_gain,
+            "by_snr": {},
+        }
+    )
     for snr, res in open_loop.items():
         row["by_snr"][snr] = {
             n: {"ratio": res[n]["ratio_to_true_atmosphere"], "flat_gain_ratio": res[n]["flat_gain_ratio_to_true_atmosphere"]}
@@ -170,8 +192,7 @@ def design_row(physical: dict, dither: dict, flat_gain: float, open_loop: dict) 
     return row
 
 
-def detector_designs(setup: ValidationSetup, meas: OpenLoopTelemetry, study: OpenLoopStudy,
-                     progress: bool = True) -> list[dict]:
+def detector_designs(setup: ValidationSetup, meas: OpenLoopTelemetry, study: OpenLoopStudy, progress: bool = True) -> list[dict]:
     """The main design's row, then one row per design of ``cfg["detector_designs"]`` (shorter telemetry)."""
     cfg = setup.cfg
     rows = [design_row(setup.psys.to_dict(), setup.dither, setup.cal.gain, study.by_snr)]
@@ -182,18 +203,29 @@ def detector_designs(setup: ValidationSetup, meas: OpenLoopTelemetry, study: Ope
     return rows
 
 
-def _detector_design(setup: ValidationSetup, design: dict, phase, truth, rng: np.random.Generator,
-                     progress: bool) -> dict:
+def _detector_design(setup: ValidationSetup, design: dict, phase, truth, rng: np.random.Generator, progress: bool) -> dict:
     """Open-loop ratios of the three predictors for one detector design (shorter telemetry, same turbulence)."""
     cfg, sysm = setup.cfg, setup.sysm
-    psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
-                      design["spot_sampling"], detector_binning=design["detector_binning"])
+    psys = PhysicalAO(
+        sysm,
+        cfg["pixels_per_lenslet"],
+        cfg["wfs_wavelength"],
+        cfg["science_wavelength"],
+        design["spot_sampling"],
+        detector_binning=design["detector_binning"],
+    )
     p, d = setup.history, setup.delay
     dither = dither_gain(psys, phase, cfg["dither_amplitude"], cfg["dither_every"], progress)
     flat = dither["gain_flat"]  # the flat-wavefront tilt gain calibrates this design's slopes
     tel = record_telemetry(psys, phase, SNRS, flat, rng, progress=progress)
-    sys_turb = paper_system(S=cfg["S"], snr=100.0, wfs_gain=dither["gain"] / flat, wfs_model=cfg["wfs_model"],
-                            wfs_noise=cfg["wfs_noise"], waff_speed="vector_mean")  # the paper's |v_avg|
+    sys_turb = paper_system(
+        S=cfg["S"],
+        snr=100.0,
+        wfs_gain=dither["gain"] / flat,
+        wfs_model=cfg["wfs_model"],
+        wfs_noise=cfg["wfs_noise"],
+        waff_speed="vector_mean",
+    )  # the paper's |v_avg|
     frames = np.arange(p - 1, phase.shape[0] - d)
     open_loop: dict[str, dict] = {}
     for snr in SNRS:
@@ -203,8 +235,9 @@ def _detector_design(setup: ValidationSetup, design: dict, phase, truth, rng: np
             for name, spec in paper_predictors(system, nv, p, float(d)).items():
                 vmap, _ = dm_residual_variance(spec, tel.noisy[snr], truth, setup.dm_ls, frames, d)
                 r = res.setdefault(name, {})
-                r["ratio_to_true_atmosphere" if key == "turb" else "flat_gain_ratio_to_true_atmosphere"] = (
-                    float(vmap.mean()) / float(spec.truth_map.mean()))
+                r["ratio_to_true_atmosphere" if key == "turb" else "flat_gain_ratio_to_true_atmosphere"] = float(
+                    vmap.mean()
+                ) / float(spec.truth_map.mean())
         open_loop[f"{snr:g}"] = res
     row = design_row(psys.to_dict(), dither, flat, open_loop)
     row["n_frames"] = int(len(frames))

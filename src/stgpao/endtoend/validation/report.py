@@ -58,13 +58,19 @@ def results_dict(r: ValidationResult, timings: dict[str, float]) -> dict[str, An
         "config": {**cfg, "system": s.sysm.to_dict(), "physical": s.psys.to_dict()},
         "calibration": _calibration(r),
         "telemetry": r.telemetry,
-        "sensor_model": {"model": cfg["wfs_model"], "noise": cfg["wfs_noise"], "gain_on_turbulence": s.turb_gain,
-                         "gain_flat": 1.0, "dither": s.dither,
-                         "reference_slopes_edge_rms_over_slope_rms": _reference_offset(r),
-                         "edge_rows": None if s.edge_rows is None else {
-                             "lenslets": int(s.edge_rows.lenslets.size), "source": s.edge_rows.source},
-                         "note": "gains in units of the flat-calibrated slopes (raw / interaction-matrix gain); "
-                                 "slopes are measured against the flat-wavefront reference centroids"},
+        "sensor_model": {
+            "model": cfg["wfs_model"],
+            "noise": cfg["wfs_noise"],
+            "gain_on_turbulence": s.turb_gain,
+            "gain_flat": 1.0,
+            "dither": s.dither,
+            "reference_slopes_edge_rms_over_slope_rms": _reference_offset(r),
+            "edge_rows": None
+            if s.edge_rows is None
+            else {"lenslets": int(s.edge_rows.lenslets.size), "source": s.edge_rows.source},
+            "note": "gains in units of the flat-calibrated slopes (raw / interaction-matrix gain); "
+            "slopes are measured against the flat-wavefront reference centroids",
+        },
         "detector_designs": r.detector_designs,
         "atmosphere_checks": r.atmosphere_checks,
         "open_loop": r.open_loop.by_snr["100"],
@@ -89,8 +95,10 @@ _PUPIL = "(n_pixels^2,) on the HCIPy pupil grid, row-major (y, x), piston-free"
 
 #: ``(units, description)`` of every dataset of ``results.h5`` (path patterns, :func:`stgpao.files.dataset_info`).
 DATASETS: dict[str, tuple[str, str]] = {
-    "calibration/D_meas": ("(rad/m) / rad", "(2M, n_actuators) HCIPy push-pull interaction matrix, raw slopes per "
-                                           "DM coefficient (phase at 500 nm)"),
+    "calibration/D_meas": (
+        "(rad/m) / rad",
+        "(2M, n_actuators) HCIPy push-pull interaction matrix, raw slopes per DM coefficient (phase at 500 nm)",
+    ),
     "calibration/D_model": ("(rad/m) / rad", "(2M, n_actuators) stgpao's model A H of the same interaction matrix"),
     "calibration/tilt/amplitude_lambda_over_d": ("lambda_wfs/d", "(n_tilts,) tilt per lenslet applied"),
     "calibration/tilt/applied": ("rad/m", "(n_tilts,) applied tilt as a phase gradient at 500 nm"),
@@ -99,10 +107,15 @@ DATASETS: dict[str, tuple[str, str]] = {
     "calibration/linearity/bin_model": ("rad/m", "(n_bins,) mean model slope A phi in each bin"),
     "calibration/linearity/bin_ratio": ("1", "(n_bins,) mean calibrated slope / mean model slope in each bin"),
     "calibration/linearity/bin_count": ("1", "(n_bins,) slopes in each bin"),
-    "calibration/reference_slopes": ("rad/m", "(2M,) raw centroids of a flat wavefront (the SH's reference), "
-                                              "x slopes then y; every slope below is measured against them"),
-    "telemetry/clean": ("rad/m", "noise-free physical slopes, calibrated ((raw - reference) / interaction-matrix "
-                                 "gain); " + _SLOPES),
+    "calibration/reference_slopes": (
+        "rad/m",
+        "(2M,) raw centroids of a flat wavefront (the SH's reference), "
+        "x slopes then y; every slope below is measured against them",
+    ),
+    "telemetry/clean": (
+        "rad/m",
+        "noise-free physical slopes, calibrated ((raw - reference) / interaction-matrix gain); " + _SLOPES,
+    ),
     "telemetry/model": ("rad/m", "stgpao's linear-model slopes A phi of the same phase; " + _SLOPES),
     "telemetry/noisy_snr*": ("rad/m", "calibrated physical slopes with photon noise at the S/N in the name; " + _SLOPES),
     "telemetry/noise_map_snr*": ("rad^2/m^2", "(2M,) measured noise variance per slope (x slopes, then y)"),
@@ -124,9 +137,13 @@ def hdf5_payload(r: ValidationResult) -> dict[str, Any]:
     s, tel = r.setup, r.measurement.tel
     psys, cal = s.psys, s.cal
     return {
-        "calibration": {"D_meas": cal.D_meas, "D_model": cal.D_model, "tilt": cal.tilt,
-                        "reference_slopes": psys.reference_slopes,
-                        "linearity": dict(r.measurement.linearity_all)},
+        "calibration": {
+            "D_meas": cal.D_meas,
+            "D_model": cal.D_model,
+            "tilt": cal.tilt,
+            "reference_slopes": psys.reference_slopes,
+            "linearity": dict(r.measurement.linearity_all),
+        },
         "telemetry": {
             "clean": tel.clean.astype(np.float32),
             "model": tel.model.astype(np.float32),
@@ -143,9 +160,8 @@ def hdf5_payload(r: ValidationResult) -> dict[str, Any]:
             for snr, runs in r.closed_loop.runs.items()
         },
         "psf_reference": psys.psf_reference,
-        "focal_grid_lambda_over_d": np.stack(
-            [np.asarray(psys.focal_grid.x), np.asarray(psys.focal_grid.y)]
-        ) / (psys.science_wavelength / psys.D),
+        "focal_grid_lambda_over_d": np.stack([np.asarray(psys.focal_grid.x), np.asarray(psys.focal_grid.y)])
+        / (psys.science_wavelength / psys.D),
         "halo_mask": r.closed_loop.halo,
     }
 
@@ -163,7 +179,8 @@ def write_results(out: Path, r: ValidationResult, results: dict[str, Any]) -> No
 def _calibration_table(results: dict) -> list[str]:
     c = results["calibration"]
     lines = [
-        "| calibration | value |", "|---|---|",
+        "| calibration | value |",
+        "|---|---|",
         f"| small-signal gain (interaction matrix), x / y | {c['gain_x']:.3f} / {c['gain_y']:.3f} |",
         f"| cross-axis gain x←y / y←x | {c['cross_xy']:.1e} / {c['cross_yx']:.1e} |",
         f"| interaction-matrix misfit ‖D − gAH‖/‖gAH‖ | {c['interaction_misfit']:.3f} |",
@@ -187,10 +204,12 @@ def _calibration_table(results: dict) -> list[str]:
 
 
 def _open_loop_table(results: dict) -> list[str]:
-    lines = ["| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | ratio to true atmosphere | "
-             "flat gain, ratio | no reference slopes, ratio | lit model, ratio | measured edge rows, ratio | "
-             "edge model error as noise, ratio | linear sensor ratio | interior nodes ratio | halves |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| open loop | S/N | measured (nm) | predicted (nm) | ratio (var) | ratio to true atmosphere | "
+        "flat gain, ratio | no reference slopes, ratio | lit model, ratio | measured edge rows, ratio | "
+        "edge model error as noise, ratio | linear sensor ratio | interior nodes ratio | halves |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for snr, res in results["open_loop_by_snr"].items():
         for m in NAMES:
             r = res[m]
@@ -210,9 +229,11 @@ def _open_loop_table(results: dict) -> list[str]:
 def _design_table(results: dict) -> list[str]:
     if not results.get("detector_designs"):
         return []
-    lines = ["| detector: px / lenslet | pixel (λ/d) | field (λ/d) | flat gain | dither gain | turbulence / flat | "
-             "S/N | S-GP hold | WAFF-GP | FF-GP | flat gain: S-GP / WAFF / FF |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| detector: px / lenslet | pixel (λ/d) | field (λ/d) | flat gain | dither gain | turbulence / flat | "
+        "S/N | S-GP hold | WAFF-GP | FF-GP | flat gain: S-GP / WAFF / FF |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for row in results["detector_designs"]:
         for snr, r in row["by_snr"].items():
             lines.append(
@@ -226,9 +247,11 @@ def _design_table(results: dict) -> list[str]:
 
 
 def _closed_loop_table(results: dict) -> list[str]:
-    lines = ["| closed loop | S/N | residual RMS (nm) | open-loop + fitting (nm) | Strehl H (LE) | Maréchal H | "
-             "halo contrast | halo / perpendicular | halo gain vs integrator |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| closed loop | S/N | residual RMS (nm) | open-loop + fitting (nm) | Strehl H (LE) | Maréchal H | "
+        "halo contrast | halo / perpendicular | halo gain vs integrator |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for snr, e in results["closed_loop_by_snr"].items():
         for m in ("integrator",) + NAMES:
             r = e[m]
@@ -246,14 +269,19 @@ def _closed_loop_table(results: dict) -> list[str]:
 def _model_error_table(results: dict) -> list[str]:
     lines: list[str] = []
     for snr, me in results["model_error"].items():
-        lines += [f"| model error, S/N {snr} | measured (nm) | stgpao expected (nm) | model's own posterior (nm) |",
-                  "|---|---|---|---|",
-                  f"| FF-GP, true wind | {me['ff_nm']:.1f} | | |",
-                  f"| WAFF-GP | {me['waff_nm']:.1f} | | |",
-                  f"| S-GP + hold | {me['sgp_nm']:.1f} | | |"]
+        lines += [
+            f"| model error, S/N {snr} | measured (nm) | stgpao expected (nm) | model's own posterior (nm) |",
+            "|---|---|---|---|",
+            f"| FF-GP, true wind | {me['ff_nm']:.1f} | | |",
+            f"| WAFF-GP | {me['waff_nm']:.1f} | | |",
+            f"| S-GP + hold | {me['sgp_nm']:.1f} | | |",
+        ]
         for v in me["variants"]:
-            lab = (f"FF-GP, direction {v['direction_error_deg']:+g}°" if v["kind"] == "direction"
-                   else f"FF-GP, speed ×{v['speed_factor']:g}")
+            lab = (
+                f"FF-GP, direction {v['direction_error_deg']:+g}°"
+                if v["kind"] == "direction"
+                else f"FF-GP, speed ×{v['speed_factor']:g}"
+            )
             lines.append(f"| {lab} | {v['measured_nm']:.1f} | {v['expected_nm']:.1f} | {v['own_posterior_nm']:.1f} |")
         lines.append("")
     return lines
@@ -261,6 +289,11 @@ def _model_error_table(results: dict) -> list[str]:
 
 def markdown_tables(results: dict) -> str:
     """The headline tables of a results dictionary as Markdown (for ``summary.md`` and the docs)."""
-    lines = (_calibration_table(results) + _open_loop_table(results) + _design_table(results)
-             + _closed_loop_table(results) + _model_error_table(results))
+    lines = (
+        _calibration_table(results)
+        + _open_loop_table(results)
+        + _design_table(results)
+        + _closed_loop_table(results)
+        + _model_error_table(results)
+    )
     return "\n".join(lines) + "\n"

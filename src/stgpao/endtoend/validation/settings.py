@@ -45,7 +45,9 @@ def settings(quick: bool = False) -> dict[str, Any]:
         # measured edge rows: calibration turbulence (another realisation), every 3rd of 3 × 200 frames
         "edge_rows_frames": 0 if quick else 200,
         "edge_rows_every": 3,
-        "detector_designs": [] if quick else [  # besides the main design (12 pupil pixels per lenslet each)
+        "detector_designs": []
+        if quick
+        else [  # besides the main design (12 pupil pixels per lenslet each)
             {"spot_sampling": 2.0, "detector_binning": 1},
             {"spot_sampling": 4.0, "detector_binning": 2},
             {"spot_sampling": 3.0, "detector_binning": 1},
@@ -59,7 +61,9 @@ def settings(quick: bool = False) -> dict[str, Any]:
         "integrator_gains": [0.3, 0.5] if quick else [0.5, 0.6],
         "closed_loop_snrs": [100.0] if quick else list(SNRS),
         "model_error_snrs": [100.0] if quick else list(SNRS),
-        "direction_errors_deg": [30.0] if quick else [-90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 10.0, 20.0, 30.0, 45.0, 60.0, 90.0],
+        "direction_errors_deg": [30.0]
+        if quick
+        else [-90.0, -60.0, -45.0, -30.0, -20.0, -10.0, 10.0, 20.0, 30.0, 45.0, 60.0, 90.0],
         "speed_factors": [1.2] if quick else [0.6, 0.8, 1.2, 1.5],
         "poke": 0.5,
         "halo": {"r_in": 2.0, "r_out": 7.0, "half_angle_deg": 30.0},

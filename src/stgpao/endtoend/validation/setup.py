@@ -110,8 +110,14 @@ def prepare(cfg: dict[str, Any], seed: int, progress: bool = True, timings=None)
     ss_atm, ss_tel, ss_lin = np.random.SeedSequence(seed).spawn(3)  # closed-loop noise: SeedSequence([seed, 10 S/N])
     sysm = _model_system(cfg, cfg["wfs_model"])  # unit gain: the flat-calibrated sensor model
     atm = sysm.atmosphere
-    psys = PhysicalAO(sysm, cfg["pixels_per_lenslet"], cfg["wfs_wavelength"], cfg["science_wavelength"],
-                      cfg["spot_sampling"], detector_binning=cfg["detector_binning"])
+    psys = PhysicalAO(
+        sysm,
+        cfg["pixels_per_lenslet"],
+        cfg["wfs_wavelength"],
+        cfg["science_wavelength"],
+        cfg["spot_sampling"],
+        detector_binning=cfg["detector_binning"],
+    )
     dm_ls = sysm.dm_least_squares()
     cal = calibrate(psys, poke=cfg["poke"], progress=progress)
     if timings is not None:
@@ -131,14 +137,29 @@ def prepare(cfg: dict[str, Any], seed: int, progress: bool = True, timings=None)
         sys_rows = _model_system(cfg, cfg["wfs_model"], wfs_gain=turb_gain, wfs_edge_rows=edge_rows)
     if timings is not None:
         timings("turbulence")
-    return ValidationSetup(cfg=cfg, seed=int(seed), sysm=sysm, psys=psys, dm_ls=dm_ls, cal=cal, phase=phase,
-                           n_open_loop_frames=T_ol, dither=dither, turb_gain=turb_gain, sys_turb=sys_turb,
-                           sys_alt=sys_alt, edge_rows=edge_rows, sys_rows=sys_rows, tel_seed=ss_tel,
-                           lin_seed=ss_lin)
+    return ValidationSetup(
+        cfg=cfg,
+        seed=int(seed),
+        sysm=sysm,
+        psys=psys,
+        dm_ls=dm_ls,
+        cal=cal,
+        phase=phase,
+        n_open_loop_frames=T_ol,
+        dither=dither,
+        turb_gain=turb_gain,
+        sys_turb=sys_turb,
+        sys_alt=sys_alt,
+        edge_rows=edge_rows,
+        sys_rows=sys_rows,
+        tel_seed=ss_tel,
+        lin_seed=ss_lin,
+    )
 
 
-def _calibrated_edge_rows(cfg: dict[str, Any], psys: PhysicalAO, cal: Calibration, sys_turb: AOSystem, seed: int,
-                          progress: bool) -> EdgeRows:
+def _calibrated_edge_rows(
+    cfg: dict[str, Any], psys: PhysicalAO, cal: Calibration, sys_turb: AOSystem, seed: int, progress: bool
+) -> EdgeRows:
     """The partly lit lenslets' responses on calibration turbulence: another realisation of the same atmosphere.
 
     Noise-free calibrated slopes of every ``edge_rows_every``-th of ``edge_rows_frames × edge_rows_every`` frames
