@@ -245,22 +245,10 @@ def run_profile(
     eval_s = time.perf_counter() - t0
     ratios = {k: ev_fit[k]["measured_rad2"] / ev_truth[k]["measured_rad2"] for k in ev_fit}
     out = {
-        "profile": name,
-        "seed": seed,
-        "frames": frames,
-        "fit_frames": [0, fit_frames],
+        **{k: v for k, v in common.items() if k not in ("compare", "fit")},
         "heldout_frames": [fit_frames, frames],
-        "wfs_model": cfg["wfs"]["model"],
-        "noise_model": cfg["wfs"]["noise"],
-        "engine": p.get("engine", "stgpao"),
-        "loop": p.get("loop", "open"),
-        "snr": p["snr"],
-        "K": len(fit.layers),
-        "criterion": fit.criterion,
-        "simulate_s": sim_s,
-        "fit_s": fit_s,
         "evaluate_s": eval_s,
-        "compare": compare(fit, tel.truth),
+        "compare": common["compare"],
         "evaluate": {
             "fit": ev_fit,
             "truth": ev_truth,
@@ -270,7 +258,7 @@ def run_profile(
             if "ff" in ev_fit
             else None,
         },
-        "fit": fit.to_json_dict(),
+        "fit": common["fit"],
     }
     return out
 
