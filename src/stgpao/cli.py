@@ -154,12 +154,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .telemetry import simulate_telemetry, write_telemetry
     from .telemetry.screens import N_FEATURES
 
-    out = Path(args.out)
-    if out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is a folder; give the telemetry file to write (e.g. tel.h5)")
-    if out.exists() and not args.overwrite:
-        raise ValueError(f"--out {str(out)!r} exists; pass --overwrite to replace it")
-    check_output_file(out)  # before the simulation, not after it
+    out = check_output_file(args.out, args.overwrite)  # before the simulation, not after it
     cfg = load_config(args.config)
     remove_stale_temporaries(out)  # of a killed earlier write of this file
     t0 = time.perf_counter()
@@ -278,12 +273,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     from .files import check_output_file
     from .telemetry import convert_telemetry
 
-    out = Path(args.target)
-    if out.is_dir():
-        raise ValueError(f"target {str(out)!r} is a folder; give the telemetry file to write")
-    if out.exists() and not args.overwrite:
-        raise ValueError(f"target {str(out)!r} exists; pass --overwrite to replace it")
-    check_output_file(out)
+    out = check_output_file(args.target, args.overwrite, "target")
     tel = convert_telemetry(args.source, out, format=args.format, wfs=args.wfs)
     print(
         f"stgpao convert {args.source} -> {out}: {tel.n_frames} frames x {tel.n_slopes} slopes, {tel.loop} loop, "

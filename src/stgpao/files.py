@@ -416,9 +416,18 @@ def _remove_previous_run(folder: Path, manifest: dict[str, Any]) -> list[str]:
     return removed
 
 
-def check_output_file(path: str | os.PathLike) -> Path:
-    """Refuse an output file path whose folder is, or lies under, an existing file (before any work is done)."""
+def check_output_file(path: str | os.PathLike, overwrite: bool | None = None, name: str = "--out") -> Path:
+    """Refuse an output file path whose folder is, or lies under, an existing file (before any work is done).
+
+    With ``overwrite`` given (a command's ``--overwrite``) a path that is a folder is refused, and so is an
+    existing file unless ``overwrite``; ``name`` opens those messages (the command's word for the path).
+    """
     path = Path(path)
+    if overwrite is not None:
+        if path.is_dir():
+            raise ValueError(f"{name} {str(path)!r} is a folder; give the telemetry file to write (e.g. tel.h5)")
+        if path.exists() and not overwrite:
+            raise ValueError(f"{name} {str(path)!r} exists; pass --overwrite to replace it")
     for parent in path.parents:
         if parent.exists() and not parent.is_dir():
             raise ValueError(f"output file (--out) {str(path)!r} lies under {str(parent)!r}, which is a file")
