@@ -117,6 +117,17 @@ def synthetic_file(path: Path, frames: int, mask: np.ndarray, n_act: int, workdi
     return {"frames": frames, "subapertures": M, "actuators": n_act, "bytes": path.stat().st_size}
 
 
+def _phase_record(ph, frames: int) -> dict:
+    """Seconds, memory (start, peak, added; GB) and reading rate of one measured phase of ``frames`` frames."""
+    return {
+        "seconds": ph.seconds,
+        "peak_gb": ph.peak_gb,
+        "start_gb": ph.start_gb,
+        "added_gb": ph.peak_gb - ph.start_gb,
+        "frames_per_s": frames / ph.seconds,
+    }
+
+
 def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
     """The reading speed of a large AOT file: baseline, whole file, windows (module notes)."""
     from astropy.io import fits
@@ -158,28 +169,9 @@ def read_part(frames: int, window: int, tiny: bool) -> dict[str, Any]:
         "output_gb_whole": out_gb,
         "dropouts_whole": n_drop,
         "write_s": ph_w.seconds,
-        "baseline_astropy_blocks": {
-            "seconds": ph_b.seconds,
-            "peak_gb": ph_b.peak_gb,
-            "start_gb": ph_b.start_gb,
-            "added_gb": ph_b.peak_gb - ph_b.start_gb,
-            "frames_per_s": frames / ph_b.seconds,
-        },
-        "whole": {
-            "seconds": ph_a.seconds,
-            "peak_gb": ph_a.peak_gb,
-            "start_gb": ph_a.start_gb,
-            "added_gb": ph_a.peak_gb - ph_a.start_gb,
-            "frames_per_s": frames / ph_a.seconds,
-        },
-        "windows": {
-            "seconds": ph_win.seconds,
-            "peak_gb": ph_win.peak_gb,
-            "start_gb": ph_win.start_gb,
-            "added_gb": ph_win.peak_gb - ph_win.start_gb,
-            "frames_per_s": frames / ph_win.seconds,
-            "per_window_s": windows,
-        },
+        "baseline_astropy_blocks": _phase_record(ph_b, frames),
+        "whole": _phase_record(ph_a, frames),
+        "windows": {**_phase_record(ph_win, frames), "per_window_s": windows},
         "peak_reset": ph_win.peak_reset,
     }
 

@@ -62,14 +62,11 @@ def system_words(cfg: dict) -> str:
     return f"{name} ({t['n_lenslets']}x{t['n_lenslets']} lenslets, {t['diameter']:g} m)"
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from .config import validate_config
+def _run_prediction(cfg: dict, args: argparse.Namespace) -> dict:
+    """The prediction study of ``demo`` and ``run`` with the command's options."""
     from .experiments.prediction import run_prediction
 
-    cfg = validate_config(QUICK_OVERRIDES if args.quick else {})
-    if args.dry_run:
-        return _dry_run(cfg, "demo")
-    summary = run_prediction(
+    return run_prediction(
         cfg,
         args.out,
         progress=not args.no_progress,
@@ -78,6 +75,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         force=args.force,
         command=" ".join(["stgpao", *args.argv]),
     )
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .config import validate_config
+
+    cfg = validate_config(QUICK_OVERRIDES if args.quick else {})
+    if args.dry_run:
+        return _dry_run(cfg, "demo")
+    summary = _run_prediction(cfg, args)
     print(f"stgpao demo: {system_words(cfg)} at S={cfg['wfs']['S']}, S/N={cfg['wfs']['snr']:g} -> {args.out}")
     print(_headline(summary))
     return 0
@@ -85,20 +91,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .config import load_config
-    from .experiments.prediction import run_prediction
 
     cfg = load_config(args.config)
     if args.dry_run:
         return _dry_run(cfg, f"run {args.config}")
-    summary = run_prediction(
-        cfg,
-        args.out,
-        progress=not args.no_progress,
-        fits=args.fits,
-        overwrite=args.overwrite,
-        force=args.force,
-        command=" ".join(["stgpao", *args.argv]),
-    )
+    summary = _run_prediction(cfg, args)
     print(f"stgpao run {args.config} -> {args.out}")
     print(_headline(summary))
     return 0
